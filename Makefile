@@ -1,0 +1,41 @@
+# occ-rx: every target makes its own virtual environment first.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: help venv demo test models bench report clean
+
+help:
+	@echo "make demo    simulate a capture and decode it end to end, printing the packets"
+	@echo "make test    run the test suite"
+	@echo "make models  retrain and export every shipped model into models/"
+	@echo "make bench   reduced evaluation grid and speed table (a few minutes)"
+	@echo "make report  full evaluation grid into docs/report/"
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[train,test]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/python -m receiver.demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q tests
+
+models: $(STAMP)
+	$(BIN)/python -m trainer.make_models
+
+bench: $(STAMP)
+	$(BIN)/python -m trainer.evaluate --grid reduced --out build/bench
+
+report: $(STAMP)
+	$(BIN)/python -m trainer.evaluate --grid full --out docs/report
+
+clean:
+	rm -rf build .pytest_cache

@@ -1,0 +1,71 @@
+"""Small data types that travel between the receiver's stages.
+
+source (camera or replay) -> preprocessing -> equalizer -> sync/decoding -> sinks
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .framing import Framing
+from .link import LinkParams
+
+
+@dataclass(frozen=True)
+class SceneInfo:
+    """What the receiver must know about how a camera produced its frames."""
+
+    link: LinkParams = field(default_factory=LinkParams)
+    width: int = 1920
+    height: int = 1080
+    fps: float = 30.0
+    gamma: str | float = "srgb"  # "srgb", a power g (pixel = linear**(1/g)), or 1.0 for linear
+    black_level: float = 0.0  # in the frames' own units (DN)
+    bit_depth: int = 8  # of integer frames; float frames are taken as 0..1
+    channel: str = "green"  # "red", "green", "blue" or "gray"
+    crop_x: int = 0
+    crop_y: int = 0
+    framing: Framing = field(default_factory=Framing)
+
+
+@dataclass
+class Frame:
+    """One camera frame with the metadata that travels with it."""
+
+    image: np.ndarray  # H x W or H x W x 3 (RGB), uint8/uint16/float32
+    index: int
+    timestamp_ns: int | None = None
+    exposure_us: float | None = None  # what the camera reported for this frame, if anything
+    source: str = ""  # file name or camera name, for messages
+
+
+@dataclass(frozen=True)
+class Packet:
+    """A decoded packet, published as one JSON line (SPEC section 3)."""
+
+    frame: int
+    row: int
+    data_bits: str
+    data_hex: str
+    timestamp_ns: int | None = None
+    score: float = 0.0
+    row_exact: float | None = None
+
+    def to_dict(self) -> dict:
+        d = {
+            "frame": self.frame,
+            "row": self.row,
+            "data_bits": self.data_bits,
+            "data_hex": self.data_hex,
+            "timestamp_ns": self.timestamp_ns,
+            "score": round(float(self.score), 4),
+        }
+        if self.row_exact is not None:
+            d["row_exact"] = round(float(self.row_exact), 2)
+        return d
+
+    def to_json_line(self) -> str:
+        return json.dumps(self.to_dict(), separators=(", ", ": ")) + "\n"

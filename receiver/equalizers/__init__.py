@@ -1,0 +1,52 @@
+"""Equalizers: every one takes a :class:`RoiSignal` and returns an :class:`Equalized`.
+
+``make_equalizer`` builds one by name; adding an equalizer means adding a module
+here and a line to ``EQUALIZERS``, nothing else in the receiver changes.
+"""
+
+from __future__ import annotations
+
+from .base import Equalized, Equalizer, RoiSignal
+
+#: name -> (description, needs an ONNX model of this topology or None)
+EQUALIZERS: dict[str, tuple[str, str | None]] = {
+    "cae": ("the default CAE (two-stage, the paper's smaller topology)", "cae2"),
+    "cae2": ("the paper's two-stage CAE", "cae2"),
+    "cae3": ("the paper's three-stage CAE", "cae3"),
+    "mlp": ("the 1-D MLP baseline of Younus et al.", "mlp"),
+    "none": ("no equalization: standardise and threshold", None),
+    "mlse": ("Viterbi sequence detection over the known exposure filter", None),
+}
+
+
+def model_topology(name: str) -> str | None:
+    if name not in EQUALIZERS:
+        raise ValueError(f"unknown equalizer {name!r}; choose one of {', '.join(EQUALIZERS)}")
+    return EQUALIZERS[name][1]
+
+
+def make_equalizer(name: str, model=None, **options) -> Equalizer:
+    """An equalizer by name; ``model`` is the loaded ONNX model for model-based ones."""
+    topology = model_topology(name)
+    if topology is not None:
+        if model is None:
+            raise ValueError(f"equalizer {name!r} needs a {topology} model")
+        if topology == "mlp":
+            from .mlp import MlpEqualizer
+
+            return MlpEqualizer(model)
+        from .cae import CaeEqualizer
+
+        return CaeEqualizer(model)
+    if name == "none":
+        from .plain import PlainEqualizer
+
+        return PlainEqualizer()
+    if name == "mlse":
+        from .mlse import MlseEqualizer
+
+        return MlseEqualizer(**options)
+    raise AssertionError(name)
+
+
+__all__ = ["EQUALIZERS", "Equalized", "Equalizer", "RoiSignal", "make_equalizer", "model_topology"]

@@ -1,0 +1,64 @@
+"""The CAE equalizer: the paper's convolutional autoencoder, run by onnxruntime.
+
+The ROI's rows are split into overlapping 256-row windows of M = 16 columns,
+each window is z-scored, all of a frame's windows go through onnxruntime in one
+call, the outputs are averaged over the columns and merged with linear
+cross-fades.  A window without variance is flagged and left out, never divided
+by zero.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import windows as win
+from .base import Equalized, RoiSignal
+
+WINDOW_ROWS = 256
+WINDOW_COLS = 16
+
+
+class CaeEqualizer:
+    name = "cae"
+
+    def __init__(self, model):
+        """``model``: a :class:`receiver.models.OnnxModel` (anything with ``.run`` and ``.info``)."""
+        self.model = model
+
+    @property
+    def info(self):
+        return self.model.info
+
+    def equalize(self, roi: RoiSignal) -> Equalized:
+        n = roi.rows
+        if roi.pixels.shape[1] != WINDOW_COLS:
+            raise ValueError(f"the CAE takes {WINDOW_COLS} columns, the ROI has {roi.pixels.shape[1]}")
+        starts = win.window_starts(n, WINDOW_ROWS)
+        weights = win.window_weights(starts, n, WINDOW_ROWS)
+        segs = win.split(roi.pixels, starts, WINDOW_ROWS)  # (k, 256, 16)
+        z, ok = win.zscore_windows(segs)
+        warnings: list[str] = []
+        valid = roi.valid.copy()
+        if not ok.any():
+            return Equalized(
+                values=np.full(n, 0.5, np.float32),
+                valid=np.zeros(n, bool),
+                warnings=["every window is flat (no variance): nothing to equalize"],
+            )
+        out = np.full((len(starts), WINDOW_ROWS), 0.5)
+        y = self.model.run(z[ok][:, None])  # (k_ok, 1, 256, 16)
+        out[ok] = y[:, 0].mean(axis=2)
+        if not ok.all():
+            warnings.append(f"{int((~ok).sum())} of {len(ok)} windows have no variance (flat, dark or saturated)")
+            covered = np.zeros(n, bool)
+            for s, good in zip(starts, ok):
+                if good:
+                    covered[s : s + WINDOW_ROWS] = True
+            valid &= covered
+        values = win.merge(out, starts, n, weights * ok[:, None])
+        bad = ~np.isfinite(values)
+        if bad.any():
+            warnings.append(f"the model returned {int(bad.sum())} non-finite values; those rows are ignored")
+            values = np.where(bad, 0.5, values)
+            valid &= ~bad
+        return Equalized(values=values.astype(np.float32), valid=valid, warnings=warnings)

@@ -1,0 +1,64 @@
+"""Overlapping 256-row windows over an ROI and their cross-faded merge.
+
+Windows overlap by enough that the ~10 rows of edge artefacts of a window never
+reach the merged result: each window's weight is zero over its outer
+``margin`` rows (except at the ROI's own ends) and ramps linearly over the next
+``fade`` rows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def window_starts(n_rows: int, length: int = 256, margin: int = 12, fade: int = 16) -> np.ndarray:
+    """Evenly spread window starts covering ``n_rows`` (a single window when the ROI is short)."""
+    if n_rows <= length:
+        return np.zeros(1, dtype=int)
+    max_stride = length - 2 * margin - fade
+    count = int(np.ceil((n_rows - length) / max_stride)) + 1
+    return np.round(np.linspace(0, n_rows - length, count)).astype(int)
+
+
+def window_weights(starts: np.ndarray, n_rows: int, length: int = 256, margin: int = 12, fade: int = 16) -> np.ndarray:
+    """(n_windows, length) merge weights."""
+    j = np.arange(length, dtype=np.float64)
+    ramp_up = np.clip((j - margin + 1) / (fade + 1), 0.0, 1.0)
+    ramp_dn = ramp_up[::-1]
+    w = np.empty((len(starts), length))
+    for i, s in enumerate(starts):
+        first = s == starts[0]
+        last = s == starts[-1]
+        w[i] = (1.0 if first else ramp_up) * (1.0 if last else ramp_dn)
+    return w
+
+
+def split(signal: np.ndarray, starts: np.ndarray, length: int = 256) -> np.ndarray:
+    """(rows, M) -> (n_windows, length, M); a short ROI is padded with its mean."""
+    rows = signal.shape[0]
+    if rows < length:
+        pad = np.full((length - rows,) + signal.shape[1:], signal.mean(), dtype=signal.dtype)
+        signal = np.concatenate([signal, pad])
+    idx = starts[:, None] + np.arange(length)[None, :]
+    return signal[idx]
+
+
+def merge(outputs: np.ndarray, starts: np.ndarray, n_rows: int, weights: np.ndarray) -> np.ndarray:
+    """(n_windows, length) window outputs -> (n_rows,) cross-faded signal."""
+    length = outputs.shape[1]
+    total = np.zeros(max(n_rows, length))
+    wsum = np.zeros_like(total)
+    for out, w, s in zip(outputs, weights, starts):
+        total[s : s + length] += w * out
+        wsum[s : s + length] += w
+    return (total / np.maximum(wsum, 1e-12))[:n_rows]
+
+
+def zscore_windows(windows: np.ndarray, min_std: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """Standardise each window over all its pixels; returns (z, ok) with ok False for flat windows."""
+    axes = tuple(range(1, windows.ndim))
+    mean = windows.mean(axis=axes, keepdims=True)
+    std = windows.std(axis=axes, keepdims=True)
+    ok = (std > min_std * np.maximum(1.0, np.abs(mean))).reshape(len(windows))
+    z = np.where(std > 0, (windows - mean) / np.where(std > 0, std, 1.0), 0.0)
+    return z.astype(np.float32), ok

@@ -1,0 +1,134 @@
+"""One frame through the receiver: preprocessing -> equalizer -> sync and decoding.
+
+:class:`FrameDecoder` only wires the stages; the daemon and ``occ-rx --replay``
+drive it frame by frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from .decoder import DecodeConfig, PacketDecoder
+from .equalizers import make_equalizer, model_topology
+from .link import LinkParams
+from .preprocess import PreprocessConfig, Preprocessor
+from .types import Frame, Packet, SceneInfo
+
+log = logging.getLogger("occ-rx.pipeline")
+
+
+@dataclass
+class FrameResult:
+    packets: list[Packet] = field(default_factory=list)
+    candidates: int = 0
+    rejected: int = 0
+    warnings: list[str] = field(default_factory=list)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    col0: int | None = None  # first ROI column (frame coordinates)
+    lit: tuple[int, int] | None = None  # lit rows [start, stop)
+    exposure_us: float | None = None  # exposure the frame was decoded with
+    model: str | None = None  # model file used, if any
+
+
+class FrameDecoder:
+    """Decodes frames of one scene.
+
+    Args:
+        scene: how the camera made the frames (link timing, gamma, ...).
+        equalizer: ``cae`` (default), ``cae2``, ``cae3``, ``mlp``, ``none`` or ``mlse``.
+        model: path of an ONNX model; overrides the automatic choice.
+        threads: onnxruntime intra-op threads.
+        models_dir: where to look for shipped models (default: the package's ``models/``).
+    """
+
+    def __init__(
+        self,
+        scene: SceneInfo,
+        equalizer: str = "cae",
+        model: str | Path | None = None,
+        threads: int = 1,
+        models_dir: str | Path | None = None,
+        decode_config: DecodeConfig | None = None,
+        preprocess_config: PreprocessConfig | None = None,
+        equalizer_options: dict | None = None,
+    ):
+        self.scene = scene
+        self.equalizer_name = equalizer
+        self.topology = model_topology(equalizer)
+        self.model_path = Path(model) if model else None
+        self.threads = int(threads)
+        self.models_dir = models_dir
+        self.decode_config = decode_config or DecodeConfig()
+        self.preprocessor = Preprocessor(scene, preprocess_config)
+        self.equalizer_options = equalizer_options or {}
+        self._models: dict[Path, object] = {}
+        self._equalizers: dict[object, object] = {}
+        self._decoders: dict[LinkParams, PacketDecoder] = {}
+        self._warned: set[str] = set()
+        self.model_warning: str | None = None
+        self._equalizer_for(scene.link)  # load and check the model now, not at the first frame
+
+    # -- stage construction, cached per exposure -----------------------------
+    def _equalizer_for(self, link: LinkParams):
+        if self.topology is None:
+            key = self.equalizer_name
+            if key not in self._equalizers:
+                self._equalizers[key] = make_equalizer(self.equalizer_name, **self.equalizer_options)
+            return self._equalizers[key], None
+        from . import models
+
+        if self.model_path is not None:
+            path = self.model_path
+        else:
+            info, warning = models.choose_model(link, topology=self.topology, models_dir=self.models_dir)
+            path = Path(info.path)
+            if warning and warning not in self._warned:
+                self._warned.add(warning)
+                self.model_warning = warning
+                log.warning("%s", warning)
+        if path not in self._equalizers:
+            model = models.load_onnx(path, threads=self.threads)
+            self._equalizers[path] = make_equalizer(self.equalizer_name, model=model)
+            log.info("equalizer %s with model %s", self.equalizer_name, path.name)
+        return self._equalizers[path], path
+
+    def _decoder_for(self, link: LinkParams) -> PacketDecoder:
+        dec = self._decoders.get(link)
+        if dec is None:
+            dec = self._decoders[link] = PacketDecoder(link, self.scene.framing, self.decode_config)
+        return dec
+
+    def link_for(self, frame: Frame) -> LinkParams:
+        if frame.exposure_us and frame.exposure_us > 0 and frame.exposure_us != self.scene.link.exposure_us:
+            return replace(self.scene.link, exposure_us=float(frame.exposure_us))
+        return self.scene.link
+
+    # -- one frame ------------------------------------------------------------
+    def decode(self, frame: Frame) -> FrameResult:
+        t0 = time.perf_counter()
+        link = self.link_for(frame)
+        pre = self.preprocessor.process(frame, link)
+        t1 = time.perf_counter()
+        result = FrameResult(warnings=list(pre.warnings), col0=pre.col0, lit=pre.lit, exposure_us=link.exposure_us)
+        if pre.roi is None:
+            result.timings_ms = {"preprocess": 1e3 * (t1 - t0)}
+            return result
+        equalizer, path = self._equalizer_for(link)
+        result.model = path.name if path else None
+        eq = equalizer.equalize(pre.roi)
+        t2 = time.perf_counter()
+        result.warnings += eq.warnings
+        dec = self._decoder_for(link).decode(eq, pre.roi.row0, frame.index, frame.timestamp_ns)
+        t3 = time.perf_counter()
+        result.packets = dec.packets
+        result.candidates = dec.candidates
+        result.rejected = dec.rejected
+        result.timings_ms = {
+            "preprocess": 1e3 * (t1 - t0),
+            "equalize": 1e3 * (t2 - t1),
+            "decode": 1e3 * (t3 - t2),
+        }
+        return result

@@ -1,0 +1,299 @@
+"""Preprocessing: from a camera frame to the linear-light ROI the equalizers need.
+
+Steps, each a small function:
+
+1. pick the colour plane that carries the signal;
+2. subtract the black level and invert the camera's gamma (sRGB, power law,
+   linear) through a lookup table, so values are linear light in 0..1;
+3. find the source's columns: the ``M`` adjacent columns whose row-to-row
+   changes agree best (the bands are common to every column of the source,
+   noise is not), with the brightest band as the fallback when nothing is
+   modulated; the search runs on every fourth column only and its result is
+   kept for later frames;
+4. find the lit rows in those columns (the source's image), to sub-chip
+   precision at both edges;
+5. compensate the vertical fall-off of the source's light by dividing by a
+   smooth (polynomial) fit of the local mean level.
+
+Only the ROI columns of a frame are ever converted to float at full height.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .equalizers.base import RoiSignal
+from .link import LinkParams
+from .types import Frame, SceneInfo
+
+CHANNELS = {"red": 0, "green": 1, "blue": 2}
+
+
+class PreprocessError(ValueError):
+    """A frame that cannot be preprocessed at all (wrong shape or type)."""
+
+
+@dataclass
+class PreprocessConfig:
+    columns: int = 16  # M, the CAE's input width
+    column_stride: int = 4  # column subsampling of the ROI search
+    redetect_every: int = 30  # frames between two column searches
+    min_contrast: float = 0.01  # lit minus background, linear light, below which there is no source
+    modulation_z: float = 6.0  # significance of common row changes that counts as a modulated source
+    falloff_degree: int = 4
+    saturation_level: float = 0.995
+    column_offset: int | None = None  # force the ROI's first column (skips the search)
+
+
+@dataclass
+class PreprocessResult:
+    roi: RoiSignal | None
+    col0: int | None = None
+    lit: tuple[int, int] | None = None  # frame rows [start, stop)
+    warnings: list[str] = field(default_factory=list)
+    modulated: bool = False
+
+
+# -- 1-2: plane and linearisation -----------------------------------------
+
+def select_plane(image: np.ndarray, channel: str) -> np.ndarray:
+    """The 2-D plane that carries the signal (a view when possible)."""
+    if image.ndim == 2:
+        return image
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise PreprocessError(f"frame must be H x W or H x W x 3, got shape {image.shape}")
+    if channel == "gray":
+        return image[..., :3].mean(axis=2, dtype=np.float32).astype(image.dtype, copy=False)
+    if channel not in CHANNELS:
+        raise PreprocessError(f"unknown channel {channel!r} (red, green, blue or gray)")
+    return image[..., CHANNELS[channel]]
+
+
+def inverse_gamma(v: np.ndarray, gamma: str | float) -> np.ndarray:
+    """Encoded values in 0..1 to linear light in 0..1."""
+    v = np.clip(v, 0.0, 1.0)
+    if gamma == "srgb":
+        return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+    g = float(gamma)
+    if not np.isfinite(g) or g <= 0:
+        raise PreprocessError(f"gamma must be 'srgb' or a positive number, got {gamma!r}")
+    return v if g == 1.0 else v**g
+
+
+class Linearizer:
+    """Black level + inverse gamma, through a lookup table for integer frames."""
+
+    def __init__(self, scene: SceneInfo):
+        self.gamma = scene.gamma
+        self.black = float(scene.black_level)
+        self.bit_depth = int(scene.bit_depth)
+        self._luts: dict[int, np.ndarray] = {}
+        inverse_gamma(np.zeros(1), self.gamma)  # validates gamma now, not at the first frame
+
+    def _lut(self, full: int) -> np.ndarray:
+        lut = self._luts.get(full)
+        if lut is None:
+            codes = np.arange(full + 1, dtype=np.float64)
+            span = max(full - self.black, 1e-9)
+            lut = inverse_gamma((codes - self.black) / span, self.gamma).astype(np.float32)
+            self._luts[full] = lut
+        return lut
+
+    def __call__(self, plane: np.ndarray) -> np.ndarray:
+        if plane.dtype == np.uint8:
+            return self._lut(255)[plane]
+        if plane.dtype == np.uint16:
+            full = 65535 if self.bit_depth > 16 or self.bit_depth <= 8 else (1 << self.bit_depth) - 1
+            return self._lut(full)[np.minimum(plane, full)]
+        if plane.dtype.kind == "f":
+            p = plane.astype(np.float32, copy=False)
+            black = self.black if self.black < 1 else 0.0
+            lin = inverse_gamma((p - black) / (1 - black), self.gamma).astype(np.float32)
+            return np.where(np.isfinite(p), lin, np.nan).astype(np.float32)
+        raise PreprocessError(f"unsupported frame dtype {plane.dtype} (uint8, uint16 or float)")
+
+
+# -- 3: columns ----------------------------------------------------------
+
+def _box(x: np.ndarray, n: int, axis: int = 0) -> np.ndarray:
+    """Centred moving average of odd-ish length ``n`` with edge-normalised ends."""
+    n = max(1, int(n))
+    if n == 1:
+        return x.astype(np.float64)
+    c = np.cumsum(np.insert(x.astype(np.float64), 0, 0.0, axis=axis), axis=axis)
+    size = x.shape[axis]
+    lo = np.clip(np.arange(size) - n // 2, 0, size)
+    hi = np.clip(np.arange(size) + (n - n // 2), 0, size)
+    take = lambda idx: np.take(c, idx, axis=axis)  # noqa: E731
+    shape = [1] * x.ndim
+    shape[axis] = size
+    return (take(hi) - take(lo)) / (hi - lo).reshape(shape)
+
+
+def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float) -> tuple[int, bool, float]:
+    """First column of the best ``width``-column band in a column-subsampled linear plane.
+
+    ``lin`` holds every ``stride``-th column of the frame.  Returns the band's first
+    frame column, whether a modulated source was found, and its significance.
+    """
+    rows, cols = lin.shape
+    band = max(1, width // stride)
+    if cols < 2:
+        return 0, False, 0.0
+    d = np.diff(lin, axis=0)
+    prod = d[:, :-1] * d[:, 1:]  # common row changes of neighbouring sampled columns
+    k = min(band, prod.shape[1])
+    csum = np.cumsum(np.insert(prod, 0, 0.0, axis=1), axis=1)
+    bandsum = csum[:, k:] - csum[:, :-k]  # (rows-1, n_bands)
+    m = bandsum.mean(axis=0)
+    s = bandsum.std(axis=0) + 1e-30
+    z = m / s * np.sqrt(bandsum.shape[0])
+    best = int(np.argmax(m))  # the strongest common modulation; z says whether it is real
+    if z[best] >= modulation_z:
+        return best * stride, True, float(z[best])
+    bright = _box(lin.mean(axis=0), band, axis=0)
+    first = int(np.argmax(bright)) - band // 2
+    return max(0, first) * stride, False, float(z[best])
+
+
+def refine_columns(lin_cols: np.ndarray, width: int) -> int:
+    """Best ``width``-column band inside a full-resolution strip (offset within the strip)."""
+    d = np.diff(lin_cols, axis=0)
+    prod = (d[:, :-1] * d[:, 1:]).mean(axis=0)
+    if prod.size < width - 1 or not np.any(prod > 0):
+        bright = lin_cols.mean(axis=0)
+        c = np.convolve(bright, np.ones(width), mode="valid")
+        return int(np.argmax(c))
+    c = np.convolve(prod, np.ones(width - 1), mode="valid")
+    return int(np.argmax(c))
+
+
+# -- 4-5: lit rows and fall-off --------------------------------------------
+
+def find_lit_rows(level: np.ndarray, rows_per_chip: float, min_contrast: float) -> tuple[int, int] | None:
+    """Rows [start, stop) lit by the source, from the per-row mean of the ROI columns.
+
+    The mean over 8 chips is nearly data-independent for Manchester chips; an edge of
+    the source shows up there as a ramp whose midpoint is the edge itself.
+    """
+    box = max(3, int(round(8 * rows_per_chip)))
+    sm = _box(np.nan_to_num(level), box)
+    bg, pk = np.percentile(sm, 1), np.percentile(sm, 99)
+    if not pk - bg >= min_contrast:
+        return None
+    lit = sm > bg + 0.25 * (pk - bg)
+    if not lit.any():
+        return None
+    # longest run
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], lit.astype(np.int8), [0]])))
+    starts, stops = edges[0::2], edges[1::2]
+    i = int(np.argmax(stops - starts))
+    a, b = int(starts[i]), int(stops[i])
+    n = len(level)
+    # refine each edge to the midpoint of its ramp
+    inner_a = min(a + box, b - 1)
+    half = 0.5 * (bg + sm[inner_a])
+    ramp = np.flatnonzero(sm[max(0, a - box) : inner_a + 1] >= half)
+    if a > 0 and ramp.size:
+        a = max(0, a - box) + int(ramp[0])
+    inner_b = max(b - 1 - box, a)
+    half = 0.5 * (bg + sm[inner_b])
+    ramp = np.flatnonzero(sm[inner_b : min(n, b + box)] >= half)
+    if b < n and ramp.size:
+        b = inner_b + int(ramp[-1]) + 1
+    return (a, b) if b - a > 2 * box else None
+
+
+def falloff_profile(level: np.ndarray, rows_per_chip: float, degree: int) -> np.ndarray:
+    """Smooth per-row light level (polynomial fit of the 8-chip mean), strictly positive."""
+    box = max(3, int(round(8 * rows_per_chip)))
+    sm = _box(level, box)
+    x = np.linspace(-1.0, 1.0, len(level))
+    deg = int(min(degree, max(0, len(level) // (4 * box))))
+    # ignore the ramps at the ends, where the box average mixes in dark rows
+    core = slice(box // 2, len(level) - box // 2) if len(level) > 2 * box else slice(None)
+    coef = np.polynomial.polynomial.polyfit(x[core], sm[core], deg)
+    fit = np.polynomial.polynomial.polyval(x, coef)
+    floor = 0.2 * max(float(np.max(fit)), 1e-6)
+    return np.maximum(fit, floor)
+
+
+# -- the stage ---------------------------------------------------------------
+
+class Preprocessor:
+    """Turns frames into :class:`RoiSignal` for the equalizers; keeps the ROI between frames."""
+
+    def __init__(self, scene: SceneInfo, config: PreprocessConfig | None = None):
+        self.scene = scene
+        self.config = config or PreprocessConfig()
+        self.linearize = Linearizer(scene)
+        self._col0: int | None = self.config.column_offset
+        self._modulated = False
+        self._frames_since_search = 0
+
+    def _search_columns(self, plane: np.ndarray) -> tuple[int, bool]:
+        cfg = self.config
+        m = cfg.columns
+        h, w = plane.shape
+        stride = cfg.column_stride if w >= 16 * m else 1
+        coarse = self.linearize(plane[:, ::stride])
+        coarse = np.nan_to_num(coarse)
+        c0, modulated, _ = find_columns(coarse, m, stride, cfg.modulation_z)
+        lo = max(0, c0 - 2 * stride)
+        hi = min(w, c0 + m + 2 * stride)
+        strip = np.nan_to_num(self.linearize(plane[:, lo:hi]))
+        if strip.shape[1] > m:
+            c0 = lo + refine_columns(strip, m)
+        return int(min(max(c0, 0), w - m)), modulated
+
+    def process(self, frame: Frame, link: LinkParams | None = None) -> PreprocessResult:
+        cfg = self.config
+        link = link or self.scene.link
+        plane = select_plane(frame.image, self.scene.channel)
+        if plane.ndim != 2:
+            raise PreprocessError(f"frame {frame.index}: expected a 2-D plane, got shape {plane.shape}")
+        h, w = plane.shape
+        m = cfg.columns
+        warnings: list[str] = []
+        if w < m or h < 2:
+            return PreprocessResult(None, warnings=[f"frame {frame.index}: {w}x{h} is too small for a {m}-column ROI"])
+
+        if cfg.column_offset is None and (
+            self._col0 is None or self._frames_since_search >= cfg.redetect_every or not self._modulated
+        ):
+            self._col0, self._modulated = self._search_columns(plane)
+            self._frames_since_search = 0
+        self._frames_since_search += 1
+        col0 = int(min(self._col0 or 0, w - m))
+
+        pixels = self.linearize(plane[:, col0 : col0 + m])
+        finite = np.isfinite(pixels)
+        bad_rows = ~finite.all(axis=1)
+        if bad_rows.any():
+            warnings.append(f"frame {frame.index}: {int(bad_rows.sum())} rows hold NaN or inf; they are ignored")
+            pixels = np.where(finite, pixels, 0.0).astype(np.float32)
+        level = pixels.mean(axis=1)
+        lit = find_lit_rows(np.where(bad_rows, np.nan, level), link.rows_per_chip, cfg.min_contrast)
+        if lit is None:
+            warnings.append(f"frame {frame.index}: no lit source found in columns {col0}..{col0 + m - 1}")
+            self._modulated = False
+            return PreprocessResult(None, col0=col0, warnings=warnings)
+        a, b = lit
+        roi_pixels = pixels[a:b]
+        valid = ~bad_rows[a:b]
+        sat = float(np.mean(roi_pixels >= cfg.saturation_level))
+        if sat > 0.01:
+            warnings.append(f"frame {frame.index}: {100 * sat:.0f} % of the source's pixels are saturated")
+        lvl = level[a:b].astype(np.float64)
+        if bad_rows[a:b].any():
+            idx = np.arange(b - a)
+            lvl[~valid] = np.interp(idx[~valid], idx[valid], lvl[valid]) if valid.any() else 0.0
+        bg = float(np.percentile(level[~bad_rows], 1)) if (~bad_rows).any() else 0.0
+        bg = min(bg, 0.9 * float(np.min(lvl))) if lvl.size else bg
+        profile = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree)
+        comp = ((roi_pixels - bg) / profile[:, None]).astype(np.float32)
+        comp[~valid] = 1.0
+        roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid)
+        return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated)

@@ -418,7 +418,9 @@ class MlseEqualizer:
         ch = channel or self.channel
         if self.calibrator is not None and ch is None:
             est = self.calibrator.update(roi)
-            ch = Channel(est.exposure_rows, est.chip_period_rows)
+            # the calibrator measured this frame's phase too (unless it skipped the frame)
+            phase = est.phase if est.frame_exposure_us is not None else None
+            ch = Channel(est.exposure_rows, est.chip_period_rows, chip_start=phase)
         if ch is None:
             link = roi.link
             ch = Channel(link.exposure_rows, link.rows_per_chip)
@@ -471,7 +473,7 @@ class MlseEqualizer:
         # -- final detection over the whole ROI --------------------------------
         tr = build_trellis(n, e, p, c0, cfg.max_memory_bits)
         bm = branch_metrics(y, tr, g, o, v)
-        if (channel.gain is None or channel.offset is None) and n > cfg.search_rows:
+        if (channel.gain is None or channel.offset is None) and (n > cfg.search_rows or channel.chip_start is not None):
             bits, _ = viterbi(bm)
             gf, of, _ = _fit_affine(y, model_rows(_chips(bits), c0, p, e, n), v)
             if math.isfinite(gf) and gf > 0:

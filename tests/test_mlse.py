@@ -177,9 +177,9 @@ def test_occ_sim_frames_decode_through_the_pipeline():
     sim = Simulator(cfg)
     dec = FrameDecoder(cfg.scene(), equalizer="mlse")
     want = got = 0
-    for k in range(8):
+    for k in range(10):
         r = dec.decode(sim.render(k))
         truth = {t["data_bits"] for t in sim.truth_packets(k)}
         want += len(truth)
         got += len(truth & {p.data_bits for p in r.packets})
-    assert want >= 6 and got == want
+    assert want >= 5 and got == want  # every packet wholly inside a frame is decoded

@@ -1,0 +1,363 @@
+"""occ-train: train one CAE (or the MLP baseline) on the paper's synthetic data and export it.
+
+Inputs are z-scored per 256x16 window, the loss is MSE plus an L1+L2 weight
+penalty, the optimiser Adam.  Noise is drawn per window, uniformly over an SNR
+range (camera domain by default, SPEC section 1), so one model serves good and
+harsh light.  Early stopping restores the best validation weights.  A
+checkpoint is written after every epoch; ``--resume`` continues from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import data, nets
+
+DEFAULT_SNR_DB = (0.0, 40.0)
+
+
+@dataclass
+class TrainConfig:
+    topology: str = "cae2"
+    exposure_us: float = 444.0
+    row_period_us: float = 18.904
+    symbol_us: float = 94.5
+    pairs: int = 35_500
+    val_fraction: float = 0.1
+    snr_db: tuple[float, float] = DEFAULT_SNR_DB
+    snr_domain: str = "camera"
+    epochs: int = 50
+    batch_size: int = 32
+    lr: float = 1e-3
+    l1: float = 1e-8
+    l2: float = 1e-7
+    patience: int = 5
+    min_delta: float = 0.0
+    seed: int = 0
+    threads: int = 0  # 0: torch's default
+    device: str = "auto"
+    init_from: str | None = None  # checkpoint (.pt) to fine-tune from
+    max_minutes: float | None = None  # stop (after the epoch in progress) past this wall time
+    progress: bool = True
+
+    def to_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d["snr_db"] = list(self.snr_db)
+        return d
+
+
+@dataclass
+class TrainResult:
+    model: nn.Module
+    history: list[dict] = field(default_factory=list)
+    best_val: float = float("inf")
+    best_epoch: int = -1
+    epochs_run: int = 0
+    seconds: float = 0.0
+    stopped: str = ""
+    config: TrainConfig | None = None
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def weight_penalty(model: nn.Module, l1: float, l2: float) -> torch.Tensor:
+    """L1 + L2 penalty over the weights (not the biases), as Keras' l1_l2 kernel regulariser."""
+    total = torch.zeros(())  # noqa: the penalty graph starts here
+    for name, p in model.named_parameters():
+        if p.ndim > 1:
+            total = total.to(p.device)
+            if l1:
+                total = total + l1 * p.abs().sum()
+            if l2:
+                total = total + l2 * (p * p).sum()
+    return total
+
+
+def _mlp_view(x: torch.Tensor, taps: int) -> torch.Tensor:
+    """For the MLP: one column per window (the mean over columns), zero-padded so output rows == input rows."""
+    col = x.mean(dim=3)  # (N, 1, rows)
+    return nn.functional.pad(col, ((taps - 1) // 2, taps // 2))
+
+
+def forward(model: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """The model's output in the window shape (N, 1, rows, cols) whatever the topology."""
+    if isinstance(model, nets.MLPEqualizer):
+        out = model(_mlp_view(x, model.taps))  # (N, 1, rows)
+        return out[..., None].expand(-1, -1, -1, x.shape[3])
+    return model(x)
+
+
+def evaluate(model: nn.Module, x: np.ndarray, y: np.ndarray, device: torch.device, batch: int = 256) -> float:
+    """Mean squared error over a set (no penalty)."""
+    model.eval()
+    tot, n = 0.0, 0
+    with torch.no_grad():
+        for i in range(0, len(x), batch):
+            xb = torch.from_numpy(x[i : i + batch]).to(device)
+            yb = torch.from_numpy(y[i : i + batch]).to(device)
+            tot += float(((forward(model, xb) - yb) ** 2).mean()) * len(xb)
+            n += len(xb)
+    return tot / max(n, 1)
+
+
+def save_checkpoint(path: Path, model, opt, cfg: TrainConfig, epoch: int, history, best_val, best_state,
+                    best_epoch, bad_epochs, rng_state, seconds, finished=False, stopped="") -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(
+        {
+            "format": "occ-train-checkpoint/1",
+            "config": cfg.to_dict(),
+            "arch": model.cfg.to_dict() if isinstance(model, nets.CAE) else {"mlp": True, "taps": model.taps},
+            "epoch": epoch,
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "history": history,
+            "best_val": best_val,
+            "best_state": best_state,
+            "best_epoch": best_epoch,
+            "bad_epochs": bad_epochs,
+            "rng": rng_state,
+            "seconds": seconds,
+            "finished": finished,
+            "stopped": stopped,
+        },
+        tmp,
+    )
+    os.replace(tmp, path)
+
+
+def build_model(cfg: TrainConfig, arch: dict | None = None) -> nn.Module:
+    if arch is not None and "stages" in arch:
+        return nets.CAE(nets.CAEConfig.from_dict(arch))
+    return nets.build(cfg.topology)
+
+
+def train(cfg: TrainConfig, checkpoint: str | Path | None = None, resume: bool = False,
+          split: data.Split | None = None, arch: nets.CAEConfig | None = None, on_epoch=None) -> TrainResult:
+    """Train per ``cfg``; returns the model holding the best validation weights.
+
+    ``split`` overrides the generated data (tests, HPO); ``arch`` overrides the
+    topology with any CAE layout; ``on_epoch(epoch, val_loss)`` may raise to stop
+    (Optuna pruning).
+    """
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = pick_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    model = nets.CAE(arch) if arch is not None else build_model(cfg)
+    ckpt_path = Path(checkpoint) if checkpoint else None
+    state = None
+    if resume:
+        if ckpt_path is None or not ckpt_path.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        model = build_model(cfg, state["arch"])
+        model.load_state_dict(state["model"])
+    elif cfg.init_from:
+        init = torch.load(cfg.init_from, map_location="cpu", weights_only=False)
+        model = build_model(cfg, init.get("arch"))
+        model.load_state_dict(init.get("best_state") or init["model"])
+    model.to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+
+    t0 = time.monotonic()
+    if split is None:
+        gcfg = data.make_config(cfg.exposure_us, cfg.row_period_us, cfg.symbol_us, cfg.snr_db, cfg.snr_domain)
+        split = data.make_split(gcfg, cfg.pairs, cfg.val_fraction, cfg.seed)
+    gen_seconds = time.monotonic() - t0
+
+    history: list[dict] = []
+    best_val, best_state, best_epoch, bad, start_epoch, prior = float("inf"), None, -1, 0, 0, 0.0
+    rng = np.random.default_rng(cfg.seed)
+    if state is not None:
+        opt.load_state_dict(state["optimizer"])
+        history = state["history"]
+        best_val, best_state, best_epoch = state["best_val"], state["best_state"], state["best_epoch"]
+        bad, start_epoch, prior = state["bad_epochs"], state["epoch"] + 1, state["seconds"]
+        rng.bit_generator.state = state["rng"]
+    elif cfg.init_from:
+        best_val = evaluate(model, split.x_val, split.y_val, device)
+        best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+        history.append({"epoch": -1, "train_loss": None, "val_loss": best_val, "seconds": 0.0,
+                        "note": f"initial weights from {cfg.init_from}"})
+
+    iterator = range(start_epoch, cfg.epochs)
+    if state is not None and (bad >= cfg.patience or
+                              (cfg.max_minutes is not None and prior / 60 >= cfg.max_minutes)):
+        iterator = range(0)  # the run had stopped early (patience or time budget): nothing left to do
+    stopped = "max epochs"
+    n = len(split.x_train)
+    bs = cfg.batch_size
+    use_bar = cfg.progress and sys.stderr.isatty() or cfg.progress == "force"
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = None
+    t_start = time.monotonic()
+    for epoch in iterator:
+        model.train()
+        order = rng.permutation(n)
+        steps = -(-n // bs)
+        bar = tqdm(total=steps, desc=f"{cfg.topology}@{cfg.exposure_us:g}us epoch {epoch + 1}/{cfg.epochs}",
+                   unit="step", disable=not (cfg.progress and tqdm), leave=False, file=sys.stderr,
+                   mininterval=1.0 if use_bar else 30.0) if tqdm else None
+        run_loss, seen = 0.0, 0
+        te = time.monotonic()
+        for s in range(steps):
+            idx = order[s * bs : (s + 1) * bs]
+            xb = torch.from_numpy(split.x_train[idx]).to(device)
+            yb = torch.from_numpy(split.y_train[idx]).to(device)
+            opt.zero_grad(set_to_none=True)
+            mse = ((forward(model, xb) - yb) ** 2).mean()
+            loss = mse + weight_penalty(model, cfg.l1, cfg.l2)
+            loss.backward()
+            opt.step()
+            run_loss += float(mse.detach()) * len(idx)
+            seen += len(idx)
+            if bar is not None:
+                bar.update(1)
+                if s % 20 == 0:
+                    bar.set_postfix(mse=f"{run_loss / seen:.4g}")
+        if bar is not None:
+            bar.close()
+        train_loss = run_loss / max(seen, 1)
+        val = evaluate(model, split.x_val, split.y_val, device)
+        secs = time.monotonic() - te
+        history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val, "seconds": round(secs, 2)})
+        improved = val < best_val - cfg.min_delta
+        if improved:
+            best_val, best_epoch, bad = val, epoch, 0
+            best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+        else:
+            bad += 1
+        if cfg.progress:
+            print(f"[occ-train] {cfg.topology}@{cfg.exposure_us:g}us epoch {epoch + 1}/{cfg.epochs}: "
+                  f"train mse {train_loss:.5f}  val mse {val:.5f}{'  *best' if improved else ''}  "
+                  f"({secs:.0f} s, {seen / secs:.0f} samples/s)", file=sys.stderr, flush=True)
+        if ckpt_path is not None:
+            save_checkpoint(ckpt_path, model, opt, cfg, epoch, history, best_val, best_state, best_epoch, bad,
+                            rng.bit_generator.state, prior + time.monotonic() - t_start)
+        if on_epoch is not None:
+            on_epoch(epoch, val)
+        if bad >= cfg.patience:
+            stopped = f"early stop: no improvement for {cfg.patience} epochs"
+            break
+        if cfg.max_minutes is not None and (prior + time.monotonic() - t_start) / 60 >= cfg.max_minutes:
+            stopped = f"time budget of {cfg.max_minutes:g} min reached"
+            break
+    if state is not None and len(iterator) == 0:
+        stopped = state.get("stopped") or stopped
+    elif ckpt_path is not None and history:
+        save_checkpoint(ckpt_path, model, opt, cfg, history[-1]["epoch"], history, best_val, best_state, best_epoch,
+                        bad, rng.bit_generator.state, prior + time.monotonic() - t_start, finished=True,
+                        stopped=stopped)
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    model.cpu().eval()
+    seconds = prior + time.monotonic() - t_start + gen_seconds
+    return TrainResult(model, history, best_val, best_epoch, len(history), seconds, stopped, cfg)
+
+
+def machine_description() -> str:
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return f"{platform.machine()} {platform.system()}, {os.cpu_count()} logical CPUs, {gpu}, torch {torch.__version__}"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="occ-train",
+        description="Train the paper's CAE (or the MLP baseline) on synthetic rolling-shutter images "
+        "and export it to ONNX with a JSON model card.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        epilog="Example: occ-train --topology cae2 --exposure-us 444 --out models/cae2_444us.onnx "
+        "(resume an interrupted run by repeating the command with --resume).",
+    )
+    d = TrainConfig()
+    p.add_argument("--topology", choices=["cae2", "cae3", "mlp"], default=d.topology,
+                   help="two-stage CAE, three-stage CAE (SPEC section 4) or Younus et al.'s MLP")
+    p.add_argument("--exposure-us", type=float, default=d.exposure_us, help="exposure time t_exp")
+    p.add_argument("--row-period-us", type=float, default=d.row_period_us, help="row period Ts")
+    p.add_argument("--symbol-us", type=float, default=d.symbol_us, help="Manchester chip time t_sym")
+    p.add_argument("--pairs", type=int, default=d.pairs, help="synthetic (input, target) pairs, train + validation")
+    p.add_argument("--val-fraction", type=float, default=d.val_fraction, help="share held out for validation")
+    p.add_argument("--snr-db", type=float, nargs=2, metavar=("LO", "HI"), default=list(d.snr_db),
+                   help="per-window SNR drawn uniformly in this range (dB)")
+    p.add_argument("--snr-domain", choices=["camera", "normalised"], default=d.snr_domain,
+                   help="camera: SPEC's linear-domain SNR; normalised: the paper's (noise after min-max, x0.5)")
+    p.add_argument("--epochs", type=int, default=d.epochs, help="maximum epochs")
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
+    p.add_argument("--l1", type=float, default=d.l1, help="L1 weight penalty factor")
+    p.add_argument("--l2", type=float, default=d.l2, help="L2 weight penalty factor")
+    p.add_argument("--patience", type=int, default=d.patience, help="early stopping: epochs without improvement")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop after the epoch that passes this wall time")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed for the data, the weights and the batch order")
+    p.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--device", default=d.device, help="auto (GPU when present), cpu, cuda, cuda:1, ...")
+    p.add_argument("--init-from", default=None, metavar="CKPT",
+                   help="fine-tune: start from this checkpoint's best weights (e.g. the neighbouring exposure's)")
+    p.add_argument("--checkpoint", default=None, metavar="PATH",
+                   help="checkpoint written after every epoch (default: OUT with .pt)")
+    p.add_argument("--resume", action="store_true", help="continue from --checkpoint")
+    p.add_argument("--out", default=None, metavar="ONNX",
+                   help="export the best model here (+ a .json card beside it); default models/<topology>_<exp>us.onnx")
+    p.add_argument("--no-export", action="store_true", help="train and checkpoint only")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or per-epoch lines")
+    return p
+
+
+def config_from_args(a: argparse.Namespace) -> TrainConfig:
+    return TrainConfig(
+        topology=a.topology, exposure_us=a.exposure_us, row_period_us=a.row_period_us, symbol_us=a.symbol_us,
+        pairs=a.pairs, val_fraction=a.val_fraction, snr_db=(a.snr_db[0], a.snr_db[1]), snr_domain=a.snr_domain,
+        epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, l1=a.l1, l2=a.l2, patience=a.patience,
+        seed=a.seed, threads=a.threads, device=a.device, init_from=a.init_from, max_minutes=a.max_minutes,
+        progress=not a.quiet,
+    )
+
+
+def default_out(cfg: TrainConfig) -> Path:
+    return Path("models") / f"{cfg.topology}_{cfg.exposure_us:g}us.onnx"
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(a)
+        data.make_config(cfg.exposure_us, cfg.row_period_us, cfg.symbol_us, cfg.snr_db, cfg.snr_domain)
+    except ValueError as e:
+        print(f"occ-train: error: {e}", file=sys.stderr)
+        return 2
+    out = Path(a.out) if a.out else default_out(cfg)
+    ckpt = Path(a.checkpoint) if a.checkpoint else out.with_suffix(".pt")
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    res = train(cfg, checkpoint=ckpt, resume=a.resume)
+    print(f"[occ-train] best val mse {res.best_val:.5f} at epoch {res.best_epoch + 1}; {res.stopped}; "
+          f"{res.seconds / 60:.1f} min", file=sys.stderr)
+    if not a.no_export:
+        from . import export
+
+        card = export.export_trained(res, out, reproduce=" ".join(["occ-train"] + (argv if argv is not None else sys.argv[1:])))
+        print(f"[occ-train] wrote {out} and {out.with_suffix('.json')} (val mse {card['val_loss']:.5f})",
+              file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

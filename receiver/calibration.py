@@ -231,6 +231,7 @@ class _Track:
         self.gate = gate
         self.restart_after = restart_after
         self.outliers = 0
+        self.pending: float | None = None
 
     def update(self, z: float, r: float) -> bool:
         if self.x is None:
@@ -239,6 +240,7 @@ class _Track:
         var = self.var + (self.q_rel * self.x) ** 2
         if abs(z - self.x) > self.gate * math.sqrt(var + r):
             self.outliers += 1
+            self.pending = z
             if self.outliers >= self.restart_after:
                 self.x, self.var, self.outliers = z, r, 0
                 return True
@@ -338,9 +340,11 @@ class ExposureCalibrator:
         pixels = np.where(np.isfinite(pixels), pixels, 0.0)
         y, _ = combine_columns(pixels, v, weights)
         cur = self.estimate
-        first = self._e.x is None
+        first = self._e.x is None  # scan the exposure on the first frame only
+        # after an outlier the exposure may have changed: start from the outlying measurement
+        start = self._e.pending if self._e.outliers > 0 and self._e.pending else cur.exposure_rows
         try:
-            fit = measure_timing(y, v, cur.exposure_rows, cur.chip_period_rows,
+            fit = measure_timing(y, v, start, cur.chip_period_rows,
                                  search=self.search if first else 0.0, fit_period=self.fit_period,
                                  detector=self._detector)
         except ValueError as exc:

@@ -2,7 +2,7 @@
 
 1. Candidates: Pearson correlation of the equalized signal with the template of
    the previous packet's trailer followed by the header (the header alone at the
-   top of the ROI, where the trailer is not in view), at every row; local maxima
+   edge of the source, where the trailer is not in view), at every row; local maxima
    above ``sync_threshold``.
 2. Each candidate is decoded: every chip is sampled in the middle of its rows
    (away from the transitions, where equalizers are least sure), Manchester
@@ -101,16 +101,15 @@ class PacketDecoder:
             length = int(np.ceil(len(chips) * n))
             tpl = _render(chips, 0.0, n, length)
             r = _pearson_at_all_lags(v, tpl)
-            if lead:
-                peaks = _local_maxima(r, self.config.sync_threshold, max(1, int(n)))
-                cands.append(peaks + lead)
-            else:
-                # the header alone: only where the trailer before it is out of view
-                limit = int(np.ceil(pre)) + 1
-                r = r[:limit]
-                peaks = _local_maxima(r, self.config.sync_threshold, max(1, int(n)))
-                cands.append(peaks.astype(np.float64))
+            # the header alone also serves where the trailer before it is out of view (dark rows
+            # at the source's edge); its extra candidates cost a decode each and fail the checks
+            peaks = _local_maxima(r, self.config.sync_threshold, max(1, int(n)))
+            cands.append(peaks + lead)
         return np.unique(np.concatenate(cands))
+
+    def _sample_rows(self, start: float, n_rows: int) -> np.ndarray:
+        k = np.arange(self.framing.chips)[:, None] + self._offsets[None, :]
+        return np.clip(np.round(start + k * self.link.rows_per_chip).astype(int), 0, n_rows - 1).ravel()
 
     def _sample_chips(self, v: np.ndarray, start: float) -> np.ndarray:
         n = self.link.rows_per_chip
@@ -166,17 +165,23 @@ class PacketDecoder:
         res = DecodeResult()
         accepted: list[tuple[float, float, Packet]] = []
         bad_cum = np.cumsum(np.insert(~valid, 0, False))
+        first_pt = self._offsets[0] * n  # where, after a packet's start, its first sample lies
+        last_pt = (self.framing.chips - 1 + self._offsets[-1]) * n
+
+        def inside(start: float) -> bool:  # every chip is read from rows of the ROI
+            return start + first_pt >= 0 and start + last_pt <= v.size - 1
+
         for start in self._candidates(v):
-            if start < -0.5 or start + span > v.size + 0.5:
+            if not inside(start):
                 continue  # straddles the ROI's edge: not guessed
             a, b = int(max(0, np.floor(start))), int(min(v.size, np.ceil(start + span)))
-            if bad_cum[b] - bad_cum[a] > 0:
-                continue
+            if bad_cum[b] - bad_cum[a] > 0 and not valid[self._sample_rows(start, v.size)].all():
+                continue  # a chip would be read from rows the equalizer marked unusable
             res.candidates += 1
             fails, data, soft, bits = self._decode_at(v, start)
             if fails <= cfg.max_violations:
                 start = self._retime(v, start, bits)
-                if start < -0.5 or start + span > v.size + 0.5:
+                if not inside(start):
                     res.rejected += 1
                     continue
                 fails, data, soft, bits = self._decode_at(v, start)

@@ -43,6 +43,7 @@ class PreprocessConfig:
     min_contrast: float = 0.01  # lit minus background, linear light, below which there is no source
     modulation_z: float = 6.0  # significance of common row changes that counts as a modulated source
     falloff_degree: int = 4
+    level_memory: int = 16  # frames over which the source's light profile is averaged
     saturation_level: float = 0.995
     column_offset: int | None = None  # force the ROI's first column (skips the search)
 
@@ -172,13 +173,16 @@ def refine_columns(lin_cols: np.ndarray, width: int) -> int:
 
 # -- 4-5: lit rows and fall-off --------------------------------------------
 
-def find_lit_rows(level: np.ndarray, rows_per_chip: float, min_contrast: float) -> tuple[int, int] | None:
+def find_lit_rows(
+    level: np.ndarray, rows_per_chip: float, min_contrast: float, box_chips: float = 8.0
+) -> tuple[int, int] | None:
     """Rows [start, stop) lit by the source, from the per-row mean of the ROI columns.
 
-    The mean over 8 chips is nearly data-independent for Manchester chips; an edge of
-    the source shows up there as a ramp whose midpoint is the edge itself.
+    The mean over 8 chips is nearly data-independent for Manchester chips (a
+    shorter box will do on a level averaged over frames); an edge of the source
+    shows up there as a ramp whose midpoint is the edge itself.
     """
-    box = max(3, int(round(8 * rows_per_chip)))
+    box = max(3, int(round(box_chips * rows_per_chip)))
     sm = _box(np.nan_to_num(level), box)
     bg, pk = np.percentile(sm, 1), np.percentile(sm, 99)
     if not pk - bg >= min_contrast:
@@ -192,17 +196,18 @@ def find_lit_rows(level: np.ndarray, rows_per_chip: float, min_contrast: float) 
     i = int(np.argmax(stops - starts))
     a, b = int(starts[i]), int(stops[i])
     n = len(level)
-    # refine each edge to the midpoint of its ramp
-    inner_a = min(a + box, b - 1)
-    half = 0.5 * (bg + sm[inner_a])
-    ramp = np.flatnonzero(sm[max(0, a - box) : inner_a + 1] >= half)
-    if a > 0 and ramp.size:
-        a = max(0, a - box) + int(ramp[0])
-    inner_b = max(b - 1 - box, a)
-    half = 0.5 * (bg + sm[inner_b])
-    ramp = np.flatnonzero(sm[inner_b : min(n, b + box)] >= half)
-    if b < n and ramp.size:
-        b = inner_b + int(ramp[-1]) + 1
+    # refine each edge on the unsmoothed level: the first and last rows clearly above the background
+    raw = np.nan_to_num(level, nan=bg)
+    inner = float(np.median(raw[a:b]))
+    thr = bg + 0.3 * (inner - bg)
+    reach = 3 * box
+    top = np.flatnonzero(raw[max(0, a - reach) : min(n, a + reach)] > thr)
+    if top.size:
+        a = max(0, a - reach) + int(top[0])
+    lo = max(0, b - reach)
+    bottom = np.flatnonzero(raw[lo : min(n, b + reach)] > thr)
+    if bottom.size:
+        b = lo + int(bottom[-1]) + 1
     return (a, b) if b - a > 2 * box else None
 
 
@@ -232,6 +237,20 @@ class Preprocessor:
         self._col0: int | None = self.config.column_offset
         self._modulated = False
         self._frames_since_search = 0
+        self._level: np.ndarray | None = None  # per-row light level in the ROI columns, averaged over frames
+        self._level_frames = 0
+        self._level_key: tuple | None = None
+
+    def _average_level(self, level: np.ndarray, col0: int) -> tuple[np.ndarray, int]:
+        """The source's light profile averaged over recent frames (data and noise average out)."""
+        key = (col0, level.shape)
+        if self._level is None or self._level_key != key:
+            self._level, self._level_frames, self._level_key = level.copy(), 0, key
+        self._level_frames += 1
+        a = max(1.0 / self._level_frames, 1.0 / self.config.level_memory)
+        ok = np.isfinite(level)
+        self._level[ok] = (1 - a) * self._level[ok] + a * level[ok]
+        return self._level, self._level_frames
 
     def _search_columns(self, plane: np.ndarray) -> tuple[int, bool]:
         cfg = self.config
@@ -275,22 +294,28 @@ class Preprocessor:
             warnings.append(f"frame {frame.index}: {int(bad_rows.sum())} rows hold NaN or inf; they are ignored")
             pixels = np.where(finite, pixels, 0.0).astype(np.float32)
         level = pixels.mean(axis=1)
-        lit = find_lit_rows(np.where(bad_rows, np.nan, level), link.rows_per_chip, cfg.min_contrast)
+        avg, n_avg = self._average_level(np.where(bad_rows, np.nan, level), col0)
+        lit = find_lit_rows(avg, link.rows_per_chip, cfg.min_contrast, box_chips=8.0 if n_avg < 4 else 2.0)
+        if lit is not None and n_avg > 1 and find_lit_rows(level, link.rows_per_chip, cfg.min_contrast) is None:
+            lit = None  # the source went dark in this frame
         if lit is None:
             warnings.append(f"frame {frame.index}: no lit source found in columns {col0}..{col0 + m - 1}")
             self._modulated = False
             return PreprocessResult(None, col0=col0, warnings=warnings)
-        a, b = lit
+        # widen by two chips on each side: the source's edge rows may have shown only dark chips
+        # lately, and a packet ending in dark chips must not be cut off (a dark chip reads as 0 either way)
+        pad = int(np.ceil(2 * link.rows_per_chip))
+        a, b = max(0, lit[0] - pad), min(h, lit[1] + pad)
         roi_pixels = pixels[a:b]
         valid = ~bad_rows[a:b]
         sat = float(np.mean(roi_pixels >= cfg.saturation_level))
         if sat > 0.01:
             warnings.append(f"frame {frame.index}: {100 * sat:.0f} % of the source's pixels are saturated")
-        lvl = level[a:b].astype(np.float64)
-        if bad_rows[a:b].any():
+        lvl = avg[a:b].astype(np.float64) if n_avg >= 4 else level[a:b].astype(np.float64)
+        if bad_rows[a:b].any() and n_avg < 4:
             idx = np.arange(b - a)
             lvl[~valid] = np.interp(idx[~valid], idx[valid], lvl[valid]) if valid.any() else 0.0
-        bg = float(np.percentile(level[~bad_rows], 1)) if (~bad_rows).any() else 0.0
+        bg = float(np.percentile(avg[np.isfinite(avg)], 1)) if np.isfinite(avg).any() else 0.0
         bg = min(bg, 0.9 * float(np.min(lvl))) if lvl.size else bg
         profile = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree)
         comp = ((roi_pixels - bg) / profile[:, None]).astype(np.float32)

@@ -41,6 +41,5 @@ class PlainEqualizer:
         # row j averages [t_j, t_j + t_exp): it best shows the chip level at t_j + t_exp / 2
         shift = 0.5 * roi.link.exposure_rows
         rows = np.arange(n, dtype=np.float64)
-        values = np.interp(rows - shift, rows, merged)
-        valid &= rows - shift >= 0
+        values = np.interp(rows - shift, rows, merged)  # the first rows repeat the edge value
         return Equalized(values=values.astype(np.float32), valid=valid, warnings=warnings)

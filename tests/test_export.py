@@ -55,7 +55,8 @@ def test_mlp_export_takes_columns_and_matches_torch(exported):
     assert m.info.input_shape == ("N", 1, "L")
     x = np.random.default_rng(3).standard_normal((3, 1, 700)).astype(np.float32)
     with torch.no_grad():
-        ref = train.forward(res.model, torch.from_numpy(x[..., None])).numpy()[..., 0]
+        padded = torch.nn.functional.pad(torch.from_numpy(x), (249, 250))  # 'same': row k centred at tap 249
+        ref = res.model(padded).numpy()
     np.testing.assert_allclose(m.run(x), ref, atol=1e-5, rtol=0)
 
 
@@ -161,3 +162,20 @@ def test_choose_model_picks_nearest_esr_among_shipped():
     for m in cae2:
         got, warn = models.choose_model(m.link.with_exposure(m.exposure_us * 1.02))
         assert got.exposure_us == m.exposure_us and warn is None
+
+
+def test_mlp_equalizer_runs_the_exported_mlp_on_a_roi(exported):
+    from receiver.equalizers.base import RoiSignal
+    from receiver.equalizers.mlp import MlpEqualizer
+
+    m = models.load_onnx(exported[1]["mlp"][1])
+    eq = MlpEqualizer(m)
+    px = np.random.default_rng(0).uniform(0.2, 0.8, (900, 16)).astype(np.float32)
+    valid = np.ones(900, bool)
+    valid[:10] = False
+    e = eq.equalize(RoiSignal(px, 0, LinkParams(), valid))
+    assert e.values.shape == (900,) and np.isfinite(e.values).all() and not e.valid[:10].any() and e.valid[10:].all()
+    flat = eq.equalize(RoiSignal(np.ones((300, 16), np.float32), 0, LinkParams()))
+    assert not flat.valid.any() and flat.warnings
+    with pytest.raises(ValueError, match="needs an mlp model"):
+        MlpEqualizer(models.load_onnx(exported[1]["cae2"][1]))

@@ -90,10 +90,13 @@ def test_weight_penalty_counts_weights_not_biases():
     assert float(train.weight_penalty(m, 0.0, 1.0).detach()) == pytest.approx(0.25 * n_w)
 
 
-def test_mlp_trains_in_window_shape(tiny_split):
-    res = train.train(train.TrainConfig(topology="mlp", epochs=1, **TINY), split=tiny_split)
-    xb = torch.from_numpy(tiny_split.x_val[:3])
-    assert train.forward(res.model, xb).shape == xb.shape
+def test_mlp_trains_on_tall_windows_and_answers_for_256_rows():
+    sp = train.mlp_split(data.make_config(444.0, snr_db=(20.0, 40.0)), 60, 0.1, seed=1)
+    assert sp.x_train.shape[2] == 256 + 499 and sp.y_train.shape[2] == 256
+    res = train.train(train.TrainConfig(topology="mlp", epochs=2, **{**TINY, "lr": 3e-4}), split=sp)
+    xb = torch.from_numpy(sp.x_val[:3])
+    assert train.forward(res.model, xb).shape == (3, 1, 256, 16)
+    assert res.history[-1]["val_loss"] < res.history[0]["val_loss"]
 
 
 def test_cli_help_and_tiny_run(tmp_path, capsys):

@@ -57,12 +57,13 @@ class Job:
 
 def _plan() -> list[Job]:
     jobs = []
-    for topo, scratch_pairs, scratch_epochs, scratch_min in (("cae2", 24_000, 14, 24.0), ("cae3", 24_000, 12, 30.0)):
+    # (topology, pairs, max epochs, max minutes) from scratch at 444 us, then fine-tunes of 8,000 pairs x 3 epochs
+    for topo, scratch_pairs, scratch_epochs, scratch_min, ft_min in (("cae2", 24_000, 14, 24.0, 5.0),
+                                                                    ("cae3", 16_000, 6, 20.0, 8.0)):
         jobs.append(Job(topo, 444.0, scratch_pairs, scratch_epochs, 3, scratch_min, None, seed=0))
         for exp, parent in ((312.0, 444.0), (520.0, 444.0), (161.0, 312.0), (633.0, 520.0)):
-            jobs.append(Job(topo, exp, 12_000, 5, 2, 8.0 if topo == "cae2" else 12.0,
-                            f"{topo}_{parent:g}us", seed=int(exp)))
-    jobs.append(Job("mlp", 444.0, 12_000, 8, 2, 10.0, None, seed=0))
+            jobs.append(Job(topo, exp, 8_000, 3, 2, ft_min, f"{topo}_{parent:g}us", seed=int(exp)))
+    jobs.append(Job("mlp", 444.0, 8_000, 4, 2, 6.0, None, seed=0))
     return jobs
 
 
@@ -73,7 +74,7 @@ def command_for(job: Job, threads: int) -> list[str]:
     args = ["--topology", job.topology, "--exposure-us", f"{job.exposure_us:g}", "--pairs", str(job.pairs),
             "--epochs", str(job.epochs), "--patience", str(job.patience), "--max-minutes", f"{job.max_minutes:g}",
             "--seed", str(job.seed), "--threads", str(threads),
-            "--checkpoint", str((WORK / f"{job.name}.pt").relative_to(REPO)), "--no-export", "--quiet"]
+            "--checkpoint", str((WORK / f"{job.name}.pt").relative_to(REPO)), "--no-export"]
     if job.init_from:
         args += ["--init-from", str((WORK / f"{job.init_from}.pt").relative_to(REPO))]
     return args
@@ -93,6 +94,9 @@ def measure_chip_accuracy(model_path: str | Path, n_chips: int = CHECK_CHIPS, sn
     m = load_onnx(model_path, threads=threads)
     info = m.info
     cfg = data.make_config(info.exposure_us, info.row_period_us, info.symbol_us, (snr_db, snr_db), "camera")
+    taps = 500
+    if info.topology == "mlp":  # tall windows: the MLP answers for the central 256 rows with full context
+        cfg = replace(cfg, rows=cfg.rows + taps - 1)
     right = total = 0
     k = 0
     while total < n_chips:
@@ -100,6 +104,8 @@ def measure_chip_accuracy(model_path: str | Path, n_chips: int = CHECK_CHIPS, sn
         z = data.zscore(x)
         if info.topology == "mlp":
             out = m.run(z.mean(axis=3))[..., None]
+            lo = (taps - 1) // 2
+            truth.inside &= (truth.first_row >= lo) & (truth.first_row + truth.rows_per_chip <= lo + 256)
         else:
             out = np.concatenate([m.run(z[i : i + 100]) for i in range(0, len(z), 100)])
         dec, tru = data.chip_decisions(out, truth)

@@ -88,18 +88,30 @@ def weight_penalty(model: nn.Module, l1: float, l2: float) -> torch.Tensor:
     return total
 
 
-def _mlp_view(x: torch.Tensor, taps: int) -> torch.Tensor:
-    """For the MLP: one column per window (the mean over columns), zero-padded so output rows == input rows."""
-    col = x.mean(dim=3)  # (N, 1, rows)
-    return nn.functional.pad(col, ((taps - 1) // 2, taps // 2))
-
-
 def forward(model: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """The model's output in the window shape (N, 1, rows, cols) whatever the topology."""
+    """The model's output in the target's shape (N, 1, rows, cols) whatever the topology.
+
+    The MLP sees the column mean of a tall window of ``rows + taps - 1`` rows
+    (see :func:`mlp_split`) and answers for its ``rows`` central rows, the row
+    ``(taps - 1) // 2`` below each 500-row span's first row, so it always has real
+    context, as on a full-frame column.
+    """
     if isinstance(model, nets.MLPEqualizer):
-        out = model(_mlp_view(x, model.taps))  # (N, 1, rows)
+        out = model(x.mean(dim=3))  # (N, 1, rows_in - taps + 1)
         return out[..., None].expand(-1, -1, -1, x.shape[3])
     return model(x)
+
+
+def mlp_split(gcfg, pairs: int, val_fraction: float, seed: int, taps: int = 500) -> data.Split:
+    """Training pairs for the MLP: inputs of 256 + taps - 1 rows, targets cropped to the 256 rows it answers for."""
+    from dataclasses import replace
+
+    rows = gcfg.rows
+    tall = replace(gcfg, rows=rows + taps - 1)
+    sp = data.make_split(tall, pairs, val_fraction, seed, chunk=1000)
+    lo = (taps - 1) // 2
+    crop = lambda y: np.ascontiguousarray(y[:, :, lo : lo + rows])  # noqa: E731
+    return data.Split(sp.x_train, crop(sp.y_train), sp.x_val, crop(sp.y_val))
 
 
 def evaluate(model: nn.Module, x: np.ndarray, y: np.ndarray, device: torch.device, batch: int = 256) -> float:
@@ -179,7 +191,10 @@ def train(cfg: TrainConfig, checkpoint: str | Path | None = None, resume: bool =
     t0 = time.monotonic()
     if split is None:
         gcfg = data.make_config(cfg.exposure_us, cfg.row_period_us, cfg.symbol_us, cfg.snr_db, cfg.snr_domain)
-        split = data.make_split(gcfg, cfg.pairs, cfg.val_fraction, cfg.seed)
+        if cfg.topology == "mlp":
+            split = mlp_split(gcfg, cfg.pairs, cfg.val_fraction, cfg.seed, getattr(model, "taps", 500))
+        else:
+            split = data.make_split(gcfg, cfg.pairs, cfg.val_fraction, cfg.seed)
     gen_seconds = time.monotonic() - t0
 
     history: list[dict] = []

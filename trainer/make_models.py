@@ -173,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--list", action="store_true", help="print the plan and exit")
     p.add_argument("--export-only", action="store_true",
                    help="export and check the best weights of existing checkpoints without training")
+    p.add_argument("--snr-table", action="store_true",
+                   help="print chip errors / chips of each shipped model at 0..30 dB (camera domain), markdown")
+    p.add_argument("--chips", type=int, default=CHECK_CHIPS, help="chips per cell of --snr-table")
     p.add_argument("--check", action="store_true", help="only measure the chip accuracy of the shipped models")
     a = p.parse_args(argv)
     import os
@@ -195,6 +198,21 @@ def main(argv: list[str] | None = None) -> int:
             if (WORK / f"{j.name}.pt").exists():
                 acc = export_from_checkpoint(j, a.threads)
                 print(f"{j.name}: exported; chip accuracy {acc['accuracy']:.5f} ({acc['errors']}/{acc['chips']})")
+        return 0
+    if a.snr_table:
+        snrs = (0.0, 5.0, 10.0, 15.0, 20.0, 30.0)
+        print("| model | val MSE | " + " | ".join(f"{x:g} dB" for x in snrs) + " |")
+        print("|---|---|" + "---|" * len(snrs))
+        for j in jobs:
+            path = MODELS / f"{j.name}.onnx"
+            if not path.exists():
+                continue
+            card = json.loads(path.with_suffix(".json").read_text())
+            cells = []
+            for snr in snrs:
+                acc = measure_chip_accuracy(path, n_chips=a.chips, snr_db=snr, seed=4242)
+                cells.append(f"{acc['errors']}/{acc['chips']}")
+            print(f"| {j.name} | {card['val_loss']:.4f} | " + " | ".join(cells) + " |", flush=True)
         return 0
     if a.check:
         bad = 0

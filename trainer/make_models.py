@@ -97,10 +97,11 @@ def measure_chip_accuracy(model_path: str | Path, n_chips: int = CHECK_CHIPS, sn
     taps = 500
     if info.topology == "mlp":  # tall windows: the MLP answers for the central 256 rows with full context
         cfg = replace(cfg, rows=cfg.rows + taps - 1)
-    right = total = 0
+    right = total = windows = 0
+    sq = 0.0
     k = 0
     while total < n_chips:
-        x, _, truth = data.generate_with_truth(cfg, 200, seed=seed + k)
+        x, y, truth = data.generate_with_truth(cfg, 200, seed=seed + k)
         z = data.zscore(x)
         if info.topology == "mlp":
             out = m.run(z.mean(axis=3))[..., None]
@@ -108,11 +109,18 @@ def measure_chip_accuracy(model_path: str | Path, n_chips: int = CHECK_CHIPS, sn
             truth.inside &= (truth.first_row >= lo) & (truth.first_row + truth.rows_per_chip <= lo + 256)
         else:
             out = np.concatenate([m.run(z[i : i + 100]) for i in range(0, len(z), 100)])
+        if info.topology == "mlp":
+            lo = (taps - 1) // 2
+            sq += float(((out[:, :, lo : lo + 256] - y[:, :, lo : lo + 256, :1]) ** 2).mean()) * len(x)
+        else:
+            sq += float(((out - y) ** 2).mean()) * len(x)
+        windows += len(x)
         dec, tru = data.chip_decisions(out, truth)
         right += int((dec == tru).sum())
         total += int(dec.size)
         k += 1
-    return {"chips": total, "errors": total - right, "accuracy": right / total, "snr_db": snr_db,
+    return {"chips": total, "errors": total - right, "accuracy": right / total, "mse": sq / windows,
+            "windows": windows, "snr_db": snr_db,
             "snr_domain": "camera", "seed": seed}
 
 

@@ -31,9 +31,10 @@ from .types import Packet
 @dataclass
 class DecodeConfig:
     sync_threshold: float = 0.5  # Pearson correlation with the sync template
-    min_bit_margin: float = 0.2  # weakest |second chip - first chip| on a 0..1 scale
+    min_bit_margin: float = 0.2  # weakest payload |second chip - first chip| on a 0..1 scale
     max_violations: int = 0  # stuffed-bit, header and trailer checks allowed to fail
     sample_fraction: float = 0.5  # central fraction of each chip that is sampled
+    edge_rows: float = 12.0  # header/trailer bits read this close to the source's edge may fail their check
     retime_span: float = 1.0  # +- rows searched when re-timing a packet
     retime_step: float = 0.1
 
@@ -87,6 +88,10 @@ class PacketDecoder:
             : 2 * len(framing.header)
         ]
         self._sync_chips = framing.sync_chips()
+        # the payload's line bits: the header and trailer are known, their hard decisions are checked
+        # but a weak one (e.g. the trailer at the source's lower edge) does not veto the packet
+        h = len(framing.header)
+        self._payload = slice(h, h + framing.payload_bits)
         n = self.link.rows_per_chip
         f = self.config.sample_fraction
         self._offsets = np.linspace(0.5 - f / 2, 0.5 + f / 2, 5)  # sample points within a chip, in chips
@@ -117,18 +122,38 @@ class PacketDecoder:
         pts = start + k * n
         return np.interp(pts, np.arange(v.size), v).mean(axis=1)
 
-    def _checks(self, line_bits: np.ndarray) -> tuple[int, np.ndarray]:
+    def _checks(self, line_bits: np.ndarray, forgiven: np.ndarray | None = None) -> tuple[int, np.ndarray]:
+        """Failed checks (header, stuffed and trailer bits) and the de-stuffed data.
+
+        ``forgiven`` marks line bits whose known value need not be met: header or
+        trailer bits read at the source's edge, where equalizers see only half the
+        rows they need.  Stuffed bits are always checked.
+        """
         fr = self.framing
         head, payload, trail = fr.split_line_bits(line_bits)
         des = fr.destuff(payload)
-        fails = int(np.sum(head != fr.header_bits) + np.sum(trail != fr.trailer_bits) + len(des.violations))
-        return fails, des.data
+        known = np.concatenate([head != fr.header_bits, np.zeros(payload.size, bool), trail != fr.trailer_bits])
+        if forgiven is not None:
+            known &= ~forgiven
+        return int(known.sum() + len(des.violations)), des.data
 
-    def _decode_at(self, v: np.ndarray, start: float) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    def _edge_bits(self, start: float, lit: tuple[float, float] | None) -> np.ndarray | None:
+        if lit is None:
+            return None
+        n = self.link.rows_per_chip
+        e = self.config.edge_rows
+        first = start + 2 * np.arange(self.framing.line_bits) * n  # first row of each line bit
+        near = (first < lit[0] + e) | (first + 2 * n > lit[1] - e)
+        near[self._payload] = False
+        return near
+
+    def _decode_at(
+        self, v: np.ndarray, start: float, lit: tuple[float, float] | None = None
+    ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
         chips = self._sample_chips(v, start)
         soft = chips[1::2] - chips[0::2]
         bits = (soft > 0).astype(np.uint8)
-        fails, data = self._checks(bits)
+        fails, data = self._checks(bits, self._edge_bits(start, lit))
         return fails, data, soft, bits
 
     def _retime(self, v: np.ndarray, start: float, bits: np.ndarray) -> float:
@@ -153,7 +178,9 @@ class PacketDecoder:
         row0: int,
         frame_index: int,
         timestamp_ns: int | None = None,
+        lit: tuple[float, float] | None = None,
     ) -> DecodeResult:
+        """Packets in one equalized ROI; ``lit``: the source's rows within it, if known."""
         cfg = self.config
         v = np.asarray(eq.values, dtype=np.float64)
         valid = np.asarray(eq.valid, dtype=bool) & np.isfinite(v)
@@ -178,14 +205,14 @@ class PacketDecoder:
             if bad_cum[b] - bad_cum[a] > 0 and not valid[self._sample_rows(start, v.size)].all():
                 continue  # a chip would be read from rows the equalizer marked unusable
             res.candidates += 1
-            fails, data, soft, bits = self._decode_at(v, start)
+            fails, data, soft, bits = self._decode_at(v, start, lit)
             if fails <= cfg.max_violations:
                 start = self._retime(v, start, bits)
                 if not inside(start):
                     res.rejected += 1
                     continue
-                fails, data, soft, bits = self._decode_at(v, start)
-            margin = float(np.min(np.abs(soft)))
+                fails, data, soft, bits = self._decode_at(v, start, lit)
+            margin = float(np.min(np.abs(soft[self._payload])))
             if fails > cfg.max_violations or margin < cfg.min_bit_margin:
                 res.rejected += 1
                 continue

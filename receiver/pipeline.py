@@ -121,7 +121,7 @@ class FrameDecoder:
         eq = equalizer.equalize(pre.roi)
         t2 = time.perf_counter()
         result.warnings += eq.warnings
-        dec = self._decoder_for(link).decode(eq, pre.roi.row0, frame.index, frame.timestamp_ns)
+        dec = self._decoder_for(link).decode(eq, pre.roi.row0, frame.index, frame.timestamp_ns, lit=pre.roi.lit)
         t3 = time.perf_counter()
         result.packets = dec.packets
         result.candidates = dec.candidates

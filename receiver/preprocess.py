@@ -320,5 +320,5 @@ class Preprocessor:
         profile = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree)
         comp = ((roi_pixels - bg) / profile[:, None]).astype(np.float32)
         comp[~valid] = 1.0
-        roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid)
+        roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=(lit[0] - a, lit[1] - a))
         return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated)

@@ -303,8 +303,8 @@ class Simulator:
         while mse(hi) < sigma2:
             hi *= 2.0
             if hi > 1e3:
-                raise SimError(f"SNR {cfg.snr_db} dB cannot be reached: the frame clips before the noise "
-                               f"is that strong (raise --peak headroom or the SNR)")
+                raise SimError(f"SNR {cfg.snr_db} dB cannot be reached: clipping at black and at full "
+                               f"scale limits how much noise a frame can show")
         for _ in range(40):
             mid = math.sqrt(lo * hi)
             lo, hi = (mid, hi) if mse(mid) < sigma2 else (lo, mid)
@@ -531,10 +531,11 @@ def build_parser() -> argparse.ArgumentParser:
     lk = d.link
     p = argparse.ArgumentParser(
         prog="occ-sim",
-        description="Simulate a rolling-shutter OCC capture: writes OUT_DIR/capture.json, the frames and "
-                    "truth.json (SPEC section 2). Defaults are the paper's link: Ts 18.904 us, exposure "
-                    "444 us, chip 94.5 us (ESR 4.70), 1920x1080 at 30 fps, packets 11111 + 42 stuffed "
-                    "data bits + 0, cycled back to back.",
+        description="Simulate a rolling-shutter OCC capture: writes OUT_DIR/capture.json, the frames\n"
+                    "and truth.json (SPEC section 2). Defaults are the paper's link: Ts 18.904 us,\n"
+                    "exposure 444 us, chip 94.5 us (ESR 4.70), 1920x1080 at 30 fps; packets 11111 +\n"
+                    "42 stuffed data bits + 0, cycled back to back; the SNR is camera-domain\n"
+                    "(SPEC section 1), measured on the 16 columns at the source's centre.",
         epilog="examples:\n"
                "  occ-sim captured/                       10 full frames, 20 dB, 8-bit sRGB PNG\n"
                "  occ-sim small/ -n 4 --keep-columns 64   small fast test capture\n"
@@ -598,10 +599,10 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("cropping")
     g.add_argument("--keep-columns", type=int, default=None, metavar="N",
                    help="store only N columns centred on the source (e.g. 64)")
-    g.add_argument("--crop-x", type=int, default=0)
-    g.add_argument("--crop-y", type=int, default=0)
-    g.add_argument("--crop-width", type=int, default=None)
-    g.add_argument("--crop-height", type=int, default=None)
+    g.add_argument("--crop-x", type=int, default=0, help="first sensor column stored (default 0)")
+    g.add_argument("--crop-y", type=int, default=0, help="first sensor row stored; shifts row timing (default 0)")
+    g.add_argument("--crop-width", type=int, default=None, help="columns stored (default: to the edge)")
+    g.add_argument("--crop-height", type=int, default=None, help="rows stored (default: to the edge)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     return p
 
@@ -641,7 +642,10 @@ def main(argv: list[str] | None = None) -> int:
     for p in old:
         p.unlink()
     t0 = time.monotonic()
-    write_capture(cfg, a.frames, out, fmt=a.format, progress=not a.quiet)
+    try:
+        write_capture(cfg, a.frames, out, fmt=a.format, progress=not a.quiet)
+    except SimError as e:
+        parser.error(str(e))
     dt = time.monotonic() - t0
     if not a.quiet:
         import json

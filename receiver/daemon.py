@@ -108,7 +108,7 @@ class Recorder:
     """``--record DIR``: what the camera saw as a capture directory, the source's columns only.
 
     The columns are chosen on the first recorded frame (``columns`` wide, centred on the
-    brightest 16-column band) and kept for the whole recording; ``crop_x`` in capture.json says
+    decoder's 16 ROI columns, or on the brightest 16-column band when it reports none) and kept for the whole recording; ``crop_x`` in capture.json says
     where they sit.  ``columns=0`` keeps whole frames.
     """
 
@@ -121,13 +121,14 @@ class Recorder:
         self.x1 = None
         self.written = 0
 
-    def _open(self, frame: Frame, scene: SceneInfo) -> None:
+    def _open(self, frame: Frame, scene: SceneInfo, col0: int | None) -> None:
         from .capture import CaptureWriter
 
         w = frame.image.shape[1]
         h = frame.image.shape[0]
         if self.columns and self.columns < w:
-            centre = brightest_band(frame.image, scene) + 8
+            first = col0 if col0 is not None else brightest_band(frame.image, scene)
+            centre = int(first) + 8  # the decoder's ROI (16 columns) when it reports one
             self.x0 = int(min(max(0, centre - self.columns // 2), w - self.columns))
             self.x1 = self.x0 + self.columns
         else:
@@ -139,9 +140,9 @@ class Recorder:
                                     extra={"recorded_by": f"occ-rx {__version__}", "source": frame.source})
         log.info("recording columns %d..%d of %d into %s", self.x0, self.x1 - 1, w, self.directory)
 
-    def write(self, frame: Frame, scene: SceneInfo) -> None:
+    def write(self, frame: Frame, scene: SceneInfo, col0: int | None = None) -> None:
         if self.writer is None:
-            self._open(frame, scene)
+            self._open(frame, scene, col0)
         img = frame.image[:, self.x0:self.x1]
         self.writer.write(replace(frame, image=np.ascontiguousarray(img)))
         self.written += 1
@@ -231,6 +232,13 @@ class Daemon:
 
     # -- the capture thread --------------------------------------------------
     def _capture_loop(self, camera: Camera, frames: queue.Queue, session_stop: threading.Event) -> None:
+        try:
+            self._capture_frames(camera, frames, session_stop)
+        except Exception as e:  # a bug or an unexpected backend error must end the run, not hang it
+            log.exception("capture thread failed")
+            self._put(frames, _End(f"capture failed: {type(e).__name__}: {e}"), camera, session_stop, force=True)
+
+    def _capture_frames(self, camera: Camera, frames: queue.Queue, session_stop: threading.Event) -> None:
         backoff = self.restart_backoff[0]
         started = True  # the camera was started by the session before this thread
         while not session_stop.is_set():
@@ -241,14 +249,14 @@ class Daemon:
                     log.info("camera %s restarted", camera.name)
                 frame = camera.read()
             except EndOfStream:
-                self._put(frames, _END(), camera, session_stop, force=True)
+                self._put(frames, _End(), camera, session_stop, force=True)
                 return
             except BadFrame as e:
                 self.stats.add("frames_bad")
                 log.warning("bad frame skipped: %s", e)
                 continue
             except CameraUnavailable as e:
-                self._put(frames, _END(str(e)), camera, session_stop, force=True)
+                self._put(frames, _End(str(e)), camera, session_stop, force=True)
                 return
             except CameraError as e:
                 self.stats.add("camera_restarts")
@@ -322,7 +330,7 @@ class Daemon:
         if recorder is not None:
             t3 = time.perf_counter()
             try:
-                recorder.write(frame, scene)
+                recorder.write(frame, scene, getattr(result, "col0", None))
                 self.stats.add("frames_recorded")
             except Exception as e:
                 log.error("recording frame %d failed: %s", frame.index, e)

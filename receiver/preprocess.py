@@ -171,6 +171,35 @@ def refine_columns(lin_cols: np.ndarray, width: int) -> int:
     return int(np.argmax(c))
 
 
+def repair_outlier_rows(pixels: np.ndarray, k: float = 8.0) -> np.ndarray:
+    """Indices of rows that jump far out of their neighbourhood (hot or dead rows); repaired in place.
+
+    A 5-row running median keeps the chip steps of the signal (a chip spans about
+    5 rows or more) but not a single-row spike; a row whose mean departs from it by
+    more than ``k`` robust standard deviations is replaced by its neighbours' mean.
+    """
+    level = pixels.mean(axis=1)
+    n = level.size
+    if n < 7:
+        return np.zeros(0, dtype=int)
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    med = np.median(sliding_window_view(np.pad(level, 2, mode="edge"), 5), axis=1)
+    dev = level - med
+    # the 90th percentile of |dev|: robust to a few spikes, and not zero where the
+    # running median equals most rows (monotone stretches of a smooth signal)
+    scale = float(np.percentile(np.abs(dev), 90)) / 1.645 + 1e-6 * max(float(np.abs(med).max()), 1e-12)
+    bad = np.flatnonzero(np.abs(dev) > k * scale + 0.05 * np.abs(med))
+    if bad.size > max(3, n // 50):  # many "outliers": that is the signal, not defects
+        return np.zeros(0, dtype=int)
+    for r in bad:
+        lo, hi = max(0, r - 1), min(n - 1, r + 1)
+        neighbours = [i for i in (lo, hi) if i != r and i not in bad]
+        if neighbours:
+            pixels[r] = pixels[neighbours].mean(axis=0)
+    return bad
+
+
 # -- 4-5: lit rows and fall-off --------------------------------------------
 
 def find_lit_rows(
@@ -249,6 +278,8 @@ class Preprocessor:
         self._level_frames += 1
         a = max(1.0 / self._level_frames, 1.0 / self.config.level_memory)
         ok = np.isfinite(level)
+        fresh = ok & ~np.isfinite(self._level)  # rows unseen so far take the new value
+        self._level[fresh] = level[fresh]
         self._level[ok] = (1 - a) * self._level[ok] + a * level[ok]
         return self._level, self._level_frames
 
@@ -293,6 +324,9 @@ class Preprocessor:
         if bad_rows.any():
             warnings.append(f"frame {frame.index}: {int(bad_rows.sum())} rows hold NaN or inf; they are ignored")
             pixels = np.where(finite, pixels, 0.0).astype(np.float32)
+        hot = repair_outlier_rows(pixels)
+        if hot.size:
+            warnings.append(f"frame {frame.index}: {hot.size} outlying row(s) repaired (hot or dead rows): {hot[:5].tolist()}")
         level = pixels.mean(axis=1)
         avg, n_avg = self._average_level(np.where(bad_rows, np.nan, level), col0)
         lit = find_lit_rows(avg, link.rows_per_chip, cfg.min_contrast, box_chips=8.0 if n_avg < 4 else 2.0)
@@ -312,9 +346,10 @@ class Preprocessor:
         if sat > 0.01:
             warnings.append(f"frame {frame.index}: {100 * sat:.0f} % of the source's pixels are saturated")
         lvl = avg[a:b].astype(np.float64) if n_avg >= 4 else level[a:b].astype(np.float64)
-        if bad_rows[a:b].any() and n_avg < 4:
+        known = np.isfinite(lvl) & valid
+        if not known.all():
             idx = np.arange(b - a)
-            lvl[~valid] = np.interp(idx[~valid], idx[valid], lvl[valid]) if valid.any() else 0.0
+            lvl[~known] = np.interp(idx[~known], idx[known], lvl[known]) if known.any() else 0.0
         bg = float(np.percentile(avg[np.isfinite(avg)], 1)) if np.isfinite(avg).any() else 0.0
         bg = min(bg, 0.9 * float(np.min(lvl))) if lvl.size else bg
         profile = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree)

@@ -89,3 +89,46 @@ def score_packets(
             else:
                 s.false_packets += 1
     return s
+
+
+def clopper_pearson(errors: float, bits: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Exact (Clopper-Pearson) two-sided interval for the BER after ``errors`` in ``bits``.
+
+    A fractional error count (missed packets count half bits) is rounded up, which widens
+    the interval's upper end.  Pure numpy: the binomial CDF in log space, inverted by bisection.
+    """
+    import math
+
+    import numpy as np
+
+    n = int(bits)
+    if n <= 0:
+        return float("nan"), float("nan")
+    k = min(int(math.ceil(errors - 1e-9)), n)
+    alpha = 1.0 - confidence
+    i = np.arange(1, n + 1, dtype=np.float64)
+    log_c = np.concatenate([[0.0], np.cumsum(np.log((n - i + 1) / i))])  # log C(n, i), i = 0..n
+
+    def cdf(kk: int, p: float) -> float:  # P(X <= kk)
+        if p <= 0.0:
+            return 1.0
+        if p >= 1.0:
+            return 0.0 if kk < n else 1.0
+        j = np.arange(kk + 1)
+        lp = log_c[: kk + 1] + j * math.log(p) + (n - j) * math.log1p(-p)
+        m = lp.max()
+        return float(min(1.0, math.exp(m) * np.exp(lp - m).sum()))
+
+    def solve(f, target: float) -> float:  # f decreasing in p
+        lo, hi = 0.0, 1.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if f(mid) > target:
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
+
+    upper = 1.0 if k >= n else solve(lambda p: cdf(k, p), alpha / 2)
+    lower = 0.0 if k == 0 else solve(lambda p: cdf(k - 1, p), 1.0 - alpha / 2)
+    return lower, upper

@@ -419,17 +419,18 @@ class Daemon:
     def _reload_settings(self) -> None:
         self._reload.clear()
         self.notifier.reloading()
+        self._ready_sent = False  # READY=1 again once the source streams, whatever the outcome
         try:
             new, path = load_settings(self.cli_values, self.config_path)
         except ConfigError as e:
             log.error("reload: %s; keeping the previous settings", e)
             return
         log.info("reloaded settings from %s", path or "the command line (no config file)")
+        logging.getLogger("occ-rx").setLevel(new.log_level.upper())
         if not self._sinks_given and self._sink_key(new) != self._sink_key(self.settings):
             self._close_sinks(new.flush_timeout)
             self.sinks = self._make_sinks(new)
         self.settings = new
-        self._ready_sent = False
 
     def run(self) -> int:
         """Run to the end; returns the process exit code."""

@@ -125,6 +125,69 @@ def _count_with_onnx(path: Path, input_shape: tuple) -> list[LayerMacs]:
     return layers
 
 
+def _varint(buf: bytes, i: int) -> tuple[int, int]:
+    v = shift = 0
+    while True:
+        b = buf[i]
+        i += 1
+        v |= (b & 0x7F) << shift
+        shift += 7
+        if b < 0x80:
+            return v, i
+
+
+def _fields(buf: bytes):
+    """(field number, wire type, value) of one protobuf message; value: int or bytes."""
+    i, n = 0, len(buf)
+    while i < n:
+        key, i = _varint(buf, i)
+        f, wt = key >> 3, key & 7
+        if wt == 0:
+            v, i = _varint(buf, i)
+        elif wt == 2:
+            ln, i = _varint(buf, i)
+            v, i = buf[i:i + ln], i + ln
+        elif wt == 1:
+            v, i = buf[i:i + 8], i + 8
+        elif wt == 5:
+            v, i = buf[i:i + 4], i + 4
+        else:
+            raise ValueError(f"unsupported protobuf wire type {wt}")
+        yield f, wt, v
+
+
+def graph_weights(path: Path) -> tuple[list[list[str]], dict[str, tuple[int, ...]]]:
+    """Without ``onnx``: each node's input names (graph order) and the initializers' shapes.
+
+    A minimal protobuf reader of ModelProto.graph (7) -> GraphProto.node (1: NodeProto.input 1)
+    and .initializer (5: TensorProto.dims 1, .name 8); nothing else of the file is interpreted.
+    """
+    data = Path(path).read_bytes()
+    graph = next((v for f, wt, v in _fields(data) if f == 7 and wt == 2), None)
+    if graph is None:
+        raise ValueError(f"{path}: no graph in the ONNX file")
+    nodes: list[list[str]] = []
+    inits: dict[str, tuple[int, ...]] = {}
+    for f, wt, v in _fields(graph):
+        if f == 1 and wt == 2:
+            nodes.append([x.decode() for nf, nwt, x in _fields(v) if nf == 1 and nwt == 2])
+        elif f == 5 and wt == 2:
+            dims: list[int] = []
+            name = ""
+            for tf, twt, x in _fields(v):
+                if tf == 1 and twt == 0:
+                    dims.append(x)
+                elif tf == 1 and twt == 2:  # packed
+                    j = 0
+                    while j < len(x):
+                        d, j = _varint(x, j)
+                        dims.append(d)
+                elif tf == 8 and twt == 2:
+                    name = x.decode()
+            inits[name] = tuple(dims)
+    return nodes, inits
+
+
 def _count_with_profile(path: Path, input_shape: tuple) -> list[LayerMacs]:
     import onnxruntime as ort
 
@@ -139,6 +202,7 @@ def _count_with_profile(path: Path, input_shape: tuple) -> list[LayerMacs]:
         sess.run(None, {in_name: dummy})
         events = json.loads(Path(sess.end_profiling()).read_text())
     layers = []
+    weights = None
     for e in events:
         args = e.get("args", {})
         op = args.get("op_name")
@@ -146,6 +210,16 @@ def _count_with_profile(path: Path, input_shape: tuple) -> list[LayerMacs]:
             continue
         ins = [tuple(next(iter(t.values()))) for t in args.get("input_type_shape", [])]
         outs = [tuple(next(iter(t.values()))) for t in args.get("output_type_shape", [])]
+        if len(ins) < 2 and outs:
+            # onnxruntime pre-packs some constant weights (ConvTranspose) and leaves them out of the
+            # profile: take the weight's shape from the file itself
+            if weights is None:
+                weights = graph_weights(path)
+            nodes, inits = weights
+            idx = int(args.get("node_index", -1))
+            names = nodes[idx] if 0 <= idx < len(nodes) else []
+            if len(names) > 1 and names[1] in inits:
+                ins = [ins[0] if ins else (), inits[names[1]]]
         if len(ins) < 2 or not outs:
             raise ValueError(f"{path}: the profile of node {e['name']} lacks its shapes")
         # the profile does not carry attributes: Gemm's transA is taken as 0 (as exporters write it);

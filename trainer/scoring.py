@@ -132,3 +132,31 @@ def clopper_pearson(errors: float, bits: int, confidence: float = 0.95) -> tuple
     upper = 1.0 if k >= n else solve(lambda p: cdf(k, p), alpha / 2)
     lower = 0.0 if k == 0 else solve(lambda p: cdf(k - 1, p), 1.0 - alpha / 2)
     return lower, upper
+
+
+def read_jsonl(path) -> list[dict]:
+    """Decoded packets from a JSON-lines file (SPEC section 3); blank lines are skipped."""
+    import json
+    from pathlib import Path
+
+    out = []
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                out.append(json.loads(line))
+            except ValueError as e:
+                raise ValueError(f"{path}:{n}: not a JSON line ({e})") from None
+    return out
+
+
+def score_files(truth_path, decoded_path, row_tolerance: float = 10.0) -> Score:
+    """Score a decoded JSON-lines file against a ``truth.json`` (or a capture directory holding one)."""
+    import json
+    from pathlib import Path
+
+    t = Path(truth_path)
+    if t.is_dir():
+        t = t / "truth.json"
+    truth = json.loads(t.read_text())
+    payloads = set(truth["payloads"]) if isinstance(truth.get("payloads"), list) else None
+    return score_packets(truth["packets"], read_jsonl(decoded_path), row_tolerance, payloads)

@@ -208,9 +208,6 @@ def load_settings(cli: dict, config_path: str | os.PathLike | None, env: dict | 
 
 def scene_overrides(s: Settings) -> dict:
     """The SceneInfo fields that options set (only those given)."""
-    from .framing import Framing
-    from .link import LinkParams
-
     out: dict[str, Any] = {}
     if s.gamma is not None:
         g = s.gamma

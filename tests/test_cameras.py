@@ -187,3 +187,13 @@ def test_replay_reports_bad_frame_and_goes_on(tmp_path):
 def test_replay_missing_directory_is_unavailable(tmp_path):
     with pytest.raises(CameraUnavailable, match="nope"):
         ReplayCamera(tmp_path / "nope").start()
+
+
+def test_v4l2_device_names_become_indices(tmp_path):
+    from receiver.cameras.v4l2 import device_index
+
+    assert device_index("/dev/video2") == 2 and device_index("3") == 3
+    link = tmp_path / "usb-cam"
+    link.symlink_to("/dev/video7")
+    assert device_index(str(link)) == 7
+    assert device_index(str(tmp_path / "x.avi")) == str(tmp_path / "x.avi")

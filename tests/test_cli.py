@@ -171,3 +171,8 @@ def test_subcommands_dispatch(monkeypatch, capsys, tmp_path):
     assert "tool ['--x', '1']" in capsys.readouterr().out
     assert main(["gone"]) == 2
     assert "not available" in capsys.readouterr().err
+
+
+def test_example_config_is_valid():
+    values = read_config_file(Path(__file__).resolve().parents[1] / "systemd" / "occ-rx.toml")
+    assert values["camera"] == "picamera2" and values["serial_format"] == "jsonl"

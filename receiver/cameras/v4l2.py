@@ -11,6 +11,8 @@ the picamera2 backend for it.
 
 from __future__ import annotations
 
+import os
+import re
 import time
 from dataclasses import replace
 from typing import Callable
@@ -25,9 +27,17 @@ V4L2_AUTO_EXPOSURE_MANUAL = 1  # V4L2_EXPOSURE_MANUAL through OpenCV's CAP_PROP_
 EXPOSURE_UNIT_US = 100.0  # CAP_PROP_EXPOSURE on V4L2: exposure_time_absolute, 100 µs units
 
 
+def device_index(device: str | int) -> str | int:
+    """``/dev/videoN`` (or a symlink to it, e.g. ``/dev/v4l/by-id/...``) as the index N, which
+    every OpenCV build's V4L2 backend opens (not all of them open devices by name)."""
+    if isinstance(device, int) or device.isdigit():
+        return int(device)
+    m = re.fullmatch(r"/dev/video(\d+)", os.path.realpath(device))
+    return int(m.group(1)) if m else device
+
+
 def open_v4l2(device: str | int) -> cv2.VideoCapture:
-    dev = int(device) if isinstance(device, str) and device.isdigit() else device
-    return cv2.VideoCapture(dev, cv2.CAP_V4L2)
+    return cv2.VideoCapture(device_index(device), cv2.CAP_V4L2)
 
 
 class V4l2Camera(Camera):
@@ -85,8 +95,8 @@ class V4l2Camera(Camera):
         self._cap = cap
         req = self.requested
         fourcc_code = cv2.VideoWriter_fourcc(*self.fourcc)
-        got = int(self._set(cv2.CAP_PROP_FOURCC, "FOURCC", float(fourcc_code), tolerance=0.0,
-                            show=lambda v: int(v).to_bytes(4, "little").decode("latin-1", "replace")))
+        self._set(cv2.CAP_PROP_FOURCC, "FOURCC", float(fourcc_code), tolerance=0.0,
+                  show=lambda v: int(v).to_bytes(4, "little").decode("latin-1", "replace"))
         self._set(cv2.CAP_PROP_FRAME_WIDTH, "width", float(req.width))
         self._set(cv2.CAP_PROP_FRAME_HEIGHT, "height", float(req.height))
         self._set(cv2.CAP_PROP_FPS, "fps", float(req.fps), tolerance=0.05 * req.fps)
@@ -95,7 +105,6 @@ class V4l2Camera(Camera):
         got_units = self._set(cv2.CAP_PROP_EXPOSURE, "exposure", units, tolerance=0.5,
                               show=lambda v: f"{v * EXPOSURE_UNIT_US:g} us")
         self._set(cv2.CAP_PROP_AUTO_WB, "auto_wb", 0.0, tolerance=0.0)
-        del got
         self.exposure_us = got_units * EXPOSURE_UNIT_US if got_units > 0 else None
         link = req.link.with_exposure(self.exposure_us) if self.exposure_us else req.link
         self._scene = replace(req, link=link)

@@ -49,6 +49,8 @@ class Picamera2:
         self.applied_at = None
         self.released = 0
         self.handed_out = 0
+        self.stall_after: int | None = None
+        self.timeouts: list = []  # frames after which no more frames come (a stall)
         self.camera_controls = {
             "ExposureTime": (30, 3066985, 20000), "AnalogueGain": (1.0, 16.0, 1.0),
             "AeEnable": (False, True, True), "AwbEnable": (False, True, True),
@@ -79,8 +81,21 @@ class Picamera2:
     def start(self) -> None:
         self.started = True
 
-    def capture_request(self, wait=None, flush=None) -> _Request:
+    def capture_request(self, wait=None, flush=None):
+        """``wait=False`` gives a job for :meth:`wait`, as picamera2 does; otherwise the request."""
         assert self.started, "capture_request before start"
+        if wait is False:
+            return ("job", self.frame)
+        return self._next_request()
+
+    def wait(self, job, timeout=None) -> _Request:
+        assert job[0] == "job"
+        self.timeouts.append(timeout)
+        if self.stall_after is not None and self.frame >= self.stall_after:
+            raise TimeoutError("no request completed")  # concurrent.futures.TimeoutError is this
+        return self._next_request()
+
+    def _next_request(self) -> _Request:
         w, h = self.size
         exposure = self.requested_exposure if self.frame >= (self.applied_at or 0) else 10000.0
         img = np.zeros((h, w, 3), np.uint8)

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from receiver.cameras.base import BadFrame, CameraError, CameraUnavailable, EndOfStream
+from receiver.cameras.base import BadFrame, CameraError, CameraTimeout, CameraUnavailable, EndOfStream
 from receiver.cameras.picamera2_backend import Picamera2Camera, import_picamera2
 from receiver.cameras.replay import ReplayCamera
 from receiver.cameras.v4l2 import V4l2Camera
@@ -77,6 +77,18 @@ def test_picamera2_controls_fixed_exposure(standin, monkeypatch, new_controls):
     assert pc.released == pc.handed_out  # every request went back to libcamera
     cam.stop()
     assert pc.closed and not pc.started
+
+
+def test_picamera2_stall_is_a_camera_timeout(standin):
+    cam = Picamera2Camera(SceneInfo(width=16, height=8), settle_frames=1)
+    cam.start()
+    pc = standin.instances[-1]
+    cam.read(timeout=0.5)
+    pc.stall_after = pc.frame  # the sensor stops delivering
+    with pytest.raises(CameraTimeout, match="no frame within 0.5 s"):
+        cam.read(timeout=0.5)
+    assert pc.timeouts and set(pc.timeouts) == {0.5}
+    assert pc.released == pc.handed_out
 
 
 def test_picamera2_exposure_out_of_range_is_refused(standin):

@@ -4,7 +4,7 @@ The stream is a 1920x1080 video configuration with everything automatic switched
 fixed ``ExposureTime`` and ``AnalogueGain`` (``ExposureTimeMode``/``AnalogueGainMode`` =
 manual on libcamera 0.5 and newer, ``AeEnable`` = False on older ones), ``AwbEnable`` =
 False, and ``FrameDurationLimits`` fixing the frame rate.  Frames come through
-``capture_request()`` so that each one carries its own metadata: the ``ExposureTime`` the
+``capture_request()`` (with a timeout, through ``wait(job, timeout)``) so that each one carries its own metadata: the ``ExposureTime`` the
 sensor really used (it rounds to whole rows) and the ``SensorTimestamp``.  Frames taken
 before the requested exposure has taken effect are discarded.
 
@@ -139,12 +139,25 @@ class Picamera2Camera(Camera):
             return True
         return abs(reported - self.requested.link.exposure_us) <= self.requested.link.row_period_us
 
+    def _capture_request(self, timeout: float):
+        """The next completed request, waiting at most ``timeout`` seconds.
+
+        ``capture_request(wait=False)`` returns a job; ``Picamera2.wait(job, timeout)`` raises
+        TimeoutError when no frame comes (a timed-out job is dropped with the camera, which the
+        daemon then restarts).  Old picamera2 versions without ``wait`` block instead.
+        """
+        cam = self._cam
+        if hasattr(cam, "wait"):
+            job = cam.capture_request(wait=False)
+            return cam.wait(job, timeout=timeout)
+        return cam.capture_request()
+
     def read(self, timeout: float = 2.0) -> Frame:
         if self._cam is None:
             raise CameraError("picamera2: read() before start()")
         while True:
             try:
-                request = self._cam.capture_request(wait=timeout)
+                request = self._capture_request(timeout)
             except TimeoutError as e:
                 raise CameraTimeout(f"picamera2: no frame within {timeout} s") from e
             except Exception as e:

@@ -104,6 +104,21 @@ def brightest_band(image: np.ndarray, scene: SceneInfo, band: int = 16) -> int:
     return int(np.argmax(sums))
 
 
+def recording_directory(template: str, replay: str | None = None) -> Path:
+    """Where ``--record TEMPLATE`` writes: ``strftime`` codes expanded (``rec-%Y%m%d-%H%M%S``);
+    an existing recording is never overwritten (``-1``, ``-2``, ... is appended instead)."""
+    path = Path(time.strftime(template))
+    if replay is not None and path.resolve() == Path(replay).resolve():
+        raise ConfigError(f"--record {template}: cannot record into the capture being replayed")
+    base, n = path, 0
+    while (path / "capture.json").exists():
+        n += 1
+        path = base.with_name(f"{base.name}-{n}")
+    if n:
+        log.info("%s holds a recording already; recording into %s", base, path)
+    return path
+
+
 class Recorder:
     """``--record DIR``: what the camera saw as a capture directory, the source's columns only.
 
@@ -344,6 +359,7 @@ class Daemon:
     # -- one session (until the end of the source, a stop, or a reload) -------
     def _session(self) -> int | None:
         s = self.settings
+        rec_dir = recording_directory(s.record, s.replay) if s.record else None
         camera = self.camera_factory(s)
         backoff = self.restart_backoff[0]
         while True:
@@ -362,7 +378,7 @@ class Daemon:
         except Exception:
             camera.stop()
             raise
-        recorder = Recorder(s.record, s.record_columns, s.record_format) if s.record else None
+        recorder = Recorder(rec_dir, s.record_columns, s.record_format) if rec_dir else None
         frames: queue.Queue = queue.Queue(maxsize=s.frame_queue)
         session_stop = threading.Event()
         t = threading.Thread(target=self._capture_loop, args=(camera, frames, session_stop),

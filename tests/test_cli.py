@@ -176,3 +176,15 @@ def test_subcommands_dispatch(monkeypatch, capsys, tmp_path):
 def test_example_config_is_valid():
     values = read_config_file(Path(__file__).resolve().parents[1] / "systemd" / "occ-rx.toml")
     assert values["camera"] == "picamera2" and values["serial_format"] == "jsonl"
+
+
+def test_recordings_are_never_overwritten(capture, tmp_path, capsys):
+    from receiver.daemon import recording_directory
+
+    rec = tmp_path / "rec"
+    for _ in range(2):
+        assert run(["--replay", str(capture), "--record", str(rec), "--log-level", "warning"])[0] == 0
+    assert (rec / "capture.json").exists() and (tmp_path / "rec-1" / "capture.json").exists()
+    assert recording_directory(str(tmp_path / "r-%Y")).name == "r-" + __import__("time").strftime("%Y")
+    assert run(["--replay", str(capture), "--record", str(capture)])[0] == 2
+    assert "cannot record into the capture being replayed" in capsys.readouterr().err

@@ -181,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--list", action="store_true", help="print the plan and exit")
     p.add_argument("--export-only", action="store_true",
                    help="export and check the best weights of existing checkpoints without training")
+    p.add_argument("--summary", action="store_true", help="print a markdown table of the shipped models' cards")
     p.add_argument("--snr-table", action="store_true",
                    help="print chip errors / chips of each shipped model at 0..30 dB (camera domain), markdown")
     p.add_argument("--chips", type=int, default=CHECK_CHIPS, help="chips per cell of --snr-table")
@@ -206,6 +207,21 @@ def main(argv: list[str] | None = None) -> int:
             if (WORK / f"{j.name}.pt").exists():
                 acc = export_from_checkpoint(j, a.threads)
                 print(f"{j.name}: exported; chip accuracy {acc['accuracy']:.5f} ({acc['errors']}/{acc['chips']})")
+        return 0
+    if a.summary:
+        print("| model | init | pairs | epochs | train MSE | val MSE (0-40 dB mix) | MSE at 30 dB | "
+              "chip errors at 30 dB | minutes |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for j in jobs:
+            path = MODELS / f"{j.name}.json"
+            if not path.exists():
+                print(f"| {j.name} | not trained yet | | | | | | | |")
+                continue
+            c = json.loads(path.read_text())
+            t, ch = c["training"], c.get("chip_check", {})
+            print(f"| {j.name} | {t['init_from'] and Path(t['init_from']).stem or 'scratch'} | {c['data']['pairs']} | "
+                  f"{t['epochs_run']} | {c['train_loss']:.4f} | {c['val_loss']:.4f} | {ch.get('mse', float('nan')):.4f} | "
+                  f"{ch.get('errors')}/{ch.get('chips')} | {t['seconds'] / 60:.1f} |")
         return 0
     if a.snr_table:
         snrs = (0.0, 5.0, 10.0, 15.0, 20.0, 30.0)

@@ -120,14 +120,18 @@ def main(argv: list[str] | None = None, *, daemon_kwargs: dict | None = None) ->
     from .daemon import Daemon  # after argument parsing, so --help stays fast
 
     daemon = Daemon(settings, cli_values=cli_values, config_path=config_path, **(daemon_kwargs or {}))
-    daemon.install_signal_handlers()
+    previous = daemon.install_signal_handlers()
     try:
         code = daemon.run()
     except Exception as e:  # the decoder or a backend could not be built: say what, no traceback
         log.error("%s: %s", type(e).__name__, e)
         log.debug("details", exc_info=True)
         code = 1
-    if settings.replay:
+    finally:
+        daemon.restore_signal_handlers(previous)
+    if code == 2:
+        pass  # bad settings or input: the error said it all
+    elif settings.replay:
         print(daemon.summary(), file=sys.stderr)
     elif code == 0:
         log.info("stopped: %s", daemon.summary().replace("\n", "; "))

@@ -217,12 +217,18 @@ class Daemon:
     def request_reload(self, *_: Any) -> None:
         self._reload.set()
 
-    def install_signal_handlers(self) -> None:
+    def install_signal_handlers(self) -> dict:
+        """SIGTERM/SIGINT stop, SIGHUP reloads; returns the previous handlers (to restore)."""
         if threading.current_thread() is not threading.main_thread():
-            return
-        signal.signal(signal.SIGTERM, self.request_stop)
-        signal.signal(signal.SIGINT, self.request_stop)
-        signal.signal(signal.SIGHUP, self.request_reload)
+            return {}
+        wanted = {signal.SIGTERM: self.request_stop, signal.SIGINT: self.request_stop,
+                  signal.SIGHUP: self.request_reload}
+        return {sig: signal.signal(sig, handler) for sig, handler in wanted.items()}
+
+    @staticmethod
+    def restore_signal_handlers(previous: dict) -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
     # -- sinks ---------------------------------------------------------------
     def _sink_key(self, s: Settings) -> tuple:
@@ -375,9 +381,9 @@ class Daemon:
         scene = camera.scene
         try:
             decoder = self.decoder_factory(scene, s)
-        except Exception:
+        except Exception as e:  # a bad --model, --equalizer or link: a settings problem
             camera.stop()
-            raise
+            raise ConfigError(f"cannot build the decoder: {type(e).__name__}: {e}") from e
         recorder = Recorder(rec_dir, s.record_columns, s.record_format) if rec_dir else None
         frames: queue.Queue = queue.Queue(maxsize=s.frame_queue)
         session_stop = threading.Event()

@@ -188,3 +188,14 @@ def test_recordings_are_never_overwritten(capture, tmp_path, capsys):
     assert recording_directory(str(tmp_path / "r-%Y")).name == "r-" + __import__("time").strftime("%Y")
     assert run(["--replay", str(capture), "--record", str(capture)])[0] == 2
     assert "cannot record into the capture being replayed" in capsys.readouterr().err
+
+
+def test_bad_model_exits_2_and_signal_handlers_are_restored(capture, tmp_path, capsys):
+    import signal
+
+    before = signal.getsignal(signal.SIGINT)
+    (tmp_path / "model.onnx").write_bytes(b"not an onnx model")
+    assert run(["--replay", str(capture), "--model", str(tmp_path / "model.onnx")])[0] == 2
+    err = capsys.readouterr().err
+    assert "cannot build the decoder" in err and "model.onnx" in err
+    assert signal.getsignal(signal.SIGINT) is before

@@ -1,0 +1,171 @@
+"""Static int8 quantisation of a shipped CAE with onnxruntime (QDQ, per-channel weights).
+
+The activations' ranges are calibrated on synthetic windows of the model's own
+exposure (``trainer.generator``, z-scored as the receiver z-scores them, SNR
+drawn over the model's training range), the weights are quantised per output
+channel.  The result keeps the float model's input and output ((N, 1, 256, 16)
+float32: QuantizeLinear/DequantizeLinear sit inside the graph), its metadata
+with the topology renamed ``<topology>-int8``, and a JSON card that records the
+quantisation and the measured agreement of its chip decisions with the float
+original's.  The receiver selects it with ``--equalizer <topology>-int8``.
+
+    python -m trainer.quantize models/cae1d_444us.onnx      # -> models/cae1d-int8_444us.onnx + .json
+
+int8 pays where the CPU has int8 dot-product instructions (x86 VNNI, the Pi 5's
+Cortex-A76 with ARMv8.2 dot product); on the Pi 4's Cortex-A72 it may not:
+measure (benchmarks/speed.py, docs/speed.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import data
+
+AGREEMENT_BAR = 0.999
+
+
+def calibration_windows(exposure_us: float, n: int = 512, snr_db: tuple[float, float] = (0.0, 40.0),
+                        seed: int = 2024, row_period_us: float = 18.904, symbol_us: float = 94.5) -> np.ndarray:
+    """``n`` z-scored (n, 1, 256, 16) float32 windows of the paper's generator, camera-domain SNR over ``snr_db``."""
+    from .generator import generate
+
+    cfg = data.make_config(exposure_us, row_period_us, symbol_us, snr_db, "camera")
+    x, _ = generate(cfg, n, seed=seed)
+    return data.zscore(x)
+
+
+def _reader(windows: np.ndarray, input_name: str, batch: int = 32):
+    from onnxruntime.quantization import CalibrationDataReader
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self._it = iter(range(0, len(windows), batch))
+
+        def get_next(self):
+            i = next(self._it, None)
+            return None if i is None else {input_name: windows[i : i + batch]}
+
+    return Reader()
+
+
+def quantize_file(src: str | Path, dst: str | Path, n_calib: int = 512, seed: int = 2024,
+                  per_channel: bool = True) -> Path:
+    """Quantise ``src`` (a float occ-rx CAE) to ``dst``; metadata copied, topology renamed ``<topology>-int8``."""
+    import onnx
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from receiver.models import read_info
+
+    src, dst = Path(src), Path(dst)
+    info = read_info(src)
+    if info.topology == "mlp" or info.topology.endswith("-int8"):
+        raise ValueError(f"{src}: only float CAE models are quantised here (topology {info.topology})")
+    windows = calibration_windows(info.exposure_us, n_calib, info.train_snr_db or (0.0, 40.0), seed,
+                                  info.row_period_us, info.symbol_us)
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+        quantize_static(str(pre), str(dst), _reader(windows, "input"), quant_format=QuantFormat.QDQ,
+                        per_channel=per_channel, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
+                        calibrate_method=CalibrationMethod.MinMax)
+    q = onnx.load(str(dst))
+    meta = {p.key: p.value for p in onnx.load(str(src)).metadata_props}
+    meta["topology"] = f"{info.topology}-int8"
+    meta["quantization"] = json.dumps({"format": "QDQ", "weights": "int8 per channel" if per_channel else "int8",
+                                       "activations": "int8 per tensor", "calibration": "MinMax",
+                                       "calibration_windows": n_calib, "calibration_seed": seed,
+                                       "float_model": src.name})
+    del q.metadata_props[:]
+    for k, v in meta.items():
+        e = q.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.save(q, str(dst))
+    return dst
+
+
+def chip_agreement(float_path: str | Path, quant_path: str | Path, n_chips: int = 20_000, snr_db: float = 20.0,
+                   seed: int = 999) -> dict:
+    """Hard chip decisions of the two models on the same fresh synthetic windows (camera-domain ``snr_db``).
+
+    Returns chips compared, how many decisions agree, and each model's errors against the truth.
+    """
+    from receiver.models import load_onnx
+
+    fm, qm = load_onnx(float_path), load_onnx(quant_path)
+    cfg = data.make_config(fm.info.exposure_us, fm.info.row_period_us, fm.info.symbol_us, (snr_db, snr_db), "camera")
+    chips = agree = ferr = qerr = 0
+    k = 0
+    while chips < n_chips:
+        x, _, truth = data.generate_with_truth(cfg, 200, seed=seed + k)
+        z = data.zscore(x)
+        fd, tru = data.chip_decisions(fm.run(z), truth)
+        qd, _ = data.chip_decisions(qm.run(z), truth)
+        chips += int(fd.size)
+        agree += int((fd == qd).sum())
+        ferr += int((fd != tru).sum())
+        qerr += int((qd != tru).sum())
+        k += 1
+    return {"chips": chips, "agree": agree, "agreement": agree / chips, "float_errors": ferr, "int8_errors": qerr,
+            "snr_db": snr_db, "snr_domain": "camera", "seed": seed}
+
+
+def make_quantized(src: str | Path, dst: str | Path | None = None, n_calib: int = 512) -> dict:
+    """Quantise, measure, and write the card beside ``dst``; returns the card."""
+    from . import make_models
+
+    src = Path(src)
+    if dst is None:
+        topo, rest = src.stem.split("_", 1)
+        dst = src.with_name(f"{topo}-int8_{rest}.onnx")
+    dst = Path(dst)
+    t0 = time.monotonic()
+    quantize_file(src, dst, n_calib)
+    card = json.loads(src.with_suffix(".json").read_text())
+    card["name"] = dst.stem
+    card["topology"] = f"{card['topology']}-int8"
+    card["float_model"] = src.name
+    card["quantization"] = {"tool": "onnxruntime.quantization.quantize_static", "format": "QDQ",
+                            "weights": "int8, per output channel", "activations": "int8, per tensor, MinMax",
+                            "calibration": f"{n_calib} synthetic windows of the model's exposure, z-scored, "
+                                           f"SNR {card['data']['snr_db']} dB camera domain",
+                            "seconds": round(time.monotonic() - t0, 1)}
+    card["agreement"] = {f"{s:g}dB": chip_agreement(src, dst, snr_db=s) for s in (10.0, 20.0, 30.0)}
+    acc = make_models.measure_chip_accuracy(dst)
+    acc["bar"] = make_models.CHECK_BAR
+    acc["passed"] = acc["accuracy"] >= make_models.CHECK_BAR
+    card["chip_check"] = acc
+    card["reproduce"] = f"python -m trainer.quantize {src.relative_to(src.parent.parent) if src.is_absolute() else src}"
+    dst.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+    return card
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m trainer.quantize",
+                                description="Static int8 (QDQ, per-channel) quantisation of shipped CAE models, "
+                                            "checked against their float originals.")
+    p.add_argument("models", nargs="+", help="float ONNX models, e.g. models/cae1d_444us.onnx")
+    p.add_argument("--calibration-windows", type=int, default=512)
+    a = p.parse_args(argv)
+    bad = 0
+    for m in a.models:
+        card = make_quantized(m, n_calib=a.calibration_windows)
+        ag = card["agreement"]["20dB"]
+        ok = all(v["agreement"] >= AGREEMENT_BAR for v in card["agreement"].values())
+        bad += not ok
+        print(f"{card['name']}: chip decisions agree with {card['float_model']} on {ag['agree']}/{ag['chips']} chips "
+              f"at 20 dB ({ag['agreement']:.5f}); chip check {card['chip_check']['errors']}/"
+              f"{card['chip_check']['chips']} errors at 30 dB{'' if ok else '  BELOW THE 99.9 % BAR'}")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

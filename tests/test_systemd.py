@@ -63,7 +63,7 @@ def test_systemd_analyze_security_score(unit_copy):
     print(f"systemd-analyze security: {score} {m.group(2)}")
     assert score <= MAX_EXPOSURE, out[-3000:]
     doc = (ROOT / "docs" / "daemon.md").read_text()
-    assert f"{score:.1f}" in doc, "record the current security score in docs/daemon.md"
+    assert f"**{score:.1f} {m.group(2)}**" in doc, "record the current security score in docs/daemon.md"
 
 
 @pytest.fixture

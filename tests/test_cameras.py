@@ -38,12 +38,23 @@ def test_picamera2_missing_gives_install_hint(monkeypatch):
         cam.start()
 
 
-def test_picamera2_is_imported_only_when_chosen():
-    import receiver.cli  # noqa: F401
-    import receiver.daemon  # noqa: F401
+def test_picamera2_is_imported_only_when_chosen(tmp_path):
+    import subprocess
 
-    assert "picamera2" not in sys.modules or sys.modules["picamera2"] is None or \
-        sys.modules["picamera2"].__name__.endswith("standin")
+    (tmp_path / "picamera2.py").write_text("raise SystemExit('picamera2 was imported')\n")
+    code = (
+        "import receiver.cli, receiver.daemon, receiver.cameras.picamera2_backend as pb\n"
+        "from receiver.config import resolve\n"
+        "from receiver.daemon import default_camera_factory\n"
+        "default_camera_factory(resolve({'camera': 'v4l2'}))\n"
+        "cam = default_camera_factory(resolve({'camera': 'picamera2'}))\n"
+        "print('not imported')\n"
+        "cam.start()\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       env={**__import__("os").environ, "PYTHONPATH": str(tmp_path)})
+    assert r.stdout.strip() == "not imported", r.stderr
+    assert "picamera2 was imported" in r.stderr  # start() is where it is imported
 
 
 @pytest.mark.parametrize("new_controls", [True, False])

@@ -302,9 +302,11 @@ def replay_check(grid: Grid, out_dir: Path, methods: list[Method], models_dir=No
     for k in range(grid.replay_frames):
         mem += [p.to_dict() for p in dec.decode(sim.render(k)).packets]
     key = lambda d: (int(d["frame"]), int(d["row"]), d["data_bits"])  # noqa: E731
+    a, b = set(map(key, lines)), set(map(key, mem))
     same = sorted(map(key, lines)) == sorted(map(key, mem))
+    diff = {"replay_only": sorted(a - b)[:10], "in_memory_only": sorted(b - a)[:10]}
     return {"equalizer": eq, "frames": grid.replay_frames, "returncode": proc.returncode, "packets": len(lines),
-            "in_memory_packets": len(mem), "identical": same, "score": s.describe(), "seconds": round(dt, 1),
+            "in_memory_packets": len(mem), "identical": same, "differences": diff, "score": s.describe(), "seconds": round(dt, 1),
             "stderr_tail": proc.stderr.strip().splitlines()[-3:] if proc.returncode else []}
 
 

@@ -31,7 +31,7 @@ from .types import Packet
 @dataclass
 class DecodeConfig:
     sync_threshold: float = 0.5  # Pearson correlation with the sync template
-    min_bit_margin: float = 0.2  # weakest payload |second chip - first chip| on a 0..1 scale
+    min_bit_margin: float = 0.05  # weakest payload |second chip - first chip| on a 0..1 scale
     max_violations: int = 0  # stuffed-bit, header and trailer checks allowed to fail
     sample_fraction: float = 0.5  # central fraction of each chip that is sampled
     edge_rows: float = 12.0  # header/trailer bits read this close to the source's edge may fail their check
@@ -95,6 +95,8 @@ class PacketDecoder:
         n = self.link.rows_per_chip
         f = self.config.sample_fraction
         self._offsets = np.linspace(0.5 - f / 2, 0.5 + f / 2, 5)  # sample points within a chip, in chips
+        # timing offsets tried when a candidate fails at its peak: 0.1 to 0.3 chip either way
+        self._nudges = [0.0] + [sgn * k * 0.1 * n for k in (1, 2, 3) for sgn in (1, -1)]
 
     # -- pieces ------------------------------------------------------------
     def _candidates(self, v: np.ndarray) -> np.ndarray:
@@ -171,6 +173,28 @@ class PacketDecoder:
                 best, best_r = start + d, r
         return float(best)
 
+    def _passes(self, soft: np.ndarray, fails: int) -> bool:
+        return fails <= self.config.max_violations and float(np.min(np.abs(soft[self._payload]))) >= self.config.min_bit_margin
+
+    def _best_decode(self, v, start, lit, inside):
+        """Decode a candidate: at its sync peak, else at small timing offsets (a noisy peak can sit
+        a row or two off); a passing decode is re-timed on the whole packet and kept if it still passes."""
+        for d in self._nudges:
+            s0 = start + d
+            if not inside(s0):
+                continue
+            fails, data, soft, bits = self._decode_at(v, s0, lit)
+            if self._passes(soft, fails):
+                break
+        else:
+            return None
+        s1 = self._retime(v, s0, bits)
+        if inside(s1):
+            f1, d1, soft1, b1 = self._decode_at(v, s1, lit)
+            if self._passes(soft1, f1) and np.mean(np.abs(soft1)) >= np.mean(np.abs(soft)) - 1e-9:
+                return s1, f1, d1, soft1, b1
+        return s0, fails, data, soft, bits
+
     # -- the stage ---------------------------------------------------------
     def decode(
         self,
@@ -205,17 +229,11 @@ class PacketDecoder:
             if bad_cum[b] - bad_cum[a] > 0 and not valid[self._sample_rows(start, v.size)].all():
                 continue  # a chip would be read from rows the equalizer marked unusable
             res.candidates += 1
-            fails, data, soft, bits = self._decode_at(v, start, lit)
-            if fails <= cfg.max_violations:
-                start = self._retime(v, start, bits)
-                if not inside(start):
-                    res.rejected += 1
-                    continue
-                fails, data, soft, bits = self._decode_at(v, start, lit)
-            margin = float(np.min(np.abs(soft[self._payload])))
-            if fails > cfg.max_violations or margin < cfg.min_bit_margin:
+            found = self._best_decode(v, start, lit, inside)
+            if found is None:
                 res.rejected += 1
                 continue
+            start, fails, data, soft, bits = found
             score = float(np.clip(np.mean(np.abs(soft)), 0.0, 1.0))
             row = row0 + start
             pkt = Packet(

@@ -31,6 +31,7 @@ class FrameResult:
     lit: tuple[int, int] | None = None  # lit rows [start, stop)
     exposure_us: float | None = None  # exposure the frame was decoded with
     model: str | None = None  # model file used, if any
+    calibration: dict | None = None  # the self-calibration's current estimate, when enabled
 
 
 class FrameDecoder:
@@ -42,7 +43,11 @@ class FrameDecoder:
         model: path of an ONNX model; overrides the automatic choice.
         threads: onnxruntime intra-op threads.
         models_dir: where to look for shipped models (default: the package's ``models/``).
+        calibrate_every: measure the true exposure and chip period from every N-th frame
+            (0: off) and decode with the tracked estimate once it is confident.
     """
+
+    MAX_CACHED = 8  # equalizers / decoders kept for different link timings
 
     def __init__(
         self,
@@ -54,6 +59,7 @@ class FrameDecoder:
         decode_config: DecodeConfig | None = None,
         preprocess_config: PreprocessConfig | None = None,
         equalizer_options: dict | None = None,
+        calibrate_every: int = 0,
     ):
         self.scene = scene
         self.equalizer_name = equalizer
@@ -69,6 +75,9 @@ class FrameDecoder:
         self._decoders: dict[LinkParams, PacketDecoder] = {}
         self._warned: set[str] = set()
         self.model_warning: str | None = None
+        self.calibrate_every = max(0, int(calibrate_every))
+        self._calibrator = None
+        self._frames_seen = 0
         self._equalizer_for(scene.link)  # load and check the model now, not at the first frame
 
     # -- stage construction, cached per exposure -----------------------------
@@ -90,6 +99,8 @@ class FrameDecoder:
                 self.model_warning = warning
                 log.warning("%s", warning)
         if path not in self._equalizers:
+            if len(self._equalizers) >= self.MAX_CACHED:
+                self._equalizers.clear()
             model = models.load_onnx(path, threads=self.threads)
             self._equalizers[path] = make_equalizer(self.equalizer_name, model=model)
             log.info("equalizer %s with model %s", self.equalizer_name, path.name)
@@ -98,6 +109,8 @@ class FrameDecoder:
     def _decoder_for(self, link: LinkParams) -> PacketDecoder:
         dec = self._decoders.get(link)
         if dec is None:
+            if len(self._decoders) >= self.MAX_CACHED:
+                self._decoders.clear()
             dec = self._decoders[link] = PacketDecoder(link, self.scene.framing, self.decode_config)
         return dec
 
@@ -105,6 +118,24 @@ class FrameDecoder:
         if frame.exposure_us and frame.exposure_us > 0 and frame.exposure_us != self.scene.link.exposure_us:
             return replace(self.scene.link, exposure_us=float(frame.exposure_us))
         return self.scene.link
+
+    def _calibrated(self, roi, link: LinkParams) -> tuple[LinkParams, dict | None]:
+        """Update the self-calibration (every N-th frame) and the link to decode with."""
+        from .calibration import ExposureCalibrator
+
+        cal = self._calibrator
+        if cal is None or abs(cal.declared.exposure_us - link.exposure_us) > 0.01 * link.exposure_us:
+            cal = self._calibrator = ExposureCalibrator(link, every=self.calibrate_every)
+        est = cal.update(roi)
+        for w in est.warnings:
+            log.debug("%s", w)
+        if cal.frames and est.confidence >= 0.5 and abs(est.exposure_us / link.exposure_us - 1) <= 0.3:
+            # round so that a slowly moving estimate does not make a new decoder every frame
+            e = round(est.exposure_us * 2) / 2
+            sym = round(est.symbol_us, 3)
+            if abs(e - link.exposure_us) > 0.01 * link.exposure_us or abs(sym / link.symbol_us - 1) > 2e-4:
+                link = LinkParams(link.row_period_us, e, sym)
+        return link, est.to_dict()
 
     # -- one frame ------------------------------------------------------------
     def decode(self, frame: Frame) -> FrameResult:
@@ -116,6 +147,10 @@ class FrameDecoder:
         if pre.roi is None:
             result.timings_ms = {"preprocess": 1e3 * (t1 - t0)}
             return result
+        if self.calibrate_every:
+            link, result.calibration = self._calibrated(pre.roi, link)
+            pre.roi.link = link
+            result.exposure_us = link.exposure_us
         equalizer, path = self._equalizer_for(link)
         result.model = path.name if path else None
         eq = equalizer.equalize(pre.roi)

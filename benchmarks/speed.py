@@ -35,7 +35,7 @@ from receiver.equalizers.base import Equalized, RoiSignal
 from receiver.link import LinkParams
 from receiver.preprocess import Preprocessor
 from receiver.simulate import SimConfig, simulate_frames
-from trainer.scoring import Score, score_packets
+from receiver.scoring import Score, score_packets
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = REPO / "models"
@@ -93,12 +93,12 @@ def onnx_macs(path: str | Path) -> int:
     return total
 
 
-def session_model(path: Path, threads: int = 1, level: str = "all") -> models.OnnxModel:
+def session_model(path: Path, threads: int = 1, level: str = "all", spin: bool = True) -> models.OnnxModel:
     """An OnnxModel as receiver.models.load_onnx builds it, with a chosen graph optimisation level."""
     import onnxruntime as ort
 
     base = models.load_onnx(path, threads=threads)
-    if level == "all":
+    if level == "all" and spin:
         return base
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
@@ -106,7 +106,10 @@ def session_model(path: Path, threads: int = 1, level: str = "all") -> models.On
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = {"none": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
                                      "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
-                                     "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED}[level]
+                                     "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+                                     "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL}[level]
+    if not spin:  # worker threads sleep instead of spinning between runs (spinning counts as CPU time)
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     opts.log_severity_level = 3
     sess = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
     return models.OnnxModel(base.info, sess)
@@ -153,12 +156,16 @@ def build_variants(exposure: float, names: list[str], threads_all: int) -> list[
     link = LinkParams(exposure_us=exposure)
 
     def model_path(topology):
-        info, _ = models.choose_model(link, topology=topology)
+        try:
+            info, _ = models.choose_model(link, topology=topology)
+        except models.ModelError:  # not shipped (e.g. cae2-int8): benchmark-local models
+            info, _ = models.choose_model(link, topology=topology, models_dir=REPO / "build" / "speed" / "models")
         return Path(info.path)
 
     for name in names:
         topo, _, opt = name.partition(":")  # e.g. "cae1d", "cae1d:t2", "cae1d:basic", "paper6"
-        threads = threads_all if opt == "t2" else 1
+        threads = threads_all if opt.startswith("t2") else 1
+        spin = opt != "t2nospin"
         level = opt if opt in ("none", "basic", "extended") else "all"
         try:
             if topo == "paper6":
@@ -170,9 +177,9 @@ def build_variants(exposure: float, names: list[str], threads_all: int) -> list[
         except models.ModelError as e:
             print(f"  skipping {name}: {e}")
             continue
-        m = session_model(p, threads, level)
+        m = session_model(p, threads, level, spin)
         out.append(Variant(name, make_equalizer("cae", model=m), onnx_macs(p),
-                           f"{p.name}, {threads} thread(s), graph opt {level}"))
+                           f"{p.name}, {threads} thread(s){'' if spin else ' no spinning'}, graph opt {level}"))
     return out
 
 
@@ -223,7 +230,7 @@ def main(argv=None) -> int:
     ap.add_argument("--exposure", type=float, nargs="+", default=[444.0])
     ap.add_argument("--snr", type=float, default=20.0)
     ap.add_argument("--variants", nargs="+",
-                    default=["paper6", "cae2", "cae2:t2", "cae1d", "cae1d:t2", "cae1d:basic", "cae1d:none",
+                    default=["paper6", "cae2", "cae2:t2", "cae1d", "cae1d:t2", "cae1d:t2nospin", "cae1d:basic", "cae1d:none",
                              "cae1d-int8", "cae2-int8"])
     a = ap.parse_args(argv)
     print(f"# machine: {platform.machine()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}; "

@@ -14,7 +14,7 @@ from receiver.link import LinkParams
 from receiver.models import available_models
 from receiver.pipeline import FrameDecoder
 from receiver.simulate import SimConfig, simulate_frames
-from trainer.scoring import score_packets
+from receiver.scoring import score_packets
 
 MIN_BITS = 20_000
 

@@ -16,7 +16,7 @@ from receiver.models import available_models
 from receiver.pipeline import FrameDecoder
 from receiver.simulate import SimConfig, simulate_frames
 from receiver.types import Frame, SceneInfo
-from trainer.scoring import score_packets
+from receiver.scoring import score_packets
 
 HAVE_CAE = any(m.topology == "cae2" for m in available_models())
 EQUALIZERS = ["none", "mlse"] + (["cae"] if HAVE_CAE else [])

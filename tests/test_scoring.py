@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from trainer.scoring import Score, clopper_pearson, score_files, score_packets
+from receiver.scoring import Score, clopper_pearson, score_files, score_packets
 
 A = "010011" * 7  # 42 data bits
 B = "1" * 21 + "0" * 21

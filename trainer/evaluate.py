@@ -5,7 +5,7 @@ Every scene is simulated by :mod:`receiver.simulate` and decoded by the receiver
 :class:`~receiver.pipeline.FrameDecoder` (the code ``occ-rx --replay`` runs), frame by frame, in
 memory; one scene is also written as a capture directory and decoded by a real
 ``occ-rx --replay`` process, and the report says whether both give the same packets.  Packets
-are scored against the simulator's truth with SPEC section 1's rule (``trainer.scoring``):
+are scored against the simulator's truth with SPEC section 1's rule (``receiver.scoring``):
 data bits after de-stuffing, a missed packet counts half its bits, zero errors are quoted with
 the bit count and the 95 % upper bound (rule of three), and every point carries its exact
 Clopper-Pearson 95 % interval.
@@ -53,7 +53,7 @@ from receiver.models import available_models
 from receiver.pipeline import FrameDecoder, FrameResult
 from receiver.simulate import SimConfig, Simulator
 
-from .scoring import Score, clopper_pearson, score_packets
+from receiver.scoring import Score, clopper_pearson, score_packets
 
 FEC_LIMIT = 3.8e-3
 TRAINING_EXPOSURES = (161.0, 312.0, 444.0, 520.0, 633.0)

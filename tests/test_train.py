@@ -133,3 +133,17 @@ def test_hpo_runs_at_a_tiny_budget(tmp_path):
     # the study persisted in SQLite and continues
     again = hpo.run_search(444.0, trials=1, pairs=24, max_epochs=2, storage=storage, study_name="t", threads=1)
     assert len(again.trials) == 4
+
+
+def test_fine_tune_from_an_exported_onnx_starts_from_its_weights(tmp_path, tiny_split):
+    from trainer import export
+
+    res = train.train(train.TrainConfig(epochs=1, **TINY), split=tiny_split)
+    path = tmp_path / "parent.onnx"
+    export.export_trained(res, path, version="t")
+    back = train.load_onnx_weights(path)
+    for a, b in zip(res.model.state_dict().values(), back.state_dict().values()):
+        assert torch.equal(a, b)
+    child = train.train(train.TrainConfig(epochs=1, init_from=str(path), **TINY), split=tiny_split)
+    assert child.history[0]["epoch"] == -1
+    assert child.history[0]["val_loss"] == pytest.approx(res.best_val, rel=1e-5)

@@ -76,7 +76,10 @@ def command_for(job: Job, threads: int) -> list[str]:
             "--seed", str(job.seed), "--threads", str(threads),
             "--checkpoint", str((WORK / f"{job.name}.pt").relative_to(REPO)), "--no-export"]
     if job.init_from:
-        args += ["--init-from", str((WORK / f"{job.init_from}.pt").relative_to(REPO))]
+        parent = WORK / f"{job.init_from}.pt"
+        if not parent.exists() and (MODELS / f"{job.init_from}.onnx").exists():
+            parent = MODELS / f"{job.init_from}.onnx"
+        args += ["--init-from", str(parent.relative_to(REPO))]
     return args
 
 
@@ -256,9 +259,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[make_models] {j.name}: {out.name} exists, skipped (use --force to retrain)")
             continue
         if j.init_from and not (WORK / f"{j.init_from}.pt").exists():
-            print(f"[make_models] {j.name}: needs {j.init_from}'s checkpoint first; skipped", flush=True)
-            failed.append(j.name)
-            continue
+            if (MODELS / f"{j.init_from}.onnx").exists():
+                # same weights as the parent's checkpoint (its best), e.g. on a fresh clone with --only
+                print(f"[make_models] {j.name}: no checkpoint of {j.init_from}; fine-tuning from "
+                      f"models/{j.init_from}.onnx", flush=True)
+            else:
+                print(f"[make_models] {j.name}: needs {j.init_from} first; skipped", flush=True)
+                failed.append(j.name)
+                continue
         acc = run_job(j, a.threads, a.force)
         if not acc["passed"]:
             failed.append(j.name)

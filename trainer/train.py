@@ -153,6 +153,30 @@ def save_checkpoint(path: Path, model, opt, cfg: TrainConfig, epoch: int, histor
     os.replace(tmp, path)
 
 
+def load_onnx_weights(path: str | Path) -> nn.Module:
+    """A torch model holding the weights of an ONNX file exported by ``trainer.export`` (its card gives the layout)."""
+    import onnx
+    from onnx import numpy_helper
+
+    proto = onnx.load(str(path))
+    meta = {p.key: p.value for p in proto.metadata_props}
+    card = json.loads(meta.get("card", "{}"))
+    arch = card.get("architecture")
+    if not arch:
+        raise ValueError(f"{path}: no architecture in its card; not exported by trainer.export")
+    model = nets.CAE(nets.CAEConfig.from_dict(arch)) if "stages" in arch else nets.MLPEqualizer(arch["taps"], arch["hidden"])
+    prefix = "" if "stages" in arch else "mlp."
+    weights = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in proto.graph.initializer}
+    state = {}
+    for name in model.state_dict():
+        key = prefix + name
+        if key not in weights:
+            raise ValueError(f"{path}: weight {key} not found in the ONNX graph")
+        state[name] = weights[key]
+    model.load_state_dict(state)
+    return model
+
+
 def build_model(cfg: TrainConfig, arch: dict | None = None) -> nn.Module:
     if arch is not None and "stages" in arch:
         return nets.CAE(nets.CAEConfig.from_dict(arch))
@@ -181,6 +205,8 @@ def train(cfg: TrainConfig, checkpoint: str | Path | None = None, resume: bool =
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         model = build_model(cfg, state["arch"])
         model.load_state_dict(state["model"])
+    elif cfg.init_from and str(cfg.init_from).endswith(".onnx"):
+        model = load_onnx_weights(cfg.init_from)
     elif cfg.init_from:
         init = torch.load(cfg.init_from, map_location="cpu", weights_only=False)
         model = build_model(cfg, init.get("arch"))
@@ -326,7 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (0: torch's default)")
     p.add_argument("--device", default=d.device, help="auto (GPU when present), cpu, cuda, cuda:1, ...")
     p.add_argument("--init-from", default=None, metavar="CKPT",
-                   help="fine-tune: start from this checkpoint's best weights (e.g. the neighbouring exposure's)")
+                   help="fine-tune: start from this checkpoint's best weights, or from an exported .onnx "
+                   "(e.g. the neighbouring exposure's model)")
     p.add_argument("--checkpoint", default=None, metavar="PATH",
                    help="checkpoint written after every epoch (default: OUT with .pt)")
     p.add_argument("--resume", action="store_true", help="continue from --checkpoint")

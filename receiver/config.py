@@ -72,6 +72,8 @@ OPTIONS: tuple[Option, ...] = (
     Option("model", str, None, "ONNX model file (default: the shipped model nearest the scene's ESR)",
            DECODE, metavar="PATH"),
     Option("threads", int, 1, "onnxruntime threads", DECODE, metavar="N"),
+    Option("calibrate-every", int, 0, "measure the true exposure and chip time from every N-th frame and "
+           "decode with the tracked estimate (0: off, trust the declared figures)", DECODE, metavar="N"),
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",
            OUTPUT, metavar="PORT"),
     Option("baud", int, 115200, "serial line speed", OUTPUT),

@@ -88,7 +88,8 @@ def default_camera_factory(s: Settings) -> Camera:
 def default_decoder_factory(scene: SceneInfo, s: Settings):
     from .pipeline import FrameDecoder
 
-    return FrameDecoder(scene, equalizer=s.equalizer, model=s.model, threads=s.threads)
+    return FrameDecoder(scene, equalizer=s.equalizer, model=s.model, threads=s.threads,
+                        calibrate_every=getattr(s, "calibrate_every", 0) or 0)
 
 
 # ---------------------------------------------------------------- recording
@@ -194,6 +195,7 @@ class Daemon:
                  sinks: list | None = None, notifier: Notifier | None = None, stdout=None,
                  restart_backoff: tuple[float, float] = (0.5, 30.0)) -> None:
         self.settings = settings
+        self.calibration: dict | None = None  # the decoder's latest self-calibration estimate
         self.cli_values = dict(cli_values or {})
         self.config_path = config_path
         self.camera_factory = camera_factory
@@ -348,10 +350,17 @@ class Daemon:
             self.stats.time(f"decode.{k}", float(v))
         self.frame_ms.append((t1 - t0) * 1e3)
         self._warn_result(frame, getattr(result, "warnings", ()))
+        calibration = getattr(result, "calibration", None)
+        if calibration:
+            if self.calibration is None:
+                log.info("calibration: %s", calibration)
+            self.calibration = calibration
         if recorder is not None:
             t3 = time.perf_counter()
             try:
                 recorder.write(frame, scene, getattr(result, "col0", None))
+                if calibration and recorder.writer is not None:
+                    recorder.writer.extra["calibration"] = calibration  # saved with capture.json
                 self.stats.add("frames_recorded")
             except Exception as e:
                 log.error("recording frame %d failed: %s", frame.index, e)
@@ -360,6 +369,8 @@ class Daemon:
     def _report(self) -> None:
         status = format_status(self.stats, self.sink_info(), self.stats.window())
         log.info("stats: %s; time per frame: %s", status, format_stages(self.stats))
+        if self.calibration:
+            log.info("calibration: %s", self.calibration)
         self.notifier.status(status)
 
     # -- one session (until the end of the source, a stop, or a reload) -------

@@ -106,12 +106,16 @@ def _run_sim(declared, calibrate, n_frames, snr_db, tx_ppm=0.0):
 
 
 def test_occ_sim_declared_exposure_10_percent_off():
-    """occ-sim, ESR 4.7, 3 dB, declared 488.4 us for a true 444 us: the calibrated detector's BER stays
-    within 2x of the correctly declared one (line bits, about 2,400 per case) and the exposure within 2 %."""
+    """occ-sim, ESR 4.7, 6 dB, declared 488.4 us for a true 444 us: the calibrated detector's BER stays
+    within 2x of the correctly declared one (line bits, about 2,400 per case) and the exposure within 2 %.
+
+    6 dB puts the BER near 1e-2 on occ-sim frames, whose delivered SNR includes clipping and
+    quantisation (measured once: 16 / 2,376 declared right, 17 / 2,377 calibrated, 35 / 2,383 not)."""
     n_frames = 30
-    err_ok, n_ok, _, _ = _run_sim(None, False, n_frames, 3.0)
-    err_cal, n_cal, cal, _ = _run_sim(444.0 * 1.1, True, n_frames, 3.0)
-    err_raw, n_raw, _, _ = _run_sim(444.0 * 1.1, False, n_frames, 3.0)
+    snr = 6.0
+    err_ok, n_ok, _, _ = _run_sim(None, False, n_frames, snr)
+    err_cal, n_cal, cal, _ = _run_sim(444.0 * 1.1, True, n_frames, snr)
+    err_raw, n_raw, _, _ = _run_sim(444.0 * 1.1, False, n_frames, snr)
     assert min(n_ok, n_cal) >= 2_300
     assert 10 <= err_ok <= 0.05 * n_ok  # BER measurable: around 1e-2 at this SNR
     assert abs(cal.estimate.exposure_us / 444.0 - 1) < 0.02

@@ -72,6 +72,13 @@ OPTIONS: tuple[Option, ...] = (
     Option("model", str, None, "ONNX model file (default: the shipped model nearest the scene's ESR)",
            DECODE, metavar="PATH"),
     Option("threads", int, 1, "onnxruntime threads", DECODE, metavar="N"),
+    Option("sync-threshold", float, 0.5, "Pearson correlation with the trailer+header template that makes a "
+           "sync candidate", DECODE, metavar="R"),
+    Option("min-bit-margin", float, 0.05, "publish a packet only if its weakest payload bit's chip difference "
+           "(0..1 scale) is at least this; together with the header, stuffed-bit and trailer checks",
+           DECODE, metavar="M"),
+    Option("max-violations", int, 0, "header, stuffed-bit and trailer checks a published packet may fail",
+           DECODE, metavar="N"),
     Option("calibrate-every", int, 0, "measure the true exposure and chip time from every N-th frame and "
            "decode with the tracked estimate (0: off, trust the declared figures)", DECODE, metavar="N"),
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",

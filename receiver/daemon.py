@@ -88,7 +88,15 @@ def default_camera_factory(s: Settings) -> Camera:
 def default_decoder_factory(scene: SceneInfo, s: Settings):
     from .pipeline import FrameDecoder
 
-    return FrameDecoder(scene, equalizer=s.equalizer, model=s.model, threads=s.threads,
+    from .decoder import DecodeConfig
+
+    defaults = DecodeConfig()
+    decode = DecodeConfig(
+        sync_threshold=getattr(s, "sync_threshold", None) or defaults.sync_threshold,
+        min_bit_margin=s.min_bit_margin if getattr(s, "min_bit_margin", None) is not None else defaults.min_bit_margin,
+        max_violations=s.max_violations if getattr(s, "max_violations", None) is not None else defaults.max_violations,
+    )
+    return FrameDecoder(scene, equalizer=s.equalizer, model=s.model, threads=s.threads, decode_config=decode,
                         calibrate_every=getattr(s, "calibrate_every", 0) or 0)
 
 

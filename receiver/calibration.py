@@ -272,7 +272,7 @@ class ExposureCalibrator:
     """
 
     def __init__(self, link: LinkParams, search: float = 0.25, fit_period: bool = True, every: int = 1,
-                 min_rows: int = 64, q_exposure: float = 1e-3, q_period: float = 1e-5):
+                 min_rows: int = 64, q_exposure: float = 1e-3, q_period: float = 1e-4):
         self.declared = link
         self.search = float(search)
         self.fit_period = fit_period

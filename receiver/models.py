@@ -58,10 +58,21 @@ class ModelInfo:
 
 
 def default_models_dir() -> Path:
+    """``$OCC_RX_MODELS``; else the checkout's ``models/`` (editable installs, tests); else the
+    models a wheel installs under ``<prefix>/share/occ-rx/models`` (pyproject's data-files)."""
     env = os.environ.get("OCC_RX_MODELS")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parent.parent / "models"
+    checkout = Path(__file__).resolve().parent.parent / "models"
+    if checkout.is_dir():
+        return checkout
+    import sys
+
+    for prefix in (sys.prefix, "/usr/local", "/usr"):
+        installed = Path(prefix) / "share" / "occ-rx" / "models"
+        if installed.is_dir():
+            return installed
+    return checkout
 
 
 def _json_or_str(v: str):

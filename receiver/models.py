@@ -115,11 +115,29 @@ def _info_from_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
     )
 
 
+_INFO_CACHE: dict[tuple, ModelInfo] = {}
+
+
 def read_info(path: str | Path) -> ModelInfo:
-    """A model's facts from its metadata, without building an inference session."""
+    """A model's facts from its metadata, without building an inference session.
+
+    Cached per file (path, size, modification time): reading the metadata opens
+    an onnxruntime session (~1 ms per model), and ``choose_model`` reads every
+    shipped model each time it is asked, e.g. once per frame in the pipeline.
+    """
     path = Path(path)
+    try:
+        st = path.stat()
+        key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    except OSError:
+        key = None
+    if key is not None and key in _INFO_CACHE:
+        return _INFO_CACHE[key]
     sess = _session(path, 1, read_only=True)
-    return _info_from_metadata(path, dict(sess.get_modelmeta().custom_metadata_map))
+    info = _info_from_metadata(path, dict(sess.get_modelmeta().custom_metadata_map))
+    if key is not None:
+        _INFO_CACHE[key] = info
+    return info
 
 
 def _session(path: Path, threads: int, read_only: bool = False):

@@ -147,6 +147,8 @@ class Train1DConfig:
     threads: int = 1
     max_minutes: float | None = None
     init_from: str | None = None  # a .pt state dict written by this module (fine-tuning)
+    edge_fraction: float = 0.3  # share of training windows that end at a source edge (see edge_augment)
+    edge_rows: int = 60  # at most this many dark rows at the window's top or bottom
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -154,10 +156,38 @@ class Train1DConfig:
         return d
 
 
+def edge_augment(x: np.ndarray, rng: np.random.Generator, fraction: float, max_rows: int):
+    """Windows that cross the edge of the lit rows, as the receiver's ROI windows do at a source's ends.
+
+    For ``fraction`` of the windows, 1..``max_rows`` rows at the top or the bottom
+    are replaced by a dark level (below the window's minimum) plus the window's
+    noise, and the window is z-scored again.  Returns (x, mask): the loss is taken
+    only where ``mask`` is 1 (no chip can be recovered from dark rows).  The
+    paper's generator has no such windows; without them the 1-D model's wide
+    receptive field lets the dark rows spoil the last chips before an edge.
+    """
+    from . import data
+
+    x = x.copy()
+    mask = np.ones((x.shape[0], 1, x.shape[2], 1), np.float32)
+    pick = np.nonzero(rng.random(len(x)) < fraction)[0]
+    for i in pick:
+        k = int(rng.integers(1, max_rows + 1))
+        w = x[i, 0]
+        noise = np.std(np.diff(w, axis=1)) / np.sqrt(2)
+        dark = w.min() - rng.uniform(0.0, 0.5) * (w.max() - w.min())
+        rows = slice(0, k) if rng.random() < 0.5 else slice(w.shape[0] - k, w.shape[0])
+        w[rows] = dark + noise * rng.standard_normal(w[rows].shape)
+        mask[i, 0, rows] = 0.0
+    if len(pick):
+        x[pick] = data.zscore(x[pick])
+    return x, mask
+
+
 def train_1d(cfg: Train1DConfig, arch: CAE1DConfig = CAE1D, progress: bool = True, split=None):
     """Train a cae1d; returns (model with the best validation weights, history, best val MSE, seconds)."""
     from . import data
-    from .train import evaluate, weight_penalty
+    from .train import weight_penalty
 
     torch.set_num_threads(max(1, cfg.threads))
     torch.manual_seed(cfg.seed)
@@ -168,6 +198,20 @@ def train_1d(cfg: Train1DConfig, arch: CAE1DConfig = CAE1D, progress: bool = Tru
     if split is None:
         gcfg = data.make_config(cfg.exposure_us, cfg.row_period_us, cfg.symbol_us, cfg.snr_db, cfg.snr_domain)
         split = data.make_split(gcfg, cfg.pairs, cfg.val_fraction, cfg.seed)
+    # validation windows carry the same share of source edges as training (fixed draw), loss masked alike
+    vx, vmask = edge_augment(split.x_val, np.random.default_rng(cfg.seed + 1), cfg.edge_fraction, cfg.edge_rows)
+    vy = split.y_val[:, :, :, :1]
+
+    def evaluate(model, *_):
+        model.eval()
+        tot = 0.0
+        with torch.no_grad():
+            for i in range(0, len(vx), 256):
+                m = torch.from_numpy(vmask[i : i + 256])
+                d = (model.profile(torch.from_numpy(vx[i : i + 256])) - torch.from_numpy(vy[i : i + 256])) ** 2
+                tot += float((d * m).sum())
+        return tot / float(vmask.sum())
+
     device = torch.device("cpu")
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
@@ -186,10 +230,11 @@ def train_1d(cfg: Train1DConfig, arch: CAE1DConfig = CAE1D, progress: bool = Tru
         tot, seen = 0.0, 0
         for s in range(0, n, bs):
             idx = order[s : s + bs]
-            xb = torch.from_numpy(split.x_train[idx])
+            xa, mask = edge_augment(split.x_train[idx], rng, cfg.edge_fraction, cfg.edge_rows)
+            xb, mb = torch.from_numpy(xa), torch.from_numpy(mask)
             yb = torch.from_numpy(split.y_train[idx][:, :, :, :1])  # every target column is the same
             opt.zero_grad(set_to_none=True)
-            mse = ((model.profile(xb) - yb) ** 2).mean()
+            mse = (((model.profile(xb) - yb) ** 2) * mb).sum() / mb.sum()
             (mse + weight_penalty(model, cfg.l1, cfg.l2)).backward()
             opt.step()
             tot += float(mse.detach()) * len(idx)
@@ -239,6 +284,7 @@ def make_card(model: ColumnCAE, cfg: Train1DConfig, history, best, best_epoch, s
         "output": "same shape as input (all 16 columns equal): sigmoid chip level at the start of each row's "
                   "exposure",
         "data": {"generator": "trainer.generator (paper Section 4.1)", "pairs": cfg.pairs,
+                 "edge_augmentation": {"fraction": cfg.edge_fraction, "max_dark_rows": cfg.edge_rows},
                  "val_fraction": cfg.val_fraction, "snr_db": list(cfg.snr_db), "snr_domain": cfg.snr_domain,
                  "seed": cfg.seed},
         "training": {"optimizer": "Adam", "lr": cfg.lr, "batch_size": cfg.batch_size,
@@ -289,11 +335,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-minutes", type=float, default=None)
     p.add_argument("--init-from", default=None, metavar="PT",
                    help="start from these weights (build/train/cae1d_<exp>us.pt of a neighbouring exposure)")
+    p.add_argument("--edge-fraction", type=float, default=d.edge_fraction,
+                   help="share of training windows crossing a source edge (dark rows, loss masked)")
     p.add_argument("--out", default=None, help="default models/cae1d_<exp>us.onnx")
     a = p.parse_args(argv)
     cfg = Train1DConfig(exposure_us=a.exposure_us, pairs=a.pairs, epochs=a.epochs, patience=a.patience, lr=a.lr,
                         snr_db=(a.snr_db[0], a.snr_db[1]), seed=a.seed, threads=a.threads,
-                        max_minutes=a.max_minutes, init_from=a.init_from)
+                        max_minutes=a.max_minutes, init_from=a.init_from, edge_fraction=a.edge_fraction)
     out = Path(a.out) if a.out else REPO / "models" / f"cae1d_{cfg.exposure_us:g}us.onnx"
     model, hist, best, best_epoch, stopped, secs = train_1d(cfg)
     argv_s = " ".join(sys.argv[1:] if argv is None else argv)

@@ -303,7 +303,12 @@ def train(cfg: TrainConfig, checkpoint: str | Path | None = None, resume: bool =
             stopped = f"time budget of {cfg.max_minutes:g} min reached"
             break
     if state is not None and len(iterator) == 0:
-        stopped = state.get("stopped") or stopped
+        if state.get("stopped"):
+            stopped = state["stopped"]
+        elif bad >= cfg.patience:
+            stopped = f"early stop: no improvement for {cfg.patience} epochs"
+        elif cfg.max_minutes is not None and prior / 60 >= cfg.max_minutes:
+            stopped = f"time budget of {cfg.max_minutes:g} min reached"
     elif ckpt_path is not None and history:
         save_checkpoint(ckpt_path, model, opt, cfg, history[-1]["epoch"], history, best_val, best_state, best_epoch,
                         bad, rng.bit_generator.state, prior + time.monotonic() - t_start, finished=True,

@@ -28,8 +28,12 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests
 
+FAST_CARDS := models/cae1d_444us.json $(filter-out models/cae1d_444us.json,$(wildcard models/cae1d_*.json)) \
+	$(wildcard models/cae1d-int8_*.json)
+
 models: $(STAMP)
 	$(BIN)/python -m trainer.make_models
+	$(BIN)/python -m trainer.reproduce $(FAST_CARDS)
 
 bench: $(STAMP)
 	$(BIN)/python -m trainer.evaluate --grid reduced --out build/bench

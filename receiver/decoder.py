@@ -95,8 +95,9 @@ class PacketDecoder:
         n = self.link.rows_per_chip
         f = self.config.sample_fraction
         self._offsets = np.linspace(0.5 - f / 2, 0.5 + f / 2, 5)  # sample points within a chip, in chips
+        self._chip_grid = np.arange(framing.chips)[:, None] + self._offsets[None, :]  # (chips, 5), in chips
         # timing offsets tried when a candidate fails at its peak: 0.1 to 0.3 chip either way
-        self._nudges = [0.0] + [sgn * k * 0.1 * n for k in (1, 2, 3) for sgn in (1, -1)]
+        self._nudges = np.array([0.0] + [sgn * k * 0.1 * n for k in (1, 2, 3) for sgn in (1, -1)])
 
     # -- pieces ------------------------------------------------------------
     def _candidates(self, v: np.ndarray) -> np.ndarray:
@@ -115,53 +116,54 @@ class PacketDecoder:
         return np.unique(np.concatenate(cands))
 
     def _sample_rows(self, start: float, n_rows: int) -> np.ndarray:
-        k = np.arange(self.framing.chips)[:, None] + self._offsets[None, :]
-        return np.clip(np.round(start + k * self.link.rows_per_chip).astype(int), 0, n_rows - 1).ravel()
+        return np.clip(np.round(start + self._chip_grid * self.link.rows_per_chip).astype(int), 0, n_rows - 1).ravel()
 
-    def _sample_chips(self, v: np.ndarray, start: float) -> np.ndarray:
-        n = self.link.rows_per_chip
-        k = np.arange(self.framing.chips)[:, None] + self._offsets[None, :]
-        pts = start + k * n
-        return np.interp(pts, np.arange(v.size), v).mean(axis=1)
+    def _decode_batch(
+        self, v: np.ndarray, starts: np.ndarray, lit: tuple[float, float] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Failed checks (K,) and soft line bits (K, line_bits) of packets starting at each of ``starts``.
 
-    def _checks(self, line_bits: np.ndarray, forgiven: np.ndarray | None = None) -> tuple[int, np.ndarray]:
-        """Failed checks (header, stuffed and trailer bits) and the de-stuffed data.
-
-        ``forgiven`` marks line bits whose known value need not be met: header or
-        trailer bits read at the source's edge, where equalizers see only half the
-        rows they need.  Stuffed bits are always checked.
+        Each chip is the mean of its sample points; soft bit = second chip - first.
+        Checks: the header and trailer bits against their known values, and every
+        stuffed bit against the bit before it.  Header or trailer bits read within
+        ``edge_rows`` of the source's edge (``lit``) are forgiven: equalizers see only
+        half the rows they need there.  Stuffed bits are always checked.
         """
         fr = self.framing
-        head, payload, trail = fr.split_line_bits(line_bits)
-        des = fr.destuff(payload)
-        known = np.concatenate([head != fr.header_bits, np.zeros(payload.size, bool), trail != fr.trailer_bits])
-        if forgiven is not None:
-            known &= ~forgiven
-        return int(known.sum() + len(des.violations)), des.data
-
-    def _edge_bits(self, start: float, lit: tuple[float, float] | None) -> np.ndarray | None:
-        if lit is None:
-            return None
         n = self.link.rows_per_chip
-        e = self.config.edge_rows
-        first = start + 2 * np.arange(self.framing.line_bits) * n  # first row of each line bit
-        near = (first < lit[0] + e) | (first + 2 * n > lit[1] - e)
-        near[self._payload] = False
-        return near
+        starts = np.asarray(starts, dtype=np.float64).reshape(-1)
+        pts = starts[:, None, None] + self._chip_grid[None] * n
+        chips = np.interp(pts, np.arange(v.size), v).mean(axis=2)
+        soft = chips[:, 1::2] - chips[:, 0::2]
+        bits = soft > 0
+        h, p = len(fr.header), fr.payload_bits
+        known = np.zeros(bits.shape, dtype=bool)
+        known[:, :h] = bits[:, :h] != fr.header_bits.astype(bool)
+        known[:, h + p :] = bits[:, h + p :] != fr.trailer_bits.astype(bool)
+        if lit is not None:
+            e = self.config.edge_rows
+            first = starts[:, None] + 2 * n * np.arange(fr.line_bits)[None, :]  # first row of each line bit
+            near = (first < lit[0] + e) | (first + 2 * n > lit[1] - e)
+            near[:, self._payload] = False
+            known &= ~near
+        pos = fr.stuffed_positions
+        payload = bits[:, h : h + p]
+        stuffed_bad = payload[:, pos] == payload[:, pos - 1]
+        return known.sum(axis=1) + stuffed_bad.sum(axis=1), soft
 
-    def _decode_at(
-        self, v: np.ndarray, start: float, lit: tuple[float, float] | None = None
-    ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-        chips = self._sample_chips(v, start)
-        soft = chips[1::2] - chips[0::2]
+    def _passing(self, fails: np.ndarray, soft: np.ndarray) -> np.ndarray:
+        margin = np.abs(soft[..., self._payload]).min(axis=-1)
+        return (fails <= self.config.max_violations) & (margin >= self.config.min_bit_margin)
+
+    def _data(self, soft: np.ndarray) -> np.ndarray:
         bits = (soft > 0).astype(np.uint8)
-        fails, data = self._checks(bits, self._edge_bits(start, lit))
-        return fails, data, soft, bits
+        return self.framing.destuff(bits[self._payload]).data
 
-    def _retime(self, v: np.ndarray, start: float, bits: np.ndarray) -> float:
+    def _retime(self, v: np.ndarray, start: float, soft: np.ndarray) -> float:
+        """Sub-row start of a decoded packet: best correlation of its whole waveform with the signal."""
         cfg = self.config
         n = self.link.rows_per_chip
-        chips = self.framing.packet_chips(self.framing.destuff(self.framing.split_line_bits(bits)[1]).data)
+        chips = self.framing.packet_chips(self._data(soft))
         lo = int(max(0, np.floor(start - cfg.retime_span - 1)))
         hi = int(min(v.size, np.ceil(start + len(chips) * n + cfg.retime_span + 1)))
         seg = v[lo:hi]
@@ -172,28 +174,6 @@ class PacketDecoder:
             if r > best_r:
                 best, best_r = start + d, r
         return float(best)
-
-    def _passes(self, soft: np.ndarray, fails: int) -> bool:
-        return fails <= self.config.max_violations and float(np.min(np.abs(soft[self._payload]))) >= self.config.min_bit_margin
-
-    def _best_decode(self, v, start, lit, inside):
-        """Decode a candidate: at its sync peak, else at small timing offsets (a noisy peak can sit
-        a row or two off); a passing decode is re-timed on the whole packet and kept if it still passes."""
-        for d in self._nudges:
-            s0 = start + d
-            if not inside(s0):
-                continue
-            fails, data, soft, bits = self._decode_at(v, s0, lit)
-            if self._passes(soft, fails):
-                break
-        else:
-            return None
-        s1 = self._retime(v, s0, bits)
-        if inside(s1):
-            f1, d1, soft1, b1 = self._decode_at(v, s1, lit)
-            if self._passes(soft1, f1) and np.mean(np.abs(soft1)) >= np.mean(np.abs(soft)) - 1e-9:
-                return s1, f1, d1, soft1, b1
-        return s0, fails, data, soft, bits
 
     # -- the stage ---------------------------------------------------------
     def decode(
@@ -222,30 +202,48 @@ class PacketDecoder:
         def inside(start: float) -> bool:  # every chip is read from rows of the ROI
             return start + first_pt >= 0 and start + last_pt <= v.size - 1
 
+        cands = []
         for start in self._candidates(v):
             if not inside(start):
                 continue  # straddles the ROI's edge: not guessed
             a, b = int(max(0, np.floor(start))), int(min(v.size, np.ceil(start + span)))
             if bad_cum[b] - bad_cum[a] > 0 and not valid[self._sample_rows(start, v.size)].all():
                 continue  # a chip would be read from rows the equalizer marked unusable
-            res.candidates += 1
-            found = self._best_decode(v, start, lit, inside)
-            if found is None:
-                res.rejected += 1
-                continue
-            start, fails, data, soft, bits = found
-            score = float(np.clip(np.mean(np.abs(soft)), 0.0, 1.0))
-            row = row0 + start
-            pkt = Packet(
-                frame=frame_index,
-                row=int(round(row)),
-                data_bits=bits_to_str(data),
-                data_hex=bits_to_hex(data),
-                timestamp_ns=timestamp_ns,
-                score=score,
-                row_exact=float(row),
-            )
-            accepted.append((start, score, pkt))
+            cands.append(start)
+        res.candidates = len(cands)
+        if cands:
+            # every candidate at its sync peak and at small timing offsets (a noisy peak can sit a
+            # row or two off), all decoded in one batch; the first offset that passes wins
+            trial = np.asarray(cands)[:, None] + self._nudges[None, :]
+            fails, soft = self._decode_batch(v, trial.ravel(), lit)
+            ok = self._passing(fails, soft).reshape(trial.shape)
+            ok &= (trial + first_pt >= 0) & (trial + last_pt <= v.size - 1)
+            soft = soft.reshape(trial.shape + soft.shape[-1:])
+            for k in range(len(cands)):
+                j = np.flatnonzero(ok[k])
+                if j.size == 0:
+                    res.rejected += 1
+                    continue
+                start, sf = float(trial[k, j[0]]), soft[k, j[0]]
+                # re-time on the whole decoded packet; keep it only if it still passes, no worse
+                s1 = self._retime(v, start, sf)
+                if inside(s1):
+                    f1, sf1 = self._decode_batch(v, [s1], lit)
+                    if self._passing(f1, sf1)[0] and np.mean(np.abs(sf1[0])) >= np.mean(np.abs(sf)) - 1e-9:
+                        start, sf = s1, sf1[0]
+                data = self._data(sf)
+                score = float(np.clip(np.mean(np.abs(sf)), 0.0, 1.0))
+                row = row0 + start
+                pkt = Packet(
+                    frame=frame_index,
+                    row=int(round(row)),
+                    data_bits=bits_to_str(data),
+                    data_hex=bits_to_hex(data),
+                    timestamp_ns=timestamp_ns,
+                    score=score,
+                    row_exact=float(row),
+                )
+                accepted.append((start, score, pkt))
         # overlapping passing candidates: keep the best-scoring one
         accepted.sort(key=lambda t: -t[1])
         kept: list[tuple[float, float, Packet]] = []

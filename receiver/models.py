@@ -256,8 +256,9 @@ def choose_model(link: LinkParams, topology: str = "cae2",
                  models_dir: str | Path | None = None) -> tuple[ModelInfo, str | None]:
     """The model of ``topology`` whose training ESR is nearest ``link.esr``.
 
-    The second item is a warning (else None) when that ESR is more than 10 %
-    away from the link's, or the row period differs by more than 10 %, listing
+    The second item is a warning (else None) when the link's ESR lies more than
+    10 % from the model's training ESR (the paper's tolerance), or the row period
+    differs by more than 10 %, listing
     what exists.  Raises :class:`ModelError` when no model of that topology exists.
     """
     models = [m for m in available_models(models_dir) if m.topology == topology]
@@ -267,9 +268,9 @@ def choose_model(link: LinkParams, topology: str = "cae2",
         raise ModelError(f"{d}: no {topology} model (topologies present: {', '.join(have) or 'none'})")
     best = min(models, key=lambda m: (abs(m.esr - link.esr), abs(m.row_period_us - link.row_period_us)))
     problems = []
-    if abs(best.esr - link.esr) > 0.1 * link.esr:
-        problems.append(f"nearest training ESR {best.esr:.2f} ({best.exposure_us:g} us) is more than 10 % "
-                        f"from the link's {link.esr:.2f} ({link.exposure_us:g} us)")
+    if abs(link.esr - best.esr) > 0.1 * best.esr:
+        problems.append(f"the link's ESR {link.esr:.2f} ({link.exposure_us:g} us) is more than 10 % from the "
+                        f"nearest training ESR {best.esr:.2f} ({best.exposure_us:g} us)")
     if abs(best.row_period_us - link.row_period_us) > 0.1 * link.row_period_us:
         problems.append(f"model row period {best.row_period_us:g} us differs from the link's "
                         f"{link.row_period_us:g} us")

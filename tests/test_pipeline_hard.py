@@ -153,12 +153,33 @@ def test_esr_beyond_the_shipped_models_warns_and_stays_stable(exposure):
 
 @pytest.mark.skipif(not HAVE_CAE, reason="no shipped CAE")
 @pytest.mark.parametrize("error", [0.10, -0.15, 0.20])
-def test_declared_exposure_off_by_10_to_20_percent(error):
+def test_declared_exposure_off_by_10_to_20_percent_is_calibrated_away(error):
+    """With self-calibration the true exposure is found and packets decode as if declared right."""
     cfg = SimConfig(link=LinkParams(exposure_us=444.0), declared_exposure_us=444.0 * (1 + error), snr_db=25,
                     source_rows=(0.03, 0.97), seed=10).keep_columns(64)
-    score, _ = _decode_all(cfg, 40, "cae")
-    assert score.false_packets == 0
-    assert score.packet_errors == 0
+    dec = FrameDecoder(cfg.scene(), equalizer="cae", calibrate_every=10)
+    truth, got = [], []
+    for frame, tr in simulate_frames(cfg, 40):
+        _, res = stages_finite(dec, frame)
+        truth += tr
+        got += [p.to_dict() for p in res.packets]
+    score = score_packets(truth, got)
+    assert abs(res.calibration["exposure_us"] / 444.0 - 1) < 0.02, res.calibration
+    assert score.false_packets == 0 and score.packet_errors == 0
+    assert score.decoded >= 0.9 * score.packets, score.describe()
+
+
+@pytest.mark.skipif(not HAVE_CAE, reason="no shipped CAE")
+@pytest.mark.parametrize("error", [0.10, 0.20])
+def test_declared_exposure_off_without_calibration_stays_stable(error):
+    """Without calibration a wrong model may be chosen: packets may be lost, nothing false appears on idle frames."""
+    for transmit in ("data", "on"):
+        cfg = SimConfig(link=LinkParams(exposure_us=444.0), declared_exposure_us=444.0 * (1 + error), snr_db=25,
+                        transmit=transmit, source_rows=(0.03, 0.97), seed=10).keep_columns(64)
+        score, _ = _decode_all(cfg, 30, "cae")
+        assert 0.0 <= (score.ber if score.bits else 0.0) <= 0.5
+        if transmit == "on":
+            assert score.false_packets == 0 and score.extra_packets == 0
 
 
 @pytest.mark.parametrize("equalizer", EQUALIZERS)

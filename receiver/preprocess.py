@@ -44,6 +44,7 @@ class PreprocessConfig:
     modulation_z: float = 6.0  # significance of common row changes that counts as a modulated source
     falloff_degree: int = 4
     level_memory: int = 16  # frames over which the source's light profile is averaged
+    geometry_every: int = 4  # once the profile is averaged, lit rows and fall-off are re-fitted every N frames
     saturation_level: float = 0.995
     column_offset: int | None = None  # force the ROI's first column (skips the search)
 
@@ -269,6 +270,8 @@ class Preprocessor:
         self._level: np.ndarray | None = None  # per-row light level in the ROI columns, averaged over frames
         self._level_frames = 0
         self._level_key: tuple | None = None
+        self._geometry: tuple | None = None  # (col0, lit, bg, profile) last fitted
+        self._geometry_age = 0
 
     def _average_level(self, level: np.ndarray, col0: int) -> tuple[np.ndarray, int]:
         """The source's light profile averaged over recent frames (data and noise average out)."""
@@ -310,9 +313,10 @@ class Preprocessor:
         if w < m or h < 2:
             return PreprocessResult(None, warnings=[f"frame {frame.index}: {w}x{h} is too small for a {m}-column ROI"])
 
-        if cfg.column_offset is None and (
-            self._col0 is None or self._frames_since_search >= cfg.redetect_every or not self._modulated
-        ):
+        # search again every ``redetect_every`` frames; sooner (every 5) while no modulated source
+        # has been seen, since a source may appear, but not every frame: the search is the costly step
+        every = cfg.redetect_every if self._modulated else min(5, cfg.redetect_every)
+        if cfg.column_offset is None and (self._col0 is None or self._frames_since_search >= every):
             self._col0, self._modulated = self._search_columns(plane)
             self._frames_since_search = 0
         self._frames_since_search += 1
@@ -329,9 +333,21 @@ class Preprocessor:
             warnings.append(f"frame {frame.index}: {hot.size} outlying row(s) repaired (hot or dead rows): {hot[:5].tolist()}")
         level = pixels.mean(axis=1)
         avg, n_avg = self._average_level(np.where(bad_rows, np.nan, level), col0)
-        lit = find_lit_rows(avg, link.rows_per_chip, cfg.min_contrast, box_chips=8.0 if n_avg < 4 else 2.0)
-        if lit is not None and n_avg > 1 and find_lit_rows(level, link.rows_per_chip, cfg.min_contrast) is None:
-            lit = None  # the source went dark in this frame
+        geo = self._geometry
+        reuse = (geo is not None and geo[0] == col0 and n_avg >= 4 and self._geometry_age < cfg.geometry_every
+                 and not bad_rows.any())
+        if reuse:
+            _, lit, bg, profile = geo
+            ref = float(np.mean(avg[lit[0] : lit[1]])) - bg
+            if float(np.mean(level[lit[0] : lit[1]])) - bg < 0.5 * ref:
+                reuse = False  # the source dimmed or went dark: fit again
+        if reuse:
+            self._geometry_age += 1
+        else:
+            lit = find_lit_rows(avg, link.rows_per_chip, cfg.min_contrast, box_chips=8.0 if n_avg < 4 else 2.0)
+            if lit is not None and n_avg > 1 and find_lit_rows(level, link.rows_per_chip, cfg.min_contrast) is None:
+                lit = None  # the source went dark in this frame
+            self._geometry = None
         if lit is None:
             warnings.append(f"frame {frame.index}: no lit source found in columns {col0}..{col0 + m - 1}")
             self._modulated = False
@@ -345,14 +361,16 @@ class Preprocessor:
         sat = float(np.mean(roi_pixels >= cfg.saturation_level))
         if sat > 0.01:
             warnings.append(f"frame {frame.index}: {100 * sat:.0f} % of the source's pixels are saturated")
-        lvl = avg[a:b].astype(np.float64) if n_avg >= 4 else level[a:b].astype(np.float64)
-        known = np.isfinite(lvl) & valid
-        if not known.all():
-            idx = np.arange(b - a)
-            lvl[~known] = np.interp(idx[~known], idx[known], lvl[known]) if known.any() else 0.0
-        bg = float(np.percentile(avg[np.isfinite(avg)], 1)) if np.isfinite(avg).any() else 0.0
-        bg = min(bg, 0.9 * float(np.min(lvl))) if lvl.size else bg
-        profile = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree)
+        if not reuse:
+            lvl = avg[a:b].astype(np.float64) if n_avg >= 4 else level[a:b].astype(np.float64)
+            known = np.isfinite(lvl) & valid
+            if not known.all():
+                idx = np.arange(b - a)
+                lvl[~known] = np.interp(idx[~known], idx[known], lvl[known]) if known.any() else 0.0
+            bg = float(np.percentile(avg[np.isfinite(avg)], 1)) if np.isfinite(avg).any() else 0.0
+            bg = min(bg, 0.9 * float(np.min(lvl))) if lvl.size else bg
+            profile = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree)
+            self._geometry, self._geometry_age = (col0, lit, bg, profile), 0
         comp = ((roi_pixels - bg) / profile[:, None]).astype(np.float32)
         comp[~valid] = 1.0
         roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=(lit[0] - a, lit[1] - a))

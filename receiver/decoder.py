@@ -166,14 +166,15 @@ class PacketDecoder:
         chips = self.framing.packet_chips(self._data(soft))
         lo = int(max(0, np.floor(start - cfg.retime_span - 1)))
         hi = int(min(v.size, np.ceil(start + len(chips) * n + cfg.retime_span + 1)))
-        seg = v[lo:hi]
-        best, best_r = start, -np.inf
-        for d in np.arange(-cfg.retime_span, cfg.retime_span + 1e-9, cfg.retime_step):
-            tpl = _render(chips, start + d - lo, n, hi - lo)
-            r = np.corrcoef(seg, tpl)[0, 1] if np.std(tpl) > 0 and np.std(seg) > 0 else -1.0
-            if r > best_r:
-                best, best_r = start + d, r
-        return float(best)
+        seg = v[lo:hi] - v[lo:hi].mean()
+        shifts = np.arange(-cfg.retime_span, cfg.retime_span + 1e-9, cfg.retime_step)
+        # every shifted template at once: rows relative to the packet's start, (shifts, rows)
+        rel = np.arange(hi - lo, dtype=np.float64)[None, :] - (start + shifts - lo)[:, None]
+        tpl = exposure.sample_levels(chips, 0.0, n, rel)
+        tpl -= tpl.mean(axis=1, keepdims=True)
+        den = np.sqrt((tpl * tpl).sum(axis=1) * float(seg @ seg))
+        r = np.where(den > 0, tpl @ seg / np.maximum(den, 1e-300), -1.0)
+        return float(start + shifts[int(np.argmax(r))])
 
     # -- the stage ---------------------------------------------------------
     def decode(

@@ -72,6 +72,7 @@ class FrameDecoder:
         self.equalizer_options = equalizer_options or {}
         self._models: dict[Path, object] = {}
         self._equalizers: dict[object, object] = {}
+        self._chosen: dict[LinkParams, Path] = {}  # the model chosen for each link timing seen
         self._decoders: dict[LinkParams, PacketDecoder] = {}
         self._warned: set[str] = set()
         self.model_warning: str | None = None
@@ -91,9 +92,14 @@ class FrameDecoder:
 
         if self.model_path is not None:
             path = self.model_path
+        elif link in self._chosen:
+            path, warning = self._chosen[link], None
         else:
             info, warning = models.choose_model(link, topology=self.topology, models_dir=self.models_dir)
             path = Path(info.path)
+            if len(self._chosen) >= self.MAX_CACHED:
+                self._chosen.clear()
+            self._chosen[link] = path
             if warning and warning not in self._warned:
                 self._warned.add(warning)
                 self.model_warning = warning

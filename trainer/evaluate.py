@@ -57,7 +57,7 @@ from receiver.scoring import Score, clopper_pearson, score_packets
 
 FEC_LIMIT = 3.8e-3
 TRAINING_EXPOSURES = (161.0, 312.0, 444.0, 520.0, 633.0)
-ALL_METHODS = ("none", "mlp", "cae2", "cae3", "mlse", "mlse-bound")
+ALL_METHODS = ("none", "mlp", "cae2", "cae3", "cae1d", "cae1d-int8", "mlse", "mlse-bound")
 #: the paper's headline figures (Optics Express 2021, abstract and Table 4)
 PAPER_FEC_SNR = {2.0: 1.0, 4.0: 5.0, 7.0: 9.0}  # ESR -> camera-domain SNR (dB) at the FEC limit
 GEOMETRY = ("1920x1080 sensor, 30 fps, stored as 64 columns around the source (SimConfig.keep_columns(64)), "
@@ -196,11 +196,15 @@ def make_decoder(m: Method, scene, sim: Simulator, models_dir=None):
     if m.equalizer == "mlse-bound":
         return BoundDecoder(scene, sim)
     opts = None
-    if m.calibrate:
+    calibrate_every = 0
+    if m.calibrate and m.equalizer == "mlse":
         from receiver.calibration import ExposureCalibrator
 
         opts = {"calibrator": ExposureCalibrator(scene.link)}
-    return FrameDecoder(scene, equalizer=m.equalizer, model=m.model, models_dir=models_dir, equalizer_options=opts)
+    elif m.calibrate:
+        calibrate_every = 5  # the pipeline's own self-calibration (model choice and decoder timing)
+    return FrameDecoder(scene, equalizer=m.equalizer, model=m.model, models_dir=models_dir, equalizer_options=opts,
+                        calibrate_every=calibrate_every)
 
 
 def run_scene(grid_name: str, cfg: SimConfig, n_frames: int, methods: list[Method], models_dir=None) -> list[dict]:
@@ -283,7 +287,7 @@ def replay_check(grid: Grid, out_dir: Path, methods: list[Method], models_dir=No
     from receiver.simulate import write_capture
 
     cfg = scene_config(444.0, 15.0, grid.seed + 77)
-    eq = "cae" if any(m.equalizer == "cae2" for m in methods) else "none"
+    eq = "cae" if any(m.equalizer.startswith("cae") for m in methods) else "none"
     with tempfile.TemporaryDirectory(prefix="occ-eval-") as tmp:
         cap = write_capture(cfg, grid.replay_frames, Path(tmp) / "capture")
         env = dict(os.environ)
@@ -391,6 +395,7 @@ def fec_crossing(points: list[tuple[float, float]]) -> float | None:
 
 STYLE = {"none": ("tab:gray", "x", "-"), "mlp": ("tab:brown", "s", "-"), "cae2": ("tab:blue", "o", "-"),
          "cae3": ("tab:green", "^", "-"), "mlse": ("tab:red", "D", "-"), "mlse-cal": ("tab:orange", "P", "-"),
+         "cae1d": ("tab:purple", "v", "-"), "cae1d-int8": ("tab:pink", "<", "-"), "cae-cal": ("tab:olive", "*", "-"),
          "mlse-bound": ("black", "", "--")}
 
 
@@ -616,7 +621,9 @@ def evaluate(grid: Grid, out: Path, models_dir=None, progress=print, replay: boo
     for e in grid.snr_exposures:
         for s in grid.snrs:
             scenes.append(("snr", scene_config(e, s, grid.seed + int(s) + 1000), base))
-    mis_methods = [m for m in base if m.equalizer in ("none", "cae2", "cae3", "mlse", "mlse-bound", "mlp")]
+    mis_methods = [m for m in base if m.equalizer in ("none", "cae2", "cae3", "cae1d-int8", "mlse", "mlse-bound", "mlp")]
+    if any(m.equalizer == "cae1d-int8" for m in base):
+        mis_methods.insert(0, Method("cae-cal", "cae1d-int8", calibrate=True))
     if any(m.equalizer == "mlse" for m in base):
         mis_methods.insert(-1 if mis_methods[-1].equalizer == "mlse-bound" else len(mis_methods),
                            Method("mlse-cal", "mlse", calibrate=True))

@@ -10,7 +10,9 @@ from .base import Equalized, Equalizer, RoiSignal
 
 #: name -> (description, needs an ONNX model of this topology or None)
 EQUALIZERS: dict[str, tuple[str, str | None]] = {
-    "cae": ("the default CAE (two-stage, the paper's smaller topology)", "cae2"),
+    # the default: the best CAE measured (docs/speed.md): as accurate as cae2 or better on the
+    # reference scenes, 14x cheaper than the paper's configuration in the equalize stage
+    "cae": ("the default CAE: cae1d-int8 (column-combining, int8)", "cae1d-int8"),
     "cae2": ("the paper's two-stage CAE", "cae2"),
     "cae3": ("the paper's three-stage CAE", "cae3"),
     "cae1d": ("the column-combining CAE: 256x16 windows, first layer spans the columns, then 1-D", "cae1d"),

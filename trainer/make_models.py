@@ -59,7 +59,7 @@ def _plan() -> list[Job]:
     jobs = []
     # (topology, pairs, max epochs, max minutes) from scratch at 444 us, then fine-tunes of 8,000 pairs x 3 epochs
     for topo, scratch_pairs, scratch_epochs, scratch_min, ft_min in (("cae2", 24_000, 14, 24.0, 5.0),
-                                                                    ("cae3", 16_000, 6, 20.0, 8.0)):
+                                                                    ("cae3", 16_000, 6, 14.0, 5.0)):
         jobs.append(Job(topo, 444.0, scratch_pairs, scratch_epochs, 3, scratch_min, None, seed=0))
         for exp, parent in ((312.0, 444.0), (520.0, 444.0), (161.0, 312.0), (633.0, 520.0)):
             jobs.append(Job(topo, exp, 8_000, 3, 2, ft_min, f"{topo}_{parent:g}us", seed=int(exp)))

@@ -44,22 +44,23 @@ def scene_444():
 
 
 @pytest.mark.skipif(not _has_model("cae2", 444.0), reason="the shipped 444 us cae2 model is missing")
-def test_cae_444us_20db_ber_below_1e4_and_plain_clearly_worse(scene_444):
+@pytest.mark.parametrize("equalizer", ["cae", "cae2"])  # the default (cae1d-int8) and the paper's two-stage CAE
+def test_cae_444us_20db_ber_below_1e4_and_plain_clearly_worse(scene_444, equalizer):
     cfg, frames = scene_444
     results = {}
-    for eq in ("cae", "none"):
+    for eq in (equalizer, "none"):
         dec = FrameDecoder(cfg.scene(), equalizer=eq)
         truth, got = [], []
         for frame, tr in frames:
             truth += tr
             got += [p.to_dict() for p in dec.decode(frame).packets]
         results[eq] = score_packets(truth, got)
-    cae, plain = results["cae"], results["none"]
-    print(f"cae2: {cae.describe()}; none: {plain.describe()}")
+    cae, plain = results[equalizer], results["none"]
+    print(f"{equalizer}: {cae.describe()}; none: {plain.describe()}")
     assert cae.bits >= MIN_BITS, f"only {cae.bits} data bits simulated"
     assert cae.ber <= 1e-4, f"CAE BER {cae.describe()}, missed {cae.missed} of {cae.packets}"
     assert cae.false_packets == 0
-    # the plain equalizer cannot undo ESR 4.7: at least 100x worse (it misses nearly every packet)
+    # the plain equalizer cannot undo ESR 4.7: at least 100x worse (it misses most packets)
     assert plain.bits == cae.bits
     assert plain.ber >= 100 * max(cae.ber, 1.0 / cae.bits), plain.describe()
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 import logging
 import queue
 import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass, replace

@@ -186,7 +186,6 @@ class PacketDecoder:
         lit: tuple[float, float] | None = None,
     ) -> DecodeResult:
         """Packets in one equalized ROI; ``lit``: the source's rows within it, if known."""
-        cfg = self.config
         v = np.asarray(eq.values, dtype=np.float64)
         valid = np.asarray(eq.valid, dtype=bool) & np.isfinite(v)
         if not valid.any():

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
-import json
 import sys
 
 import cv2
@@ -119,7 +117,6 @@ def _write_video(path, frames, fps=10.0):
 
 @pytest.fixture
 def video(tmp_path):
-    rng = np.random.default_rng(0)
     frames = []
     for i in range(5):
         img = np.zeros((48, 64, 3), np.uint8)

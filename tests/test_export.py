@@ -1,7 +1,6 @@
 """ONNX export: parity with torch, metadata round trip, and the loader's refusals."""
 
 import json
-import os
 
 import numpy as np
 import onnx

@@ -7,7 +7,6 @@ hold a whole packet; the capture keeps 64 columns around it.
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from receiver.link import LinkParams

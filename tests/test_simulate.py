@@ -9,7 +9,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from receiver import manchester
 from receiver.capture import open_capture, read_truth
 from receiver.framing import Framing
 from receiver.link import LinkParams

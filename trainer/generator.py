@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from receiver import exposure, manchester
+from receiver import exposure
 from receiver.link import LinkParams
 
 SNR_DOMAINS = ("normalised", "camera")

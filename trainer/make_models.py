@@ -128,7 +128,7 @@ def measure_chip_accuracy(model_path: str | Path, n_chips: int = CHECK_CHIPS, sn
 
 
 def run_job(job: Job, threads: int, force: bool) -> dict:
-    from . import export, train
+    from . import train
 
     WORK.mkdir(parents=True, exist_ok=True)
     out = MODELS / f"{job.name}.onnx"

@@ -13,7 +13,7 @@ levels (the training-target convention of ``trainer.generator``).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn

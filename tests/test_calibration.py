@@ -106,13 +106,13 @@ def _run_sim(declared, calibrate, n_frames, snr_db, tx_ppm=0.0):
 
 
 def test_occ_sim_declared_exposure_10_percent_off():
-    """occ-sim, ESR 4.7, 6 dB, declared 488.4 us for a true 444 us: the calibrated detector's BER stays
+    """occ-sim, ESR 4.7, 4 dB, declared 488.4 us for a true 444 us: the calibrated detector's BER stays
     within 2x of the correctly declared one (line bits, about 2,400 per case) and the exposure within 2 %.
 
-    6 dB puts the BER near 1e-2 on occ-sim frames, whose delivered SNR includes clipping and
-    quantisation (measured once: 16 / 2,376 declared right, 17 / 2,377 calibrated, 35 / 2,383 not)."""
+    4 dB puts the line-bit BER near 2e-2 on occ-sim frames, whose delivered SNR includes clipping and
+    quantisation (measured once: 44 / 2,395 declared right, 55 / 2,394 calibrated, 116 / 2,400 not)."""
     n_frames = 30
-    snr = 6.0
+    snr = 4.0
     err_ok, n_ok, _, _ = _run_sim(None, False, n_frames, snr)
     err_cal, n_cal, cal, _ = _run_sim(444.0 * 1.1, True, n_frames, snr)
     err_raw, n_raw, _, _ = _run_sim(444.0 * 1.1, False, n_frames, snr)

@@ -70,7 +70,6 @@ class FrameDecoder:
         self.decode_config = decode_config or DecodeConfig()
         self.preprocessor = Preprocessor(scene, preprocess_config)
         self.equalizer_options = equalizer_options or {}
-        self._models: dict[Path, object] = {}
         self._equalizers: dict[object, object] = {}
         self._chosen: dict[LinkParams, Path] = {}  # the model chosen for each link timing seen
         self._decoders: dict[LinkParams, PacketDecoder] = {}
@@ -78,7 +77,6 @@ class FrameDecoder:
         self.model_warning: str | None = None
         self.calibrate_every = max(0, int(calibrate_every))
         self._calibrator = None
-        self._frames_seen = 0
         self._equalizer_for(scene.link)  # load and check the model now, not at the first frame
 
     # -- stage construction, cached per exposure -----------------------------
@@ -93,7 +91,7 @@ class FrameDecoder:
         if self.model_path is not None:
             path = self.model_path
         elif link in self._chosen:
-            path, warning = self._chosen[link], None
+            path = self._chosen[link]
         else:
             info, warning = models.choose_model(link, topology=self.topology, models_dir=self.models_dir)
             path = Path(info.path)

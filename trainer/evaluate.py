@@ -579,8 +579,9 @@ def write_report(out: Path, grid: Grid, meta: dict, exp_rows, snr_rows, mis_rows
     if mis_rows:
         ms = list(dict.fromkeys(r["method"] for r in mis_rows))
         L.append(f"\n## Exposure mismatch (true {grid.mismatch_exposure:g} us, {grid.mismatch_snr_db:g} dB)\n")
-        L.append("The capture declares the exposure wrongly by the given amount; `mlse-cal` runs the exposure "
-                 "self-calibration (`receiver.calibration.ExposureCalibrator`). `mlse-bound` knows the truth.\n")
+        L.append("The capture declares the exposure wrongly by the given amount; `cae-cal` (the default CAE) and "
+                 "`mlse-cal` run the exposure self-calibration (`receiver.calibration.ExposureCalibrator`; for "
+                 "the CAE it also picks the model). `mlse-bound` knows the truth.\n")
         L.append(md_table(mis_rows, lambda r: float(r["declared_exposure_us"]), ["declared us", "off by"],
                           lambda k: [f"{k:g}", f"{100 * (k / grid.mismatch_exposure - 1):+.0f} %"], ms))
         L.append("\nCSV: `exposure_mismatch.csv`")

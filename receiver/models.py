@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .equalizers.windows import standardize
 from .link import LinkParams
 
 WINDOW = (256, 16)
@@ -179,13 +180,7 @@ def _check_io(path: Path, sess, info: ModelInfo) -> None:
         raise ModelError(f"{path}: the batch axis is fixed at {shape[0]}; occ-rx models need a dynamic batch")
 
 
-def zscore_windows(batch: np.ndarray, eps: float = 1e-6) -> np.ndarray:
-    """Per-window standardisation (mean 0, std 1 over all but the first axis); flat windows become 0."""
-    x = np.asarray(batch, dtype=np.float32)
-    axes = tuple(range(1, x.ndim))
-    mean = x.mean(axis=axes, keepdims=True)
-    std = x.std(axis=axes, keepdims=True)
-    return (x - mean) / np.maximum(std, eps)
+zscore_windows = standardize  # per-window standardisation, the models' input contract
 
 
 class OnnxModel:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from receiver.equalizers.windows import standardize
 from receiver.link import LinkParams
 
 from . import generator
@@ -22,13 +23,10 @@ from .generator import GeneratorConfig
 def zscore(x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     """Standardise each window (all axes but the first) to mean 0, std 1 (float32).
 
-    Idempotent up to rounding; a flat window becomes all zeros.
+    The receiver's own function (:func:`receiver.equalizers.windows.standardize`), so training and
+    inference normalise identically.  Idempotent up to rounding; a flat window becomes all zeros.
     """
-    x = np.asarray(x, dtype=np.float32)
-    axes = tuple(range(1, x.ndim))
-    mean = x.mean(axis=axes, keepdims=True)
-    std = x.std(axis=axes, keepdims=True)
-    return ((x - mean) / np.maximum(std, eps)).astype(np.float32)
+    return standardize(x, eps)
 
 
 def make_config(

@@ -54,11 +54,23 @@ def merge(outputs: np.ndarray, starts: np.ndarray, n_rows: int, weights: np.ndar
     return (total / np.maximum(wsum, 1e-12))[:n_rows]
 
 
+def standardize(x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """Each window (all axes but the first) to mean 0, std 1, float32; a flat window becomes 0.
+
+    The one definition of the CAE's input normalisation: training (``trainer.data.zscore``),
+    ``receiver.models`` and the equalizers all call it.
+    """
+    x = np.asarray(x, dtype=np.float32)
+    axes = tuple(range(1, x.ndim))
+    mean = x.mean(axis=axes, keepdims=True)
+    std = x.std(axis=axes, keepdims=True)
+    return ((x - mean) / np.maximum(std, eps)).astype(np.float32)
+
+
 def zscore_windows(windows: np.ndarray, min_std: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
-    """Standardise each window over all its pixels; returns (z, ok) with ok False for flat windows."""
+    """:func:`standardize` plus ``ok``, False for windows without variance (never to be decoded)."""
     axes = tuple(range(1, windows.ndim))
     mean = windows.mean(axis=axes, keepdims=True)
     std = windows.std(axis=axes, keepdims=True)
     ok = (std > min_std * np.maximum(1.0, np.abs(mean))).reshape(len(windows))
-    z = np.where(std > 0, (windows - mean) / np.where(std > 0, std, 1.0), 0.0)
-    return z.astype(np.float32), ok
+    return standardize(windows), ok

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .equalizers.base import RoiSignal
+from .gamma import check_gamma, decode_gamma
 from .link import LinkParams
 from .types import Frame, SceneInfo
 
@@ -73,17 +74,6 @@ def select_plane(image: np.ndarray, channel: str) -> np.ndarray:
     return image[..., CHANNELS[channel]]
 
 
-def inverse_gamma(v: np.ndarray, gamma: str | float) -> np.ndarray:
-    """Encoded values in 0..1 to linear light in 0..1."""
-    v = np.clip(v, 0.0, 1.0)
-    if gamma == "srgb":
-        return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
-    g = float(gamma)
-    if not np.isfinite(g) or g <= 0:
-        raise PreprocessError(f"gamma must be 'srgb' or a positive number, got {gamma!r}")
-    return v if g == 1.0 else v**g
-
-
 class Linearizer:
     """Black level + inverse gamma, through a lookup table for integer frames."""
 
@@ -92,14 +82,17 @@ class Linearizer:
         self.black = float(scene.black_level)
         self.bit_depth = int(scene.bit_depth)
         self._luts: dict[int, np.ndarray] = {}
-        inverse_gamma(np.zeros(1), self.gamma)  # validates gamma now, not at the first frame
+        try:
+            check_gamma(self.gamma)  # now, not at the first frame
+        except ValueError as exc:
+            raise PreprocessError(str(exc)) from None
 
     def _lut(self, full: int) -> np.ndarray:
         lut = self._luts.get(full)
         if lut is None:
             codes = np.arange(full + 1, dtype=np.float64)
             span = max(full - self.black, 1e-9)
-            lut = inverse_gamma((codes - self.black) / span, self.gamma).astype(np.float32)
+            lut = decode_gamma((codes - self.black) / span, self.gamma).astype(np.float32)
             self._luts[full] = lut
         return lut
 
@@ -112,7 +105,7 @@ class Linearizer:
         if plane.dtype.kind == "f":
             p = plane.astype(np.float32, copy=False)
             black = self.black if self.black < 1 else 0.0
-            lin = inverse_gamma((p - black) / (1 - black), self.gamma).astype(np.float32)
+            lin = decode_gamma((p - black) / (1 - black), self.gamma).astype(np.float32)
             return np.where(np.isfinite(p), lin, np.nan).astype(np.float32)
         raise PreprocessError(f"unsupported frame dtype {plane.dtype} (uint8, uint16 or float)")
 

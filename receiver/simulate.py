@@ -46,6 +46,7 @@ import numpy as np
 from . import exposure
 from .capture import CaptureWriter, write_truth
 from .framing import Framing, bits_to_hex, bits_to_str
+from .gamma import check_gamma, decode_gamma, encode_gamma
 from .link import LinkParams
 from .types import Frame, SceneInfo
 
@@ -69,23 +70,7 @@ class SimError(ValueError):
     """A simulator configuration that cannot describe a scene."""
 
 
-# --------------------------------------------------------------------------- gamma
-def encode_gamma(linear: np.ndarray, gamma: str | float) -> np.ndarray:
-    """Camera transfer function: linear light (0..1) to pixel value (0..1), clipped."""
-    x = np.clip(linear, 0.0, 1.0)
-    if gamma == "srgb":
-        return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-    g = float(gamma)
-    return x if g == 1.0 else np.power(x, 1.0 / g)
-
-
-def decode_gamma(pixel: np.ndarray, gamma: str | float) -> np.ndarray:
-    """Inverse of :func:`encode_gamma`: pixel value (0..1) to linear light."""
-    v = np.clip(np.asarray(pixel, dtype=np.float64), 0.0, 1.0)
-    if gamma == "srgb":
-        return np.where(v <= 0.04045, v / 12.92, np.power((v + 0.055) / 1.055, 2.4))
-    g = float(gamma)
-    return v if g == 1.0 else np.power(v, g)
+# encode_gamma / decode_gamma: receiver.gamma (imported above, so receiver.simulate still offers them)
 
 
 # --------------------------------------------------------------------------- configuration
@@ -140,8 +125,10 @@ class SimConfig:
             bad(f"snr_db must be finite or None, got {self.snr_db}")
         if not 0.0 <= self.shot_fraction <= 1.0:
             bad(f"shot_fraction must be in [0, 1], got {self.shot_fraction}")
-        if self.gamma != "srgb" and (isinstance(self.gamma, str) or not self.gamma > 0):
-            bad(f"gamma must be 'srgb' or a positive number, got {self.gamma!r}")
+        try:
+            check_gamma(self.gamma)
+        except ValueError as exc:
+            bad(str(exc))
         if self.bit_depth not in (8, 10, 12, 16):
             bad(f"bit_depth must be 8, 10, 12 or 16, got {self.bit_depth}")
         if self.channel not in CHANNELS:

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import exposure
+from . import exposure, manchester
 from .equalizers.base import Equalized
 from .framing import Framing, bits_to_hex, bits_to_str
 from .link import LinkParams
@@ -84,10 +84,14 @@ class PacketDecoder:
         self.link = link
         self.framing = framing
         self.config = config or DecodeConfig()
-        self._header_chips = self.framing.packet_chips(np.zeros(framing.data_bits, np.uint8))[
-            : 2 * len(framing.header)
-        ]
+        self._header_chips = manchester.encode(framing.header_bits)
         self._sync_chips = framing.sync_chips()
+        # sync templates, rendered once: (trailer + header, rows before the header), (header alone, 0)
+        n_rows = self.link.rows_per_chip
+        self._templates = [
+            (_render(chips, 0.0, n_rows, int(np.ceil(len(chips) * n_rows))), lead)
+            for chips, lead in ((self._sync_chips, 2 * len(framing.trailer) * n_rows), (self._header_chips, 0.0))
+        ]
         # the payload's line bits: the header and trailer are known, their hard decisions are checked
         # but a weak one (e.g. the trailer at the source's lower edge) does not veto the packet
         h = len(framing.header)
@@ -103,11 +107,8 @@ class PacketDecoder:
     def _candidates(self, v: np.ndarray) -> np.ndarray:
         """Fractional rows where a header's first chip may begin."""
         n = self.link.rows_per_chip
-        pre = 2 * len(self.framing.trailer) * n
         cands = []
-        for chips, lead in ((self._sync_chips, pre), (self._header_chips, 0.0)):
-            length = int(np.ceil(len(chips) * n))
-            tpl = _render(chips, 0.0, n, length)
+        for tpl, lead in self._templates:
             r = _pearson_at_all_lags(v, tpl)
             # the header alone also serves where the trailer before it is out of view (dark rows
             # at the source's edge); its extra candidates cost a decode each and fail the checks

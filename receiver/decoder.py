@@ -51,16 +51,19 @@ def _render(chips: np.ndarray, start: float, rows_per_chip: float, n_rows: int) 
     return exposure.sample_levels(chips, start, rows_per_chip, np.arange(n_rows, dtype=np.float64))
 
 
-def _pearson_at_all_lags(x: np.ndarray, tpl: np.ndarray) -> np.ndarray:
-    """Pearson correlation of ``tpl`` with every window of ``x`` (valid lags)."""
+def _pearson_at_all_lags(x: np.ndarray, tpl: np.ndarray, sums: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Pearson correlation of ``tpl`` with every window of ``x`` (valid lags).
+
+    ``sums``: the running sums of ``x`` and ``x**2`` (:func:`_running_sums`), shared
+    between the templates of one signal.
+    """
     n = tpl.size
     if x.size < n:
         return np.zeros(0)
     t = tpl - tpl.mean()
     tn = np.sqrt(np.sum(t * t))
     c = np.correlate(x, t, mode="valid")
-    cs = np.cumsum(np.insert(x, 0, 0.0))
-    cs2 = np.cumsum(np.insert(x * x, 0, 0.0))
+    cs, cs2 = sums if sums is not None else _running_sums(x)
     s = cs[n:] - cs[:-n]
     s2 = cs2[n:] - cs2[:-n]
     var = np.maximum(s2 - s * s / n, 0.0)
@@ -68,15 +71,22 @@ def _pearson_at_all_lags(x: np.ndarray, tpl: np.ndarray) -> np.ndarray:
     return np.where(den > 1e-9, c / np.maximum(den, 1e-12), 0.0)
 
 
-def _local_maxima(r: np.ndarray, threshold: float, radius: int) -> np.ndarray:
-    if r.size == 0:
-        return np.zeros(0, dtype=int)
-    from numpy.lib.stride_tricks import sliding_window_view
+def _running_sums(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    cs = np.empty(x.size + 1)
+    cs2 = np.empty(x.size + 1)
+    cs[0] = cs2[0] = 0.0
+    np.cumsum(x, out=cs[1:])
+    np.cumsum(x * x, out=cs2[1:])
+    return cs, cs2
 
-    pad = np.pad(r, radius, mode="constant", constant_values=-np.inf)
-    win = sliding_window_view(pad, 2 * radius + 1)
-    peak = (r >= win.max(axis=1)) & (r >= threshold)
-    return np.flatnonzero(peak)
+
+def _local_maxima(r: np.ndarray, threshold: float, radius: int) -> np.ndarray:
+    """Lags where ``r`` reaches ``threshold`` and is the largest within ``radius`` either side."""
+    above = np.flatnonzero(r >= threshold)
+    if above.size == 0:
+        return above
+    near = np.clip(above[:, None] + np.arange(-radius, radius + 1)[None, :], 0, r.size - 1)
+    return above[r[above] >= r[near].max(axis=1)]
 
 
 class PacketDecoder:
@@ -100,24 +110,58 @@ class PacketDecoder:
         f = self.config.sample_fraction
         self._offsets = np.linspace(0.5 - f / 2, 0.5 + f / 2, 5)  # sample points within a chip, in chips
         self._chip_grid = np.arange(framing.chips)[:, None] + self._offsets[None, :]  # (chips, 5), in chips
+        self._header_true = framing.header_bits.astype(bool)
+        self._row_index = np.zeros(0)
         # timing offsets tried when a candidate fails at its peak: 0.1 to 0.3 chip either way
         self._nudges = np.array([0.0] + [sgn * k * 0.1 * n for k in (1, 2, 3) for sgn in (1, -1)])
 
     # -- pieces ------------------------------------------------------------
     def _candidates(self, v: np.ndarray) -> np.ndarray:
-        """Fractional rows where a header's first chip may begin."""
-        n = self.link.rows_per_chip
-        cands = []
-        for tpl, lead in self._templates:
-            r = _pearson_at_all_lags(v, tpl)
-            # the header alone also serves where the trailer before it is out of view (dark rows
-            # at the source's edge); its extra candidates cost a decode each and fail the checks
-            peaks = _local_maxima(r, self.config.sync_threshold, max(1, int(n)))
-            cands.append(peaks + lead)
-        return np.unique(np.concatenate(cands))
+        """Fractional rows where a header's first chip may begin.
 
-    def _sample_rows(self, start: float, n_rows: int) -> np.ndarray:
-        return np.clip(np.round(start + self._chip_grid * self.link.rows_per_chip).astype(int), 0, n_rows - 1).ravel()
+        The header alone also serves where the trailer before it is out of view (dark
+        rows at the source's edge); its extra chance peaks in data fail the header check,
+        which is cheap (:meth:`_header_fails`).
+        """
+        radius = max(1, int(self.link.rows_per_chip))
+        sums = _running_sums(v)
+        peaks = [_local_maxima(_pearson_at_all_lags(v, tpl, sums), self.config.sync_threshold, radius) + lead
+                 for tpl, lead in self._templates]
+        return np.unique(np.concatenate(peaks))
+
+    def _sample_rows_batch(self, starts: np.ndarray, n_rows: int) -> np.ndarray:
+        """(K, chips * 5) rows read for packets starting at ``starts``."""
+        pts = starts[:, None] + self._chip_grid.ravel()[None, :] * self.link.rows_per_chip
+        return np.clip(np.round(pts).astype(int), 0, n_rows - 1)
+
+    def _soft_bits(self, v: np.ndarray, starts: np.ndarray, grid: np.ndarray) -> np.ndarray:
+        """(K, bits) second chip - first chip, each chip the mean of its sample points."""
+        pts = starts[:, None, None] + grid[None] * self.link.rows_per_chip
+        chips = np.interp(pts, self._rows(v.size), v).mean(axis=2)
+        return chips[:, 1::2] - chips[:, 0::2]
+
+    def _rows(self, size: int) -> np.ndarray:
+        if self._row_index.size != size:
+            self._row_index = np.arange(size, dtype=np.float64)
+        return self._row_index
+
+    def _near_edge(self, starts: np.ndarray, n_bits: int, lit: tuple[float, float]) -> np.ndarray:
+        """(K, n_bits): known (header, trailer) line bits read within ``edge_rows`` of the source's edge."""
+        n = self.link.rows_per_chip
+        e = self.config.edge_rows
+        first = starts[:, None] + 2 * n * np.arange(n_bits)[None, :]  # first row of each line bit
+        near = (first < lit[0] + e) | (first + 2 * n > lit[1] - e)
+        near[:, self._payload.start : self._payload.stop] = False
+        return near
+
+    def _header_fails(self, v: np.ndarray, trial: np.ndarray, lit) -> np.ndarray:
+        """Failed header checks of packets starting at ``trial`` (any shape), from the header's chips only."""
+        starts = trial.reshape(-1)
+        h = len(self.framing.header)
+        bad = (self._soft_bits(v, starts, self._chip_grid[: 2 * h]) > 0) != self._header_true
+        if lit is not None:
+            bad &= ~self._near_edge(starts, h, lit)
+        return bad.sum(axis=1).reshape(trial.shape)
 
     def _decode_batch(
         self, v: np.ndarray, starts: np.ndarray, lit: tuple[float, float] | None = None
@@ -131,22 +175,15 @@ class PacketDecoder:
         half the rows they need there.  Stuffed bits are always checked.
         """
         fr = self.framing
-        n = self.link.rows_per_chip
         starts = np.asarray(starts, dtype=np.float64).reshape(-1)
-        pts = starts[:, None, None] + self._chip_grid[None] * n
-        chips = np.interp(pts, np.arange(v.size), v).mean(axis=2)
-        soft = chips[:, 1::2] - chips[:, 0::2]
+        soft = self._soft_bits(v, starts, self._chip_grid)
         bits = soft > 0
         h, p = len(fr.header), fr.payload_bits
         known = np.zeros(bits.shape, dtype=bool)
-        known[:, :h] = bits[:, :h] != fr.header_bits.astype(bool)
+        known[:, :h] = bits[:, :h] != self._header_true
         known[:, h + p :] = bits[:, h + p :] != fr.trailer_bits.astype(bool)
         if lit is not None:
-            e = self.config.edge_rows
-            first = starts[:, None] + 2 * n * np.arange(fr.line_bits)[None, :]  # first row of each line bit
-            near = (first < lit[0] + e) | (first + 2 * n > lit[1] - e)
-            near[:, self._payload] = False
-            known &= ~near
+            known &= ~self._near_edge(starts, fr.line_bits, lit)
         pos = fr.stuffed_positions
         payload = bits[:, h : h + p]
         stuffed_bad = payload[:, pos] == payload[:, pos - 1]
@@ -195,64 +232,67 @@ class PacketDecoder:
         n = self.link.rows_per_chip
         span = self.framing.chips * n
         res = DecodeResult()
-        accepted: list[tuple[float, float, Packet]] = []
-        bad_cum = np.cumsum(np.insert(~valid, 0, False))
         first_pt = self._offsets[0] * n  # where, after a packet's start, its first sample lies
         last_pt = (self.framing.chips - 1 + self._offsets[-1]) * n
 
-        def inside(start: float) -> bool:  # every chip is read from rows of the ROI
-            return start + first_pt >= 0 and start + last_pt <= v.size - 1
+        def inside(start):  # every chip is read from rows of the ROI
+            return (start + first_pt >= 0) & (start + last_pt <= v.size - 1)
 
-        cands = []
-        for start in self._candidates(v):
-            if not inside(start):
-                continue  # straddles the ROI's edge: not guessed
-            a, b = int(max(0, np.floor(start))), int(min(v.size, np.ceil(start + span)))
-            if bad_cum[b] - bad_cum[a] > 0 and not valid[self._sample_rows(start, v.size)].all():
-                continue  # a chip would be read from rows the equalizer marked unusable
-            cands.append(start)
-        res.candidates = len(cands)
-        if cands:
-            # every candidate at its sync peak and at small timing offsets (a noisy peak can sit a
-            # row or two off), all decoded in one batch; the first offset that passes wins
-            trial = np.asarray(cands)[:, None] + self._nudges[None, :]
-            fails, soft = self._decode_batch(v, trial.ravel(), lit)
-            ok = self._passing(fails, soft).reshape(trial.shape)
-            ok &= (trial + first_pt >= 0) & (trial + last_pt <= v.size - 1)
-            soft = soft.reshape(trial.shape + soft.shape[-1:])
-            for k in range(len(cands)):
-                j = np.flatnonzero(ok[k])
-                if j.size == 0:
-                    res.rejected += 1
-                    continue
-                start, sf = float(trial[k, j[0]]), soft[k, j[0]]
-                # re-time on the whole decoded packet; keep it only if it still passes, no worse
-                s1 = self._retime(v, start, sf)
-                if inside(s1):
-                    f1, sf1 = self._decode_batch(v, [s1], lit)
-                    if self._passing(f1, sf1)[0] and np.mean(np.abs(sf1[0])) >= np.mean(np.abs(sf)) - 1e-9:
-                        start, sf = s1, sf1[0]
-                data = self._data(sf)
-                score = float(np.clip(np.mean(np.abs(sf)), 0.0, 1.0))
-                row = row0 + start
-                pkt = Packet(
-                    frame=frame_index,
-                    row=int(round(row)),
-                    data_bits=bits_to_str(data),
-                    data_hex=bits_to_hex(data),
-                    timestamp_ns=timestamp_ns,
-                    score=score,
-                    row_exact=float(row),
-                )
-                accepted.append((start, score, pkt))
-        # overlapping passing candidates: keep the best-scoring one
-        accepted.sort(key=lambda t: -t[1])
-        kept: list[tuple[float, float, Packet]] = []
-        for start, score, pkt in accepted:
-            if all(abs(start - s) >= span / 2 for s, _, _ in kept):
-                kept.append((start, score, pkt))
+        cands = self._candidates(v)
+        cands = cands[inside(cands)]  # straddling the ROI's edge: not guessed
+        if not valid.all() and cands.size:
+            # a chip would be read from rows the equalizer marked unusable
+            rows = self._sample_rows_batch(cands, v.size)
+            cands = cands[valid[rows].all(axis=1)]
+        res.candidates = int(cands.size)
+        if not cands.size:
+            return res
+        # every candidate at its sync peak and at small timing offsets (a noisy peak can sit a row
+        # or two off); the first offset that passes wins.  The header alone is checked first: a
+        # trial whose header fails cannot pass, and most chance sync peaks fail there.  The rest is
+        # decoded in full, the sync peaks first, the offsets only for candidates that failed there.
+        trial = cands[:, None] + self._nudges[None, :]
+        ok = inside(trial) & (self._header_fails(v, trial, lit) <= self.config.max_violations)
+        soft = np.zeros(trial.shape + (self.framing.line_bits,))
+        passed = np.zeros(trial.shape, dtype=bool)
+        for cols in (slice(0, 1), slice(1, None)):
+            todo = ok[:, cols] & ~passed.any(axis=1, keepdims=True)
+            if not todo.any():
+                continue
+            sub_trial, sub_soft, sub_pass = trial[:, cols], soft[:, cols], passed[:, cols]
+            fails, sub_soft[todo] = self._decode_batch(v, sub_trial[todo], lit)
+            sub_pass[todo] = self._passing(fails, sub_soft[todo])
+        found = passed.any(axis=1)
+        res.rejected = int((~found).sum())
+        first = passed.argmax(axis=1)
+        # overlapping passing candidates (both sync templates see most packets): the best one only
+        picks = sorted(((float(np.mean(np.abs(soft[k, first[k]]))), k) for k in np.flatnonzero(found)), reverse=True)
+        chosen: list[int] = []
+        for _, k in picks:
+            if all(abs(trial[k, first[k]] - trial[c, first[c]]) >= span / 2 for c in chosen):
+                chosen.append(k)
             else:
                 res.rejected += 1
-        kept.sort(key=lambda t: t[0])
-        res.packets = [p for _, _, p in kept]
+        accepted: list[tuple[float, Packet]] = []
+        for k in chosen:
+            start, sf = float(trial[k, first[k]]), soft[k, first[k]]
+            # re-time on the whole decoded packet; keep it only if it still passes, no worse
+            s1 = self._retime(v, start, sf)
+            if inside(s1):
+                f1, sf1 = self._decode_batch(v, np.array([s1]), lit)
+                if self._passing(f1, sf1)[0] and np.mean(np.abs(sf1[0])) >= np.mean(np.abs(sf)) - 1e-9:
+                    start, sf = s1, sf1[0]
+            data = self._data(sf)
+            row = row0 + start
+            accepted.append((start, Packet(
+                frame=frame_index,
+                row=int(round(row)),
+                data_bits=bits_to_str(data),
+                data_hex=bits_to_hex(data),
+                timestamp_ns=timestamp_ns,
+                score=float(np.clip(np.mean(np.abs(sf)), 0.0, 1.0)),
+                row_exact=float(row),
+            )))
+        accepted.sort(key=lambda t: t[0])
+        res.packets = [p for _, p in accepted]
         return res

@@ -20,6 +20,7 @@ Only the ROI columns of a frame are ever converted to float at full height.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -140,8 +141,9 @@ def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float) 
     d = np.diff(lin, axis=0)
     prod = d[:, :-1] * d[:, 1:]  # common row changes of neighbouring sampled columns
     k = min(band, prod.shape[1])
-    csum = np.cumsum(np.insert(prod, 0, 0.0, axis=1), axis=1)
-    bandsum = csum[:, k:] - csum[:, :-k]  # (rows-1, n_bands)
+    bandsum = prod[:, : prod.shape[1] - k + 1].copy()  # (rows-1, n_bands): sums of k neighbouring products
+    for j in range(1, k):
+        bandsum += prod[:, j : prod.shape[1] - k + 1 + j]
     m = bandsum.mean(axis=0)
     s = bandsum.std(axis=0) + 1e-30
     z = m / s * np.sqrt(bandsum.shape[0])
@@ -165,24 +167,61 @@ def refine_columns(lin_cols: np.ndarray, width: int) -> int:
     return int(np.argmax(c))
 
 
-def repair_outlier_rows(pixels: np.ndarray, k: float = 8.0) -> np.ndarray:
+def percentiles(x: np.ndarray, qs) -> list[float]:
+    """``np.percentile(x, q)`` (linear interpolation) for each ``q`` of ``qs``, by partial sorting."""
+    x = np.asarray(x, dtype=np.float64).ravel()
+    n = x.size
+    pos = [(n - 1) * float(q) / 100.0 for q in qs]
+    idx = sorted({int(np.floor(p)) for p in pos} | {min(n - 1, int(np.floor(p)) + 1) for p in pos})
+    part = np.partition(x, idx)
+    out = []
+    for p in pos:
+        i = int(np.floor(p))
+        j = min(n - 1, i + 1)
+        out.append(float(part[i] + (p - i) * (part[j] - part[i])))
+    return out
+
+
+def running_median5(x: np.ndarray) -> np.ndarray:
+    """Median of each 5-sample neighbourhood (the ends repeat the edge samples), exact.
+
+    A selection network of minima and maxima over five shifted views: the same
+    values as ``np.median`` over a sliding window, without sorting every window.
+    """
+    p = np.pad(x, 2, mode="edge")
+    a, b, c, d, e = (p[i : i + x.size] for i in range(5))
+    lo_ab, hi_ab = np.minimum(a, b), np.maximum(a, b)
+    lo_cd, hi_cd = np.minimum(c, d), np.maximum(c, d)
+    f = np.maximum(lo_ab, lo_cd)  # the 2nd..4th smallest of a..d lie between f and g
+    g = np.minimum(hi_ab, hi_cd)
+    lo, hi = np.minimum(f, g), np.maximum(f, g)
+    return np.maximum(lo, np.minimum(e, hi))  # median of (e, f, g)
+
+
+def row_means(pixels: np.ndarray) -> np.ndarray:
+    """Mean of each row of a (rows, M) float plane (a matrix-vector product: one fast pass)."""
+    return pixels @ np.full(pixels.shape[1], 1.0 / pixels.shape[1], dtype=pixels.dtype)
+
+
+def repair_outlier_rows(pixels: np.ndarray, k: float = 8.0, level: np.ndarray | None = None) -> np.ndarray:
     """Indices of rows that jump far out of their neighbourhood (hot or dead rows); repaired in place.
+
+    ``level``: the rows' means, if already known (their repaired rows are updated too).
 
     A 5-row running median keeps the chip steps of the signal (a chip spans about
     5 rows or more) but not a single-row spike; a row whose mean departs from it by
     more than ``k`` robust standard deviations is replaced by its neighbours' mean.
     """
-    level = pixels.mean(axis=1)
+    if level is None:
+        level = row_means(pixels)
     n = level.size
     if n < 7:
         return np.zeros(0, dtype=int)
-    from numpy.lib.stride_tricks import sliding_window_view
-
-    med = np.median(sliding_window_view(np.pad(level, 2, mode="edge"), 5), axis=1)
+    med = running_median5(level)
     dev = level - med
     # the 90th percentile of |dev|: robust to a few spikes, and not zero where the
     # running median equals most rows (monotone stretches of a smooth signal)
-    scale = float(np.percentile(np.abs(dev), 90)) / 1.645 + 1e-6 * max(float(np.abs(med).max()), 1e-12)
+    scale = percentiles(np.abs(dev), [90])[0] / 1.645 + 1e-6 * max(float(np.abs(med).max()), 1e-12)
     bad = np.flatnonzero(np.abs(dev) > k * scale + 0.05 * np.abs(med))
     if bad.size > max(3, n // 50):  # many "outliers": that is the signal, not defects
         return np.zeros(0, dtype=int)
@@ -191,6 +230,7 @@ def repair_outlier_rows(pixels: np.ndarray, k: float = 8.0) -> np.ndarray:
         neighbours = [i for i in (lo, hi) if i != r and i not in bad]
         if neighbours:
             pixels[r] = pixels[neighbours].mean(axis=0)
+            level[r] = pixels[r].mean()
     return bad
 
 
@@ -207,7 +247,7 @@ def find_lit_rows(
     """
     box = max(3, int(round(box_chips * rows_per_chip)))
     sm = _box(np.nan_to_num(level), box)
-    bg, pk = np.percentile(sm, 1), np.percentile(sm, 99)
+    bg, pk = percentiles(sm, [1, 99])
     if not pk - bg >= min_contrast:
         return None
     lit = sm > bg + 0.25 * (pk - bg)
@@ -221,7 +261,7 @@ def find_lit_rows(
     n = len(level)
     # refine each edge on the unsmoothed level: the first and last rows clearly above the background
     raw = np.nan_to_num(level, nan=bg)
-    inner = float(np.median(raw[a:b]))
+    inner = percentiles(raw[a:b], [50])[0]
     thr = bg + 0.3 * (inner - bg)
     reach = 3 * box
     top = np.flatnonzero(raw[max(0, a - reach) : min(n, a + reach)] > thr)
@@ -234,16 +274,28 @@ def find_lit_rows(
     return (a, b) if b - a > 2 * box else None
 
 
+@functools.lru_cache(maxsize=16)
+def _polyfit_operator(n: int, box: int, deg: int) -> tuple[np.ndarray, np.ndarray, slice]:
+    """(V, P, core): ``V @ (P @ y[core])`` is the least-squares polynomial of degree ``deg`` fitted
+    to ``y[core]`` (x from -1 to 1 over the ``n`` rows), evaluated at every row.  Fixed per ROI
+    height, so cached."""
+    x = np.linspace(-1.0, 1.0, n)
+    # ignore the ramps at the ends, where the box average mixes in dark rows
+    core = slice(box // 2, n - box // 2) if n > 2 * box else slice(None)
+    vander = np.polynomial.polynomial.polyvander(x, deg)
+    pinv = np.linalg.pinv(vander[core])
+    vander.setflags(write=False)
+    pinv.setflags(write=False)
+    return vander, pinv, core
+
+
 def falloff_profile(level: np.ndarray, rows_per_chip: float, degree: int) -> np.ndarray:
     """Smooth per-row light level (polynomial fit of the 8-chip mean), strictly positive."""
     box = max(3, int(round(8 * rows_per_chip)))
     sm = _box(level, box)
-    x = np.linspace(-1.0, 1.0, len(level))
     deg = int(min(degree, max(0, len(level) // (4 * box))))
-    # ignore the ramps at the ends, where the box average mixes in dark rows
-    core = slice(box // 2, len(level) - box // 2) if len(level) > 2 * box else slice(None)
-    coef = np.polynomial.polynomial.polyfit(x[core], sm[core], deg)
-    fit = np.polynomial.polynomial.polyval(x, coef)
+    vander, pinv, core = _polyfit_operator(len(level), box, deg)
+    fit = vander @ (pinv @ sm[core])
     floor = 0.2 * max(float(np.max(fit)), 1e-6)
     return np.maximum(fit, floor)
 
@@ -285,7 +337,8 @@ class Preprocessor:
         h, w = plane.shape
         stride = cfg.column_stride if w >= 16 * m else 1
         coarse = self.linearize(plane[:, ::stride])
-        coarse = np.nan_to_num(coarse)
+        if plane.dtype.kind not in "ui":  # integer frames go through a lookup table: always finite
+            coarse = np.nan_to_num(coarse)
         c0, modulated, _ = find_columns(coarse, m, stride, cfg.modulation_z)
         lo = max(0, c0 - 2 * stride)
         hi = min(w, c0 + m + 2 * stride)
@@ -316,15 +369,18 @@ class Preprocessor:
         col0 = int(min(self._col0 or 0, w - m))
 
         pixels = self.linearize(plane[:, col0 : col0 + m])
-        finite = np.isfinite(pixels)
-        bad_rows = ~finite.all(axis=1)
+        if plane.dtype.kind in "ui":  # a lookup table of clipped values: always finite
+            bad_rows = np.zeros(h, dtype=bool)
+        else:
+            finite = np.isfinite(pixels)
+            bad_rows = ~finite.all(axis=1)
         if bad_rows.any():
             warnings.append(f"frame {frame.index}: {int(bad_rows.sum())} rows hold NaN or inf; they are ignored")
             pixels = np.where(finite, pixels, 0.0).astype(np.float32)
-        hot = repair_outlier_rows(pixels)
+        level = row_means(pixels)
+        hot = repair_outlier_rows(pixels, level=level)
         if hot.size:
             warnings.append(f"frame {frame.index}: {hot.size} outlying row(s) repaired (hot or dead rows): {hot[:5].tolist()}")
-        level = pixels.mean(axis=1)
         avg, n_avg = self._average_level(np.where(bad_rows, np.nan, level), col0)
         geo = self._geometry
         reuse = (geo is not None and geo[0] == col0 and n_avg >= 4 and self._geometry_age < cfg.geometry_every
@@ -351,7 +407,7 @@ class Preprocessor:
         a, b = max(0, lit[0] - pad), min(h, lit[1] + pad)
         roi_pixels = pixels[a:b]
         valid = ~bad_rows[a:b]
-        sat = float(np.mean(roi_pixels >= cfg.saturation_level))
+        sat = np.count_nonzero(roi_pixels >= cfg.saturation_level) / max(roi_pixels.size, 1)
         if sat > 0.01:
             warnings.append(f"frame {frame.index}: {100 * sat:.0f} % of the source's pixels are saturated")
         if not reuse:
@@ -360,11 +416,13 @@ class Preprocessor:
             if not known.all():
                 idx = np.arange(b - a)
                 lvl[~known] = np.interp(idx[~known], idx[known], lvl[known]) if known.any() else 0.0
-            bg = float(np.percentile(avg[np.isfinite(avg)], 1)) if np.isfinite(avg).any() else 0.0
+            bg = percentiles(avg[np.isfinite(avg)], [1])[0] if np.isfinite(avg).any() else 0.0
             bg = min(bg, 0.9 * float(np.min(lvl))) if lvl.size else bg
             profile = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree)
             self._geometry, self._geometry_age = (col0, lit, bg, profile), 0
-        comp = ((roi_pixels - bg) / profile[:, None]).astype(np.float32)
-        comp[~valid] = 1.0
+        comp = roi_pixels - np.float32(bg)
+        comp /= profile.astype(np.float32)[:, None]
+        if not valid.all():
+            comp[~valid] = 1.0
         roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=(lit[0] - a, lit[1] - a))
         return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated)

@@ -24,17 +24,26 @@ class CaeEqualizer:
     def __init__(self, model):
         """``model``: a :class:`receiver.models.OnnxModel` (anything with ``.run`` and ``.info``)."""
         self.model = model
+        self._layout_key: int | None = None
+        self._layout_cache: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def info(self):
         return self.model.info
 
+    def _layout(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Window starts and merge weights for an ROI of ``n`` rows (kept: ROIs rarely change height)."""
+        if self._layout_key != n:
+            starts = win.window_starts(n, WINDOW_ROWS)
+            self._layout_cache = (starts, win.window_weights(starts, n, WINDOW_ROWS))
+            self._layout_key = n
+        return self._layout_cache
+
     def equalize(self, roi: RoiSignal) -> Equalized:
         n = roi.rows
         if roi.pixels.shape[1] != WINDOW_COLS:
             raise ValueError(f"the CAE takes {WINDOW_COLS} columns, the ROI has {roi.pixels.shape[1]}")
-        starts = win.window_starts(n, WINDOW_ROWS)
-        weights = win.window_weights(starts, n, WINDOW_ROWS)
+        starts, weights = self._layout(n)
         segs = win.split(roi.pixels, starts, WINDOW_ROWS)  # (k, 256, 16)
         z, ok = win.zscore_windows(segs)
         warnings: list[str] = []
@@ -46,7 +55,7 @@ class CaeEqualizer:
                 warnings=["every window is flat (no variance): nothing to equalize"],
             )
         out = np.full((len(starts), WINDOW_ROWS), 0.5)
-        y = self.model.run(z[ok][:, None])  # (k_ok, 1, 256, 16)
+        y = self.model.run((z if ok.all() else z[ok])[:, None])  # (k_ok, 1, 256, 16)
         out[ok] = y[:, 0].mean(axis=2)
         if not ok.all():
             warnings.append(f"{int((~ok).sum())} of {len(ok)} windows have no variance (flat, dark or saturated)")

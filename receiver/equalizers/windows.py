@@ -54,23 +54,28 @@ def merge(outputs: np.ndarray, starts: np.ndarray, n_rows: int, weights: np.ndar
     return (total / np.maximum(wsum, 1e-12))[:n_rows]
 
 
+def _standardized(x: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(z-scored float32 windows, their means, their standard deviations), each statistic taken once."""
+    x = np.asarray(x, dtype=np.float32)
+    axes = tuple(range(1, x.ndim))
+    mean = x.mean(axis=axes, keepdims=True)
+    d = x - mean
+    std = np.sqrt(np.mean(np.square(d), axis=axes, keepdims=True))
+    d /= np.maximum(std, eps)
+    return d, mean, std
+
+
 def standardize(x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     """Each window (all axes but the first) to mean 0, std 1, float32; a flat window becomes 0.
 
     The one definition of the CAE's input normalisation: training (``trainer.data.zscore``),
     ``receiver.models`` and the equalizers all call it.
     """
-    x = np.asarray(x, dtype=np.float32)
-    axes = tuple(range(1, x.ndim))
-    mean = x.mean(axis=axes, keepdims=True)
-    std = x.std(axis=axes, keepdims=True)
-    return ((x - mean) / np.maximum(std, eps)).astype(np.float32)
+    return _standardized(x, eps)[0]
 
 
 def zscore_windows(windows: np.ndarray, min_std: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
     """:func:`standardize` plus ``ok``, False for windows without variance (never to be decoded)."""
-    axes = tuple(range(1, windows.ndim))
-    mean = windows.mean(axis=axes, keepdims=True)
-    std = windows.std(axis=axes, keepdims=True)
-    ok = (std > min_std * np.maximum(1.0, np.abs(mean))).reshape(len(windows))
-    return standardize(windows), ok
+    z, mean, std = _standardized(windows, 1e-6)
+    ok = (std > min_std * np.maximum(1.0, np.abs(mean))).reshape(len(z))
+    return z, ok

@@ -3,8 +3,9 @@
 ``trainer.generator.generate`` makes the (input, target) pairs; this module
 adds what training and the model checks need: per-window z-scoring (the
 paper's input normalisation, the convention of the shipped ONNX models), a
-reproducible train/validation split, and the ground-truth chips and their row
-boundaries for each generated window (to score hard chip decisions).
+reproducible train/validation split, the ground-truth chips and their row
+boundaries for each generated window (to score hard chip decisions), and the
+edge augmentation (windows that cross a source's edge, loss masked on the dark rows).
 """
 
 from __future__ import annotations
@@ -126,3 +127,31 @@ def chip_decisions(out: np.ndarray, truth: ChipTruth, central: float = 0.5) -> t
     mean = (mask * prof[:, None, :]).sum(axis=2) / np.maximum(cnt, 1)
     keep = truth.inside & (cnt > 0)
     return (mean[keep] > 0.5).astype(np.uint8), truth.chips[keep]
+
+
+def edge_augment(x: np.ndarray, rng: np.random.Generator, fraction: float, max_rows: int):
+    """Windows that cross the edge of the lit rows, as the receiver's ROI windows do at a source's ends.
+
+    For ``fraction`` of the windows, 1..``max_rows`` rows at the top or the bottom
+    are replaced by a dark level (below the window's minimum) plus the window's
+    noise, and the window is z-scored again.  Returns (x, mask), mask (n, 1, rows, 1)
+    float32: the loss is taken only where it is 1 (no chip can be recovered from
+    dark rows).  The paper's generator has no such windows; without them the 1-D
+    model's wide receptive field lets the dark rows spoil the last chips before an
+    edge.  ``rng.random(len(x))`` is drawn even when ``fraction`` is 0, so the draw
+    order (and with it the batch order of later epochs) does not depend on it.
+    """
+    x = x.copy()
+    mask = np.ones((x.shape[0], 1, x.shape[2], 1), np.float32)
+    pick = np.nonzero(rng.random(len(x)) < fraction)[0]
+    for i in pick:
+        k = int(rng.integers(1, max_rows + 1))
+        w = x[i, 0]
+        noise = np.std(np.diff(w, axis=1)) / np.sqrt(2)
+        dark = w.min() - rng.uniform(0.0, 0.5) * (w.max() - w.min())
+        rows = slice(0, k) if rng.random() < 0.5 else slice(w.shape[0] - k, w.shape[0])
+        w[rows] = dark + noise * rng.standard_normal(w[rows].shape)
+        mask[i, 0, rows] = 0.0
+    if len(pick):
+        x[pick] = zscore(x[pick])
+    return x, mask

@@ -111,7 +111,7 @@ def make_card(res, version: str | None = None, reproduce: str = "", extra: dict 
         "format": FORMAT_VERSION,
         "name": f"{topo}_{cfg.exposure_us:g}us",
         "topology": topo,
-        "architecture": model.cfg.to_dict() if isinstance(model, nets.CAE) else
+        "architecture": model.cfg.to_dict() if hasattr(model, "cfg") else
         {"taps": model.taps, "hidden": model.hidden_units},
         "params": nets.count_params(model),
         "version": version,

@@ -6,7 +6,9 @@ trained from scratch, its neighbours are fine-tuned outward from it
 the MLP baseline at 444 us.  Each model is checked after export: run through
 onnxruntime on fresh synthetic windows of its own exposure at high SNR, hard
 chip decisions must be right for at least 99.9 % of >= 20,000 chips; the
-measured figure goes into the card.
+measured figure goes into the card.  (The column-combining cae1d family and
+the int8 models are not planned here: ``make models`` re-makes them from the
+occ-train and quantize commands their cards record, with ``trainer.reproduce``.)
 
     python -m trainer.make_models                 # everything missing, in priority order
     python -m trainer.make_models --only cae2_444us --force
@@ -147,22 +149,16 @@ def run_job(job: Job, threads: int, force: bool) -> dict:
 
 
 def measure_chip_accuracy_after_export(job: Job, res, out: Path, argv: list[str], threads: int) -> dict:
-    from . import export
+    """Export a job's result with its card (the plan and the commands in it) and the chip check; returns the check."""
+    from . import train
 
     reproduce = {"all_models": "make models  (python -m trainer.make_models)",
                  "this_model": f"python -m trainer.make_models --only {job.name} --force",
                  "occ_train": "occ-train " + " ".join(argv)}
     plan = {"job": job.__dict__, "fine_tuned_from": job.init_from}
-    card = export.export_trained(res, out, reproduce=reproduce["this_model"],
-                                 extra={"reproduce_detail": reproduce, "plan": plan})
-    acc = measure_chip_accuracy(out, threads=threads)
-    acc["bar"] = CHECK_BAR
-    acc["passed"] = acc["accuracy"] >= CHECK_BAR
-    card["chip_check"] = acc
-    # re-export so the embedded card carries the check too
-    export.export_onnx(res.model, out, export.metadata_from_card(card))
-    export.write_card(card, out.with_suffix(".json"))
-    return acc
+    card = train.export_checked(res, out, reproduce=reproduce["this_model"],
+                                extra={"reproduce_detail": reproduce, "plan": plan}, threads=threads)
+    return card["chip_check"]
 
 
 def export_from_checkpoint(job: Job, threads: int) -> dict:

@@ -126,6 +126,18 @@ def macs_per_window(cfg: CAE1DConfig = CAE1D, rows: int = WINDOW[0], cols: int =
     return macs + r * cin * cfg.out_kernel
 
 
+LAYOUT = ("Conv (k x 16, valid across columns) then row-only Conv/MaxPool 2x1 encoder, Conv/Upsample 2x1 decoder, "
+          "sigmoid head broadcast to 16 columns")
+OUTPUT = ("same shape as input (all 16 columns equal): sigmoid chip level at the start of each row's "
+          "exposure")
+
+
+def card_fields(model: ColumnCAE) -> dict:
+    """What a model card says about this network beyond the fields every card has (``trainer.train`` merges them)."""
+    return {"architecture": model.cfg.to_dict() | {"layout": LAYOUT}, "macs_per_window": macs_per_window(model.cfg),
+            "output": OUTPUT}
+
+
 # ----------------------------------------------------------------------------- training
 @dataclass
 class Train1DConfig:

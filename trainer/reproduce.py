@@ -3,9 +3,12 @@
     python -m trainer.reproduce models/cae1d_444us.json models/cae1d_161us.json ...
 
 Cards are run in the order given (a fine-tuned model's parent first); ``python``
-in a card's command is this interpreter.  ``make models`` uses it for the models
-that ``trainer.make_models`` does not plan (the column-combining cae1d family and
-the int8 quantised models).
+in a card's command is this interpreter and ``occ-train`` is ``python -m
+trainer.train``, so it runs without the virtualenv's bin/ on PATH.  After a
+card's commands the card written anew must pass its chip check (otherwise the
+run fails).  ``make models`` uses it for the models that ``trainer.make_models``
+does not plan (the column-combining cae1d family, trained by occ-train, and the
+int8 quantised models).
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ def commands(card_path: Path) -> list[list[str]]:
         argv = shlex.split(part)
         if argv and argv[0] in ("python", "python3"):
             argv[0] = sys.executable
+        elif argv and argv[0] == "occ-train":
+            argv[:1] = [sys.executable, "-m", "trainer.train"]
         steps.append(argv)
     return steps
 
@@ -39,11 +44,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("cards", nargs="+", type=Path, help="model cards (JSON), run in this order")
     p.add_argument("--dry-run", action="store_true", help="print the commands only")
     a = p.parse_args(argv)
+    failed = []
     for card in a.cards:
         for step in commands(card):
             print(f"[{card.name}] {' '.join(step)}", file=sys.stderr, flush=True)
             if not a.dry_run:
                 subprocess.run(step, cwd=REPO, check=True)
+        if not a.dry_run:
+            check = json.loads(card.read_text()).get("chip_check") or {}
+            if not check.get("passed"):
+                print(f"[{card.name}] chip check not passed: {check.get('errors')}/{check.get('chips')} errors",
+                      file=sys.stderr)
+                failed.append(card.name)
+    if failed:
+        print(f"[reproduce] below the bar: {failed}", file=sys.stderr)
+        return 1
     return 0
 
 

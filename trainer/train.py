@@ -1,10 +1,16 @@
 """occ-train: train one CAE (or the MLP baseline) on the paper's synthetic data and export it.
 
-Inputs are z-scored per 256x16 window, the loss is MSE plus an L1+L2 weight
-penalty, the optimiser Adam.  Noise is drawn per window, uniformly over an SNR
-range (camera domain by default, SPEC section 1), so one model serves good and
-harsh light.  Early stopping restores the best validation weights.  A
-checkpoint is written after every epoch; ``--resume`` continues from it.
+Topologies: the paper's two- and three-stage CAEs (``trainer.nets``), the
+column-combining cae1d (``trainer.nets1d``) and Younus et al.'s MLP.  Inputs are
+z-scored per 256x16 window, the loss is MSE plus an L1+L2 weight penalty, the
+optimiser Adam.  Noise is drawn per window, uniformly over an SNR range (camera
+domain by default, SPEC section 1), so one model serves good and harsh light.
+Optional edge augmentation (``--edge-fraction``, on by default for cae1d) adds
+windows that cross a source's edge and masks the loss on their dark rows; the
+validation set gets a fixed draw of the same.  Early stopping restores the best
+validation weights.  A checkpoint is written after every epoch; ``--resume``
+continues from it.  The export writes the ONNX model and its JSON card and
+checks the model's hard chip decisions at 30 dB (``trainer.make_models``).
 """
 
 from __future__ import annotations
@@ -22,9 +28,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import data, nets
+from . import data, nets, nets1d
 
 DEFAULT_SNR_DB = (0.0, 40.0)
+TOPOLOGIES = ("cae2", "cae3", "cae1d", "mlp")
+DEFAULT_EDGE_FRACTION = {"cae1d": 0.3}  # edge augmentation unless --edge-fraction says otherwise
 
 
 @dataclass
@@ -50,6 +58,12 @@ class TrainConfig:
     init_from: str | None = None  # checkpoint (.pt) to fine-tune from
     max_minutes: float | None = None  # stop (after the epoch in progress) past this wall time
     progress: bool = True
+    edge_fraction: float | None = None  # share of edge windows (data.edge_augment); None: the topology's default
+    edge_rows: int = 60  # at most this many dark rows at an edge window's top or bottom
+
+    def edge(self) -> float | None:
+        """The edge-augmentation share in force (None: no augmentation, plain MSE)."""
+        return self.edge_fraction if self.edge_fraction is not None else DEFAULT_EDGE_FRACTION.get(self.topology)
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -102,6 +116,22 @@ def forward(model: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return model(x)
 
 
+def output_and_target(model: nn.Module, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """What the loss compares: the cae1d head's one column against one target column (all are equal), else
+    :func:`forward` against the whole target."""
+    if isinstance(model, nets1d.ColumnCAE):
+        return model.profile(x), y[..., :1]
+    return forward(model, x), y
+
+
+def masked_mse(out: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """MSE over the rows where ``mask`` (N, 1, rows, 1) is 1 (all rows without a mask)."""
+    d = (out - target) ** 2
+    if mask is None:
+        return d.mean()
+    return (d * mask).sum() / mask.expand_as(d).sum()
+
+
 def mlp_split(gcfg, pairs: int, val_fraction: float, seed: int, taps: int = 500) -> data.Split:
     """Training pairs for the MLP: inputs of 256 + taps - 1 rows, targets cropped to the 256 rows it answers for."""
     from dataclasses import replace
@@ -114,16 +144,23 @@ def mlp_split(gcfg, pairs: int, val_fraction: float, seed: int, taps: int = 500)
     return data.Split(sp.x_train, crop(sp.y_train), sp.x_val, crop(sp.y_val))
 
 
-def evaluate(model: nn.Module, x: np.ndarray, y: np.ndarray, device: torch.device, batch: int = 256) -> float:
-    """Mean squared error over a set (no penalty)."""
+def evaluate(model: nn.Module, x: np.ndarray, y: np.ndarray, device: torch.device, batch: int = 256,
+             mask: np.ndarray | None = None) -> float:
+    """Mean squared error over a set (no penalty); with ``mask`` (n, 1, rows, 1), over its rows only."""
     model.eval()
     tot, n = 0.0, 0
     with torch.no_grad():
         for i in range(0, len(x), batch):
             xb = torch.from_numpy(x[i : i + batch]).to(device)
-            yb = torch.from_numpy(y[i : i + batch]).to(device)
-            tot += float(((forward(model, xb) - yb) ** 2).mean()) * len(xb)
-            n += len(xb)
+            out, yb = output_and_target(model, xb, torch.from_numpy(y[i : i + batch]).to(device))
+            if mask is None:
+                tot += float(((out - yb) ** 2).mean()) * len(xb)
+                n += len(xb)
+            else:
+                mb = torch.from_numpy(mask[i : i + batch]).to(device)
+                tot += float((((out - yb) ** 2) * mb).sum())
+    if mask is not None:
+        return tot / float(mask.sum())
     return tot / max(n, 1)
 
 
@@ -134,7 +171,7 @@ def save_checkpoint(path: Path, model, opt, cfg: TrainConfig, epoch: int, histor
         {
             "format": "occ-train-checkpoint/1",
             "config": cfg.to_dict(),
-            "arch": model.cfg.to_dict() if isinstance(model, nets.CAE) else {"mlp": True, "taps": model.taps},
+            "arch": model.cfg.to_dict() if hasattr(model, "cfg") else {"mlp": True, "taps": model.taps},
             "epoch": epoch,
             "model": model.state_dict(),
             "optimizer": opt.state_dict(),
@@ -164,8 +201,9 @@ def load_onnx_weights(path: str | Path) -> nn.Module:
     arch = card.get("architecture")
     if not arch:
         raise ValueError(f"{path}: no architecture in its card; not exported by trainer.export")
-    model = nets.CAE(nets.CAEConfig.from_dict(arch)) if "stages" in arch else nets.MLPEqualizer(arch["taps"], arch["hidden"])
-    prefix = "" if "stages" in arch else "mlp."
+    cae = "stages" in arch or "filters" in arch
+    model = build_model(TrainConfig(), arch) if cae else nets.MLPEqualizer(arch["taps"], arch["hidden"])
+    prefix = "" if cae else "mlp."
     weights = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in proto.graph.initializer}
     state = {}
     for name in model.state_dict():
@@ -178,8 +216,13 @@ def load_onnx_weights(path: str | Path) -> nn.Module:
 
 
 def build_model(cfg: TrainConfig, arch: dict | None = None) -> nn.Module:
+    """The untrained network: ``arch`` (a card's or checkpoint's architecture) if it names a CAE, else the topology's."""
     if arch is not None and "stages" in arch:
         return nets.CAE(nets.CAEConfig.from_dict(arch))
+    if arch is not None and "filters" in arch:
+        return nets1d.ColumnCAE(nets1d.CAE1DConfig.from_dict(arch))
+    if cfg.topology in nets1d.TOPOLOGIES:
+        return nets1d.build(cfg.topology)
     return nets.build(cfg.topology)
 
 
@@ -209,8 +252,11 @@ def train(cfg: TrainConfig, checkpoint: str | Path | None = None, resume: bool =
         model = load_onnx_weights(cfg.init_from)
     elif cfg.init_from:
         init = torch.load(cfg.init_from, map_location="cpu", weights_only=False)
-        model = build_model(cfg, init.get("arch"))
-        model.load_state_dict(init.get("best_state") or init["model"])
+        if "model" in init:  # an occ-train checkpoint
+            model = build_model(cfg, init.get("arch"))
+            model.load_state_dict(init.get("best_state") or init["model"])
+        else:  # a bare state dict of the topology's network (as build/train/*.pt of earlier cae1d runs)
+            model.load_state_dict(init)
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
 
@@ -222,6 +268,12 @@ def train(cfg: TrainConfig, checkpoint: str | Path | None = None, resume: bool =
         else:
             split = data.make_split(gcfg, cfg.pairs, cfg.val_fraction, cfg.seed)
     gen_seconds = time.monotonic() - t0
+    edge = cfg.edge()
+    if edge is not None and split.x_train.shape[2] != split.y_train.shape[2]:
+        raise ValueError(f"edge augmentation needs inputs and targets of the same rows; not for {cfg.topology}")
+    x_val, val_mask = split.x_val, None
+    if edge is not None:  # validation windows carry the same share of edges, one fixed draw, loss masked alike
+        x_val, val_mask = data.edge_augment(split.x_val, np.random.default_rng(cfg.seed + 1), edge, cfg.edge_rows)
 
     history: list[dict] = []
     best_val, best_state, best_epoch, bad, start_epoch, prior = float("inf"), None, -1, 0, 0, 0.0
@@ -233,7 +285,7 @@ def train(cfg: TrainConfig, checkpoint: str | Path | None = None, resume: bool =
         bad, start_epoch, prior = state["bad_epochs"], state["epoch"] + 1, state["seconds"]
         rng.bit_generator.state = state["rng"]
     elif cfg.init_from:
-        best_val = evaluate(model, split.x_val, split.y_val, device)
+        best_val = evaluate(model, x_val, split.y_val, device, mask=val_mask)
         best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
         history.append({"epoch": -1, "train_loss": None, "val_loss": best_val, "seconds": 0.0,
                         "note": f"initial weights from {cfg.init_from}"})
@@ -262,10 +314,14 @@ def train(cfg: TrainConfig, checkpoint: str | Path | None = None, resume: bool =
         te = time.monotonic()
         for s in range(steps):
             idx = order[s * bs : (s + 1) * bs]
-            xb = torch.from_numpy(split.x_train[idx]).to(device)
+            xa, mb = split.x_train[idx], None
+            if edge is not None:  # drawn from the batch-order generator, so a resumed run draws the same
+                xa, mask = data.edge_augment(xa, rng, edge, cfg.edge_rows)
+                mb = torch.from_numpy(mask).to(device)
+            xb = torch.from_numpy(xa).to(device)
             yb = torch.from_numpy(split.y_train[idx]).to(device)
             opt.zero_grad(set_to_none=True)
-            mse = ((forward(model, xb) - yb) ** 2).mean()
+            mse = masked_mse(*output_and_target(model, xb, yb), mb)
             loss = mse + weight_penalty(model, cfg.l1, cfg.l2)
             loss.backward()
             opt.step()
@@ -278,7 +334,7 @@ def train(cfg: TrainConfig, checkpoint: str | Path | None = None, resume: bool =
         if bar is not None:
             bar.close()
         train_loss = run_loss / max(seen, 1)
-        val = evaluate(model, split.x_val, split.y_val, device)
+        val = evaluate(model, x_val, split.y_val, device, mask=val_mask)
         secs = time.monotonic() - te
         history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val, "seconds": round(secs, 2)})
         improved = val < best_val - cfg.min_delta
@@ -320,6 +376,49 @@ def train(cfg: TrainConfig, checkpoint: str | Path | None = None, resume: bool =
     return TrainResult(model, history, best_val, best_epoch, len(history), seconds, stopped, cfg)
 
 
+def card_for(res: TrainResult, reproduce: str = "", extra: dict | None = None) -> dict:
+    """The model card of a result: ``trainer.export.make_card``'s fields, the topology's own (cae1d: its
+    layout, MACs per window, output) and the edge augmentation when it was on."""
+    from . import export
+
+    card = export.make_card(res, reproduce=reproduce, extra=extra)
+    edge = res.config.edge()
+    if edge is not None:
+        d = card["data"]
+        card["data"] = {"generator": d["generator"], "pairs": d["pairs"],
+                        "edge_augmentation": {"fraction": edge, "max_dark_rows": res.config.edge_rows}} | d
+    own = nets1d.card_fields(res.model) if isinstance(res.model, nets1d.ColumnCAE) else {}
+    merged = {}
+    for key, value in card.items():
+        merged[key] = own.get(key, value)
+        if key == "params":  # the topology's new fields go after the parameter count
+            merged |= {k: v for k, v in own.items() if k not in card}
+    return merged
+
+
+def export_checked(res: TrainResult, out: str | Path, reproduce: str = "", extra: dict | None = None,
+                   check: bool = True, threads: int = 1) -> dict:
+    """Export ``res`` to ``out`` (ONNX) and its card beside it (.json); returns the card.
+
+    With ``check``, the exported model's hard chip decisions are measured on fresh
+    windows of its exposure at 30 dB (``trainer.make_models.measure_chip_accuracy``,
+    the shipped-model bar) and the figure goes into the card and the ONNX metadata.
+    """
+    from . import export, make_models
+
+    out = Path(out)
+    card = card_for(res, reproduce, extra)
+    export.export_onnx(res.model, out, export.metadata_from_card(card))
+    if check:
+        acc = make_models.measure_chip_accuracy(out, threads=threads)
+        acc["bar"] = make_models.CHECK_BAR
+        acc["passed"] = acc["accuracy"] >= make_models.CHECK_BAR
+        card["chip_check"] = acc
+        export.export_onnx(res.model, out, export.metadata_from_card(card))  # the embedded card carries it too
+    export.write_card(card, out.with_suffix(".json"))
+    return card
+
+
 def machine_description() -> str:
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
     return f"{platform.machine()} {platform.system()}, {os.cpu_count()} logical CPUs, {gpu}, torch {torch.__version__}"
@@ -328,15 +427,17 @@ def machine_description() -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="occ-train",
-        description="Train the paper's CAE (or the MLP baseline) on synthetic rolling-shutter images "
-        "and export it to ONNX with a JSON model card.",
+        description="Train the paper's CAE, the column-combining cae1d or the MLP baseline on synthetic "
+        "rolling-shutter images and export it to ONNX with a JSON model card.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         epilog="Example: occ-train --topology cae2 --exposure-us 444 --out models/cae2_444us.onnx "
-        "(resume an interrupted run by repeating the command with --resume).",
+        "(resume an interrupted run by repeating the command with --resume); "
+        "occ-train --topology cae1d --exposure-us 161 --init-from models/cae1d_444us.onnx (fine-tune).",
     )
     d = TrainConfig()
-    p.add_argument("--topology", choices=["cae2", "cae3", "mlp"], default=d.topology,
-                   help="two-stage CAE, three-stage CAE (SPEC section 4) or Younus et al.'s MLP")
+    p.add_argument("--topology", choices=TOPOLOGIES, default=d.topology,
+                   help="two-stage CAE, three-stage CAE (SPEC section 4), the column-combining CAE "
+                   "(trainer.nets1d) or Younus et al.'s MLP")
     p.add_argument("--exposure-us", type=float, default=d.exposure_us, help="exposure time t_exp")
     p.add_argument("--row-period-us", type=float, default=d.row_period_us, help="row period Ts")
     p.add_argument("--symbol-us", type=float, default=d.symbol_us, help="Manchester chip time t_sym")
@@ -351,6 +452,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
     p.add_argument("--l1", type=float, default=d.l1, help="L1 weight penalty factor")
     p.add_argument("--l2", type=float, default=d.l2, help="L2 weight penalty factor")
+    p.add_argument("--edge-fraction", type=float, default=None, metavar="F",
+                   help="edge augmentation: share of windows that cross a source edge (dark rows at the top or "
+                   "bottom, loss masked there; the validation set gets one fixed draw). Default: "
+                   + ", ".join(f"{f:g} for {t}" for t, f in DEFAULT_EDGE_FRACTION.items())
+                   + ", off for the others; 0 keeps the masked loss without edge windows")
+    p.add_argument("--edge-rows", type=int, default=d.edge_rows, help="at most this many dark rows per edge window")
     p.add_argument("--patience", type=int, default=d.patience, help="early stopping: epochs without improvement")
     p.add_argument("--max-minutes", type=float, default=None, help="stop after the epoch that passes this wall time")
     p.add_argument("--seed", type=int, default=d.seed, help="seed for the data, the weights and the batch order")
@@ -365,6 +472,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, metavar="ONNX",
                    help="export the best model here (+ a .json card beside it); default models/<topology>_<exp>us.onnx")
     p.add_argument("--no-export", action="store_true", help="train and checkpoint only")
+    p.add_argument("--no-check", action="store_true",
+                   help="export without measuring the model's chip decisions at 30 dB (the card then has no chip_check)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or per-epoch lines")
     return p
 
@@ -375,7 +484,7 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         pairs=a.pairs, val_fraction=a.val_fraction, snr_db=(a.snr_db[0], a.snr_db[1]), snr_domain=a.snr_domain,
         epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, l1=a.l1, l2=a.l2, patience=a.patience,
         seed=a.seed, threads=a.threads, device=a.device, init_from=a.init_from, max_minutes=a.max_minutes,
-        progress=not a.quiet,
+        progress=not a.quiet, edge_fraction=a.edge_fraction, edge_rows=a.edge_rows,
     )
 
 
@@ -388,6 +497,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = config_from_args(a)
         data.make_config(cfg.exposure_us, cfg.row_period_us, cfg.symbol_us, cfg.snr_db, cfg.snr_domain)
+        edge = cfg.edge()
+        if edge is not None and (cfg.topology == "mlp" or not 0 <= edge <= 1 or not 1 <= cfg.edge_rows < 256):
+            raise ValueError(f"--edge-fraction {edge:g} / --edge-rows {cfg.edge_rows}: need 0 <= F <= 1 and "
+                             f"1 <= rows < 256, and a CAE topology (not {cfg.topology})")
     except ValueError as e:
         print(f"occ-train: error: {e}", file=sys.stderr)
         return 2
@@ -398,11 +511,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[occ-train] best val mse {res.best_val:.5f} at epoch {res.best_epoch + 1}; {res.stopped}; "
           f"{res.seconds / 60:.1f} min", file=sys.stderr)
     if not a.no_export:
-        from . import export
-
-        card = export.export_trained(res, out, reproduce=" ".join(["occ-train"] + (argv if argv is not None else sys.argv[1:])))
+        reproduce = " ".join(["occ-train"] + (argv if argv is not None else sys.argv[1:]))
+        card = export_checked(res, out, reproduce=reproduce, check=not a.no_check, threads=cfg.threads or 1)
         print(f"[occ-train] wrote {out} and {out.with_suffix('.json')} (val mse {card['val_loss']:.5f})",
               file=sys.stderr)
+        cc = card.get("chip_check")
+        if cc:
+            print(f"[occ-train] chip check: {cc['errors']}/{cc['chips']} chip errors at {cc['snr_db']:g} dB "
+                  f"({'passed' if cc['passed'] else 'BELOW'} the {cc['bar']:.1%} bar)", file=sys.stderr)
     return 0
 
 

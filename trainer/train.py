@@ -454,7 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--l2", type=float, default=d.l2, help="L2 weight penalty factor")
     p.add_argument("--edge-fraction", type=float, default=None, metavar="F",
                    help="edge augmentation: share of windows that cross a source edge (dark rows at the top or "
-                   "bottom, loss masked there; the validation set gets one fixed draw). Default: "
+                   "bottom, loss masked there; the validation set gets one fixed draw). None: "
                    + ", ".join(f"{f:g} for {t}" for t, f in DEFAULT_EDGE_FRACTION.items())
                    + ", off for the others; 0 keeps the masked loss without edge windows")
     p.add_argument("--edge-rows", type=int, default=d.edge_rows, help="at most this many dark rows per edge window")

@@ -6,11 +6,11 @@ over) or read from a capture directory.  Every equalizer runs through the real
 :class:`~receiver.pipeline.FrameDecoder`; per-stage times are the pipeline's own
 ``timings_ms`` (preprocess, equalize, decode).
 
-The reference row, ``paper``, is the paper's configuration measured in the same run: the same
-preprocessing, then the two-stage CAE's ONNX model on a (6, 1, 256, 16) batch of z-scored
-windows per frame (six 256x16 windows per 1080-row frame), without sync or decoding.  Every
-other row's ``x paper`` column is its median frame time divided by that one, which holds on a
-busy machine where absolute times do not.
+The reference row, ``paper``, is the paper's configuration measured in the same run through the
+same receiver: the same preprocessing, the two-stage CAE (``cae2``, float) over six 256x16
+windows per frame (the paper's six per 1080-row frame), the same sync and decoding.  Every other
+row's ``x paper`` column is its median frame time divided by that one, which holds on a busy
+machine where absolute times do not.
 
 Peak memory is what :mod:`tracemalloc` sees (Python and numpy allocations) during a few extra
 frames decoded with tracing on; onnxruntime's own arena is not in it.  The process's maximum
@@ -166,7 +166,8 @@ def bench_equalizer(scene: SceneInfo, frames: list[Frame], equalizer: str, threa
         if r.lit:
             n = r.lit[1] - r.lit[0]
             rows.append(n)
-            windows.append(len(win.window_starts(n, WINDOW[0])))
+            count = (decoder_kwargs or {}).get("equalizer_options", {}).get("windows")
+            windows.append(len(win.window_starts(n, WINDOW[0], count=count)))
         model_name = r.model or model_name
     if memory_frames:
         tracemalloc.start()
@@ -195,48 +196,11 @@ def _model_path(name: str, models_dir) -> Path | None:
 
 def bench_paper(scene: SceneInfo, frames: list[Frame], threads: int = 1, n_frames: int = 100, warmup: int = 3,
                 memory_frames: int = 3, models_dir: str | Path | None = None) -> SpeedResult:
-    """The paper's configuration: the same preprocessing, then cae2 on a (6, 1, 256, 16) batch per frame."""
-    from .models import choose_model, load_onnx
-    from .preprocess import Preprocessor
-
-    info, _ = choose_model(scene.link, topology="cae2", models_dir=models_dir)
-    model = load_onnx(info.path, threads=threads)
-    pre = Preprocessor(scene)
-    res = SpeedResult("paper", threads, n_frames, model=Path(info.path).name, windows_per_frame=PAPER_WINDOWS,
-                      note="cae2 on 6 windows, no sync/decode")
-
-    def one(frame: Frame) -> tuple[float, float]:
-        t0 = time.perf_counter()
-        p = pre.process(frame, scene.link)
-        t1 = time.perf_counter()
-        if p.roi is not None:
-            px = p.roi.pixels
-            if px.shape[0] < WINDOW[0]:
-                px = np.concatenate([px, np.repeat(px[-1:], WINDOW[0] - px.shape[0], axis=0)])
-            starts = np.round(np.linspace(0, px.shape[0] - WINDOW[0], PAPER_WINDOWS)).astype(int)
-            z, _ = win.zscore_windows(win.split(px, starts, WINDOW[0]))
-            model.run(z[:, None])
-        t2 = time.perf_counter()
-        return 1e3 * (t1 - t0), 1e3 * (t2 - t1)
-
-    for i in range(warmup):
-        one(frames[i % len(frames)])
-    for i in range(n_frames):
-        t0 = time.perf_counter()
-        a, b = one(frames[i % len(frames)])
-        res.total_ms.append(1e3 * (time.perf_counter() - t0))
-        res.stage_ms.setdefault("preprocess", []).append(a)
-        res.stage_ms.setdefault("equalize", []).append(b)
-    if memory_frames:
-        tracemalloc.start()
-        for i in range(memory_frames):
-            one(frames[i % len(frames)])
-        res.peak_kib = tracemalloc.get_traced_memory()[1] / 1024
-        tracemalloc.stop()
-    from .macs import count_macs
-
-    res.macs_per_frame = count_macs(info.path, (PAPER_WINDOWS, 1, *WINDOW)).total
-    return res
+    """The paper's configuration through the same receiver: the same preprocessing, the two-stage
+    CAE (cae2, float) over six 256x16 windows per frame, the same sync and decoding."""
+    return bench_equalizer(scene, frames, "cae2", threads=threads, n_frames=n_frames, warmup=warmup,
+                           memory_frames=memory_frames, models_dir=models_dir, label="paper",
+                           decoder_kwargs={"equalizer_options": {"windows": PAPER_WINDOWS}})
 
 
 def available_equalizers(scene: SceneInfo, models_dir=None) -> tuple[list[str], list[str]]:

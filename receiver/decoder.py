@@ -198,21 +198,33 @@ class PacketDecoder:
         return self.framing.destuff(bits[self._payload]).data
 
     def _retime(self, v: np.ndarray, start: float, soft: np.ndarray) -> float:
-        """Sub-row start of a decoded packet: best correlation of its whole waveform with the signal."""
+        """Sub-row start of a decoded packet: best correlation of its whole waveform with the signal.
+
+        The waveform is piecewise constant (one level per chip, 0 outside the packet), so its
+        inner product with the signal at each trial shift is a sum, over chips, of the signal's
+        running sum at the chips' first rows: no (shifts x rows) template is ever built.
+        """
         cfg = self.config
         n = self.link.rows_per_chip
-        chips = self.framing.packet_chips(self._data(soft))
+        chips = self.framing.packet_chips(self._data(soft)).astype(np.float64)
         lo = int(max(0, np.floor(start - cfg.retime_span - 1)))
         hi = int(min(v.size, np.ceil(start + len(chips) * n + cfg.retime_span + 1)))
         seg = v[lo:hi] - v[lo:hi].mean()
+        size = seg.size
+        run = np.concatenate([[0.0], np.cumsum(seg)])  # run[r] = seg[:r].sum()
         shifts = np.arange(-cfg.retime_span, cfg.retime_span + 1e-9, cfg.retime_step)
-        # every shifted template at once: rows relative to the packet's start, (shifts, rows)
-        rel = np.arange(hi - lo, dtype=np.float64)[None, :] - (start + shifts - lo)[:, None]
-        tpl = exposure.sample_levels(chips, 0.0, n, rel)
-        tpl -= tpl.mean(axis=1, keepdims=True)
-        den = np.sqrt((tpl * tpl).sum(axis=1) * float(seg @ seg))
-        r = np.where(den > 0, tpl @ seg / np.maximum(den, 1e-300), -1.0)
-        return float(start + shifts[int(np.argmax(r))])
+        # the first row of each chip (and the row after the last) at every shift, within the segment
+        edges = (start + shifts - lo)[:, None] + n * np.arange(len(chips) + 1)[None, :]
+        first = np.clip(np.ceil(edges), 0, size).astype(np.int64)  # (shifts, chips + 1)
+        rows = np.diff(first, axis=1)  # rows of each chip inside the segment
+        dot = (np.diff(run[first], axis=1) * chips).sum(axis=1)
+        total = (rows * chips).sum(axis=1)
+        energy = (rows * chips * chips).sum(axis=1) - total * total / size  # |template - its mean|^2
+        den = np.sqrt(np.maximum(energy, 0.0) * float(seg @ seg))
+        r = np.where(den > 0, dot / np.maximum(den, 1e-300), -1.0)
+        # shifts that move no chip edge across a row give the same correlation: the first of them wins
+        best = int(np.flatnonzero(r >= r.max() - 1e-12)[0])
+        return float(start + shifts[best])
 
     # -- the stage ---------------------------------------------------------
     def decode(

@@ -8,7 +8,8 @@ nearest the link's; ``load_onnx`` opens it in onnxruntime, tuned for a small
 CPU, and refuses a file that is not such a model with an error naming it.
 
 CAE models take (N, 1, 256, 16) float32 windows z-scored per window and return
-sigmoid chip levels of the same shape.  The MLP baseline takes (N, 1, L), one
+sigmoid chip levels of the same shape, or (N, 1, 256, 1) when the model says
+once per row what every column carries (the column-combining ``cae1d-lite``).  The MLP baseline takes (N, 1, L), one
 z-scored column of any length L, and returns (N, 1, L).
 """
 
@@ -193,7 +194,7 @@ class OnnxModel:
         self._out = session.get_outputs()[0].name
 
     def run(self, batch: np.ndarray, standardize: bool = False) -> np.ndarray:
-        """(N, 1, 256, 16) float32 -> (N, 1, 256, 16) (the MLP: (N, 1, L) -> (N, 1, L)).
+        """(N, 1, 256, 16) float32 -> (N, 1, 256, 16) or (N, 1, 256, 1) (the MLP: (N, 1, L) -> (N, 1, L)).
 
         The input must be z-scored per window (``zscore_windows``), or pass
         ``standardize=True`` to have it done here.  Non-finite inputs are refused.
@@ -210,7 +211,11 @@ class OnnxModel:
             raise ValueError(f"{self.info.path.name}: input holds NaN or inf")
         if standardize:
             x = zscore_windows(x)
-        return self._sess.run([self._out], {self._in: np.ascontiguousarray(x)})[0]
+        y = self._sess.run([self._out], {self._in: np.ascontiguousarray(x)})[0]
+        if self.info.topology != "mlp" and (y.shape[:3] != x.shape[:3] or y.shape[3] not in (1, WINDOW[1])):
+            raise ModelError(f"{self.info.path.name}: output shape {y.shape} is neither (N, 1, {WINDOW[0]}, "
+                             f"{WINDOW[1]}) nor (N, 1, {WINDOW[0]}, 1)")
+        return y
 
     def __repr__(self) -> str:
         return f"OnnxModel({self.info.path.name}, {self.info.topology}, ESR {self.info.esr:.2f})"

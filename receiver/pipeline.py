@@ -106,7 +106,7 @@ class FrameDecoder:
             if len(self._equalizers) >= self.MAX_CACHED:
                 self._equalizers.clear()
             model = models.load_onnx(path, threads=self.threads)
-            self._equalizers[path] = make_equalizer(self.equalizer_name, model=model)
+            self._equalizers[path] = make_equalizer(self.equalizer_name, model=model, **self.equalizer_options)
             log.info("equalizer %s with model %s", self.equalizer_name, path.name)
         return self._equalizers[path], path
 

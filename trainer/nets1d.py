@@ -48,20 +48,27 @@ class CAE1DConfig:
     kernels: tuple[int, ...] = (9, 7, 5)
     out_kernel: int = 9
     name: str = "cae1d"
+    out_columns: int = 16  # 16: the head is broadcast to the window's columns in the graph; 1: one column
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["filters"], d["kernels"] = list(self.filters), list(self.kernels)
+        if self.out_columns == WINDOW[1]:
+            del d["out_columns"]  # the broadcast head: as the cards written before the field existed
         return d
 
     @staticmethod
     def from_dict(d: dict) -> "CAE1DConfig":
         return CAE1DConfig(tuple(int(f) for f in d["filters"]), tuple(int(k) for k in d["kernels"]),
-                           int(d["out_kernel"]), d.get("name", "cae1d"))
+                           int(d["out_kernel"]), d.get("name", "cae1d"), int(d.get("out_columns", WINDOW[1])))
 
 
 CAE1D = CAE1DConfig()
-TOPOLOGIES = {"cae1d": CAE1D}
+# a cheaper layout that keeps cae1d's receptive field (row kernels 9, 7, 5 over three stages):
+# two thirds of the filters, a 5-row head (it still interpolates the last 2x upsampling) and one
+# output column (no in-graph broadcast); chosen on onnxruntime int8 timings, docs/speed.md
+CAE1D_LITE = CAE1DConfig(filters=(16, 32, 32), kernels=(9, 7, 5), out_kernel=5, name="cae1d-lite", out_columns=1)
+TOPOLOGIES = {"cae1d": CAE1D, "cae1d-lite": CAE1D_LITE}
 
 
 def _rows_conv(cin: int, cout: int, k: int, cols: int = 1, transposed: bool = False) -> nn.Sequential:
@@ -96,7 +103,8 @@ class ColumnCAE(nn.Module):
         return self.head(self.decoder(self.encoder(x)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.profile(x).expand(-1, -1, -1, self.cols)
+        y = self.profile(x)
+        return y.expand(-1, -1, -1, self.cols) if self.cfg.out_columns > 1 else y
 
 
 def build(topology: str | CAE1DConfig = "cae1d") -> ColumnCAE:
@@ -129,10 +137,16 @@ OUTPUT = ("same shape as input (all 16 columns equal): sigmoid chip level at the
           "exposure")
 
 
+OUTPUT_ONE_COLUMN = ("(N, 1, 256, 1): the sigmoid chip level at the start of each row's exposure, once per row "
+                     "(every column carries the same signal)")
+
+
 def card_fields(model: ColumnCAE) -> dict:
     """What a model card says about this network beyond the fields every card has (``trainer.train`` merges them)."""
-    return {"architecture": model.cfg.to_dict() | {"layout": LAYOUT}, "macs_per_window": macs_per_window(model.cfg),
-            "output": OUTPUT}
+    one = model.cfg.out_columns == 1
+    layout = LAYOUT.replace("broadcast to 16 columns", "one output column") if one else LAYOUT
+    return {"architecture": model.cfg.to_dict() | {"layout": layout}, "macs_per_window": macs_per_window(model.cfg),
+            "output": OUTPUT_ONE_COLUMN if one else OUTPUT}
 
 
 if __name__ == "__main__":

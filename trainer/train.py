@@ -31,8 +31,8 @@ from torch import nn
 from . import data, nets, nets1d
 
 DEFAULT_SNR_DB = (0.0, 40.0)
-TOPOLOGIES = ("cae2", "cae3", "cae1d", "mlp")
-DEFAULT_EDGE_FRACTION = {"cae1d": 0.3}  # edge augmentation unless --edge-fraction says otherwise
+TOPOLOGIES = ("cae2", "cae3", "cae1d", "cae1d-lite", "mlp")
+DEFAULT_EDGE_FRACTION = {"cae1d": 0.3, "cae1d-lite": 0.3}  # edge augmentation unless --edge-fraction says otherwise
 
 
 @dataclass

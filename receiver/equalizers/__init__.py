@@ -17,6 +17,8 @@ EQUALIZERS: dict[str, tuple[str, str | None]] = {
     "cae3": ("the paper's three-stage CAE", "cae3"),
     "cae1d": ("the column-combining CAE: 256x16 windows, first layer spans the columns, then 1-D", "cae1d"),
     "cae1d-int8": ("cae1d with static int8 (QDQ, per-channel) quantisation", "cae1d-int8"),
+    "cae1d-lite": ("a lighter cae1d: 16/32/32 filters, one output column (2.6 M MACs per window)", "cae1d-lite"),
+    "cae1d-lite-int8": ("cae1d-lite with static int8 (QDQ, per-channel) quantisation", "cae1d-lite-int8"),
     "cae2-int8": ("cae2 with static int8 (QDQ, per-channel) quantisation", "cae2-int8"),
     "mlp": ("the 1-D MLP baseline of Younus et al.", "mlp"),
     "none": ("no equalization: standardise and threshold", None),
@@ -39,10 +41,10 @@ def make_equalizer(name: str, model=None, **options) -> Equalizer:
         if topology == "mlp":
             from .mlp import MlpEqualizer
 
-            return MlpEqualizer(model)
+            return MlpEqualizer(model, **options)
         from .cae import CaeEqualizer
 
-        return CaeEqualizer(model)
+        return CaeEqualizer(model, **options)
     if name == "none":
         from .plain import PlainEqualizer
 

@@ -21,9 +21,14 @@ WINDOW_COLS = 16
 class CaeEqualizer:
     name = "cae"
 
-    def __init__(self, model):
-        """``model``: a :class:`receiver.models.OnnxModel` (anything with ``.run`` and ``.info``)."""
+    def __init__(self, model, windows: int | None = None):
+        """``model``: a :class:`receiver.models.OnnxModel` (anything with ``.run`` and ``.info``).
+
+        ``windows``: run exactly this many windows per frame (the paper's configuration is six
+        per 1080-row frame); default: as few as cover the ROI's rows with their overlaps.
+        """
         self.model = model
+        self.windows = windows
         self._layout_key: int | None = None
         self._layout_cache: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -34,7 +39,7 @@ class CaeEqualizer:
     def _layout(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Window starts and merge weights for an ROI of ``n`` rows (kept: ROIs rarely change height)."""
         if self._layout_key != n:
-            starts = win.window_starts(n, WINDOW_ROWS)
+            starts = win.window_starts(n, WINDOW_ROWS, count=self.windows)
             self._layout_cache = (starts, win.window_weights(starts, n, WINDOW_ROWS))
             self._layout_key = n
         return self._layout_cache
@@ -55,7 +60,7 @@ class CaeEqualizer:
                 warnings=["every window is flat (no variance): nothing to equalize"],
             )
         out = np.full((len(starts), WINDOW_ROWS), 0.5)
-        y = self.model.run((z if ok.all() else z[ok])[:, None])  # (k_ok, 1, 256, 16)
+        y = self.model.run((z if ok.all() else z[ok])[:, None])  # (k_ok, 1, 256, 16 or 1)
         out[ok] = y[:, 0].mean(axis=2)
         if not ok.all():
             warnings.append(f"{int((~ok).sum())} of {len(ok)} windows have no variance (flat, dark or saturated)")

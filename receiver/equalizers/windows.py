@@ -11,13 +11,18 @@ from __future__ import annotations
 import numpy as np
 
 
-def window_starts(n_rows: int, length: int = 256, margin: int = 12, fade: int = 16) -> np.ndarray:
-    """Evenly spread window starts covering ``n_rows`` (a single window when the ROI is short)."""
+def window_starts(n_rows: int, length: int = 256, margin: int = 12, fade: int = 16,
+                  count: int | None = None) -> np.ndarray:
+    """Evenly spread window starts covering ``n_rows`` (a single window when the ROI is short).
+
+    ``count``: use exactly this many windows (e.g. the paper's six per frame), never fewer
+    than covering the rows needs.
+    """
     if n_rows <= length:
-        return np.zeros(1, dtype=int)
+        return np.zeros(count or 1, dtype=int)
     max_stride = length - 2 * margin - fade
-    count = int(np.ceil((n_rows - length) / max_stride)) + 1
-    return np.round(np.linspace(0, n_rows - length, count)).astype(int)
+    need = int(np.ceil((n_rows - length) / max_stride)) + 1
+    return np.round(np.linspace(0, n_rows - length, max(need, count or 0))).astype(int)
 
 
 def window_weights(starts: np.ndarray, n_rows: int, length: int = 256, margin: int = 12, fade: int = 16) -> np.ndarray:

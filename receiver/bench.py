@@ -8,9 +8,10 @@ over) or read from a capture directory.  Every equalizer runs through the real
 
 The reference row, ``paper``, is the paper's configuration measured in the same run through the
 same receiver: the same preprocessing, the two-stage CAE (``cae2``, float) over six 256x16
-windows per frame (the paper's six per 1080-row frame), the same sync and decoding.  Every other
-row's ``x paper`` column is its median frame time divided by that one, which holds on a busy
-machine where absolute times do not.
+windows per frame (the paper's six per 1080-row frame), the same sync and decoding.  The rows
+are measured interleaved, frame by frame in turn, and every other row's ``x paper`` column is
+its median frame time divided by that one, which holds on a busy machine where absolute times
+do not.
 
 Peak memory is what :mod:`tracemalloc` sees (Python and numpy allocations) during a few extra
 frames decoded with tracing on; onnxruntime's own arena is not in it.  The process's maximum
@@ -140,51 +141,88 @@ def _macs_for(model_path: Path | None, topology: str | None, windows: float | No
         return None
 
 
+class _Row:
+    """One row of the table: a FrameDecoder and what its frames measured."""
+
+    def __init__(self, scene: SceneInfo, equalizer: str, threads: int, n_frames: int, models_dir=None,
+                 model=None, decoder_kwargs: dict | None = None, label: str | None = None):
+        from .pipeline import FrameDecoder
+
+        self.equalizer, self.model_arg, self.models_dir = equalizer, model, models_dir
+        self.count = (decoder_kwargs or {}).get("equalizer_options", {}).get("windows")
+        self.dec = FrameDecoder(scene, equalizer=equalizer, threads=threads, models_dir=models_dir, model=model,
+                                **(decoder_kwargs or {}))
+        self.res = SpeedResult(label or equalizer, threads, n_frames)
+        self.windows: list[int] = []
+        self.rows: list[int] = []
+        self.model_name: str | None = None
+
+    def step(self, frame: Frame) -> None:
+        t0 = time.perf_counter()
+        r = self.dec.decode(frame)
+        self.res.total_ms.append(1e3 * (time.perf_counter() - t0))
+        for k, v in r.timings_ms.items():
+            self.res.stage_ms.setdefault(k, []).append(v)
+        self.res.packets += len(r.packets)
+        if r.lit:
+            n = r.lit[1] - r.lit[0]
+            self.rows.append(n)
+            self.windows.append(len(win.window_starts(n, WINDOW[0], count=self.count)))
+        self.model_name = r.model or self.model_name
+
+    def memory(self, frames: list[Frame], n: int) -> None:
+        if n:
+            tracemalloc.start()
+            for i in range(n):
+                self.dec.decode(frames[i % len(frames)])
+            self.res.peak_kib = tracemalloc.get_traced_memory()[1] / 1024
+            tracemalloc.stop()
+
+    def finish(self) -> SpeedResult:
+        res = self.res
+        topology = model_topology(self.equalizer)
+        res.model = self.model_name
+        if topology is not None:
+            res.windows_per_frame = float(np.mean(self.windows)) if self.windows and topology != "mlp" else None
+            path = None
+            if self.model_name:
+                path = Path(self.model_arg) if self.model_arg else _model_path(self.model_name, self.models_dir)
+            res.macs_per_frame = _macs_for(path, topology, res.windows_per_frame,
+                                           int(np.median(self.rows)) if self.rows else None)
+        return res
+
+
+def measure(rows: list[_Row], frames: list[Frame], n_frames: int, warmup: int = 3, memory_frames: int = 3) -> None:
+    """Decode ``n_frames`` frames (cycling ``frames``) with every row, frame by frame in turn.
+
+    Interleaving puts every row under the same machine load at the same moments, so
+    the ratios between rows hold on a busy machine where absolute times do not.
+    """
+    for row in rows:
+        for i in range(warmup):
+            row.dec.decode(frames[i % len(frames)])
+    for i in range(n_frames):
+        for row in rows:
+            row.step(frames[i % len(frames)])
+    for row in rows:
+        row.memory(frames, memory_frames)
+
+
+def paper_row(scene: SceneInfo, threads: int, n_frames: int, models_dir=None) -> _Row:
+    """The paper's configuration through the same receiver: the same preprocessing, the two-stage
+    CAE (cae2, float) over six 256x16 windows per frame, the same sync and decoding."""
+    return _Row(scene, "cae2", threads, n_frames, models_dir, label="paper",
+                decoder_kwargs={"equalizer_options": {"windows": PAPER_WINDOWS}})
+
+
 def bench_equalizer(scene: SceneInfo, frames: list[Frame], equalizer: str, threads: int = 1,
                     n_frames: int = 100, warmup: int = 3, memory_frames: int = 3,
                     models_dir: str | Path | None = None, model: str | Path | None = None,
                     decoder_kwargs: dict | None = None, label: str | None = None) -> SpeedResult:
     """Decode ``n_frames`` frames (cycling ``frames``) with one equalizer; per-frame wall times."""
-    from .pipeline import FrameDecoder
-
-    dec = FrameDecoder(scene, equalizer=equalizer, threads=threads, models_dir=models_dir, model=model,
-                       **(decoder_kwargs or {}))
-    res = SpeedResult(label or equalizer, threads, n_frames)
-    for i in range(warmup):
-        dec.decode(frames[i % len(frames)])
-    windows: list[int] = []
-    rows: list[int] = []
-    model_name = None
-    for i in range(n_frames):
-        frame = frames[i % len(frames)]
-        t0 = time.perf_counter()
-        r = dec.decode(frame)
-        res.total_ms.append(1e3 * (time.perf_counter() - t0))
-        for k, v in r.timings_ms.items():
-            res.stage_ms.setdefault(k, []).append(v)
-        res.packets += len(r.packets)
-        if r.lit:
-            n = r.lit[1] - r.lit[0]
-            rows.append(n)
-            count = (decoder_kwargs or {}).get("equalizer_options", {}).get("windows")
-            windows.append(len(win.window_starts(n, WINDOW[0], count=count)))
-        model_name = r.model or model_name
-    if memory_frames:
-        tracemalloc.start()
-        for i in range(memory_frames):
-            dec.decode(frames[i % len(frames)])
-        res.peak_kib = tracemalloc.get_traced_memory()[1] / 1024
-        tracemalloc.stop()
-    topology = model_topology(equalizer)
-    res.model = model_name
-    if topology is not None:
-        res.windows_per_frame = float(np.mean(windows)) if windows and topology != "mlp" else None
-        path = None
-        if model_name:
-            path = Path(model) if model else _model_path(model_name, models_dir)
-        res.macs_per_frame = _macs_for(path, topology, res.windows_per_frame,
-                                       int(np.median(rows)) if rows else None)
-    return res
+    row = _Row(scene, equalizer, threads, n_frames, models_dir, model, decoder_kwargs, label)
+    measure([row], frames, n_frames, warmup, memory_frames)
+    return row.finish()
 
 
 def _model_path(name: str, models_dir) -> Path | None:
@@ -196,11 +234,10 @@ def _model_path(name: str, models_dir) -> Path | None:
 
 def bench_paper(scene: SceneInfo, frames: list[Frame], threads: int = 1, n_frames: int = 100, warmup: int = 3,
                 memory_frames: int = 3, models_dir: str | Path | None = None) -> SpeedResult:
-    """The paper's configuration through the same receiver: the same preprocessing, the two-stage
-    CAE (cae2, float) over six 256x16 windows per frame, the same sync and decoding."""
-    return bench_equalizer(scene, frames, "cae2", threads=threads, n_frames=n_frames, warmup=warmup,
-                           memory_frames=memory_frames, models_dir=models_dir, label="paper",
-                           decoder_kwargs={"equalizer_options": {"windows": PAPER_WINDOWS}})
+    """:func:`paper_row` measured alone."""
+    row = paper_row(scene, threads, n_frames, models_dir)
+    measure([row], frames, n_frames, warmup, memory_frames)
+    return row.finish()
 
 
 def available_equalizers(scene: SceneInfo, models_dir=None) -> tuple[list[str], list[str]]:
@@ -239,18 +276,16 @@ def format_table(results: list[SpeedResult], paper_ms: dict[int, float]) -> str:
 
 def run_bench(scene: SceneInfo, frames: list[Frame], equalizers: list[str], threads: list[int],
               n_frames: int = 100, models_dir=None, progress=None) -> tuple[list[SpeedResult], dict[int, float]]:
-    """The paper row and every equalizer at every thread count; returns (results, paper median per threads)."""
+    """The paper row and every equalizer at every thread count, interleaved frame by frame;
+    returns (results, paper median per thread count)."""
     from .models import ModelError
 
     results: list[SpeedResult] = []
     paper_ms: dict[int, float] = {}
     for t in threads:
+        rows: list[_Row] = []
         try:
-            p = bench_paper(scene, frames, threads=t, n_frames=n_frames, models_dir=models_dir)
-            paper_ms[t] = p.median_ms
-            results.append(p)
-            if progress:
-                progress(f"paper, {t} thread(s): {p.median_ms:.2f} ms/frame")
+            rows.append(paper_row(scene, t, n_frames, models_dir))
         except ModelError as e:
             if progress:
                 progress(f"paper reference skipped: {e}")
@@ -258,14 +293,20 @@ def run_bench(scene: SceneInfo, frames: list[Frame], equalizers: list[str], thre
             if t != threads[0] and model_topology(name) is None:
                 continue  # numpy equalizers ignore the onnxruntime thread count: measured once
             try:
-                r = bench_equalizer(scene, frames, name, threads=t, n_frames=n_frames, models_dir=models_dir)
+                rows.append(_Row(scene, name, t, n_frames, models_dir))
             except ModelError as e:
                 if progress:
                     progress(f"{name} skipped: {e}")
-                continue
+        if progress:
+            progress(f"{t} thread(s): {', '.join(r.res.name for r in rows)}, {n_frames} frames each, interleaved")
+        measure(rows, frames, n_frames)
+        for row in rows:
+            r = row.finish()
             results.append(r)
+            if r.name == "paper":
+                paper_ms[t] = r.median_ms
             if progress:
-                progress(f"{name}, {t} thread(s): {r.median_ms:.2f} ms/frame")
+                progress(f"{r.name}, {t} thread(s): {r.median_ms:.2f} ms/frame")
     return results, paper_ms
 
 

@@ -61,14 +61,18 @@ def _pearson_at_all_lags(x: np.ndarray, tpl: np.ndarray, sums: tuple[np.ndarray,
     if x.size < n:
         return np.zeros(0)
     t = tpl - tpl.mean()
-    tn = np.sqrt(np.sum(t * t))
+    tn = float(np.sqrt(t @ t))
     c = np.correlate(x, t, mode="valid")
     cs, cs2 = sums if sums is not None else _running_sums(x)
     s = cs[n:] - cs[:-n]
-    s2 = cs2[n:] - cs2[:-n]
-    var = np.maximum(s2 - s * s / n, 0.0)
-    den = np.sqrt(var) * tn
-    return np.where(den > 1e-9, c / np.maximum(den, 1e-12), 0.0)
+    den = cs2[n:] - cs2[:-n]
+    den -= s * s / n  # n x the window's variance
+    np.maximum(den, 0.0, out=den)
+    np.sqrt(den, out=den)
+    den *= tn
+    r = np.zeros_like(c)
+    np.divide(c, den, out=r, where=den > 1e-9)
+    return r
 
 
 def _running_sums(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -111,6 +115,13 @@ class PacketDecoder:
         self._offsets = np.linspace(0.5 - f / 2, 0.5 + f / 2, 5)  # sample points within a chip, in chips
         self._chip_grid = np.arange(framing.chips)[:, None] + self._offsets[None, :]  # (chips, 5), in chips
         self._header_true = framing.header_bits.astype(bool)
+        self._trailer_true = framing.trailer_bits.astype(bool)
+        self._stuffed = framing.stuffed_positions
+        self._data_mask = np.ones(framing.payload_bits, dtype=bool)
+        self._data_mask[self._stuffed] = False
+        self._header_u8 = framing.header_bits.astype(np.uint8)
+        self._trailer_u8 = framing.trailer_bits.astype(np.uint8)
+        self._bit_rows = 2 * n * np.arange(framing.line_bits)  # first row of each line bit, after the start
         self._row_index = np.zeros(0)
         # timing offsets tried when a candidate fails at its peak: 0.1 to 0.3 chip either way
         self._nudges = np.array([0.0] + [sgn * k * 0.1 * n for k in (1, 2, 3) for sgn in (1, -1)])
@@ -149,8 +160,8 @@ class PacketDecoder:
         """(K, n_bits): known (header, trailer) line bits read within ``edge_rows`` of the source's edge."""
         n = self.link.rows_per_chip
         e = self.config.edge_rows
-        first = starts[:, None] + 2 * n * np.arange(n_bits)[None, :]  # first row of each line bit
-        near = (first < lit[0] + e) | (first + 2 * n > lit[1] - e)
+        first = starts[:, None] + self._bit_rows[None, :n_bits]  # first row of each line bit
+        near = (first < lit[0] + e) | (first > lit[1] - e - 2 * n)
         near[:, self._payload.start : self._payload.stop] = False
         return near
 
@@ -181,10 +192,10 @@ class PacketDecoder:
         h, p = len(fr.header), fr.payload_bits
         known = np.zeros(bits.shape, dtype=bool)
         known[:, :h] = bits[:, :h] != self._header_true
-        known[:, h + p :] = bits[:, h + p :] != fr.trailer_bits.astype(bool)
+        known[:, h + p :] = bits[:, h + p :] != self._trailer_true
         if lit is not None:
             known &= ~self._near_edge(starts, fr.line_bits, lit)
-        pos = fr.stuffed_positions
+        pos = self._stuffed
         payload = bits[:, h : h + p]
         stuffed_bad = payload[:, pos] == payload[:, pos - 1]
         return known.sum(axis=1) + stuffed_bad.sum(axis=1), soft
@@ -194,8 +205,19 @@ class PacketDecoder:
         return (fails <= self.config.max_violations) & (margin >= self.config.min_bit_margin)
 
     def _data(self, soft: np.ndarray) -> np.ndarray:
-        bits = (soft > 0).astype(np.uint8)
-        return self.framing.destuff(bits[self._payload]).data
+        """The data bits of a packet's soft line bits (the stuffed bits dropped)."""
+        return (soft[self._payload][self._data_mask] > 0).astype(np.uint8)
+
+    def _packet_chips(self, soft: np.ndarray) -> np.ndarray:
+        """Chips of the packet whose data ``soft`` holds: known header and trailer, payload re-stuffed
+        (``framing.packet_chips(self._data(soft))``, without the round trip through the data bits)."""
+        payload = (soft[self._payload] > 0).astype(np.uint8)
+        payload[self._stuffed] = 1 - payload[self._stuffed - 1]
+        bits = np.concatenate([self._header_u8, payload, self._trailer_u8])
+        chips = np.empty(2 * bits.size, dtype=np.float64)
+        chips[0::2] = 1 - bits  # IEEE 802.3 Manchester (receiver.manchester)
+        chips[1::2] = bits
+        return chips
 
     def _retime(self, v: np.ndarray, start: float, soft: np.ndarray) -> float:
         """Sub-row start of a decoded packet: best correlation of its whole waveform with the signal.
@@ -206,7 +228,7 @@ class PacketDecoder:
         """
         cfg = self.config
         n = self.link.rows_per_chip
-        chips = self.framing.packet_chips(self._data(soft)).astype(np.float64)
+        chips = self._packet_chips(soft)
         lo = int(max(0, np.floor(start - cfg.retime_span - 1)))
         hi = int(min(v.size, np.ceil(start + len(chips) * n + cfg.retime_span + 1)))
         seg = v[lo:hi] - v[lo:hi].mean()

@@ -127,18 +127,31 @@ class PacketDecoder:
         self._nudges = np.array([0.0] + [sgn * k * 0.1 * n for k in (1, 2, 3) for sgn in (1, -1)])
 
     # -- pieces ------------------------------------------------------------
-    def _candidates(self, v: np.ndarray) -> np.ndarray:
-        """Fractional rows where a header's first chip may begin.
+    def _candidates(self, v: np.ndarray, lo: float = -np.inf, hi: float = np.inf) -> np.ndarray:
+        """Fractional rows in [lo, hi] where a header's first chip may begin.
 
         The header alone also serves where the trailer before it is out of view (dark
         rows at the source's edge); its extra chance peaks in data fail the header check,
-        which is cheap (:meth:`_header_fails`).
+        which is cheap (:meth:`_header_fails`).  Only the lags that can start a packet in
+        [lo, hi] are correlated (with a local-maximum radius of margin either side), so a
+        packet that could not lie wholly in the ROI costs nothing.
         """
         radius = max(1, int(self.link.rows_per_chip))
-        sums = _running_sums(v)
-        peaks = [_local_maxima(_pearson_at_all_lags(v, tpl, sums), self.config.sync_threshold, radius) + lead
-                 for tpl, lead in self._templates]
-        return np.unique(np.concatenate(peaks))
+        cs, cs2 = _running_sums(v)
+        peaks = []
+        for tpl, lead in self._templates:
+            a = int(max(0, np.floor(lo - lead) - radius))  # first lag correlated
+            b = int(min(v.size - tpl.size, np.ceil(hi - lead) + radius))  # last lag correlated
+            if b < a:
+                continue
+            seg = slice(a, b + tpl.size)
+            r = _pearson_at_all_lags(v[seg], tpl, (cs[a : b + tpl.size + 1], cs2[a : b + tpl.size + 1]))
+            starts = _local_maxima(r, self.config.sync_threshold, radius) + (a + lead)
+            peaks.append(starts[(starts >= lo) & (starts <= hi)])
+        if not peaks:
+            return np.zeros(0)
+        c = np.sort(np.concatenate(peaks))
+        return c[np.concatenate(([True], c[1:] != c[:-1]))] if c.size > 1 else c
 
     def _sample_rows_batch(self, starts: np.ndarray, n_rows: int) -> np.ndarray:
         """(K, chips * 5) rows read for packets starting at ``starts``."""
@@ -272,8 +285,7 @@ class PacketDecoder:
         def inside(start):  # every chip is read from rows of the ROI
             return (start + first_pt >= 0) & (start + last_pt <= v.size - 1)
 
-        cands = self._candidates(v)
-        cands = cands[inside(cands)]  # straddling the ROI's edge: not guessed
+        cands = self._candidates(v, -first_pt, v.size - 1 - last_pt)  # straddling the ROI's edge: not guessed
         if not valid.all() and cands.size:
             # a chip would be read from rows the equalizer marked unusable
             rows = self._sample_rows_batch(cands, v.size)

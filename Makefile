@@ -29,7 +29,8 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q tests
 
 FAST_CARDS := models/cae1d_444us.json $(filter-out models/cae1d_444us.json,$(wildcard models/cae1d_*.json)) \
-	$(wildcard models/cae1d-int8_*.json)
+	models/cae1d-lite_444us.json $(filter-out models/cae1d-lite_444us.json,$(wildcard models/cae1d-lite_*.json)) \
+	$(wildcard models/cae1d-int8_*.json) $(wildcard models/cae1d-lite-int8_*.json)
 
 models: $(STAMP)
 	$(BIN)/python -m trainer.make_models

@@ -1,4 +1,4 @@
-"""The cheaper CAE variants (issue 8): the column-combining cae1d and the int8-quantised models.
+"""The cheaper CAE variants (issue 8): the column-combining cae1d, cae1d-lite and their int8-quantised models.
 
 Each shipped variant goes through the real decode pipeline (occ-sim frames ->
 FrameDecoder -> packets scored per SPEC section 1) and must decode the
@@ -21,7 +21,7 @@ from trainer import nets1d
 from receiver.scoring import Score, score_packets
 
 MODELS = Path(__file__).resolve().parent.parent / "models"
-FAST = ["cae1d", "cae1d-int8"]
+FAST = ["cae1d", "cae1d-int8", "cae1d-lite", "cae1d-lite-int8"]
 
 
 def test_column_cae_shapes_and_identical_columns():
@@ -47,6 +47,21 @@ def test_column_cae_mac_count_by_hand():
     assert nets1d.macs_per_window(cfg, 256, 16) == by_hand
 
 
+def test_lite_layout_shapes_and_mac_count():
+    cfg = nets1d.TOPOLOGIES["cae1d-lite"]
+    net = nets1d.build("cae1d-lite").eval()
+    with torch.no_grad():
+        y = net(torch.randn(2, 1, 256, 16))
+    assert y.shape == (2, 1, 256, 1)  # one output column, no in-graph broadcast
+    by_hand = (256 * 16 * 1 * 9 * 16 + 128 * 32 * 16 * 7 + 64 * 32 * 32 * 5  # encoder
+               + 32 * 32 * 32 * 5 + 64 * 32 * 32 * 7 + 128 * 16 * 32 * 9  # decoder, conv before each upsampling
+               + 256 * 1 * 16 * 5)  # the 5-row head at full resolution
+    assert nets1d.macs_per_window(cfg) == by_hand == 2_609_152
+    assert nets1d.count_params(net) == 28_145
+    assert nets1d.CAE1DConfig.from_dict(cfg.to_dict()) == cfg
+    assert "out_columns" not in nets1d.CAE1D.to_dict()  # cae1d's cards keep their fields
+
+
 def test_cae1d_frame_is_over_ten_times_cheaper_than_the_papers_in_macs():
     from trainer import nets
 
@@ -68,7 +83,8 @@ def test_fast_variant_is_registered_and_shipped(equalizer):
     m = models.load_onnx(info.path)
     z = np.random.default_rng(0).standard_normal((2, 1, 256, 16)).astype(np.float32)
     out = m.run(z)
-    assert out.shape == (2, 1, 256, 16) and np.isfinite(out).all()
+    columns = 1 if topo.startswith("cae1d-lite") else 16  # cae1d-lite says once per row what every column carries
+    assert out.shape == (2, 1, 256, columns) and np.isfinite(out).all()
 
 
 @pytest.mark.parametrize("equalizer", FAST)

@@ -57,7 +57,8 @@ from receiver.scoring import Score, clopper_pearson, score_packets
 
 FEC_LIMIT = 3.8e-3
 TRAINING_EXPOSURES = (161.0, 312.0, 444.0, 520.0, 633.0)
-ALL_METHODS = ("none", "mlp", "cae2", "cae3", "cae1d", "cae1d-int8", "mlse", "mlse-bound")
+ALL_METHODS = ("none", "mlp", "cae2", "cae3", "cae1d", "cae1d-int8", "cae1d-lite", "cae1d-lite-int8", "mlse",
+               "mlse-bound")
 #: the paper's headline figures (Optics Express 2021, abstract and Table 4)
 PAPER_FEC_SNR = {2.0: 1.0, 4.0: 5.0, 7.0: 9.0}  # ESR -> camera-domain SNR (dB) at the FEC limit
 GEOMETRY = ("1920x1080 sensor, 30 fps, stored as 64 columns around the source (SimConfig.keep_columns(64)), "
@@ -396,6 +397,7 @@ def fec_crossing(points: list[tuple[float, float]]) -> float | None:
 STYLE = {"none": ("tab:gray", "x", "-"), "mlp": ("tab:brown", "s", "-"), "cae2": ("tab:blue", "o", "-"),
          "cae3": ("tab:green", "^", "-"), "mlse": ("tab:red", "D", "-"), "mlse-cal": ("tab:orange", "P", "-"),
          "cae1d": ("tab:purple", "v", "-"), "cae1d-int8": ("tab:pink", "<", "-"), "cae-cal": ("tab:olive", "*", "-"),
+         "cae1d-lite": ("tab:cyan", ">", "-"), "cae1d-lite-int8": ("darkcyan", "p", "-"),
          "mlse-bound": ("black", "", "--")}
 
 
@@ -622,9 +624,10 @@ def evaluate(grid: Grid, out: Path, models_dir=None, progress=print, replay: boo
     for e in grid.snr_exposures:
         for s in grid.snrs:
             scenes.append(("snr", scene_config(e, s, grid.seed + int(s) + 1000), base))
-    mis_methods = [m for m in base if m.equalizer in ("none", "cae2", "cae3", "cae1d-int8", "mlse", "mlse-bound", "mlp")]
-    if any(m.equalizer == "cae1d-int8" for m in base):
-        mis_methods.insert(0, Method("cae-cal", "cae1d-int8", calibrate=True))
+    default_cae = EQUALIZERS["cae"][1]  # the receiver's default CAE, with and without self-calibration
+    mis_methods = [m for m in base if m.equalizer in ("none", "cae2", "cae3", default_cae, "mlse", "mlse-bound", "mlp")]
+    if any(m.equalizer == default_cae for m in base):
+        mis_methods.insert(0, Method("cae-cal", default_cae, calibrate=True))
     if any(m.equalizer == "mlse" for m in base):
         mis_methods.insert(-1 if mis_methods[-1].equalizer == "mlse-bound" else len(mis_methods),
                            Method("mlse-cal", "mlse", calibrate=True))

@@ -9,9 +9,9 @@ over) or read from a capture directory.  Every equalizer runs through the real
 The reference row, ``paper``, is the paper's configuration measured in the same run through the
 same receiver: the same preprocessing, the two-stage CAE (``cae2``, float) over six 256x16
 windows per frame (the paper's six per 1080-row frame), the same sync and decoding.  The rows
-are measured interleaved, frame by frame in turn, and every other row's ``x paper`` column is
-its median frame time divided by that one, which holds on a busy machine where absolute times
-do not.
+take turns of 20 frames through the run (:func:`measure`), and every other row's ``x paper``
+column is its median frame time divided by that one, which holds on a busy machine where
+absolute times do not.
 
 Peak memory is what :mod:`tracemalloc` sees (Python and numpy allocations) during a few extra
 frames decoded with tracing on; onnxruntime's own arena is not in it.  The process's maximum
@@ -192,18 +192,31 @@ class _Row:
         return res
 
 
-def measure(rows: list[_Row], frames: list[Frame], n_frames: int, warmup: int = 3, memory_frames: int = 3) -> None:
-    """Decode ``n_frames`` frames (cycling ``frames``) with every row, frame by frame in turn.
+BLOCK = 20  # frames a row decodes in a row before the next row's turn
 
-    Interleaving puts every row under the same machine load at the same moments, so
-    the ratios between rows hold on a busy machine where absolute times do not.
+
+def measure(rows: list[_Row], frames: list[Frame], n_frames: int, warmup: int = 3, memory_frames: int = 3,
+            block: int = BLOCK) -> None:
+    """Decode ``n_frames`` frames (cycling ``frames``) with every row, in turns of ``block`` frames.
+
+    Taking turns puts every row under the same machine load over the run, so the
+    ratios between rows hold on a busy machine where absolute times do not.  The
+    turns are blocks, not single frames: a receiver decodes only its own frames, and
+    a row that ran right after another row's frame would start with that row's data
+    in the caches (it made the light rows about 1.5x slower than alone).  Each block
+    starts with one untimed frame.
     """
     for row in rows:
         for i in range(warmup):
             row.dec.decode(frames[i % len(frames)])
-    for i in range(n_frames):
+    done = 0
+    while done < n_frames:
+        k = min(block, n_frames - done)
         for row in rows:
-            row.step(frames[i % len(frames)])
+            row.dec.decode(frames[(done + k) % len(frames)])  # warm this row's caches, untimed
+            for i in range(done, done + k):
+                row.step(frames[i % len(frames)])
+        done += k
     for row in rows:
         row.memory(frames, memory_frames)
 
@@ -298,7 +311,8 @@ def run_bench(scene: SceneInfo, frames: list[Frame], equalizers: list[str], thre
                 if progress:
                     progress(f"{name} skipped: {e}")
         if progress:
-            progress(f"{t} thread(s): {', '.join(r.res.name for r in rows)}, {n_frames} frames each, interleaved")
+            progress(f"{t} thread(s): {', '.join(r.res.name for r in rows)}, {n_frames} frames each, in turns of "
+                     f"{BLOCK}")
         measure(rows, frames, n_frames)
         for row in rows:
             r = row.finish()

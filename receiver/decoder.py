@@ -114,6 +114,7 @@ class PacketDecoder:
         f = self.config.sample_fraction
         self._offsets = np.linspace(0.5 - f / 2, 0.5 + f / 2, 5)  # sample points within a chip, in chips
         self._chip_grid = np.arange(framing.chips)[:, None] + self._offsets[None, :]  # (chips, 5), in chips
+        self._sample_weights = np.full(self._offsets.size, 1.0 / self._offsets.size)
         self._header_true = framing.header_bits.astype(bool)
         self._trailer_true = framing.trailer_bits.astype(bool)
         self._stuffed = framing.stuffed_positions
@@ -122,7 +123,6 @@ class PacketDecoder:
         self._header_u8 = framing.header_bits.astype(np.uint8)
         self._trailer_u8 = framing.trailer_bits.astype(np.uint8)
         self._bit_rows = 2 * n * np.arange(framing.line_bits)  # first row of each line bit, after the start
-        self._row_index = np.zeros(0)
         # timing offsets tried when a candidate fails at its peak: 0.1 to 0.3 chip either way
         self._nudges = np.array([0.0] + [sgn * k * 0.1 * n for k in (1, 2, 3) for sgn in (1, -1)])
 
@@ -159,15 +159,23 @@ class PacketDecoder:
         return np.clip(np.round(pts).astype(int), 0, n_rows - 1)
 
     def _soft_bits(self, v: np.ndarray, starts: np.ndarray, grid: np.ndarray) -> np.ndarray:
-        """(K, bits) second chip - first chip, each chip the mean of its sample points."""
-        pts = starts[:, None, None] + grid[None] * self.link.rows_per_chip
-        chips = np.interp(pts, self._rows(v.size), v).mean(axis=2)
-        return chips[:, 1::2] - chips[:, 0::2]
+        """(K, bits) second chip - first chip, each chip the mean of its sample points.
 
-    def _rows(self, size: int) -> np.ndarray:
-        if self._row_index.size != size:
-            self._row_index = np.arange(size, dtype=np.float64)
-        return self._row_index
+        The signal is read between rows by linear interpolation (``np.interp`` on the
+        row grid, clamped at the ends), written out: the rows are a unit grid, so no
+        search is needed, and ``np.interp`` costs about 20x more on these points.
+        """
+        pts = starts[:, None, None] + grid[None] * self.link.rows_per_chip
+        np.clip(pts, 0.0, v.size - 1, out=pts)
+        i = pts.astype(np.intp)
+        pts -= i  # the fraction of a row past row i
+        step = np.empty_like(v)
+        step[:-1] = v[1:] - v[:-1]
+        step[-1] = 0.0
+        pts *= step[i]
+        pts += v[i]
+        chips = pts @ self._sample_weights  # the mean of each chip's sample points (a reduction numpy does slowly)
+        return chips[:, 1::2] - chips[:, 0::2]
 
     def _near_edge(self, starts: np.ndarray, n_bits: int, lit: tuple[float, float]) -> np.ndarray:
         """(K, n_bits): known (header, trailer) line bits read within ``edge_rows`` of the source's edge."""

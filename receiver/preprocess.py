@@ -315,6 +315,7 @@ class Preprocessor:
         self._col0: int | None = self.config.column_offset
         self._modulated = False
         self._frames_since_search = 0
+        self._same_found = 0  # consecutive searches that found the columns already in use
         self._level: np.ndarray | None = None  # per-row light level in the ROI columns, averaged over frames
         self._level_frames = 0
         self._level_key: tuple | None = None
@@ -362,11 +363,15 @@ class Preprocessor:
         if w < m or h < 2:
             return PreprocessResult(None, warnings=[f"frame {frame.index}: {w}x{h} is too small for a {m}-column ROI"])
 
-        # search again every ``redetect_every`` frames; sooner (every 5) while no modulated source
-        # has been seen, since a source may appear, but not every frame: the search is the costly step
-        every = cfg.redetect_every if self._modulated else min(5, cfg.redetect_every)
+        # search again every ``redetect_every`` frames; sooner (every 5) while no source is established
+        # (a modulated one, or the same columns found twice running), since a source may appear, but
+        # not every frame: the search is the costly step
+        every = cfg.redetect_every if (self._modulated or self._same_found >= 1) else min(5, cfg.redetect_every)
         if cfg.column_offset is None and (self._col0 is None or self._frames_since_search >= every):
+            before = self._col0
             self._col0, self._modulated = self._search_columns(plane)
+            near = before is not None and abs(self._col0 - before) <= max(cfg.column_stride, 2)
+            self._same_found = self._same_found + 1 if near else 0
             self._frames_since_search = 0
         self._frames_since_search += 1
         col0 = int(min(self._col0 or 0, w - m))
@@ -403,6 +408,7 @@ class Preprocessor:
         if lit is None:
             warnings.append(f"frame {frame.index}: no lit source found in columns {col0}..{col0 + m - 1}")
             self._modulated = False
+            self._same_found = 0
             return PreprocessResult(None, col0=col0, warnings=warnings)
         # widen by two chips on each side: the source's edge rows may have shown only dark chips
         # lately, and a packet ending in dark chips must not be cut off (a dark chip reads as 0 either way)

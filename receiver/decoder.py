@@ -186,12 +186,19 @@ class PacketDecoder:
         near[:, self._payload.start : self._payload.stop] = False
         return near
 
+    def _may_be_near_edge(self, starts: np.ndarray, n_bits: int, lit: tuple[float, float]) -> bool:
+        """Whether any of the first ``n_bits`` line bits of any packet at ``starts`` lies near the source's edge."""
+        if starts.size == 0:
+            return False
+        n, e = self.link.rows_per_chip, self.config.edge_rows
+        return bool(starts.min() < lit[0] + e or starts.max() + self._bit_rows[n_bits - 1] > lit[1] - e - 2 * n)
+
     def _header_fails(self, v: np.ndarray, trial: np.ndarray, lit) -> np.ndarray:
         """Failed header checks of packets starting at ``trial`` (any shape), from the header's chips only."""
         starts = trial.reshape(-1)
         h = len(self.framing.header)
         bad = (self._soft_bits(v, starts, self._chip_grid[: 2 * h]) > 0) != self._header_true
-        if lit is not None:
+        if lit is not None and self._may_be_near_edge(starts, h, lit):
             bad &= ~self._near_edge(starts, h, lit)
         return bad.sum(axis=1).reshape(trial.shape)
 
@@ -214,7 +221,7 @@ class PacketDecoder:
         known = np.zeros(bits.shape, dtype=bool)
         known[:, :h] = bits[:, :h] != self._header_true
         known[:, h + p :] = bits[:, h + p :] != self._trailer_true
-        if lit is not None:
+        if lit is not None and self._may_be_near_edge(starts, fr.line_bits, lit):
             known &= ~self._near_edge(starts, fr.line_bits, lit)
         pos = self._stuffed
         payload = bits[:, h : h + p]
@@ -259,10 +266,11 @@ class PacketDecoder:
         # the first row of each chip (and the row after the last) at every shift, within the segment
         edges = (start + shifts - lo)[:, None] + n * np.arange(len(chips) + 1)[None, :]
         first = np.clip(np.ceil(edges), 0, size).astype(np.int64)  # (shifts, chips + 1)
-        rows = np.diff(first, axis=1)  # rows of each chip inside the segment
-        dot = (np.diff(run[first], axis=1) * chips).sum(axis=1)
-        total = (rows * chips).sum(axis=1)
-        energy = (rows * chips * chips).sum(axis=1) - total * total / size  # |template - its mean|^2
+        rows = (first[:, 1:] - first[:, :-1]).astype(np.float64)  # rows of each chip inside the segment
+        ends = run[first]
+        dot = (ends[:, 1:] - ends[:, :-1]) @ chips
+        total = rows @ chips  # chips are 0 or 1: the template's sum and its sum of squares
+        energy = total - total * total / size  # |template - its mean|^2
         den = np.sqrt(np.maximum(energy, 0.0) * float(seg @ seg))
         r = np.where(den > 0, dot / np.maximum(den, 1e-300), -1.0)
         # shifts that move no chip edge across a row give the same correlation: the first of them wins
@@ -320,7 +328,9 @@ class PacketDecoder:
         res.rejected = int((~found).sum())
         first = passed.argmax(axis=1)
         # overlapping passing candidates (both sync templates see most packets): the best one only
-        picks = sorted(((float(np.mean(np.abs(soft[k, first[k]]))), k) for k in np.flatnonzero(found)), reverse=True)
+        idx = np.flatnonzero(found)
+        strength = np.abs(soft[idx, first[idx]]).mean(axis=1)
+        picks = sorted(zip(strength.tolist(), idx.tolist()), reverse=True)
         chosen: list[int] = []
         for _, k in picks:
             if all(abs(trial[k, first[k]] - trial[c, first[c]]) >= span / 2 for c in chosen):
@@ -332,7 +342,7 @@ class PacketDecoder:
             start, sf = float(trial[k, first[k]]), soft[k, first[k]]
             # re-time on the whole decoded packet; keep it only if it still passes, no worse
             s1 = self._retime(v, start, sf)
-            if inside(s1):
+            if s1 != start and inside(s1):
                 f1, sf1 = self._decode_batch(v, np.array([s1]), lit)
                 if self._passing(f1, sf1)[0] and np.mean(np.abs(sf1[0])) >= np.mean(np.abs(sf)) - 1e-9:
                     start, sf = s1, sf1[0]

@@ -319,20 +319,30 @@ class Preprocessor:
         self._level: np.ndarray | None = None  # per-row light level in the ROI columns, averaged over frames
         self._level_frames = 0
         self._level_key: tuple | None = None
+        self._level_complete = False  # self._level holds a finite value for every row
         self._geometry: tuple | None = None  # (col0, lit, bg, profile) last fitted
         self._geometry_age = 0
 
-    def _average_level(self, level: np.ndarray, col0: int) -> tuple[np.ndarray, int]:
-        """The source's light profile averaged over recent frames (data and noise average out)."""
+    def _average_level(self, level: np.ndarray, col0: int, complete: bool = False) -> tuple[np.ndarray, int]:
+        """The source's light profile averaged over recent frames (data and noise average out).
+
+        ``complete``: the caller knows every value of ``level`` is finite.
+        """
         key = (col0, level.shape)
         if self._level is None or self._level_key != key:
             self._level, self._level_frames, self._level_key = level.copy(), 0, key
+            self._level_complete = False
         self._level_frames += 1
         a = max(1.0 / self._level_frames, 1.0 / self.config.level_memory)
+        if self._level_complete and complete:  # every row seen and finite: a plain running average
+            self._level *= 1 - a
+            self._level += a * level
+            return self._level, self._level_frames
         ok = np.isfinite(level)
         fresh = ok & ~np.isfinite(self._level)  # rows unseen so far take the new value
         self._level[fresh] = level[fresh]
         self._level[ok] = (1 - a) * self._level[ok] + a * level[ok]
+        self._level_complete = bool(np.isfinite(self._level).all())
         return self._level, self._level_frames
 
     def _search_columns(self, plane: np.ndarray) -> tuple[int, bool]:
@@ -389,7 +399,10 @@ class Preprocessor:
         hot = repair_outlier_rows(pixels, level=level)
         if hot.size:
             warnings.append(f"frame {frame.index}: {hot.size} outlying row(s) repaired (hot or dead rows): {hot[:5].tolist()}")
-        avg, n_avg = self._average_level(np.where(bad_rows, np.nan, level), col0)
+        if bad_rows.any():
+            avg, n_avg = self._average_level(np.where(bad_rows, np.nan, level), col0)
+        else:
+            avg, n_avg = self._average_level(level, col0, complete=True)
         geo = self._geometry
         reuse = (geo is not None and geo[0] == col0 and n_avg >= 4 and self._geometry_age < cfg.geometry_every
                  and not bad_rows.any())

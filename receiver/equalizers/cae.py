@@ -59,17 +59,23 @@ class CaeEqualizer:
                 valid=np.zeros(n, bool),
                 warnings=["every window is flat (no variance): nothing to equalize"],
             )
-        out = np.full((len(starts), WINDOW_ROWS), 0.5)
-        y = self.model.run((z if ok.all() else z[ok])[:, None])  # (k_ok, 1, 256, 16 or 1)
-        out[ok] = y[:, 0].mean(axis=2)
-        if not ok.all():
+        every = bool(ok.all())
+        y = self.model.run((z if every else z[ok])[:, None])  # (k_ok, 1, 256, 16 or 1)
+        # chip level per row: the mean over the output's columns (one column: itself)
+        prof = y[:, 0, :, 0] if y.shape[3] == 1 else y[:, 0] @ np.full(y.shape[3], 1.0 / y.shape[3], y.dtype)
+        if every:
+            out = prof
+        else:
+            out = np.full((len(starts), WINDOW_ROWS), 0.5, dtype=prof.dtype)
+            out[ok] = prof
+        if not every:
             warnings.append(f"{int((~ok).sum())} of {len(ok)} windows have no variance (flat, dark or saturated)")
             covered = np.zeros(n, bool)
             for s, good in zip(starts, ok):
                 if good:
                     covered[s : s + WINDOW_ROWS] = True
             valid &= covered
-        values = win.merge(out, starts, n, weights * ok[:, None])
+        values = win.merge(out, starts, n, weights if every else weights * ok[:, None])
         bad = ~np.isfinite(values)
         if bad.any():
             warnings.append(f"the model returned {int(bad.sum())} non-finite values; those rows are ignored")

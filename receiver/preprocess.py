@@ -131,11 +131,16 @@ def _box(x: np.ndarray, n: int, axis: int = 0) -> np.ndarray:
     return (take(hi) - take(lo)) / (hi - lo).reshape(shape)
 
 
-def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float) -> tuple[int, bool, float]:
+def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float,
+                 prefer: int | None = None) -> tuple[int, bool, float]:
     """First column of the best ``width``-column band in a column-subsampled linear plane.
 
     ``lin`` holds every ``stride``-th column of the frame.  Returns the band's first
     frame column, whether a modulated source was found, and its significance.
+    ``prefer``: the first column in use.  When no band is significantly modulated
+    (the brightness fallback), it is kept (returned as is) while its band is nearly
+    as bright as the brightest (90 % above the median), so noise does not move the
+    ROI around on a wide source (each move restarts the ROI's averaged light profile).
     """
     rows, cols = lin.shape
     band = max(1, width // stride)
@@ -151,11 +156,17 @@ def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float) 
     s = bandsum.std(axis=0) + 1e-30
     z = m / s * np.sqrt(bandsum.shape[0])
     best = int(np.argmax(m))  # the strongest common modulation; z says whether it is real
+    p = None if prefer is None else prefer // stride
     if z[best] >= modulation_z:
         return best * stride, True, float(z[best])
     bright = _box(lin.mean(axis=0), band, axis=0)
-    first = int(np.argmax(bright)) - band // 2
-    return max(0, first) * stride, False, float(z[best])
+    top = int(np.argmax(bright))
+    if p is not None:
+        centre = p + band // 2
+        floor = float(np.median(bright))
+        if 0 <= centre < bright.size and bright[centre] - floor >= 0.9 * (bright[top] - floor):
+            return int(prefer), False, float(z[best])
+    return max(0, top - band // 2) * stride, False, float(z[best])
 
 
 def refine_columns(lin_cols: np.ndarray, width: int) -> int:
@@ -345,7 +356,7 @@ class Preprocessor:
         self._level_complete = bool(np.isfinite(self._level).all())
         return self._level, self._level_frames
 
-    def _search_columns(self, plane: np.ndarray) -> tuple[int, bool]:
+    def _search_columns(self, plane: np.ndarray, prefer: int | None = None) -> tuple[int, bool]:
         cfg = self.config
         m = cfg.columns
         h, w = plane.shape
@@ -353,7 +364,11 @@ class Preprocessor:
         coarse = self.linearize(plane[:, ::stride])
         if plane.dtype.kind not in "ui":  # integer frames go through a lookup table: always finite
             coarse = np.nan_to_num(coarse)
-        c0, modulated, _ = find_columns(coarse, m, stride, cfg.modulation_z)
+        if prefer is not None and not 0 <= prefer <= w - m:
+            prefer = None
+        c0, modulated, _ = find_columns(coarse, m, stride, cfg.modulation_z, prefer)
+        if prefer is not None and c0 == prefer:
+            return c0, modulated  # the columns in use are still (nearly) the best: stay
         lo = max(0, c0 - 2 * stride)
         hi = min(w, c0 + m + 2 * stride)
         strip = np.nan_to_num(self.linearize(plane[:, lo:hi]))
@@ -379,7 +394,7 @@ class Preprocessor:
         every = cfg.redetect_every if (self._modulated or self._same_found >= 1) else min(5, cfg.redetect_every)
         if cfg.column_offset is None and (self._col0 is None or self._frames_since_search >= every):
             before = self._col0
-            self._col0, self._modulated = self._search_columns(plane)
+            self._col0, self._modulated = self._search_columns(plane, prefer=before)
             near = before is not None and abs(self._col0 - before) <= max(cfg.column_stride, 2)
             self._same_found = self._same_found + 1 if near else 0
             self._frames_since_search = 0

@@ -169,3 +169,16 @@ def test_paper_configuration_runs_six_windows():
     assert len(starts) == 6 and starts[0] == 0 and starts[-1] == 1036 - 256
     assert len(win.window_starts(1036, 256)) == 5  # as few as cover the rows with their overlaps
     assert len(win.window_starts(1036, 256, count=2)) == 5  # never fewer than coverage needs
+
+
+def test_brightness_fallback_keeps_the_columns_in_use_on_a_wide_source():
+    rng = np.random.default_rng(2)
+    lin = 0.05 + 0.002 * rng.standard_normal((300, 120))  # every 4th column of a 480-column frame
+    lin[:, 40:80] += 0.5  # a wide, steady (unmodulated) source: columns 160..319 of the frame
+    lin[:, 60] += 0.01  # the brightest spot, a little right of where the ROI sits
+    free, modulated, _ = P.find_columns(lin, 16, 4, 6.0)
+    assert not modulated and 160 <= free <= 320 - 16
+    kept, _, _ = P.find_columns(lin, 16, 4, 6.0, prefer=200)
+    assert kept == 200  # nearly as bright as the brightest: no move
+    moved, _, _ = P.find_columns(lin, 16, 4, 6.0, prefer=20)
+    assert moved == free  # off the source: moves to it

@@ -25,7 +25,7 @@ from receiver.bench import format_table, platform_line, run_bench, synth_frames
 from receiver.link import LinkParams
 from receiver.pipeline import FrameDecoder
 from receiver.scoring import Score, score_packets
-from receiver.simulate import SimConfig, simulate_frames
+from receiver.simulate import SimConfig, Simulator, simulate_frames
 
 REFERENCE_SCENES = ((444.0, 10.0), (444.0, 15.0), (633.0, 15.0), (161.0, 10.0), (312.0, 12.0), (520.0, 15.0))
 VARIANTS = ("cae2", "cae1d", "cae1d-int8", "cae1d-lite", "cae1d-lite-int8", "none", "mlse")
@@ -37,11 +37,13 @@ def scene_ber(exposure_us: float, snr_db: float, variants: list[str], frames: in
                     source_rows=(0.03, 0.97)).keep_columns(64)
     decoders = {v: FrameDecoder(cfg.scene(), equalizer=v) for v in variants}
     scores = {v: Score() for v in variants}
+    # a correct packet at the lit edge that the truth does not list is an extra, not a false, packet
+    sent = {"".join(map(str, p)) for p in Simulator(cfg).payloads}
     for frame, truth in simulate_frames(cfg, frames):
         for v, dec in decoders.items():
             got = [{"frame": p.frame, "row": p.row, "row_exact": p.row_exact, "data_bits": p.data_bits}
                    for p in dec.decode(frame).packets]
-            scores[v] = scores[v] + score_packets(truth, got)
+            scores[v] = scores[v] + score_packets(truth, got, payloads=sent)
     return scores
 
 

@@ -37,6 +37,10 @@ class DecodeConfig:
     edge_rows: float = 12.0  # header/trailer bits read this close to the source's edge may fail their check
     retime_span: float = 1.0  # +- rows searched when re-timing a packet
     retime_step: float = 0.1
+    # look for the header alone (besides trailer + header) everywhere, or only near the source's top
+    # edge, where the trailer before it is out of view (packets follow each other back to back);
+    # None: as the equalizer says (``Equalizer.sync_on_header_alone``; the CAEs: near the edge only)
+    header_only_everywhere: bool | None = None
 
 
 @dataclass
@@ -127,7 +131,8 @@ class PacketDecoder:
         self._nudges = np.array([0.0] + [sgn * k * 0.1 * n for k in (1, 2, 3) for sgn in (1, -1)])
 
     # -- pieces ------------------------------------------------------------
-    def _candidates(self, v: np.ndarray, lo: float = -np.inf, hi: float = np.inf) -> np.ndarray:
+    def _candidates(self, v: np.ndarray, lo: float = -np.inf, hi: float = np.inf,
+                    top: float | None = None) -> np.ndarray:
         """Fractional rows in [lo, hi] where a header's first chip may begin.
 
         The header alone also serves where the trailer before it is out of view (dark
@@ -139,15 +144,20 @@ class PacketDecoder:
         radius = max(1, int(self.link.rows_per_chip))
         cs, cs2 = _running_sums(v)
         peaks = []
-        for tpl, lead in self._templates:
+        for j, (tpl, lead) in enumerate(self._templates):
             a = int(max(0, np.floor(lo - lead) - radius))  # first lag correlated
             b = int(min(v.size - tpl.size, np.ceil(hi - lead) + radius))  # last lag correlated
+            if j == 1 and top is not None:  # the header alone: only where the trailer may be out of view
+                b = min(b, int(np.ceil(top + self._templates[0][1] + 2 * self.link.rows_per_chip)) + radius)
             if b < a:
                 continue
             seg = slice(a, b + tpl.size)
             r = _pearson_at_all_lags(v[seg], tpl, (cs[a : b + tpl.size + 1], cs2[a : b + tpl.size + 1]))
             starts = _local_maxima(r, self.config.sync_threshold, radius) + (a + lead)
-            peaks.append(starts[(starts >= lo) & (starts <= hi)])
+            keep = (starts >= lo) & (starts <= hi)
+            if j == 1 and top is not None:
+                keep &= starts <= top + self._templates[0][1] + 2 * self.link.rows_per_chip
+            peaks.append(starts[keep])
         if not peaks:
             return np.zeros(0)
         c = np.sort(np.concatenate(peaks))
@@ -301,7 +311,13 @@ class PacketDecoder:
         def inside(start):  # every chip is read from rows of the ROI
             return (start + first_pt >= 0) & (start + last_pt <= v.size - 1)
 
-        cands = self._candidates(v, -first_pt, v.size - 1 - last_pt)  # straddling the ROI's edge: not guessed
+        top = None
+        everywhere = self.config.header_only_everywhere
+        if everywhere is None:
+            everywhere = bool(getattr(eq, "sync_on_header_alone", True))
+        if not everywhere:
+            top = float(lit[0]) if lit is not None else 0.0
+        cands = self._candidates(v, -first_pt, v.size - 1 - last_pt, top)  # straddling the ROI's edge: not guessed
         if not valid.all() and cands.size:
             # a chip would be read from rows the equalizer marked unusable
             rows = self._sample_rows_batch(cands, v.size)

@@ -154,7 +154,7 @@ def test_header_check_first_and_restricted_lags_change_no_packet(equalizer, snr_
     # the plain decoder: no header pre-check, sync correlated over every lag
     plain._header_fails = lambda v, trial, lit: np.zeros(trial.shape, dtype=int)
     full = plain._candidates
-    plain._candidates = lambda v, lo=-np.inf, hi=np.inf: (lambda c: c[(c >= lo) & (c <= hi)])(full(v))
+    plain._candidates = lambda v, lo=-np.inf, hi=np.inf, top=None: (lambda c: c[(c >= lo) & (c <= hi)])(full(v, top=top))
     found = 0
     for eq, roi in rois:
         a = fast.decode(eq, roi.row0, 0, lit=roi.lit)
@@ -182,3 +182,21 @@ def test_brightness_fallback_keeps_the_columns_in_use_on_a_wide_source():
     assert kept == 200  # nearly as bright as the brightest: no move
     moved, _, _ = P.find_columns(lin, 16, 4, 6.0, prefer=20)
     assert moved == free  # off the source: moves to it
+
+
+def test_cae_output_needs_the_header_alone_only_at_the_source_top():
+    """A CAE restores the trailer before each header: sync on the header alone only near the top edge
+    (its default) finds every packet that the search everywhere finds, on 24 frames of two scenes."""
+    for exposure_us, snr_db in ((444.0, 10.0), (633.0, 15.0)):
+        cfg, rois = equalized_rois("cae", n=24, snr_db=snr_db, exposure_us=exposure_us)
+        edge_only = D.PacketDecoder(cfg.link, cfg.framing)
+        everywhere = D.PacketDecoder(cfg.link, cfg.framing, D.DecodeConfig(header_only_everywhere=True))
+        found = 0
+        for eq, roi in rois:
+            assert eq.sync_on_header_alone is False
+            a = edge_only.decode(eq, roi.row0, 0, lit=roi.lit)
+            b = everywhere.decode(eq, roi.row0, 0, lit=roi.lit)
+            assert [p.data_bits for p in a.packets] == [p.data_bits for p in b.packets]
+            assert a.candidates <= b.candidates
+            found += len(a.packets)
+        assert found >= 10

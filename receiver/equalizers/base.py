@@ -43,6 +43,9 @@ class Equalized:
     valid: np.ndarray  # bool (rows,): False where the equalizer could not produce a value
     warnings: list[str] = field(default_factory=list)
     soft: np.ndarray | None = None  # optional per-row reliability in [0, 1]
+    # whether sync should also look for the header alone away from the source's edges: needed where
+    # the output smears the trailer's two chips into the header (no or weak equalization)
+    sync_on_header_alone: bool = True
 
 
 @runtime_checkable

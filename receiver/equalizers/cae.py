@@ -81,4 +81,6 @@ class CaeEqualizer:
             warnings.append(f"the model returned {int(bad.sum())} non-finite values; those rows are ignored")
             values = np.where(bad, 0.5, values)
             valid &= ~bad
-        return Equalized(values=values.astype(np.float32), valid=valid, warnings=warnings)
+        # a CAE restores the trailer before each header: sync needs the header alone only at the
+        # source's top edge (measured on the reference scenes, docs/speed.md)
+        return Equalized(values=values.astype(np.float32), valid=valid, warnings=warnings, sync_on_header_alone=False)

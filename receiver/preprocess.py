@@ -47,7 +47,8 @@ class PreprocessConfig:
     modulation_z: float = 6.0  # significance of common row changes that counts as a modulated source
     falloff_degree: int = 4
     level_memory: int = 16  # frames over which the source's light profile is averaged
-    geometry_every: int = 4  # once the profile is averaged, lit rows and fall-off are re-fitted every N frames
+    geometry_every: int = 8  # once the profile is averaged, lit rows and fall-off are re-fitted every N frames
+    # (sooner when the source dims or goes dark in a frame); 8 frames = 0.27 s at 30 fps
     saturation_level: float = 0.995
     column_offset: int | None = None  # force the ROI's first column (skips the search)
 

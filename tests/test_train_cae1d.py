@@ -136,14 +136,14 @@ def test_shipped_cae1d_cards_record_occ_train_commands_that_match_them(card_path
     card = json.loads(card_path.read_text())
     text = json.dumps(card)
     assert "nets1d" not in text
-    if card["topology"] != "cae1d":  # the int8 models: re-made by quantising the float model
+    if card["topology"].endswith("-int8"):  # the int8 models: re-made by quantising the float model
         assert card["reproduce"].startswith("python -m trainer.quantize ")
         return
     steps = reproduce.commands(card_path)
     assert all(s[:3] == [sys.executable, "-m", "trainer.train"] for s in steps)
     cfgs = [train.config_from_args(train.build_parser().parse_args(s[3:])) for s in steps]
     last = cfgs[-1]  # the card describes the last run
-    assert all(c.topology == "cae1d" and c.threads == 1 for c in cfgs)
+    assert all(c.topology == card["topology"] and c.threads == 1 for c in cfgs)
     assert last.exposure_us == card["scene"]["exposure_us"] and last.pairs == card["data"]["pairs"]
     assert last.seed == card["data"]["seed"] and list(last.snr_db) == card["data"]["snr_db"]
     assert last.edge() == card["data"]["edge_augmentation"]["fraction"]

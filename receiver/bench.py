@@ -261,7 +261,7 @@ def available_equalizers(scene: SceneInfo, models_dir=None) -> tuple[list[str], 
     ok, notes = [], []
     for name, (_, topology) in EQUALIZERS.items():
         if name == "cae":
-            continue  # an alias (of cae1d-int8)
+            continue  # an alias (of the default CAE, EQUALIZERS['cae'])
         if topology is None or topology in have:
             ok.append(name)
         else:

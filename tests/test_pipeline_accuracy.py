@@ -43,7 +43,7 @@ def scene_444():
 
 
 @pytest.mark.skipif(not _has_model("cae2", 444.0), reason="the shipped 444 us cae2 model is missing")
-@pytest.mark.parametrize("equalizer", ["cae", "cae2"])  # the default (cae1d-int8) and the paper's two-stage CAE
+@pytest.mark.parametrize("equalizer", ["cae", "cae2"])  # the default (cae1d-lite-int8) and the paper's two-stage CAE
 def test_cae_444us_20db_ber_below_1e4_and_plain_clearly_worse(scene_444, equalizer):
     cfg, frames = scene_444
     results = {}

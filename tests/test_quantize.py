@@ -56,3 +56,25 @@ def test_quantize_file_makes_a_per_channel_qdq_model(tmp_path):
 def test_quantize_refuses_a_quantised_model(tmp_path):
     with pytest.raises(ValueError, match="only float CAE"):
         quantize.quantize_file(MODELS / "cae1d-int8_444us.onnx", tmp_path / "x.onnx", n_calib=8)
+
+
+def test_calibration_windows_cross_source_edges_like_the_receivers_windows():
+    import numpy as np
+
+    w = quantize.calibration_windows(444.0, 200)
+    assert w.shape == (200, 1, 256, 16) and w.dtype == np.float32 and np.isfinite(w).all()
+    prof = w[:, 0].mean(axis=2)  # (n, rows)
+    # an edge window: a run of dark rows (its lowest values) at the top or the bottom
+    dark = prof < prof.min(axis=1, keepdims=True) + 0.25 * (prof.max(axis=1, keepdims=True) - prof.min(axis=1, keepdims=True))
+    edge = dark[:, :8].all(axis=1) | dark[:, -8:].all(axis=1)
+    assert 0.15 < edge.mean() < 0.45  # about 30 % (runs of 1..60 rows; those of 8 or more are counted)
+    plain = quantize.calibration_windows(444.0, 200, edge_fraction=0.0)
+    d2 = plain[:, 0].mean(axis=2)
+    dark2 = d2 < d2.min(axis=1, keepdims=True) + 0.25 * (d2.max(axis=1, keepdims=True) - d2.min(axis=1, keepdims=True))
+    assert (dark2[:, :8].all(axis=1) | dark2[:, -8:].all(axis=1)).mean() < 0.1
+
+
+@pytest.mark.parametrize("name", [n for n in QUANTISED if n.startswith("cae1d")])
+def test_quantised_cards_record_edge_calibration(name):
+    card = json.loads((MODELS / f"{name}.json").read_text())
+    assert "crossing a source's edge" in card["quantization"]["calibration"]

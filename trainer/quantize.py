@@ -33,14 +33,28 @@ AGREEMENT_BAR = 0.999
 BARRED_SNRS = ("20dB", "30dB")  # where the agreement bar applies (see main)
 
 
+CALIBRATION_EDGE_FRACTION = 0.3  # share of calibration windows that cross a source's edge (as in training)
+CALIBRATION_EDGE_ROWS = 60
+
+
 def calibration_windows(exposure_us: float, n: int = 512, snr_db: tuple[float, float] = (0.0, 40.0),
-                        seed: int = 2024, row_period_us: float = 18.904, symbol_us: float = 94.5) -> np.ndarray:
-    """``n`` z-scored (n, 1, 256, 16) float32 windows of the paper's generator, camera-domain SNR over ``snr_db``."""
+                        seed: int = 2024, row_period_us: float = 18.904, symbol_us: float = 94.5,
+                        edge_fraction: float = CALIBRATION_EDGE_FRACTION,
+                        edge_rows: int = CALIBRATION_EDGE_ROWS) -> np.ndarray:
+    """``n`` z-scored (n, 1, 256, 16) float32 windows of the paper's generator, camera-domain SNR over ``snr_db``.
+
+    ``edge_fraction`` of them cross a source's edge (``trainer.data.edge_augment``: dark rows at
+    the top or bottom), as the receiver's first and last windows do: calibrated without them,
+    the activation ranges clip there and the int8 model lost packets ending near the edge.
+    """
     from .generator import generate
 
     cfg = data.make_config(exposure_us, row_period_us, symbol_us, snr_db, "camera")
     x, _ = generate(cfg, n, seed=seed)
-    return data.zscore(x)
+    z = data.zscore(x)
+    if edge_fraction > 0:
+        z, _ = data.edge_augment(z, np.random.default_rng(seed + 7), edge_fraction, edge_rows)
+    return z
 
 
 def _reader(windows: np.ndarray, input_name: str, batch: int = 32):
@@ -84,6 +98,7 @@ def quantize_file(src: str | Path, dst: str | Path, n_calib: int = 512, seed: in
     meta["quantization"] = json.dumps({"format": "QDQ", "weights": "int8 per channel" if per_channel else "int8",
                                        "activations": "int8 per tensor", "calibration": "MinMax",
                                        "calibration_windows": n_calib, "calibration_seed": seed,
+                                       "calibration_edge_fraction": CALIBRATION_EDGE_FRACTION,
                                        "float_model": src.name})
     del q.metadata_props[:]
     for k, v in meta.items():
@@ -137,7 +152,9 @@ def make_quantized(src: str | Path, dst: str | Path | None = None, n_calib: int 
     card["quantization"] = {"tool": "onnxruntime.quantization.quantize_static", "format": "QDQ",
                             "weights": "int8, per output channel", "activations": "int8, per tensor, MinMax",
                             "calibration": f"{n_calib} synthetic windows of the model's exposure, z-scored, "
-                                           f"SNR {card['data']['snr_db']} dB camera domain",
+                                           f"SNR {card['data']['snr_db']} dB camera domain, "
+                                           f"{100 * CALIBRATION_EDGE_FRACTION:.0f} % crossing a source's edge "
+                                           f"(1..{CALIBRATION_EDGE_ROWS} dark rows)",
                             "seconds": round(time.monotonic() - t0, 1)}
     card["agreement"] = {f"{s:g}dB": chip_agreement(src, dst, snr_db=s) for s in (10.0, 20.0, 30.0)}
     acc = make_models.measure_chip_accuracy(dst)

@@ -10,9 +10,9 @@ from .base import Equalized, Equalizer, RoiSignal
 
 #: name -> (description, needs an ONNX model of this topology or None)
 EQUALIZERS: dict[str, tuple[str, str | None]] = {
-    # the default: the best CAE measured (docs/speed.md): as accurate as cae2 or better on the
-    # reference scenes, 14x cheaper than the paper's configuration in the equalize stage
-    "cae": ("the default CAE: cae1d-int8 (column-combining, int8)", "cae1d-int8"),
+    # the default: the best CAE measured (docs/speed.md): more accurate than the paper's configuration
+    # on the reference scenes and about 10x cheaper per whole frame (23x in the equalize stage)
+    "cae": ("the default CAE: cae1d-lite-int8 (column-combining, one output column, int8)", "cae1d-lite-int8"),
     "cae2": ("the paper's two-stage CAE", "cae2"),
     "cae3": ("the paper's three-stage CAE", "cae3"),
     "cae1d": ("the column-combining CAE: 256x16 windows, first layer spans the columns, then 1-D", "cae1d"),

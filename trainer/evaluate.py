@@ -592,8 +592,9 @@ def write_report(out: Path, grid: Grid, meta: dict, exp_rows, snr_rows, mis_rows
         L.append("Per-frame wall time through `FrameDecoder` (median and 95th percentile), per stage, with 1 "
                  "thread and with all threads (onnxruntime intra-op threads; the numpy equalizers are measured "
                  "once). `x paper`: median time / the `paper` row's at the same thread count, measured in the same "
-                 "run: the paper's configuration is the same preprocessing plus the cae2 ONNX model on a "
-                 "(6, 1, 256, 16) batch per frame (no sync or decoding). MACs per frame are counted from the ONNX "
+                 "run (the rows take turns of 20 frames): the paper's configuration goes through the same receiver, "
+                 "the same preprocessing, the cae2 ONNX model over six 256x16 windows per frame, the same sync and "
+                 "decoding. MACs per frame are counted from the ONNX "
                  "graph (`receiver.macs`) times the windows the equalizer sends per frame. Peak memory: tracemalloc "
                  "(Python and numpy allocations, not onnxruntime's arena). Same table as `occ-rx bench`.\n")
         L.append("```\n" + speed_text + "\n```")

@@ -228,29 +228,11 @@ def paper_row(scene: SceneInfo, threads: int, n_frames: int, models_dir=None) ->
                 decoder_kwargs={"equalizer_options": {"windows": PAPER_WINDOWS}})
 
 
-def bench_equalizer(scene: SceneInfo, frames: list[Frame], equalizer: str, threads: int = 1,
-                    n_frames: int = 100, warmup: int = 3, memory_frames: int = 3,
-                    models_dir: str | Path | None = None, model: str | Path | None = None,
-                    decoder_kwargs: dict | None = None, label: str | None = None) -> SpeedResult:
-    """Decode ``n_frames`` frames (cycling ``frames``) with one equalizer; per-frame wall times."""
-    row = _Row(scene, equalizer, threads, n_frames, models_dir, model, decoder_kwargs, label)
-    measure([row], frames, n_frames, warmup, memory_frames)
-    return row.finish()
-
-
 def _model_path(name: str, models_dir) -> Path | None:
     from .models import default_models_dir
 
     p = (Path(models_dir) if models_dir else default_models_dir()) / name
     return p if p.is_file() else None
-
-
-def bench_paper(scene: SceneInfo, frames: list[Frame], threads: int = 1, n_frames: int = 100, warmup: int = 3,
-                memory_frames: int = 3, models_dir: str | Path | None = None) -> SpeedResult:
-    """:func:`paper_row` measured alone."""
-    row = paper_row(scene, threads, n_frames, models_dir)
-    measure([row], frames, n_frames, warmup, memory_frames)
-    return row.finish()
 
 
 def available_equalizers(scene: SceneInfo, models_dir=None) -> tuple[list[str], list[str]]:

@@ -39,7 +39,7 @@ class DecodeConfig:
     retime_step: float = 0.1
     # look for the header alone (besides trailer + header) everywhere, or only near the source's top
     # edge, where the trailer before it is out of view (packets follow each other back to back);
-    # None: as the equalizer says (``Equalizer.sync_on_header_alone``; the CAEs: near the edge only)
+    # None: as the equalizer says (``Equalized.sync_on_header_alone``; the CAEs: near the edge only)
     header_only_everywhere: bool | None = None
 
 
@@ -143,21 +143,19 @@ class PacketDecoder:
         """
         radius = max(1, int(self.link.rows_per_chip))
         cs, cs2 = _running_sums(v)
+        # the header alone serves only where the trailer may be out of view: starts up to this row
+        head_hi = np.inf if top is None else top + self._templates[0][1] + 2 * self.link.rows_per_chip
         peaks = []
         for j, (tpl, lead) in enumerate(self._templates):
+            last = hi if j == 0 else min(hi, head_hi)
             a = int(max(0, np.floor(lo - lead) - radius))  # first lag correlated
-            b = int(min(v.size - tpl.size, np.ceil(hi - lead) + radius))  # last lag correlated
-            if j == 1 and top is not None:  # the header alone: only where the trailer may be out of view
-                b = min(b, int(np.ceil(top + self._templates[0][1] + 2 * self.link.rows_per_chip)) + radius)
+            b = int(min(v.size - tpl.size, np.ceil(last - lead) + radius))  # last lag correlated
             if b < a:
                 continue
             seg = slice(a, b + tpl.size)
             r = _pearson_at_all_lags(v[seg], tpl, (cs[a : b + tpl.size + 1], cs2[a : b + tpl.size + 1]))
             starts = _local_maxima(r, self.config.sync_threshold, radius) + (a + lead)
-            keep = (starts >= lo) & (starts <= hi)
-            if j == 1 and top is not None:
-                keep &= starts <= top + self._templates[0][1] + 2 * self.link.rows_per_chip
-            peaks.append(starts[keep])
+            peaks.append(starts[(starts >= lo) & (starts <= last)])
         if not peaks:
             return np.zeros(0)
         c = np.sort(np.concatenate(peaks))
@@ -251,11 +249,7 @@ class PacketDecoder:
         (``framing.packet_chips(self._data(soft))``, without the round trip through the data bits)."""
         payload = (soft[self._payload] > 0).astype(np.uint8)
         payload[self._stuffed] = 1 - payload[self._stuffed - 1]
-        bits = np.concatenate([self._header_u8, payload, self._trailer_u8])
-        chips = np.empty(2 * bits.size, dtype=np.float64)
-        chips[0::2] = 1 - bits  # IEEE 802.3 Manchester (receiver.manchester)
-        chips[1::2] = bits
-        return chips
+        return manchester.encode(np.concatenate([self._header_u8, payload, self._trailer_u8])).astype(np.float64)
 
     def _retime(self, v: np.ndarray, start: float, soft: np.ndarray) -> float:
         """Sub-row start of a decoded packet: best correlation of its whole waveform with the signal.
@@ -314,7 +308,7 @@ class PacketDecoder:
         top = None
         everywhere = self.config.header_only_everywhere
         if everywhere is None:
-            everywhere = bool(getattr(eq, "sync_on_header_alone", True))
+            everywhere = eq.sync_on_header_alone
         if not everywhere:
             top = float(lit[0]) if lit is not None else 0.0
         cands = self._candidates(v, -first_pt, v.size - 1 - last_pt, top)  # straddling the ROI's edge: not guessed

@@ -99,6 +99,11 @@ class Linearizer:
             self._luts[full] = lut
         return lut
 
+    @staticmethod
+    def always_finite(dtype: np.dtype) -> bool:
+        """Whether frames of ``dtype`` come out finite by construction (integers: a table of clipped values)."""
+        return np.dtype(dtype).kind in "ui"
+
     def __call__(self, plane: np.ndarray) -> np.ndarray:
         if plane.dtype == np.uint8:
             if plane.ndim == 2:  # OpenCV's table lookup: about 3x numpy's gather on a small ROI
@@ -363,7 +368,7 @@ class Preprocessor:
         h, w = plane.shape
         stride = cfg.column_stride if w >= 16 * m else 1
         coarse = self.linearize(plane[:, ::stride])
-        if plane.dtype.kind not in "ui":  # integer frames go through a lookup table: always finite
+        if not self.linearize.always_finite(plane.dtype):
             coarse = np.nan_to_num(coarse)
         if prefer is not None and not 0 <= prefer <= w - m:
             prefer = None
@@ -403,7 +408,7 @@ class Preprocessor:
         col0 = int(min(self._col0 or 0, w - m))
 
         pixels = self.linearize(plane[:, col0 : col0 + m])
-        if plane.dtype.kind in "ui":  # a lookup table of clipped values: always finite
+        if self.linearize.always_finite(plane.dtype):
             bad_rows = np.zeros(h, dtype=bool)
         else:
             finite = np.isfinite(pixels)

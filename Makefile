@@ -23,7 +23,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m receiver.demo
+	$(BIN)/python -m receiver.tools.demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from receiver.simulate import SimConfig, Simulator, write_capture
+from receiver.tools.simulate import SimConfig, Simulator, write_capture
 from trainer.generator import GeneratorConfig, generate
 
 

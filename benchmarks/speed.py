@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/speed.py [--frames 300] [--ber-frames 150] [--variants ...] [--json FILE]
 
-Speed: ``receiver.bench`` (what ``occ-rx bench`` runs): simulated 1920x1080 sRGB
+Speed: ``receiver.tools.bench`` (what ``occ-rx bench`` runs): simulated 1920x1080 sRGB
 frames at 444 us, 20 dB, decoded by ``FrameDecoder`` with every variant and with
 the paper's configuration (cae2, float, over six 256x16 windows per frame, then the
 same sync and decoding), interleaved frame by frame so that every ratio compares
@@ -10,7 +10,7 @@ two figures taken under the same load.  One onnxruntime thread.
 
 Accuracy: the reference scenes of docs/speed.md (occ-sim, lit rows 0.03..0.97,
 64 columns, sRGB 8-bit, seed 21), each decoded by every variant and scored with
-``receiver.scoring.score_packets`` (SPEC section 1: a missed packet counts half
+``receiver.tools.scoring.score_packets`` (SPEC section 1: a missed packet counts half
 its data bits); bit counts are printed beside every BER.
 """
 
@@ -21,11 +21,11 @@ import json
 import sys
 from pathlib import Path
 
-from receiver.bench import PAPER_WINDOWS, format_table, platform_line, run_bench, synth_frames
-from receiver.link import LinkParams
+from receiver.tools.bench import PAPER_WINDOWS, format_table, platform_line, run_bench, synth_frames
+from receiver.phy.link import LinkParams
 from receiver.pipeline import FrameDecoder
-from receiver.scoring import Score, score_packets
-from receiver.simulate import SimConfig, Simulator, simulate_frames
+from receiver.tools.scoring import Score, score_packets
+from receiver.tools.simulate import SimConfig, Simulator, simulate_frames
 
 REFERENCE_SCENES = ((444.0, 10.0), (444.0, 15.0), (633.0, 15.0), (161.0, 10.0), (312.0, 12.0), (520.0, 15.0))
 VARIANTS = ("cae2", "cae1d", "cae1d-int8", "cae1d-lite", "cae1d-lite-int8", "none", "mlse")

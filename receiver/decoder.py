@@ -21,11 +21,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import exposure, manchester
-from .equalizers.base import Equalized
-from .framing import Framing, bits_to_hex, bits_to_str
-from .link import LinkParams
-from .types import Packet
+from receiver.phy import exposure, manchester
+from receiver.equalizers.base import Equalized
+from receiver.phy.framing import Framing, bits_to_hex, bits_to_str
+from receiver.phy.link import LinkParams
+from receiver.types import Packet
 
 
 @dataclass

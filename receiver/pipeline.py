@@ -11,11 +11,11 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from .decoder import DecodeConfig, PacketDecoder
-from .equalizers import make_equalizer, model_topology
-from .link import LinkParams
-from .preprocess import PreprocessConfig, Preprocessor
-from .types import Frame, Packet, SceneInfo
+from receiver.decoder import DecodeConfig, PacketDecoder
+from receiver.equalizers import make_equalizer, model_topology
+from receiver.phy.link import LinkParams
+from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
+from receiver.types import Frame, Packet, SceneInfo
 
 log = logging.getLogger("occ-rx.pipeline")
 
@@ -86,7 +86,7 @@ class FrameDecoder:
             if key not in self._equalizers:
                 self._equalizers[key] = make_equalizer(self.equalizer_name, **self.equalizer_options)
             return self._equalizers[key], None
-        from . import models
+        from receiver.equalizers import models
 
         if self.model_path is not None:
             path = self.model_path
@@ -125,7 +125,7 @@ class FrameDecoder:
 
     def _calibrated(self, roi, link: LinkParams) -> tuple[LinkParams, dict | None]:
         """Update the self-calibration (every N-th frame) and the link to decode with."""
-        from .calibration import ExposureCalibrator
+        from receiver.equalizers.calibration import ExposureCalibrator
 
         cal = self._calibrator
         if cal is None or abs(cal.declared.exposure_us - link.exposure_us) > 0.01 * link.exposure_us:

@@ -10,8 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .framing import Framing
-from .link import LinkParams
+from receiver.phy.framing import Framing
+from receiver.phy.link import LinkParams
 
 
 @dataclass(frozen=True)
@@ -69,3 +69,23 @@ class Packet:
 
     def to_json_line(self) -> str:
         return json.dumps(self.to_dict(), separators=(", ", ": ")) + "\n"
+
+
+@dataclass
+class RoiSignal:
+    pixels: np.ndarray  # float32 (rows, M): linear light, fall-off compensated
+    row0: int  # frame row of pixels[0] (stored-frame coordinates, i.e. after crop_y)
+    link: LinkParams  # timing to use (declared or calibrated)
+    valid: np.ndarray | None = None  # bool (rows,): rows carrying usable light
+    column_weights: np.ndarray | None = None  # (M,) noise-based weights for column combining, optional
+    lit: tuple[int, int] | None = None  # rows [start, stop) of pixels that the source lights (None: all)
+
+    def __post_init__(self) -> None:
+        if self.pixels.ndim != 2:
+            raise ValueError(f"RoiSignal.pixels must be 2-D (rows, columns), got shape {self.pixels.shape}")
+        if self.valid is None:
+            self.valid = np.ones(self.pixels.shape[0], dtype=bool)
+
+    @property
+    def rows(self) -> int:
+        return int(self.pixels.shape[0])

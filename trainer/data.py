@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from receiver.equalizers.windows import standardize
-from receiver.link import LinkParams
+from receiver.phy.link import LinkParams
 
 from . import generator
 from .generator import GeneratorConfig

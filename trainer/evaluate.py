@@ -1,11 +1,11 @@
 """``occ-eval``: BER against exposure and SNR, exposure mismatch, every equalizer side by side,
 and speed against error, written as a Markdown report with CSV files and PNG plots.
 
-Every scene is simulated by :mod:`receiver.simulate` and decoded by the receiver's own
+Every scene is simulated by :mod:`receiver.tools.simulate` and decoded by the receiver's own
 :class:`~receiver.pipeline.FrameDecoder` (the code ``occ-rx --replay`` runs), frame by frame, in
 memory; one scene is also written as a capture directory and decoded by a real
 ``occ-rx --replay`` process, and the report says whether both give the same packets.  Packets
-are scored against the simulator's truth with SPEC section 1's rule (``receiver.scoring``):
+are scored against the simulator's truth with SPEC section 1's rule (``receiver.tools.scoring``):
 data bits after de-stuffing, a missed packet counts half its bits, zero errors are quoted with
 the bit count and the 95 % upper bound (rule of three), and every point carries its exact
 Clopper-Pearson 95 % interval.
@@ -46,14 +46,16 @@ import numpy as np
 
 from receiver.decoder import DecodeConfig, PacketDecoder
 from receiver.equalizers import EQUALIZERS, model_topology
-from receiver.equalizers.base import Equalized, RoiSignal
-from receiver.equalizers.mlse import Channel, MlseEqualizer, combine_columns, model_rows
-from receiver.link import LinkParams
-from receiver.models import available_models
+from receiver.equalizers.base import Equalized
+from receiver.types import RoiSignal
+from receiver.equalizers.mlse import Channel, MlseEqualizer, model_rows
+from receiver.frontend.columns import combine_columns
+from receiver.phy.link import LinkParams
+from receiver.equalizers.models import available_models
 from receiver.pipeline import FrameDecoder, FrameResult
-from receiver.simulate import SimConfig, Simulator
+from receiver.tools.simulate import SimConfig, Simulator
 
-from receiver.scoring import Score, clopper_pearson, score_packets
+from receiver.tools.scoring import Score, clopper_pearson, score_packets
 
 FEC_LIMIT = 3.8e-3
 TRAINING_EXPOSURES = (161.0, 312.0, 444.0, 520.0, 633.0)
@@ -199,7 +201,7 @@ def make_decoder(m: Method, scene, sim: Simulator, models_dir=None):
     opts = None
     calibrate_every = 0
     if m.calibrate and m.equalizer == "mlse":
-        from receiver.calibration import ExposureCalibrator
+        from receiver.equalizers.calibration import ExposureCalibrator
 
         opts = {"calibrator": ExposureCalibrator(scene.link)}
     elif m.calibrate:
@@ -284,8 +286,8 @@ def plan_methods(grid: Grid, models_dir=None) -> tuple[list[Method], list[Method
 # --------------------------------------------------------------------------- the replay check
 def replay_check(grid: Grid, out_dir: Path, methods: list[Method], models_dir=None) -> dict:
     """Write one scene as a capture dir, decode it with ``occ-rx --replay`` and in memory; compare."""
-    from receiver.capture import read_truth
-    from receiver.simulate import write_capture
+    from receiver.io.capture import read_truth
+    from receiver.tools.simulate import write_capture
 
     cfg = scene_config(444.0, 15.0, grid.seed + 77)
     eq = "cae" if any(m.equalizer.startswith("cae") for m in methods) else "none"
@@ -295,7 +297,7 @@ def replay_check(grid: Grid, out_dir: Path, methods: list[Method], models_dir=No
         if models_dir:
             env["OCC_RX_MODELS"] = str(models_dir)
         t0 = time.monotonic()
-        proc = subprocess.run([sys.executable, "-m", "receiver.cli", "--replay", str(cap), "--equalizer", eq],
+        proc = subprocess.run([sys.executable, "-m", "receiver.service.cli", "--replay", str(cap), "--equalizer", eq],
                               capture_output=True, text=True, env=env, timeout=600)
         dt = time.monotonic() - t0
         truth = read_truth(cap) or {"packets": []}
@@ -317,7 +319,7 @@ def replay_check(grid: Grid, out_dir: Path, methods: list[Method], models_dir=No
 
 # --------------------------------------------------------------------------- speed
 def speed_part(grid: Grid, methods: list[Method], models_dir=None, progress=None) -> tuple[list[dict], str]:
-    from receiver.bench import format_table, platform_line, run_bench, synth_frames
+    from receiver.tools.bench import format_table, platform_line, run_bench, synth_frames
 
     scene, frames = synth_frames(444.0, 20.0, grid.speed_distinct)
     eqs = [m.equalizer for m in methods if m.equalizer in EQUALIZERS]
@@ -551,7 +553,7 @@ def write_report(out: Path, grid: Grid, meta: dict, exp_rows, snr_rows, mis_rows
     if replay:
         L.append("\n## Same path as `occ-rx --replay`\n")
         L.append(f"One scene (444 us, 15 dB, {replay['frames']} frames) written as a capture directory and decoded "
-                 f"by a `python -m receiver.cli --replay DIR --equalizer {replay['equalizer']}` process: exit code "
+                 f"by a `python -m receiver.service.cli --replay DIR --equalizer {replay['equalizer']}` process: exit code "
                  f"{replay['returncode']}, {replay['packets']} packets, {replay['score']}; the in-memory decode "
                  f"of the same frames gave {replay['in_memory_packets']} packets; identical: "
                  f"**{'yes' if replay['identical'] else 'NO'}**.")
@@ -582,7 +584,7 @@ def write_report(out: Path, grid: Grid, meta: dict, exp_rows, snr_rows, mis_rows
         ms = list(dict.fromkeys(r["method"] for r in mis_rows))
         L.append(f"\n## Exposure mismatch (true {grid.mismatch_exposure:g} us, {grid.mismatch_snr_db:g} dB)\n")
         L.append("The capture declares the exposure wrongly by the given amount; `cae-cal` (the default CAE) and "
-                 "`mlse-cal` run the exposure self-calibration (`receiver.calibration.ExposureCalibrator`; for "
+                 "`mlse-cal` run the exposure self-calibration (`receiver.equalizers.calibration.ExposureCalibrator`; for "
                  "the CAE it also picks the model). `mlse-bound` knows the truth.\n")
         L.append(md_table(mis_rows, lambda r: float(r["declared_exposure_us"]), ["declared us", "off by"],
                           lambda k: [f"{k:g}", f"{100 * (k / grid.mismatch_exposure - 1):+.0f} %"], ms))
@@ -595,7 +597,7 @@ def write_report(out: Path, grid: Grid, meta: dict, exp_rows, snr_rows, mis_rows
                  "run (the rows take turns of 20 frames): the paper's configuration goes through the same receiver, "
                  "the same preprocessing, the cae2 ONNX model over six 256x16 windows per frame, the same sync and "
                  "decoding. MACs per frame are counted from the ONNX "
-                 "graph (`receiver.macs`) times the windows the equalizer sends per frame. Peak memory: tracemalloc "
+                 "graph (`receiver.tools.macs`) times the windows the equalizer sends per frame. Peak memory: tracemalloc "
                  "(Python and numpy allocations, not onnxruntime's arena). Same table as `occ-rx bench`.\n")
         L.append("```\n" + speed_text + "\n```")
         if meta.get("speed_ber_table"):

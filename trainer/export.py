@@ -4,7 +4,7 @@ The ONNX graph takes ``input`` (N, 1, 256, 16) float32, z-scored per window,
 and gives ``output`` of the same shape: sigmoid chip levels.  The batch axis is
 dynamic.  The MLP baseline takes ``input`` (N, 1, L) (one z-scored column, any
 L) and gives ``output`` (N, 1, L).  ``metadata_props`` carry the scene and
-training facts that ``receiver.models`` reads back (all values are strings;
+training facts that ``receiver.equalizers.models`` reads back (all values are strings;
 ``card`` holds the whole card as JSON).
 
     python -m trainer.export build/train/cae2_444us.pt models/cae2_444us.onnx

@@ -6,7 +6,7 @@ sampled every Ts -> min-max normalised -> compressed by 0.5 -> repeated over the
 columns -> AWGN.  The target image is the same chips seen with the shortest
 exposure the tick allows (one tick), without normalisation, compression or noise.
 
-The moving average is :func:`receiver.exposure.integrate_rows` evaluated at whole
+The moving average is :func:`receiver.phy.exposure.integrate_rows` evaluated at whole
 ticks, which is exactly the tick-domain moving average.
 """
 
@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from receiver import exposure
-from receiver.link import LinkParams
+from receiver.phy import exposure
+from receiver.phy.link import LinkParams
 
 SNR_DOMAINS = ("normalised", "camera")
 

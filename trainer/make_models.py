@@ -32,7 +32,7 @@ import numpy as np
 
 from . import data
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[1]
 MODELS = REPO / "models"
 WORK = REPO / "build" / "train"
 EXPOSURES_US = (161.0, 312.0, 444.0, 520.0, 633.0)
@@ -94,7 +94,7 @@ def measure_chip_accuracy(model_path: str | Path, n_chips: int = CHECK_CHIPS, sn
     decided from the mean output over its central rows (``data.chip_decisions``).
     For the MLP the window's column mean is run as one column.
     """
-    from receiver.models import load_onnx
+    from receiver.equalizers.models import load_onnx
 
     m = load_onnx(model_path, threads=threads)
     info = m.info

@@ -8,7 +8,7 @@ autoencoder is the paper's layout (Conv/ReLU/MaxPool encoder, Conv/ReLU/
 UpSampling decoder, 1-filter sigmoid head) with row-only kernels (k x 1) and
 row-only pooling (2 x 1).  The head's (N, 1, 256, 1) output is broadcast back
 to (N, 1, 256, 16) inside the graph, so the model keeps the shipped-model
-contract of ``receiver.models`` (input and output (N, 1, 256, 16)) and the CAE
+contract of ``receiver.equalizers.models`` (input and output (N, 1, 256, 16)) and the CAE
 equalizer runs it unchanged.
 
 It costs about 5.4 M multiply-accumulates per window against the two-stage

@@ -78,7 +78,7 @@ def quantize_file(src: str | Path, dst: str | Path, n_calib: int = 512, seed: in
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from receiver.models import read_info
+    from receiver.equalizers.models import read_info
 
     src, dst = Path(src), Path(dst)
     info = read_info(src)
@@ -114,7 +114,7 @@ def chip_agreement(float_path: str | Path, quant_path: str | Path, n_chips: int 
 
     Returns chips compared, how many decisions agree, and each model's errors against the truth.
     """
-    from receiver.models import load_onnx
+    from receiver.equalizers.models import load_onnx
 
     fm, qm = load_onnx(float_path), load_onnx(quant_path)
     cfg = data.make_config(fm.info.exposure_us, fm.info.row_period_us, fm.info.symbol_us, (snr_db, snr_db), "camera")

@@ -6,7 +6,9 @@ here and a line to ``EQUALIZERS``, nothing else in the receiver changes.
 
 from __future__ import annotations
 
-from .base import Equalized, Equalizer, RoiSignal
+from receiver.equalizers.base import Equalized, Equalizer
+
+from receiver.types import RoiSignal
 
 #: name -> (description, needs an ONNX model of this topology or None)
 EQUALIZERS: dict[str, tuple[str, str | None]] = {
@@ -39,18 +41,18 @@ def make_equalizer(name: str, model=None, **options) -> Equalizer:
         if model is None:
             raise ValueError(f"equalizer {name!r} needs a {topology} model")
         if topology == "mlp":
-            from .mlp import MlpEqualizer
+            from receiver.equalizers.mlp import MlpEqualizer
 
             return MlpEqualizer(model, **options)
-        from .cae import CaeEqualizer
+        from receiver.equalizers.cae import CaeEqualizer
 
         return CaeEqualizer(model, **options)
     if name == "none":
-        from .plain import PlainEqualizer
+        from receiver.equalizers.plain import PlainEqualizer
 
         return PlainEqualizer()
     if name == "mlse":
-        from .mlse import MlseEqualizer
+        from receiver.equalizers.mlse import MlseEqualizer
 
         return MlseEqualizer(**options)
     raise AssertionError(name)

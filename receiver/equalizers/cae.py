@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import windows as win
-from .base import Equalized, RoiSignal
+from receiver.equalizers import windows as win
+from receiver.equalizers.base import Equalized
+from receiver.types import RoiSignal
 
 WINDOW_ROWS = 256
 WINDOW_COLS = 16
@@ -22,7 +23,7 @@ class CaeEqualizer:
     name = "cae"
 
     def __init__(self, model, windows: int | None = None):
-        """``model``: a :class:`receiver.models.OnnxModel` (anything with ``.run`` and ``.info``).
+        """``model``: a :class:`receiver.equalizers.models.OnnxModel` (anything with ``.run`` and ``.info``).
 
         ``windows``: run exactly this many windows per frame (the paper's configuration is six
         per 1080-row frame); default: as few as cover the ROI's rows with their overlaps.

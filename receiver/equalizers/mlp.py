@@ -2,7 +2,7 @@
 
 The ROI's valid rows are z-scored as one 2-D block (as training z-scores a
 tall window), averaged over the columns into one column, and the ONNX MLP
-(``receiver.models``, topology ``"mlp"``, input (N, 1, L)) slides its
+(``receiver.equalizers.models``, topology ``"mlp"``, input (N, 1, L)) slides its
 500-row dense network one row at a time down that column.  Rows near the ROI's
 ends see zero padding (the z-scored mean) where the column runs out.
 """
@@ -11,14 +11,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import Equalized, RoiSignal
+from receiver.equalizers.base import Equalized
+
+from receiver.types import RoiSignal
 
 
 class MlpEqualizer:
     name = "mlp"
 
     def __init__(self, model):
-        """``model``: a :class:`receiver.models.OnnxModel` of topology ``"mlp"``."""
+        """``model``: a :class:`receiver.equalizers.models.OnnxModel` of topology ``"mlp"``."""
         if getattr(model.info, "topology", None) != "mlp":
             raise ValueError(f"the MLP equalizer needs an mlp model, got {model.info.topology!r}")
         self.model = model

@@ -2,13 +2,13 @@
 
 Each row of a rolling-shutter frame records the mean of the LED waveform over
 its exposure window ``[i*Ts, i*Ts + t_exp)`` (paper Eq. 1-3, implemented once in
-:mod:`receiver.exposure`).  With the row period, exposure and chip time known,
+:mod:`receiver.phy.exposure`).  With the row period, exposure and chip time known,
 the frame is a short, known ISI channel over Manchester chips plus white noise,
 and the Viterbi algorithm over *data bits* is the optimal sequence detector:
 
     y_i = gain * sum_k W[i, k] * chip_k + offset + noise_i
 
-``W`` is :func:`receiver.exposure.overlap_matrix` (exact overlap of row ``i``'s
+``W`` is :func:`receiver.phy.exposure.overlap_matrix` (exact overlap of row ``i``'s
 window with chip ``k``, at sub-row timing).  A row's window touches at most
 ``K`` consecutive bits; the trellis state is the last ``K - 1`` bits (2**(K-1)
 states: 2, 4, 8, 16, 32 for ESR 1.7, 3.3, 4.7, 6.7, 10), every row is charged to
@@ -41,8 +41,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .. import exposure as expo
-from .base import Equalized, RoiSignal
+from receiver.phy import exposure as expo
+from receiver.equalizers.base import Equalized
+from receiver.frontend.columns import combine_columns
+from receiver.types import RoiSignal
 
 __all__ = [
     "Channel",
@@ -54,7 +56,6 @@ __all__ = [
     "branch_metrics",
     "viterbi",
     "max_log_bcjr",
-    "combine_columns",
     "model_rows",
 ]
 
@@ -149,53 +150,6 @@ class MlseResult:
 # --------------------------------------------------------------------------------------
 # column combining
 # --------------------------------------------------------------------------------------
-def combine_columns(pixels: np.ndarray, valid: np.ndarray | None = None,
-                    weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Noise-weighted combination of the ROI's columns into one row signal.
-
-    Each column is modelled as ``a_m * z + b_m + noise_m`` (one common waveform
-    ``z``).  The rank-1 fit gives ``a_m`` (its leading singular vector) and its
-    residual, a high-pass of everything the columns do not share, gives each
-    column's noise variance ``s_m``; the maximum-ratio weights ``a_m / s_m`` are
-    normalised so that the combined signal keeps the scale of an average
-    column.  Given ``weights`` they are used as they are (normalised to sum 1).
-
-    Returns (signal (rows,), weights (M,)).
-    """
-    x = np.asarray(pixels, dtype=np.float64)
-    rows, m = x.shape
-    v = np.ones(rows, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
-    if weights is not None:
-        w = np.asarray(weights, dtype=np.float64).ravel()
-        if w.size != m or not np.all(np.isfinite(w)) or abs(w.sum()) < _TINY:
-            raise ValueError(f"column_weights must be {m} finite numbers with a non-zero sum")
-        w = w / w.sum()
-        return x @ w, w
-    if m == 1 or v.sum() < 8:
-        w = np.full(m, 1.0 / m)
-        return x @ w, w
-    xv = x[v]
-    mu = xv.mean(axis=0)
-    xc = xv - mu
-    # leading right singular vector of the centred columns = the common waveform's per-column gain
-    _, sv, vt = np.linalg.svd(xc, full_matrices=False)
-    a = vt[0]
-    if a.sum() < 0:
-        a = -a
-    z = xc @ a
-    resid = xc - np.outer(z, a)
-    s = resid.var(axis=0) * m / max(m - 1, 1)
-    floor = max(float(np.median(s)) * 1e-3, _TINY)
-    s = np.maximum(s, floor)
-    if not np.all(np.isfinite(a)) or np.any(a <= 0) or sv[0] <= _TINY:
-        w = np.full(m, 1.0 / m)
-        return x @ w, w
-    # scale so that sum_m w_m a_m equals the mean column gain: the signal keeps a column's units
-    w = a / s
-    w = w * (a.mean() / max(float(w @ a), _TINY))
-    return x @ w, w
-
-
 # --------------------------------------------------------------------------------------
 # the trellis: which rows charge which bit, and their exact overlap weights
 # --------------------------------------------------------------------------------------
@@ -391,7 +345,7 @@ class MlseEqualizer:
             every field, e.g. from a simulator's truth, to get the known-channel
             bound; give only ``exposure_rows``/``chip_period_rows`` to override
             the RoiSignal's link.
-        calibrator: optional :class:`receiver.calibration.ExposureCalibrator`;
+        calibrator: optional :class:`receiver.equalizers.calibration.ExposureCalibrator`;
             when given, every ROI first updates it and is detected with its
             current estimates.
     """

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import windows as win
-from .base import Equalized, RoiSignal
+from receiver.equalizers import windows as win
+from receiver.equalizers.base import Equalized
+from receiver.types import RoiSignal
 
 
 class PlainEqualizer:

@@ -74,7 +74,7 @@ def standardize(x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     """Each window (all axes but the first) to mean 0, std 1, float32; a flat window becomes 0.
 
     The one definition of the CAE's input normalisation: training (``trainer.data.zscore``),
-    ``receiver.models`` and the equalizers all call it.
+    ``receiver.equalizers.models`` and the equalizers all call it.
     """
     return _standardized(x, eps)[0]
 

@@ -1,0 +1,471 @@
+"""Preprocessing: from a camera frame to the linear-light ROI the equalizers need.
+
+Steps, each a small function:
+
+1. pick the colour plane that carries the signal;
+2. subtract the black level and invert the camera's gamma (sRGB, power law,
+   linear) through a lookup table, so values are linear light in 0..1;
+3. find the source's columns: the ``M`` adjacent columns whose row-to-row
+   changes agree best (the bands are common to every column of the source,
+   noise is not), with the brightest band as the fallback when nothing is
+   modulated; the search runs on every fourth column only and its result is
+   kept for later frames;
+4. find the lit rows in those columns (the source's image), to sub-chip
+   precision at both edges;
+5. compensate the vertical fall-off of the source's light by dividing by a
+   smooth (polynomial) fit of the local mean level.
+
+Only the ROI columns of a frame are ever converted to float at full height.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from receiver.types import RoiSignal
+from receiver.phy.gamma import check_gamma, decode_gamma
+from receiver.phy.link import LinkParams
+from receiver.types import Frame, SceneInfo
+
+CHANNELS = {"red": 0, "green": 1, "blue": 2}
+
+
+class PreprocessError(ValueError):
+    """A frame that cannot be preprocessed at all (wrong shape or type)."""
+
+
+@dataclass
+class PreprocessConfig:
+    columns: int = 16  # M, the CAE's input width
+    column_stride: int = 4  # column subsampling of the ROI search
+    redetect_every: int = 30  # frames between two column searches
+    min_contrast: float = 0.01  # lit minus background, linear light, below which there is no source
+    modulation_z: float = 6.0  # significance of common row changes that counts as a modulated source
+    falloff_degree: int = 4
+    level_memory: int = 16  # frames over which the source's light profile is averaged
+    geometry_every: int = 8  # once the profile is averaged, lit rows and fall-off are re-fitted every N frames
+    # (sooner when the source dims or goes dark in a frame); 8 frames = 0.27 s at 30 fps
+    saturation_level: float = 0.995
+    column_offset: int | None = None  # force the ROI's first column (skips the search)
+
+
+@dataclass
+class PreprocessResult:
+    roi: RoiSignal | None
+    col0: int | None = None
+    lit: tuple[int, int] | None = None  # frame rows [start, stop)
+    warnings: list[str] = field(default_factory=list)
+    modulated: bool = False
+
+
+# -- 1-2: plane and linearisation -----------------------------------------
+
+def select_plane(image: np.ndarray, channel: str) -> np.ndarray:
+    """The 2-D plane that carries the signal (a view when possible)."""
+    if image.ndim == 2:
+        return image
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise PreprocessError(f"frame must be H x W or H x W x 3, got shape {image.shape}")
+    if channel == "gray":
+        return image[..., :3].mean(axis=2, dtype=np.float32).astype(image.dtype, copy=False)
+    if channel not in CHANNELS:
+        raise PreprocessError(f"unknown channel {channel!r} (red, green, blue or gray)")
+    return image[..., CHANNELS[channel]]
+
+
+class Linearizer:
+    """Black level + inverse gamma, through a lookup table for integer frames."""
+
+    def __init__(self, scene: SceneInfo):
+        self.gamma = scene.gamma
+        self.black = float(scene.black_level)
+        self.bit_depth = int(scene.bit_depth)
+        self._luts: dict[int, np.ndarray] = {}
+        try:
+            check_gamma(self.gamma)  # now, not at the first frame
+        except ValueError as exc:
+            raise PreprocessError(str(exc)) from None
+
+    def _lut(self, full: int) -> np.ndarray:
+        lut = self._luts.get(full)
+        if lut is None:
+            codes = np.arange(full + 1, dtype=np.float64)
+            span = max(full - self.black, 1e-9)
+            lut = decode_gamma((codes - self.black) / span, self.gamma).astype(np.float32)
+            self._luts[full] = lut
+        return lut
+
+    @staticmethod
+    def always_finite(dtype: np.dtype) -> bool:
+        """Whether frames of ``dtype`` come out finite by construction (integers: a table of clipped values)."""
+        return np.dtype(dtype).kind in "ui"
+
+    def __call__(self, plane: np.ndarray) -> np.ndarray:
+        if plane.dtype == np.uint8:
+            if plane.ndim == 2:  # OpenCV's table lookup: about 3x numpy's gather on a small ROI
+                return cv2.LUT(np.ascontiguousarray(plane), self._lut(255))
+            return self._lut(255).take(plane)
+        if plane.dtype == np.uint16:
+            full = 65535 if self.bit_depth > 16 or self.bit_depth <= 8 else (1 << self.bit_depth) - 1
+            return self._lut(full).take(np.minimum(plane, full))
+        if plane.dtype.kind == "f":
+            p = plane.astype(np.float32, copy=False)
+            black = self.black if self.black < 1 else 0.0
+            lin = decode_gamma((p - black) / (1 - black), self.gamma).astype(np.float32)
+            return np.where(np.isfinite(p), lin, np.nan).astype(np.float32)
+        raise PreprocessError(f"unsupported frame dtype {plane.dtype} (uint8, uint16 or float)")
+
+
+# -- 3: columns ----------------------------------------------------------
+
+def _box(x: np.ndarray, n: int, axis: int = 0) -> np.ndarray:
+    """Centred moving average of odd-ish length ``n`` with edge-normalised ends."""
+    n = max(1, int(n))
+    if n == 1:
+        return x.astype(np.float64)
+    c = np.cumsum(np.insert(x.astype(np.float64), 0, 0.0, axis=axis), axis=axis)
+    size = x.shape[axis]
+    lo = np.clip(np.arange(size) - n // 2, 0, size)
+    hi = np.clip(np.arange(size) + (n - n // 2), 0, size)
+    take = lambda idx: np.take(c, idx, axis=axis)  # noqa: E731
+    shape = [1] * x.ndim
+    shape[axis] = size
+    return (take(hi) - take(lo)) / (hi - lo).reshape(shape)
+
+
+def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float,
+                 prefer: int | None = None) -> tuple[int, bool, float]:
+    """First column of the best ``width``-column band in a column-subsampled linear plane.
+
+    ``lin`` holds every ``stride``-th column of the frame.  Returns the band's first
+    frame column, whether a modulated source was found, and its significance.
+    ``prefer``: the first column in use.  When no band is significantly modulated
+    (the brightness fallback), it is kept (returned as is) while its band is nearly
+    as bright as the brightest (90 % above the median), so noise does not move the
+    ROI around on a wide source (each move restarts the ROI's averaged light profile).
+    """
+    rows, cols = lin.shape
+    band = max(1, width // stride)
+    if cols < 2:
+        return 0, False, 0.0
+    d = np.diff(lin, axis=0)
+    prod = d[:, :-1] * d[:, 1:]  # common row changes of neighbouring sampled columns
+    k = min(band, prod.shape[1])
+    bandsum = prod[:, : prod.shape[1] - k + 1].copy()  # (rows-1, n_bands): sums of k neighbouring products
+    for j in range(1, k):
+        bandsum += prod[:, j : prod.shape[1] - k + 1 + j]
+    m = bandsum.mean(axis=0)
+    s = bandsum.std(axis=0) + 1e-30
+    z = m / s * np.sqrt(bandsum.shape[0])
+    best = int(np.argmax(m))  # the strongest common modulation; z says whether it is real
+    p = None if prefer is None else prefer // stride
+    if z[best] >= modulation_z:
+        return best * stride, True, float(z[best])
+    bright = _box(lin.mean(axis=0), band, axis=0)
+    top = int(np.argmax(bright))
+    if p is not None:
+        centre = p + band // 2
+        floor = float(np.median(bright))
+        if 0 <= centre < bright.size and bright[centre] - floor >= 0.9 * (bright[top] - floor):
+            return int(prefer), False, float(z[best])
+    return max(0, top - band // 2) * stride, False, float(z[best])
+
+
+def refine_columns(lin_cols: np.ndarray, width: int) -> int:
+    """Best ``width``-column band inside a full-resolution strip (offset within the strip)."""
+    d = np.diff(lin_cols, axis=0)
+    prod = (d[:, :-1] * d[:, 1:]).mean(axis=0)
+    if prod.size < width - 1 or not np.any(prod > 0):
+        bright = lin_cols.mean(axis=0)
+        c = np.convolve(bright, np.ones(width), mode="valid")
+        return int(np.argmax(c))
+    c = np.convolve(prod, np.ones(width - 1), mode="valid")
+    return int(np.argmax(c))
+
+
+def percentiles(x: np.ndarray, qs) -> list[float]:
+    """``np.percentile(x, q)`` (linear interpolation) for each ``q`` of ``qs``, by partial sorting."""
+    x = np.asarray(x, dtype=np.float64).ravel()
+    n = x.size
+    pos = [(n - 1) * float(q) / 100.0 for q in qs]
+    idx = sorted({int(np.floor(p)) for p in pos} | {min(n - 1, int(np.floor(p)) + 1) for p in pos})
+    part = np.partition(x, idx)
+    out = []
+    for p in pos:
+        i = int(np.floor(p))
+        j = min(n - 1, i + 1)
+        out.append(float(part[i] + (p - i) * (part[j] - part[i])))
+    return out
+
+
+def running_median5(x: np.ndarray) -> np.ndarray:
+    """Median of each 5-sample neighbourhood (the ends repeat the edge samples), exact.
+
+    A selection network of minima and maxima over five shifted views: the same
+    values as ``np.median`` over a sliding window, without sorting every window.
+    """
+    p = np.pad(x, 2, mode="edge")
+    a, b, c, d, e = (p[i : i + x.size] for i in range(5))
+    lo_ab, hi_ab = np.minimum(a, b), np.maximum(a, b)
+    lo_cd, hi_cd = np.minimum(c, d), np.maximum(c, d)
+    f = np.maximum(lo_ab, lo_cd)  # the 2nd..4th smallest of a..d lie between f and g
+    g = np.minimum(hi_ab, hi_cd)
+    lo, hi = np.minimum(f, g), np.maximum(f, g)
+    return np.maximum(lo, np.minimum(e, hi))  # median of (e, f, g)
+
+
+def row_means(pixels: np.ndarray) -> np.ndarray:
+    """Mean of each row of a (rows, M) float plane (a matrix-vector product: one fast pass)."""
+    return pixels @ np.full(pixels.shape[1], 1.0 / pixels.shape[1], dtype=pixels.dtype)
+
+
+def repair_outlier_rows(pixels: np.ndarray, k: float = 8.0, level: np.ndarray | None = None) -> np.ndarray:
+    """Indices of rows that jump far out of their neighbourhood (hot or dead rows); repaired in place.
+
+    ``level``: the rows' means, if already known (their repaired rows are updated too).
+
+    A 5-row running median keeps the chip steps of the signal (a chip spans about
+    5 rows or more) but not a single-row spike; a row whose mean departs from it by
+    more than ``k`` robust standard deviations is replaced by its neighbours' mean.
+    """
+    if level is None:
+        level = row_means(pixels)
+    n = level.size
+    if n < 7:
+        return np.zeros(0, dtype=int)
+    med = running_median5(level)
+    dev = level - med
+    # the 90th percentile of |dev|: robust to a few spikes, and not zero where the
+    # running median equals most rows (monotone stretches of a smooth signal)
+    scale = percentiles(np.abs(dev), [90])[0] / 1.645 + 1e-6 * max(float(np.abs(med).max()), 1e-12)
+    bad = np.flatnonzero(np.abs(dev) > k * scale + 0.05 * np.abs(med))
+    if bad.size > max(3, n // 50):  # many "outliers": that is the signal, not defects
+        return np.zeros(0, dtype=int)
+    for r in bad:
+        lo, hi = max(0, r - 1), min(n - 1, r + 1)
+        neighbours = [i for i in (lo, hi) if i != r and i not in bad]
+        if neighbours:
+            pixels[r] = pixels[neighbours].mean(axis=0)
+            level[r] = pixels[r].mean()
+    return bad
+
+
+# -- 4-5: lit rows and fall-off --------------------------------------------
+
+def find_lit_rows(
+    level: np.ndarray, rows_per_chip: float, min_contrast: float, box_chips: float = 8.0
+) -> tuple[int, int] | None:
+    """Rows [start, stop) lit by the source, from the per-row mean of the ROI columns.
+
+    The mean over 8 chips is nearly data-independent for Manchester chips (a
+    shorter box will do on a level averaged over frames); an edge of the source
+    shows up there as a ramp whose midpoint is the edge itself.
+    """
+    box = max(3, int(round(box_chips * rows_per_chip)))
+    sm = _box(np.nan_to_num(level), box)
+    bg, pk = percentiles(sm, [1, 99])
+    if not pk - bg >= min_contrast:
+        return None
+    lit = sm > bg + 0.25 * (pk - bg)
+    if not lit.any():
+        return None
+    # longest run
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], lit.astype(np.int8), [0]])))
+    starts, stops = edges[0::2], edges[1::2]
+    i = int(np.argmax(stops - starts))
+    a, b = int(starts[i]), int(stops[i])
+    n = len(level)
+    # refine each edge on the unsmoothed level: the first and last rows clearly above the background
+    raw = np.nan_to_num(level, nan=bg)
+    inner = percentiles(raw[a:b], [50])[0]
+    thr = bg + 0.3 * (inner - bg)
+    reach = 3 * box
+    top = np.flatnonzero(raw[max(0, a - reach) : min(n, a + reach)] > thr)
+    if top.size:
+        a = max(0, a - reach) + int(top[0])
+    lo = max(0, b - reach)
+    bottom = np.flatnonzero(raw[lo : min(n, b + reach)] > thr)
+    if bottom.size:
+        b = lo + int(bottom[-1]) + 1
+    return (a, b) if b - a > 2 * box else None
+
+
+@functools.lru_cache(maxsize=16)
+def _polyfit_operator(n: int, box: int, deg: int) -> tuple[np.ndarray, np.ndarray, slice]:
+    """(V, P, core): ``V @ (P @ y[core])`` is the least-squares polynomial of degree ``deg`` fitted
+    to ``y[core]`` (x from -1 to 1 over the ``n`` rows), evaluated at every row.  Fixed per ROI
+    height, so cached."""
+    x = np.linspace(-1.0, 1.0, n)
+    # ignore the ramps at the ends, where the box average mixes in dark rows
+    core = slice(box // 2, n - box // 2) if n > 2 * box else slice(None)
+    vander = np.polynomial.polynomial.polyvander(x, deg)
+    pinv = np.linalg.pinv(vander[core])
+    vander.setflags(write=False)
+    pinv.setflags(write=False)
+    return vander, pinv, core
+
+
+def falloff_profile(level: np.ndarray, rows_per_chip: float, degree: int) -> np.ndarray:
+    """Smooth per-row light level (polynomial fit of the 8-chip mean), strictly positive."""
+    box = max(3, int(round(8 * rows_per_chip)))
+    sm = _box(level, box)
+    deg = int(min(degree, max(0, len(level) // (4 * box))))
+    vander, pinv, core = _polyfit_operator(len(level), box, deg)
+    fit = vander @ (pinv @ sm[core])
+    floor = 0.2 * max(float(np.max(fit)), 1e-6)
+    return np.maximum(fit, floor)
+
+
+# -- the stage ---------------------------------------------------------------
+
+class Preprocessor:
+    """Turns frames into :class:`RoiSignal` for the equalizers; keeps the ROI between frames."""
+
+    def __init__(self, scene: SceneInfo, config: PreprocessConfig | None = None):
+        self.scene = scene
+        self.config = config or PreprocessConfig()
+        self.linearize = Linearizer(scene)
+        self._col0: int | None = self.config.column_offset
+        self._modulated = False
+        self._frames_since_search = 0
+        self._same_found = 0  # consecutive searches that found the columns already in use
+        self._level: np.ndarray | None = None  # per-row light level in the ROI columns, averaged over frames
+        self._level_frames = 0
+        self._level_key: tuple | None = None
+        self._level_complete = False  # self._level holds a finite value for every row
+        self._geometry: tuple | None = None  # (col0, lit, bg, profile) last fitted
+        self._geometry_age = 0
+
+    def _average_level(self, level: np.ndarray, col0: int, complete: bool = False) -> tuple[np.ndarray, int]:
+        """The source's light profile averaged over recent frames (data and noise average out).
+
+        ``complete``: the caller knows every value of ``level`` is finite.
+        """
+        key = (col0, level.shape)
+        if self._level is None or self._level_key != key:
+            self._level, self._level_frames, self._level_key = level.copy(), 0, key
+            self._level_complete = False
+        self._level_frames += 1
+        a = max(1.0 / self._level_frames, 1.0 / self.config.level_memory)
+        if self._level_complete and complete:  # every row seen and finite: a plain running average
+            self._level *= 1 - a
+            self._level += a * level
+            return self._level, self._level_frames
+        ok = np.isfinite(level)
+        fresh = ok & ~np.isfinite(self._level)  # rows unseen so far take the new value
+        self._level[fresh] = level[fresh]
+        self._level[ok] = (1 - a) * self._level[ok] + a * level[ok]
+        self._level_complete = bool(np.isfinite(self._level).all())
+        return self._level, self._level_frames
+
+    def _search_columns(self, plane: np.ndarray, prefer: int | None = None) -> tuple[int, bool]:
+        cfg = self.config
+        m = cfg.columns
+        h, w = plane.shape
+        stride = cfg.column_stride if w >= 16 * m else 1
+        coarse = self.linearize(plane[:, ::stride])
+        if not self.linearize.always_finite(plane.dtype):
+            coarse = np.nan_to_num(coarse)
+        if prefer is not None and not 0 <= prefer <= w - m:
+            prefer = None
+        c0, modulated, _ = find_columns(coarse, m, stride, cfg.modulation_z, prefer)
+        if prefer is not None and c0 == prefer:
+            return c0, modulated  # the columns in use are still (nearly) the best: stay
+        lo = max(0, c0 - 2 * stride)
+        hi = min(w, c0 + m + 2 * stride)
+        strip = np.nan_to_num(self.linearize(plane[:, lo:hi]))
+        if strip.shape[1] > m:
+            c0 = lo + refine_columns(strip, m)
+        return int(min(max(c0, 0), w - m)), modulated
+
+    def process(self, frame: Frame, link: LinkParams | None = None) -> PreprocessResult:
+        cfg = self.config
+        link = link or self.scene.link
+        plane = select_plane(frame.image, self.scene.channel)
+        if plane.ndim != 2:
+            raise PreprocessError(f"frame {frame.index}: expected a 2-D plane, got shape {plane.shape}")
+        h, w = plane.shape
+        m = cfg.columns
+        warnings: list[str] = []
+        if w < m or h < 2:
+            return PreprocessResult(None, warnings=[f"frame {frame.index}: {w}x{h} is too small for a {m}-column ROI"])
+
+        # search again every ``redetect_every`` frames; sooner (every 5) while no source is established
+        # (a modulated one, or the same columns found twice running), since a source may appear, but
+        # not every frame: the search is the costly step
+        every = cfg.redetect_every if (self._modulated or self._same_found >= 1) else min(5, cfg.redetect_every)
+        if cfg.column_offset is None and (self._col0 is None or self._frames_since_search >= every):
+            before = self._col0
+            self._col0, self._modulated = self._search_columns(plane, prefer=before)
+            near = before is not None and abs(self._col0 - before) <= max(cfg.column_stride, 2)
+            self._same_found = self._same_found + 1 if near else 0
+            self._frames_since_search = 0
+        self._frames_since_search += 1
+        col0 = int(min(self._col0 or 0, w - m))
+
+        pixels = self.linearize(plane[:, col0 : col0 + m])
+        if self.linearize.always_finite(plane.dtype):
+            bad_rows = np.zeros(h, dtype=bool)
+        else:
+            finite = np.isfinite(pixels)
+            bad_rows = ~finite.all(axis=1)
+        if bad_rows.any():
+            warnings.append(f"frame {frame.index}: {int(bad_rows.sum())} rows hold NaN or inf; they are ignored")
+            pixels = np.where(finite, pixels, 0.0).astype(np.float32)
+        level = row_means(pixels)
+        hot = repair_outlier_rows(pixels, level=level)
+        if hot.size:
+            warnings.append(f"frame {frame.index}: {hot.size} outlying row(s) repaired (hot or dead rows): {hot[:5].tolist()}")
+        if bad_rows.any():
+            avg, n_avg = self._average_level(np.where(bad_rows, np.nan, level), col0)
+        else:
+            avg, n_avg = self._average_level(level, col0, complete=True)
+        geo = self._geometry
+        reuse = (geo is not None and geo[0] == col0 and n_avg >= 4 and self._geometry_age < cfg.geometry_every
+                 and not bad_rows.any())
+        if reuse:
+            _, lit, bg, profile = geo
+            ref = float(np.mean(avg[lit[0] : lit[1]])) - bg
+            if float(np.mean(level[lit[0] : lit[1]])) - bg < 0.5 * ref:
+                reuse = False  # the source dimmed or went dark: fit again
+        if reuse:
+            self._geometry_age += 1
+        else:
+            lit = find_lit_rows(avg, link.rows_per_chip, cfg.min_contrast, box_chips=8.0 if n_avg < 4 else 2.0)
+            if lit is not None and n_avg > 1 and find_lit_rows(level, link.rows_per_chip, cfg.min_contrast) is None:
+                lit = None  # the source went dark in this frame
+            self._geometry = None
+        if lit is None:
+            warnings.append(f"frame {frame.index}: no lit source found in columns {col0}..{col0 + m - 1}")
+            self._modulated = False
+            self._same_found = 0
+            return PreprocessResult(None, col0=col0, warnings=warnings)
+        # widen by two chips on each side: the source's edge rows may have shown only dark chips
+        # lately, and a packet ending in dark chips must not be cut off (a dark chip reads as 0 either way)
+        pad = int(np.ceil(2 * link.rows_per_chip))
+        a, b = max(0, lit[0] - pad), min(h, lit[1] + pad)
+        roi_pixels = pixels[a:b]
+        valid = ~bad_rows[a:b]
+        sat = np.count_nonzero(roi_pixels >= cfg.saturation_level) / max(roi_pixels.size, 1)
+        if sat > 0.01:
+            warnings.append(f"frame {frame.index}: {100 * sat:.0f} % of the source's pixels are saturated")
+        if not reuse:
+            lvl = avg[a:b].astype(np.float64) if n_avg >= 4 else level[a:b].astype(np.float64)
+            known = np.isfinite(lvl) & valid
+            if not known.all():
+                idx = np.arange(b - a)
+                lvl[~known] = np.interp(idx[~known], idx[known], lvl[known]) if known.any() else 0.0
+            bg = percentiles(avg[np.isfinite(avg)], [1])[0] if np.isfinite(avg).any() else 0.0
+            bg = min(bg, 0.9 * float(np.min(lvl))) if lvl.size else bg
+            profile = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree)
+            self._geometry, self._geometry_age = (col0, lit, bg, profile), 0
+        comp = roi_pixels - np.float32(bg)
+        comp /= profile.astype(np.float32)[:, None]
+        if not valid.all():
+            comp[~valid] = 1.0
+        roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=(lit[0] - a, lit[1] - a))
+        return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated)

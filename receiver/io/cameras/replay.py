@@ -1,0 +1,88 @@
+"""Replay a capture directory (SPEC section 2) as if it were a camera."""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+from receiver.io.capture import CaptureError, open_capture
+from receiver.types import Frame, SceneInfo
+from receiver.io.cameras.base import BadFrame, Camera, CameraUnavailable, EndOfStream
+
+
+class ReplayCamera(Camera):
+    """Frames of a capture directory, in order.
+
+    Args:
+        directory: the capture directory.
+        pace: deliver frames at the capture's frame rate (as a live camera would); the
+            source then counts as live, so frames the decoder cannot keep up with are dropped
+            and counted.  Without it frames come as fast as the decoder takes them.
+        adjust: ``adjust(scene) -> scene`` applies command-line overrides (link, framing, ...)
+            to the scene read from ``capture.json``.
+    """
+
+    name = "replay"
+
+    def __init__(self, directory, pace: bool = False,
+                 adjust: Callable[[SceneInfo], SceneInfo] | None = None) -> None:
+        super().__init__()
+        self.directory = directory
+        self.pace = bool(pace)
+        self.live = self.pace
+        self.adjust = adjust
+        self._exposure_override: float | None = None
+        self._capture = None
+        self._scene: SceneInfo | None = None
+        self._next = 0
+        self._t0: float | None = None
+
+    @property
+    def scene(self) -> SceneInfo:
+        if self._scene is None:
+            raise RuntimeError("ReplayCamera.scene is known after start()")
+        return self._scene
+
+    def start(self) -> None:
+        try:
+            self._capture = open_capture(self.directory)
+        except CaptureError as e:
+            raise CameraUnavailable(str(e)) from e
+        declared = self._capture.scene
+        scene = self.adjust(declared) if self.adjust else declared
+        self._scene = scene
+        ex = scene.link.exposure_us
+        self._exposure_override = ex if ex != declared.link.exposure_us else None
+        self._next = 0
+        self._t0 = None
+        if len(self._capture) == 0:
+            self.warn(f"{self.directory}: the capture holds no frames")
+
+    def __len__(self) -> int:
+        return len(self._capture) if self._capture is not None else 0
+
+    def read(self, timeout: float = 2.0) -> Frame:
+        cap = self._capture
+        if cap is None:
+            raise RuntimeError("ReplayCamera.read() before start()")
+        i = self._next
+        if i >= len(cap):
+            raise EndOfStream()
+        self._next += 1
+        if self.pace:
+            t_frame = (cap.timestamp_ns(i) - cap.timestamp_ns(0)) / 1e9
+            if self._t0 is None:
+                self._t0 = time.monotonic() - t_frame
+            delay = self._t0 + t_frame - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        try:
+            frame = cap.read_frame(i)
+        except CaptureError as e:
+            raise BadFrame(str(e), index=i) from e
+        if self._exposure_override is not None:
+            frame.exposure_us = self._exposure_override  # an override beats the declared exposure
+        return frame
+
+    def stop(self) -> None:
+        self._capture = None

@@ -1,0 +1,475 @@
+"""Capture directories (SPEC section 2): the reader behind ``occ-rx --replay`` and the writer
+behind ``--record`` and ``occ-sim``.
+
+A capture directory holds ``capture.json`` (required), the frames (PNG 8/16-bit gray or colour,
+or NPY ``H x W`` / ``H x W x 3`` RGB in uint8, uint16 or float32) and optionally ``truth.json``.
+
+Every malformed input raises :class:`CaptureError` whose message starts with the file it is
+about and says what is wrong.  Iterating a :class:`Capture` yields the error object in place of
+a bad frame and goes on, so a replay reports a corrupt frame and keeps every good one.
+
+``capture.json`` keys (unknown keys are ignored):
+
+==================  ========  ==========================================================
+key                 required  value
+==================  ========  ==========================================================
+width, height       yes       positive integers: the stored frames' size
+row_period_us       yes       row period ``Ts`` (µs)
+exposure_us         yes       exposure the camera reported (µs)
+symbol_us           yes       chip time (µs)
+format              no        ``"occ-capture/1"``
+fps                 no        frame rate, default 30
+gamma               no        ``"srgb"`` (default), ``"linear"`` or a positive number ``g``
+black_level         no        in the frames' own units, default 0
+bit_depth           no        1..16, default 8 (uint8 frames up to 8, uint16 above)
+channel             no        ``red``/``green``/``blue``/``gray``, default ``green``
+crop_x, crop_y      no        where the stored frames sit in the sensor, default 0
+framing             no        packet format, default the paper's
+frames              no        list of file names; default ``*.png`` + ``*.npy`` in name order
+timestamps_ns       no        one integer per frame; default ``round(i * 1e9 / fps)``
+==================  ========  ==========================================================
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from receiver.phy.framing import Framing, FramingError
+from receiver.phy.link import LinkError, LinkParams
+from receiver.types import Frame, SceneInfo
+
+FORMAT = "occ-capture/1"
+CAPTURE_JSON = "capture.json"
+TRUTH_JSON = "truth.json"
+CHANNELS = ("red", "green", "blue", "gray")
+FRAME_SUFFIXES = (".png", ".npy")
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"IEND\xaeB`\x82"
+REQUIRED_KEYS = ("width", "height", "row_period_us", "exposure_us", "symbol_us")
+
+
+class CaptureError(Exception):
+    """A capture directory, one of its files or one of its frames is malformed.
+
+    The message always starts with the file concerned; ``path`` holds it too.
+    """
+
+    def __init__(self, path: str | os.PathLike, problem: str):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+# --------------------------------------------------------------------------- capture.json
+def _number(d: dict, key: str, path: Path, default: Any = None, *, positive: bool = False,
+            nonneg: bool = False) -> float:
+    if key not in d:
+        if default is None:
+            raise CaptureError(path, f"missing required key {key!r}")
+        return default
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise CaptureError(path, f"{key!r} must be a number, got {v!r}")
+    if not math.isfinite(v):
+        raise CaptureError(path, f"{key!r} must be finite, got {v!r}")
+    if positive and v <= 0:
+        raise CaptureError(path, f"{key!r} must be positive, got {v!r}")
+    if nonneg and v < 0:
+        raise CaptureError(path, f"{key!r} must not be negative, got {v!r}")
+    return float(v)
+
+
+def _integer(d: dict, key: str, path: Path, default: int | None = None, *, minimum: int = 0) -> int:
+    if key not in d:
+        if default is None:
+            raise CaptureError(path, f"missing required key {key!r}")
+        return default
+    v = d[key]
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise CaptureError(path, f"{key!r} must be an integer, got {v!r}")
+    if v < minimum:
+        raise CaptureError(path, f"{key!r} must be at least {minimum}, got {v!r}")
+    return v
+
+
+def _gamma(d: dict, path: Path) -> str | float:
+    g = d.get("gamma", "srgb")
+    if isinstance(g, str):
+        if g.lower() == "srgb":
+            return "srgb"
+        if g.lower() == "linear":
+            return 1.0
+        raise CaptureError(path, f"unknown gamma {g!r} (expected \"srgb\", \"linear\" or a positive number)")
+    if isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g) or g <= 0:
+        raise CaptureError(path, f"gamma must be \"srgb\" or a positive number, got {g!r}")
+    return float(g)
+
+
+def scene_from_dict(d: dict, path: str | os.PathLike = CAPTURE_JSON) -> SceneInfo:
+    """Validate a ``capture.json`` object and build the :class:`SceneInfo` it describes."""
+    path = Path(path)
+    if not isinstance(d, dict):
+        raise CaptureError(path, f"must hold a JSON object, got {type(d).__name__}")
+    fmt = d.get("format", FORMAT)
+    if not isinstance(fmt, str) or fmt.split("/")[0] != "occ-capture" or fmt.split("/")[-1] != "1":
+        raise CaptureError(path, f"unsupported format {fmt!r} (this reader reads {FORMAT!r})")
+    for key in REQUIRED_KEYS:
+        if key not in d:
+            raise CaptureError(path, f"missing required key {key!r}")
+    width = _integer(d, "width", path, minimum=1)
+    height = _integer(d, "height", path, minimum=1)
+    ts = _number(d, "row_period_us", path, positive=True)
+    exp = _number(d, "exposure_us", path, positive=True)
+    sym = _number(d, "symbol_us", path, positive=True)
+    try:
+        link = LinkParams(row_period_us=ts, exposure_us=exp, symbol_us=sym)
+    except LinkError as e:
+        raise CaptureError(path, f"invalid link parameters: {e}") from None
+    fps = _number(d, "fps", path, 30.0, positive=True)
+    black = _number(d, "black_level", path, 0.0, nonneg=True)
+    bit_depth = _integer(d, "bit_depth", path, 8, minimum=1)
+    if bit_depth > 16:
+        raise CaptureError(path, f"'bit_depth' must be between 1 and 16, got {bit_depth}")
+    channel = d.get("channel", "green")
+    if channel not in CHANNELS:
+        raise CaptureError(path, f"unknown channel {channel!r} (expected one of {', '.join(CHANNELS)})")
+    crop_x = _integer(d, "crop_x", path, 0)
+    crop_y = _integer(d, "crop_y", path, 0)
+    framing = Framing()
+    if "framing" in d:
+        try:
+            framing = Framing.from_dict(d["framing"])
+        except (FramingError, TypeError) as e:
+            raise CaptureError(path, f"invalid 'framing': {e}") from None
+    return SceneInfo(link=link, width=width, height=height, fps=fps, gamma=_gamma(d, path),
+                     black_level=black, bit_depth=bit_depth, channel=channel, crop_x=crop_x,
+                     crop_y=crop_y, framing=framing)
+
+
+def scene_to_dict(scene: SceneInfo) -> dict:
+    """The ``capture.json`` keys that describe ``scene`` (without ``frames``/``timestamps_ns``)."""
+    return {
+        "format": FORMAT,
+        "width": scene.width,
+        "height": scene.height,
+        **scene.link.to_dict(),
+        "fps": scene.fps,
+        "gamma": scene.gamma,
+        "black_level": scene.black_level,
+        "bit_depth": scene.bit_depth,
+        "channel": scene.channel,
+        "crop_x": scene.crop_x,
+        "crop_y": scene.crop_y,
+        "framing": scene.framing.to_dict(),
+    }
+
+
+def _load_json(path: Path) -> Any:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CaptureError(path, "file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise CaptureError(path, f"cannot read: {e}") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise CaptureError(path, f"invalid JSON: {e}") from None
+
+
+def read_capture_json(path: str | os.PathLike) -> tuple[SceneInfo, dict]:
+    """Read and validate ``capture.json`` (a file, or a directory holding one)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / CAPTURE_JSON
+    if not path.exists():
+        raise CaptureError(path, "missing capture.json (every capture directory needs one, SPEC section 2)")
+    raw = _load_json(path)
+    return scene_from_dict(raw, path), raw
+
+
+# --------------------------------------------------------------------------- frame files
+def _read_png(path: Path) -> np.ndarray:
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise CaptureError(path, f"cannot read frame: {e}") from None
+    if not data.startswith(_PNG_SIGNATURE):
+        raise CaptureError(path, "not a PNG file (bad signature)")
+    if _PNG_IEND not in data[-32:]:
+        raise CaptureError(path, "truncated PNG (no IEND chunk at the end)")
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise CaptureError(path, "unreadable PNG (decoder failed: corrupt data)")
+    if img.ndim == 3:
+        if img.shape[2] == 4:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+        elif img.shape[2] == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        elif img.shape[2] == 1:
+            img = img[:, :, 0]
+        else:
+            raise CaptureError(path, f"PNG with {img.shape[2]} channels is not supported")
+    return img
+
+
+def _read_npy(path: Path) -> np.ndarray:
+    try:
+        img = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise CaptureError(path, "frame file not found") from None
+    except (ValueError, OSError, EOFError) as e:
+        raise CaptureError(path, f"unreadable or truncated NPY: {e}") from None
+    if not isinstance(img, np.ndarray):
+        raise CaptureError(path, "NPY file does not hold one array")
+    return img
+
+
+def load_frame_file(path: str | os.PathLike) -> np.ndarray:
+    """Load one frame file: PNG (8/16-bit, gray or colour in RGB order) or NPY, validated.
+
+    Returns ``H x W`` or ``H x W x 3`` (RGB) in uint8, uint16 or float32; float frames never
+    hold NaN or inf.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise CaptureError(path, "frame file not found")
+    suffix = path.suffix.lower()
+    if suffix == ".png":
+        img = _read_png(path)
+    elif suffix == ".npy":
+        img = _read_npy(path)
+    else:
+        raise CaptureError(path, f"unsupported frame file type {suffix!r} (expected .png or .npy)")
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
+        raise CaptureError(path, f"wrong frame shape {img.shape}: expected H x W or H x W x 3 (RGB)")
+    if img.dtype not in (np.uint8, np.uint16, np.float32):
+        raise CaptureError(path, f"wrong dtype {img.dtype}: frames must be uint8, uint16 or float32")
+    if img.dtype == np.float32 and not np.isfinite(img).all():
+        bad = int(np.size(img) - np.count_nonzero(np.isfinite(img)))
+        raise CaptureError(path, f"float frame holds {bad} NaN or inf value(s)")
+    return img
+
+
+def check_frame(img: np.ndarray, scene: SceneInfo, path: str | os.PathLike) -> None:
+    """Check a frame against the scene: size (width/height) and dtype (bit_depth)."""
+    h, w = img.shape[:2]
+    if (w, h) != (scene.width, scene.height):
+        raise CaptureError(path, f"wrong size {w}x{h}: capture.json says width={scene.width}, "
+                                 f"height={scene.height}")
+    if img.dtype == np.uint8 and scene.bit_depth > 8:
+        raise CaptureError(path, f"wrong dtype uint8 for bit_depth={scene.bit_depth} (expected uint16)")
+    if img.dtype == np.uint16 and scene.bit_depth <= 8:
+        raise CaptureError(path, f"wrong dtype uint16 for bit_depth={scene.bit_depth} (expected uint8)")
+    # Planes are not checked against ``channel``: a single-plane frame is the signal whatever the
+    # channel says, and the preprocessor reduces colour frames with channel "gray".
+
+
+# --------------------------------------------------------------------------- reader
+class Capture:
+    """A capture directory opened for reading (use :func:`open_capture`)."""
+
+    def __init__(self, directory: str | os.PathLike):
+        self.directory = Path(directory)
+        if not self.directory.is_dir():
+            raise CaptureError(self.directory, "capture directory not found")
+        json_path = self.directory / CAPTURE_JSON
+        self.scene, self.raw = read_capture_json(json_path)
+        self.frame_names: list[str] = self._frame_names(json_path)
+        self.timestamps_ns: list[int] | None = self._timestamps(json_path)
+
+    def _frame_names(self, json_path: Path) -> list[str]:
+        if "frames" not in self.raw:
+            return sorted(p.name for p in self.directory.iterdir()
+                          if p.is_file() and p.suffix.lower() in FRAME_SUFFIXES)
+        names = self.raw["frames"]
+        if not isinstance(names, list):
+            raise CaptureError(json_path, f"'frames' must be a list of file names, got {type(names).__name__}")
+        for n in names:
+            if not isinstance(n, str) or not n:
+                raise CaptureError(json_path, f"'frames' must hold file names, got {n!r}")
+            if os.path.isabs(n) or ".." in Path(n).parts:
+                raise CaptureError(json_path, f"frame name {n!r} must be relative to the capture directory")
+            if Path(n).suffix.lower() not in FRAME_SUFFIXES:
+                raise CaptureError(json_path, f"frame {n!r} is neither .png nor .npy")
+        return list(names)
+
+    def _timestamps(self, json_path: Path) -> list[int] | None:
+        if "timestamps_ns" not in self.raw or self.raw["timestamps_ns"] is None:
+            return None
+        ts = self.raw["timestamps_ns"]
+        if not isinstance(ts, list) or any(isinstance(t, bool) or not isinstance(t, int) for t in ts):
+            raise CaptureError(json_path, "'timestamps_ns' must be a list of integers")
+        if len(ts) != len(self.frame_names):
+            raise CaptureError(json_path, f"wrong number of timestamps: {len(ts)} 'timestamps_ns' for "
+                                          f"{len(self.frame_names)} frames")
+        return list(ts)
+
+    def __len__(self) -> int:
+        return len(self.frame_names)
+
+    def timestamp_ns(self, i: int) -> int:
+        if self.timestamps_ns is not None:
+            return self.timestamps_ns[i]
+        return int(round(i * 1e9 / self.scene.fps))
+
+    def read_frame(self, i: int) -> Frame:
+        """Frame ``i``; raises :class:`CaptureError` naming the file for a bad one."""
+        name = self.frame_names[i]
+        path = self.directory / name
+        if not path.exists():
+            raise CaptureError(path, "frame listed in capture.json but missing")
+        img = load_frame_file(path)
+        check_frame(img, self.scene, path)
+        return Frame(image=img, index=i, timestamp_ns=self.timestamp_ns(i),
+                     exposure_us=self.scene.link.exposure_us, source=str(path))
+
+    def __iter__(self) -> Iterator[Frame | CaptureError]:
+        for i in range(len(self)):
+            try:
+                yield self.read_frame(i)
+            except CaptureError as e:
+                yield e
+
+    def truth(self) -> dict | None:
+        return read_truth(self.directory)
+
+
+def open_capture(directory: str | os.PathLike) -> Capture:
+    """Open a capture directory; raises :class:`CaptureError` if ``capture.json`` is bad."""
+    return Capture(directory)
+
+
+# --------------------------------------------------------------------------- writer
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+class CaptureWriter:
+    """Write frames and ``capture.json`` into a directory (``--record``, ``occ-sim``).
+
+    ``capture.json`` is rewritten every ``flush_every`` frames and on :meth:`close`, so a
+    recording cut short still replays.  Use as a context manager.
+    """
+
+    def __init__(self, directory: str | os.PathLike, scene: SceneInfo, fmt: str = "png",
+                 extra: dict | None = None, flush_every: int = 30):
+        if fmt not in ("png", "npy"):
+            raise ValueError(f"fmt must be 'png' or 'npy', got {fmt!r}")
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.scene = scene
+        self.fmt = fmt
+        self.extra = dict(extra or {})
+        self.flush_every = max(1, int(flush_every))
+        self.frame_names: list[str] = []
+        self.timestamps_ns: list[int | None] = []
+        self.closed = False
+
+    def write(self, frame: Frame | np.ndarray) -> Path:
+        if self.closed:
+            raise ValueError("CaptureWriter is closed")
+        if isinstance(frame, Frame):
+            img, ts = frame.image, frame.timestamp_ns
+        else:
+            img, ts = np.asarray(frame), None
+        name = f"frame_{len(self.frame_names):06d}.{self.fmt}"
+        path = self.directory / name
+        if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
+            raise CaptureError(path, f"cannot write a frame of shape {img.shape} (need H x W or H x W x 3)")
+        check_frame(img, self.scene, path)
+        if self.fmt == "png":
+            if img.dtype not in (np.uint8, np.uint16):
+                raise CaptureError(path, f"PNG frames must be uint8 or uint16, got {img.dtype} (use fmt='npy')")
+            out = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
+            # fast deflate level + RLE: noisy frames barely compress, and this is 2x faster than level 1
+            params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+            if not cv2.imwrite(str(path), out, params):
+                raise CaptureError(path, "cv2 failed to write the PNG")
+        else:
+            if img.dtype not in (np.uint8, np.uint16, np.float32):
+                raise CaptureError(path, f"NPY frames must be uint8, uint16 or float32, got {img.dtype}")
+            np.save(path, np.ascontiguousarray(img), allow_pickle=False)
+        self.frame_names.append(name)
+        self.timestamps_ns.append(None if ts is None else int(ts))
+        if len(self.frame_names) % self.flush_every == 0:
+            self.flush()
+        return path
+
+    def capture_dict(self) -> dict:
+        d = scene_to_dict(self.scene)
+        d["frames"] = list(self.frame_names)
+        if self.timestamps_ns and all(t is not None for t in self.timestamps_ns):
+            d["timestamps_ns"] = list(self.timestamps_ns)
+        for k, v in self.extra.items():
+            d.setdefault(k, v)
+        return d
+
+    def flush(self) -> None:
+        _write_json_atomic(self.directory / CAPTURE_JSON, self.capture_dict())
+
+    def close(self) -> None:
+        if not self.closed:
+            self.flush()
+            self.closed = True
+
+    def __enter__(self) -> "CaptureWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------- truth.json
+def write_truth(directory: str | os.PathLike, truth: dict) -> Path:
+    """Write ``truth.json`` (SPEC section 2) into ``directory``."""
+    path = Path(directory) / TRUTH_JSON
+    _write_json_atomic(path, truth)
+    return path
+
+
+def read_truth(directory: str | os.PathLike) -> dict | None:
+    """``truth.json`` of a capture directory, validated; ``None`` if there is none."""
+    path = Path(directory)
+    if path.is_dir():
+        path = path / TRUTH_JSON
+    if not path.exists():
+        return None
+    truth = _load_json(path)
+    if not isinstance(truth, dict):
+        raise CaptureError(path, "must hold a JSON object")
+    packets = truth.get("packets")
+    if not isinstance(packets, list):
+        raise CaptureError(path, "missing or invalid 'packets' list")
+    for i, p in enumerate(packets):
+        if not isinstance(p, dict):
+            raise CaptureError(path, f"packet {i} is not an object")
+        for key in ("frame", "row", "data_bits"):
+            if key not in p:
+                raise CaptureError(path, f"packet {i} lacks {key!r}")
+        if not isinstance(p["data_bits"], str) or set(p["data_bits"]) - {"0", "1"}:
+            raise CaptureError(path, f"packet {i}: 'data_bits' must be a string of 0 and 1")
+        if isinstance(p["frame"], bool) or not isinstance(p["frame"], int):
+            raise CaptureError(path, f"packet {i}: 'frame' must be an integer")
+        if isinstance(p["row"], bool) or not isinstance(p["row"], (int, float)) or not math.isfinite(p["row"]):
+            raise CaptureError(path, f"packet {i}: 'row' must be a finite number")
+    if "framing" in truth:
+        try:
+            Framing.from_dict(truth["framing"])
+        except (FramingError, TypeError) as e:
+            raise CaptureError(path, f"invalid 'framing': {e}") from None
+    return truth

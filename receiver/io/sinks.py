@@ -1,0 +1,262 @@
+"""Where decoded packets go: standard output and a serial port.
+
+Every sink has ``publish(packet)`` (never blocks the decoder for long), ``close(timeout)``
+and ``info()``.  :class:`SerialSink` writes from its own thread: packets wait in a
+bounded queue while the port is missing, the port is reopened with back-off, nothing
+is lost within the queue's capacity, and every packet dropped beyond it is counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+from collections import deque
+from typing import Callable, Protocol, TextIO
+
+from receiver.io import kiss
+
+log = logging.getLogger("occ-rx.sinks")
+
+SERIAL_FORMATS = ("jsonl", "kiss")
+
+
+class SinkError(RuntimeError):
+    pass
+
+
+def packet_line(packet) -> str:
+    """The SPEC section 3 JSON line of a packet (``\\n``-terminated)."""
+    return packet.to_json_line()
+
+
+def encode_packet(packet, fmt: str) -> bytes:
+    """The bytes a packet becomes on a serial port.
+
+    ``jsonl``: the JSON line, UTF-8.  ``kiss``: one KISS data frame (port 0) whose payload
+    is the packet's data bits as bytes, MSB first, zero-padded to whole bytes (``data_hex``).
+    """
+    if fmt == "jsonl":
+        return packet_line(packet).encode("utf-8")
+    if fmt == "kiss":
+        return kiss.encode(bytes.fromhex(packet.data_hex))
+    raise SinkError(f"unknown serial format {fmt!r} (choose from {', '.join(SERIAL_FORMATS)})")
+
+
+class Sink(Protocol):
+    name: str
+
+    def publish(self, packet) -> None: ...
+
+    def close(self, timeout: float = 5.0) -> None: ...
+
+    def info(self) -> str: ...
+
+
+class StdoutSink:
+    """JSON lines to a text stream (standard output by default), flushed per packet."""
+
+    name = "stdout"
+
+    def __init__(self, stream: TextIO | None = None) -> None:
+        self.stream = stream if stream is not None else sys.stdout
+        self.written = 0
+        self.broken = False
+
+    def publish(self, packet) -> None:
+        if self.broken:
+            return
+        try:
+            self.stream.write(packet_line(packet))
+            self.stream.flush()
+            self.written += 1
+        except BrokenPipeError:
+            self.broken = True
+            log.warning("standard output was closed by its reader; no more packets go there")
+
+    def close(self, timeout: float = 5.0) -> None:
+        if not self.broken:
+            try:
+                self.stream.flush()
+            except (BrokenPipeError, ValueError):
+                pass
+
+    def info(self) -> str:
+        return f"stdout {self.written}"
+
+
+def _default_opener(port: str, baudrate: int, write_timeout: float):
+    import serial  # pyserial
+
+    return serial.serial_for_url(port, baudrate=baudrate, write_timeout=write_timeout, timeout=0)
+
+
+class SerialSink:
+    """Publish packets on a serial port from a writer thread.
+
+    Args:
+        port: device path (``/dev/ttyAMA0``, ``/dev/ttyUSB0``) or any pyserial URL.
+        baudrate: line speed.
+        fmt: ``"jsonl"`` or ``"kiss"`` (see :func:`encode_packet`).
+        capacity: packets that may wait (the one being written included); beyond it the
+            oldest waiting packet is dropped and counted in :attr:`dropped`.
+        write_timeout: seconds a write may take before the port counts as failed.
+        backoff_initial, backoff_max: reopen delays, doubling from the first to the second.
+        opener: ``opener() -> serial-like`` with ``write``/``close`` (default: pyserial).
+    """
+
+    name = "serial"
+
+    def __init__(self, port: str, baudrate: int = 115200, fmt: str = "jsonl", capacity: int = 1024,
+                 write_timeout: float = 2.0, backoff_initial: float = 0.5, backoff_max: float = 10.0,
+                 opener: Callable[[], object] | None = None) -> None:
+        if fmt not in SERIAL_FORMATS:
+            raise SinkError(f"unknown serial format {fmt!r} (choose from {', '.join(SERIAL_FORMATS)})")
+        if capacity < 1:
+            raise SinkError(f"serial queue capacity must be at least 1, got {capacity}")
+        self.port_name = port
+        self.fmt = fmt
+        self.capacity = int(capacity)
+        self.backoff_initial = float(backoff_initial)
+        self.backoff_max = float(backoff_max)
+        self._opener = opener or (lambda: _default_opener(port, baudrate, write_timeout))
+        self._queue: deque[bytes] = deque()
+        self._inflight: bytes | None = None
+        self._cond = threading.Condition()
+        self._closing = False
+        self._deadline = float("inf")
+        self._port = None
+        self._need_separator = False
+        self.sent = 0
+        self.dropped = 0
+        self.lost_at_exit = 0
+        self.reconnects = 0
+        self.failures = 0
+        self.connected = False
+        self._down_since: float | None = None
+        self._thread = threading.Thread(target=self._run, name="serial-sink", daemon=True)
+        self._thread.start()
+
+    # -- producer side (decoder thread) ---------------------------------------
+    @property
+    def pending(self) -> int:
+        with self._cond:
+            return len(self._queue) + (self._inflight is not None)
+
+    def publish(self, packet) -> None:
+        self.publish_bytes(encode_packet(packet, self.fmt))
+
+    def publish_bytes(self, data: bytes) -> None:
+        with self._cond:
+            if self._closing:
+                self.lost_at_exit += 1
+                return
+            pending = len(self._queue) + (self._inflight is not None)
+            if pending >= self.capacity:
+                self.dropped += 1
+                if self._queue:
+                    self._queue.popleft()  # the oldest waiting packet gives way to the newest
+                    self._queue.append(data)
+                n = self.dropped
+            else:
+                self._queue.append(data)
+                n = 0
+            self._cond.notify_all()
+        if n and (n <= 10 or n % 100 == 0):
+            log.warning("serial %s: queue full (%d packets), dropped the oldest; %d dropped so far",
+                        self.port_name, self.capacity, n)
+
+    # -- writer thread -------------------------------------------------------
+    def _sleep(self, seconds: float) -> None:
+        with self._cond:
+            end = min(time.monotonic() + seconds, self._deadline)
+            while not (self._closing and time.monotonic() >= self._deadline):
+                left = end - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(left)
+
+    def _close_port(self) -> None:
+        if self._port is not None:
+            try:
+                self._port.close()
+            except Exception:  # a vanished device may fail to close; it is gone anyway
+                pass
+        self._port = None
+        self.connected = False
+
+    def _went_down(self, what: str, err: Exception) -> None:
+        self.failures += 1
+        if self._down_since is None:
+            self._down_since = time.monotonic()
+            log.warning("serial %s: %s failed (%s); packets wait in the queue (capacity %d) while "
+                        "it is reopened", self.port_name, what, err, self.capacity)
+        else:
+            log.debug("serial %s: %s failed again (%s)", self.port_name, what, err)
+
+    def _run(self) -> None:
+        backoff = self.backoff_initial
+        while True:
+            with self._cond:
+                while not self._closing and self._inflight is None and not self._queue:
+                    self._cond.wait()
+                if self._closing and (time.monotonic() >= self._deadline
+                                      or (self._inflight is None and not self._queue)):
+                    break
+                if self._inflight is None:
+                    self._inflight = self._queue.popleft()
+                data = self._inflight
+            if self._port is None:
+                try:
+                    self._port = self._opener()
+                    self.connected = True
+                    if self._down_since is not None:
+                        self.reconnects += 1
+                        log.info("serial %s: reopened after %.1f s; %d packets waiting",
+                                 self.port_name, time.monotonic() - self._down_since, self.pending)
+                except Exception as e:  # SerialException, OSError, ValueError from pyserial
+                    self._went_down("open", e)
+                    self._sleep(backoff)
+                    backoff = min(backoff * 2, self.backoff_max)
+                    continue
+            try:
+                if self._need_separator:
+                    # a failed write may have left half a line on the wire: end it first
+                    self._port.write(b"\n")
+                    self._need_separator = False
+                self._port.write(data)
+            except Exception as e:  # SerialException, SerialTimeoutException, OSError
+                self._close_port()
+                self._need_separator = self.fmt == "jsonl"
+                self._went_down("write", e)
+                self._sleep(backoff)
+                backoff = min(backoff * 2, self.backoff_max)
+                continue
+            with self._cond:
+                self._inflight = None
+                self.sent += 1
+            self._down_since = None
+            backoff = self.backoff_initial
+        with self._cond:
+            self.lost_at_exit += len(self._queue) + (self._inflight is not None)
+            self._queue.clear()
+            self._inflight = None
+        self._close_port()
+
+    # -- shutdown ------------------------------------------------------------
+    def close(self, timeout: float = 5.0) -> None:
+        """Write what is queued for at most ``timeout`` seconds, then stop."""
+        with self._cond:
+            self._closing = True
+            self._deadline = time.monotonic() + max(0.0, timeout)
+            self._cond.notify_all()
+        self._thread.join(timeout + 2.0)
+        if self.lost_at_exit:
+            log.warning("serial %s: %d packets could not be written before the %.1f s flush limit",
+                        self.port_name, self.lost_at_exit, timeout)
+
+    def info(self) -> str:
+        state = "up" if self.connected else "down"
+        return (f"serial {state} sent {self.sent} queued {self.pending} dropped {self.dropped}"
+                + (f" reconnects {self.reconnects}" if self.reconnects else ""))

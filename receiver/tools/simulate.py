@@ -1,0 +1,651 @@
+"""Full-frame rolling-shutter capture simulator (``occ-sim OUT_DIR``).
+
+numpy + cv2 only, so ``occ-rx bench`` can synthesise frames on a Pi without torch.
+
+The scene
+    A transmitter cycles a list of packets back to back (random payloads from the seed, or
+    given ones), optionally with its clock off by ``tx_ppm``.  Frame ``k`` starts at ``k / fps``
+    (the rest of the frame period is blind time); stored row ``i`` integrates the LED over
+    ``[t_k + (crop_y + i) Ts, ... + t_exp)`` -- computed by :func:`receiver.phy.exposure.integrate_rows`,
+    the one place the physics lives.  The source lights a band of rows (default: the middle 3/4
+    of the sensor) and of columns, with a smooth quadratic fall-off of its light in both
+    directions, over a dim background; the LED's off level is ``extinction`` (not zero).  The
+    camera adds read + shot noise in its linear domain, applies its gamma (sRGB, a power law or
+    none) and quantises to 8/10/12/16 bits (or keeps float32).  The signal sits in one colour
+    plane (or a gray plane); the other planes hold scaled copies with their own noise.
+
+SNR (SPEC section 1, camera domain)
+    ``s`` = noiseless linear pixel values in the decoding columns (the 16 columns at the source's
+    centre over its lit rows, DC included); the noise variance averaged over those pixels is
+    ``mean(s^2) / 10^(snr/10)``, split into read noise (constant variance) and shot noise
+    (variance proportional to the pixel's light) by ``shot_fraction``.  The noise parameters are
+    calibrated once per capture on frame 0 of the transmitting scene, so a "nothing transmitted"
+    capture has the same noise as a transmitting one.  Gamma quantisation and clipping at 0 and
+    full scale add to this (negligible at 16 bits and at the default levels).
+
+Truth (SPEC section 2)
+    ``row`` = (start of the header's first chip - start of stored row 0's exposure) / Ts.  A
+    packet is listed when all its chips fall inside the frame's lit rows (continuous row
+    coordinates ``[lit_top, lit_bottom)``, clipped to the stored frame).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field, replace
+from functools import lru_cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from receiver.phy import exposure
+from receiver.io.capture import CaptureWriter, write_truth
+from receiver.phy.framing import Framing, bits_to_hex, bits_to_str
+from receiver.phy.gamma import check_gamma, decode_gamma, encode_gamma
+from receiver.phy.link import LinkParams
+from receiver.types import Frame, SceneInfo
+
+TRANSMIT_MODES = ("data", "on", "off")
+CHANNELS = ("red", "green", "blue", "gray")
+_PLANE = {"red": 0, "green": 1, "blue": 2}
+DECODING_COLUMNS = 16
+_N_QUANTILES = 65536
+
+
+@lru_cache(maxsize=1)
+def _normal_quantiles() -> np.ndarray:
+    """Standard normal quantiles at the midpoints of 65,536 equal-probability bins."""
+    z = np.linspace(-8.0, 8.0, 160001)
+    cdf = 0.5 * (1.0 + np.array([math.erf(v / math.sqrt(2.0)) for v in z]))
+    q = (np.arange(_N_QUANTILES) + 0.5) / _N_QUANTILES
+    return np.interp(q, cdf, z)
+
+
+class SimError(ValueError):
+    """A simulator configuration that cannot describe a scene."""
+
+
+# encode_gamma / decode_gamma: receiver.phy.gamma (imported above, so receiver.tools.simulate still offers them)
+
+
+# --------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything that makes a simulated capture.  Defaults: the paper's link (SPEC Table)."""
+
+    link: LinkParams = field(default_factory=LinkParams)  # the TRUE timing
+    framing: Framing = field(default_factory=Framing)
+    width: int = 1920  # sensor size
+    height: int = 1080
+    fps: float = 30.0
+    snr_db: float | None = 20.0  # camera-domain SNR; None = noiseless
+    shot_fraction: float = 0.5  # share of the noise variance that is shot noise
+    gamma: str | float = "srgb"  # "srgb", power g (pixel = linear**(1/g)), 1.0 = linear
+    bit_depth: int = 8  # 8, 10, 12 or 16 (uint8 up to 8 bits, uint16 above)
+    float_frames: bool = False  # float32 frames 0..1 (NPY only) instead of integers
+    channel: str = "green"  # plane carrying the signal; "gray" = single-plane frames
+    other_planes: float = 0.35  # relative level of the signal's copies in the other planes
+    source_rows: tuple[float, float] = (0.125, 0.875)  # lit rows, fractions of the sensor height
+    source_x: float = 0.42  # centre of the lit column band, fraction of the sensor width
+    source_width: int = 160  # width of the lit column band (pixels)
+    falloff_v: float = 0.35  # relative loss of light at the top/bottom edge of the lit rows
+    falloff_h: float = 0.5  # relative loss at the left/right edge of the column band
+    peak: float = 0.7  # linear level of the LED on, at the source's centre
+    background: float = 0.03  # linear level of the dim background
+    extinction: float = 0.05  # LED off level relative to on (0 = ideal)
+    declared_exposure_us: float | None = None  # written to capture.json; None = the true one
+    transmit: str = "data"  # "data", or nothing transmitted: "on" (steady on) / "off" (dark)
+    payloads: tuple[str, ...] | None = None  # data bits of the packets to cycle; None = random
+    n_random_packets: int = 8  # how many random payloads the cycle holds
+    tx_ppm: float = 0.0  # transmitter clock offset (positive: chips shorter)
+    tx_phase_us: float | None = None  # where the cycle starts at t = 0; None = random
+    crop_x: int = 0  # stored frames' position in the sensor
+    crop_y: int = 0
+    crop_width: int | None = None  # None = up to the sensor's edge
+    crop_height: int | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        def bad(msg: str) -> None:
+            raise SimError(msg)
+
+        if self.width <= 0 or self.height <= 0:
+            bad(f"sensor size must be positive, got {self.width}x{self.height}")
+        if not (self.fps > 0 and math.isfinite(self.fps)):
+            bad(f"fps must be positive, got {self.fps}")
+        readout = self.height * self.link.row_period_us
+        if readout > 1e6 / self.fps + 1e-6:
+            bad(f"a {self.height}-row readout takes {readout:.0f} us, longer than a frame at {self.fps} fps")
+        if self.snr_db is not None and not math.isfinite(self.snr_db):
+            bad(f"snr_db must be finite or None, got {self.snr_db}")
+        if not 0.0 <= self.shot_fraction <= 1.0:
+            bad(f"shot_fraction must be in [0, 1], got {self.shot_fraction}")
+        try:
+            check_gamma(self.gamma)
+        except ValueError as exc:
+            bad(str(exc))
+        if self.bit_depth not in (8, 10, 12, 16):
+            bad(f"bit_depth must be 8, 10, 12 or 16, got {self.bit_depth}")
+        if self.channel not in CHANNELS:
+            bad(f"channel must be one of {CHANNELS}, got {self.channel!r}")
+        top, bottom = self.source_rows
+        if not 0.0 <= top < bottom <= 1.0:
+            bad(f"source_rows must be fractions 0 <= top < bottom <= 1, got {self.source_rows}")
+        if not 0.0 <= self.source_x <= 1.0:
+            bad(f"source_x must be a fraction of the width, got {self.source_x}")
+        if self.source_width < 1:
+            bad(f"source_width must be at least 1 pixel, got {self.source_width}")
+        for name in ("falloff_v", "falloff_h", "extinction"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                bad(f"{name} must be in [0, 1), got {getattr(self, name)}")
+        if not 0.0 < self.peak <= 1.0:
+            bad(f"peak must be in (0, 1], got {self.peak}")
+        if not 0.0 <= self.background < 1.0:
+            bad(f"background must be in [0, 1), got {self.background}")
+        if self.transmit not in TRANSMIT_MODES:
+            bad(f"transmit must be one of {TRANSMIT_MODES}, got {self.transmit!r}")
+        if self.payloads is not None:
+            if len(self.payloads) == 0:
+                bad("payloads must not be empty (use None for random payloads)")
+            for p in self.payloads:
+                if not isinstance(p, str) or len(p) != self.framing.data_bits or set(p) - {"0", "1"}:
+                    bad(f"payload {p!r} must be {self.framing.data_bits} characters of 0 and 1")
+        if self.n_random_packets < 1:
+            bad("n_random_packets must be at least 1")
+        if abs(self.tx_ppm) >= 1e5:
+            bad(f"tx_ppm={self.tx_ppm} is absurd")
+        if self.declared_exposure_us is not None and not self.declared_exposure_us > 0:
+            bad(f"declared_exposure_us must be positive, got {self.declared_exposure_us}")
+        if self.crop_x < 0 or self.crop_y < 0 or self.crop_x >= self.width or self.crop_y >= self.height:
+            bad(f"crop origin ({self.crop_x}, {self.crop_y}) lies outside the {self.width}x{self.height} sensor")
+        if self.out_width < 1 or self.crop_x + self.out_width > self.width:
+            bad(f"crop_width={self.crop_width} at crop_x={self.crop_x} does not fit the sensor width {self.width}")
+        if self.out_height < 1 or self.crop_y + self.out_height > self.height:
+            bad(f"crop_height={self.crop_height} at crop_y={self.crop_y} does not fit the sensor height {self.height}")
+
+    # -- derived -----------------------------------------------------------
+    @property
+    def out_width(self) -> int:
+        return self.crop_width if self.crop_width is not None else self.width - self.crop_x
+
+    @property
+    def out_height(self) -> int:
+        return self.crop_height if self.crop_height is not None else self.height - self.crop_y
+
+    @property
+    def source_center_col(self) -> int:
+        """Sensor column at the source's centre."""
+        return int(round(self.source_x * (self.width - 1)))
+
+    @property
+    def lit_rows_sensor(self) -> tuple[int, int]:
+        top, bottom = self.source_rows
+        return int(round(top * self.height)), int(round(bottom * self.height))
+
+    @property
+    def declared_exposure(self) -> float:
+        return self.link.exposure_us if self.declared_exposure_us is None else float(self.declared_exposure_us)
+
+    @property
+    def dtype(self) -> np.dtype:
+        if self.float_frames:
+            return np.dtype(np.float32)
+        return np.dtype(np.uint8 if self.bit_depth <= 8 else np.uint16)
+
+    def scene(self) -> SceneInfo:
+        """What ``capture.json`` says: the declared exposure, the stored frames' size."""
+        return SceneInfo(link=self.link.with_exposure(self.declared_exposure), width=self.out_width,
+                         height=self.out_height, fps=self.fps, gamma=self.gamma, black_level=0.0,
+                         bit_depth=self.bit_depth, channel=self.channel, crop_x=self.crop_x,
+                         crop_y=self.crop_y, framing=self.framing)
+
+    def keep_columns(self, n: int) -> "SimConfig":
+        """The same scene cropped to ``n`` columns centred on the source (full height)."""
+        x0 = min(max(0, self.source_center_col - n // 2), self.width - n)
+        return replace(self, crop_x=x0, crop_width=n)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["link"] = self.link.to_dict()
+        d["framing"] = self.framing.to_dict()
+        d["payloads"] = list(self.payloads) if self.payloads is not None else None
+        d["source_rows"] = list(self.source_rows)
+        return d
+
+
+# --------------------------------------------------------------------------- the simulator
+class Simulator:
+    """Renders the frames and the truth of one :class:`SimConfig` (stateless per frame)."""
+
+    def __init__(self, cfg: SimConfig):
+        self.cfg = cfg
+        fr = cfg.framing
+        rng = np.random.default_rng([cfg.seed, 1])
+        if cfg.payloads is not None:
+            self.payloads = [np.frombuffer(p.encode(), np.uint8) - ord("0") for p in cfg.payloads]
+        else:
+            self.payloads = [rng.integers(0, 2, fr.data_bits, dtype=np.uint8) for _ in range(cfg.n_random_packets)]
+        self.packet_chips = fr.chips
+        self.stream = np.concatenate([fr.packet_chips(p) for p in self.payloads]).astype(np.float64)
+        self.chip_us = cfg.link.symbol_us / (1.0 + cfg.tx_ppm * 1e-6)
+        cycle_us = self.stream.size * self.chip_us
+        phase = rng.uniform(0.0, cycle_us) if cfg.tx_phase_us is None else float(cfg.tx_phase_us)
+        self.t0_us = -phase  # the cycle's first chip begins here
+
+        ts = cfg.link.row_period_us
+        self.ts = ts
+        h, w = cfg.out_height, cfg.out_width
+        top, bottom = cfg.lit_rows_sensor
+        self.lit_rows = (min(max(top - cfg.crop_y, 0), h), min(max(bottom - cfg.crop_y, 0), h))
+        y = np.arange(h) + cfg.crop_y + 0.5
+        half = (bottom - top) / 2
+        u = (y - (top + bottom) / 2) / half
+        self.row_profile = np.where(np.abs(u) <= 1.0, 1.0 - cfg.falloff_v * u**2, 0.0)
+        self.row_profile[(y < top) | (y >= bottom)] = 0.0
+        cx = cfg.source_center_col + 0.5
+        x = np.arange(w) + cfg.crop_x + 0.5
+        uh = (x - cx) / (cfg.source_width / 2)
+        self.col_profile = np.where(np.abs(uh) <= 1.0, cfg.peak * (1.0 - cfg.falloff_h * uh**2), 0.0)
+        c0 = cfg.source_center_col - DECODING_COLUMNS // 2 - cfg.crop_x
+        self.decoding_cols = (max(c0, 0), min(c0 + DECODING_COLUMNS, w))
+        nz_r, nz_c = np.flatnonzero(self.row_profile), np.flatnonzero(self.col_profile)
+        self._box = ((int(nz_r[0]), int(nz_r[-1]) + 1) if nz_r.size else (0, 0),
+                     (int(nz_c[0]), int(nz_c[-1]) + 1) if nz_c.size else (0, 0))
+        self._luts: dict[float, np.ndarray] = {}
+        self.read_var = 0.0
+        self.shot_k = 0.0
+        self.sigma2 = 0.0  # mean noise variance over the decoding pixels (camera domain)
+        self.noise_scale = 1.0
+        if cfg.snr_db is not None:
+            self._calibrate_noise()
+
+    def _calibrate_noise(self) -> None:
+        """Set read and shot noise so that frame 0's decoding pixels have the requested SNR.
+
+        The target is the SNR one measures on the delivered frame (invert the gamma, compare with
+        the noiseless light), so clipping at 0 / full scale and quantisation are accounted for:
+        a bisection on the noise scale over a fixed Monte-Carlo draw of the decoding pixels.
+        """
+        cfg = self.cfg
+        s = self._decoding_pixels(self.linear_frame(0, transmit="data"))
+        if s.size == 0:
+            raise SimError("the decoding columns or lit rows lie outside the stored frame: cannot set the SNR")
+        sigma2 = float(np.mean(s**2)) / 10 ** (cfg.snr_db / 10)
+        read = (1.0 - cfg.shot_fraction) * sigma2
+        shot = cfg.shot_fraction * sigma2 / float(np.mean(s))
+        z = np.random.default_rng([cfg.seed, 3]).standard_normal((4,) + s.shape)
+        full = 1.0 if cfg.float_frames else float((1 << cfg.bit_depth) - 1)
+
+        def mse(scale: float) -> float:
+            lin = (s + np.sqrt(scale * (read + shot * s)) * z).astype(np.float32)
+            back = decode_gamma(self._quantise(encode_gamma(lin, cfg.gamma)) / full, cfg.gamma)
+            return float(np.mean((back - s) ** 2))
+
+        lo, hi = 1e-6, 1.0
+        while mse(hi) < sigma2:
+            hi *= 2.0
+            if hi > 1e3:
+                raise SimError(f"SNR {cfg.snr_db} dB cannot be reached: clipping at black and at full "
+                               f"scale limits how much noise a frame can show")
+        for _ in range(40):
+            mid = math.sqrt(lo * hi)
+            lo, hi = (mid, hi) if mse(mid) < sigma2 else (lo, mid)
+        self.noise_scale = math.sqrt(lo * hi)
+        self.read_var = self.noise_scale * read
+        self.shot_k = self.noise_scale * shot
+        self.sigma2 = sigma2
+
+    # -- timing ------------------------------------------------------------
+    def frame_start_us(self, k: int) -> float:
+        return k * 1e6 / self.cfg.fps
+
+    def row0_start_us(self, k: int) -> float:
+        """Start of stored row 0's exposure window in frame ``k``."""
+        return self.frame_start_us(k) + self.cfg.crop_y * self.ts
+
+    # -- light -------------------------------------------------------------
+    def row_light(self, k: int, transmit: str | None = None) -> np.ndarray:
+        """LED light (0 dark .. 1 on) integrated over each stored row's exposure in frame ``k``."""
+        mode = self.cfg.transmit if transmit is None else transmit
+        h = self.cfg.out_height
+        if mode == "on":
+            return np.ones(h)
+        if mode == "off":
+            return np.zeros(h)
+        tau0 = self.row0_start_us(k)
+        c = self.chip_us
+        exp = self.cfg.link.exposure_us
+        j0 = math.floor((tau0 - self.t0_us) / c) - 1
+        n = math.ceil(((h - 1) * self.ts + exp) / c) + 3
+        idx = (j0 + np.arange(n)) % self.stream.size
+        start = self.t0_us + j0 * c - tau0
+        lv = exposure.integrate_rows(self.stream[idx], start, c, np.arange(h) * self.ts, exp)
+        ext = self.cfg.extinction
+        return ext + (1.0 - ext) * lv
+
+    def linear_frame(self, k: int, transmit: str | None = None) -> np.ndarray:
+        """Noiseless linear light of the signal plane, stored-frame size (H x W float64)."""
+        rows = self.row_profile * self.row_light(k, transmit)
+        return np.multiply.outer(rows, self.col_profile) + self.cfg.background
+
+    def _decoding_pixels(self, linear: np.ndarray) -> np.ndarray:
+        a, b = self.lit_rows
+        c0, c1 = self.decoding_cols
+        return linear[a:b, c0:c1]
+
+    def decoding_region(self) -> tuple[slice, slice]:
+        """(rows, columns) of the stored frame over which the SNR is defined."""
+        return slice(*self.lit_rows), slice(*self.decoding_cols)
+
+    def noise_variance(self, linear: np.ndarray) -> np.ndarray:
+        return self.read_var + self.shot_k * linear
+
+    # -- camera ------------------------------------------------------------
+    def _quantise(self, pix: np.ndarray) -> np.ndarray:
+        if self.cfg.float_frames:
+            return pix.astype(np.float32)
+        full = (1 << self.cfg.bit_depth) - 1
+        return np.rint(pix * full).astype(self.cfg.dtype)
+
+    def _camera(self, linear: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Noise in the linear domain, gamma, quantisation: pixel by pixel."""
+        lin = linear.astype(np.float32)
+        if self.cfg.snr_db is not None:
+            sd = np.sqrt(self.read_var + self.shot_k * lin)
+            lin += rng.standard_normal(lin.shape, dtype=np.float32) * sd
+        return self._quantise(encode_gamma(lin, self.cfg.gamma))
+
+    def _flat_lut(self, level: float) -> np.ndarray:
+        """Camera output of a flat linear ``level`` at 65,536 equiprobable noise quantiles."""
+        key = round(float(level), 12)
+        lut = self._luts.get(key)
+        if lut is None:
+            if self.cfg.snr_db is None:
+                z = np.zeros(_N_QUANTILES)
+            else:
+                z = _normal_quantiles() * math.sqrt(self.read_var + self.shot_k * level)
+            lut = self._quantise(encode_gamma((level + z).astype(np.float32), self.cfg.gamma))
+            self._luts[key] = lut
+        return lut
+
+    def _camera_plane(self, rows: np.ndarray, scale: float, rng: np.random.Generator) -> np.ndarray:
+        """One plane: the flat background everywhere (by table look-up of noise quantiles, which
+        has the same distribution as the direct path), the source's rectangle computed directly."""
+        cfg = self.cfg
+        h, w = cfg.out_height, cfg.out_width
+        bg = cfg.background * scale
+        lut = self._flat_lut(bg)
+        if cfg.snr_db is None:
+            out = np.full((h, w), lut[0], dtype=lut.dtype)
+        else:
+            out = lut[rng.integers(0, _N_QUANTILES, size=(h, w), dtype=np.uint16)]
+        (r0, r1), (q0, q1) = self._box
+        if r1 > r0 and q1 > q0:
+            lin = np.multiply.outer(rows[r0:r1] * scale, self.col_profile[q0:q1]) + bg
+            out[r0:r1, q0:q1] = self._camera(lin, rng)
+        return out
+
+    def render(self, k: int) -> Frame:
+        """Frame ``k`` as the camera would deliver it."""
+        cfg = self.cfg
+        rng = np.random.default_rng([cfg.seed, 2, k])
+        rows = self.row_profile * self.row_light(k)
+        if cfg.channel == "gray":
+            img = self._camera_plane(rows, 1.0, rng)
+        else:
+            planes = [self._camera_plane(rows, 1.0 if p == _PLANE[cfg.channel] else cfg.other_planes, rng)
+                      for p in range(3)]
+            img = cv2.merge(planes)  # H x W x 3 in RGB order; 3x faster than filling strided planes
+        return Frame(image=img, index=k, timestamp_ns=int(round(k * 1e9 / cfg.fps)),
+                     exposure_us=cfg.declared_exposure, source=f"occ-sim frame {k}")
+
+    # -- truth -------------------------------------------------------------
+    def truth_packets(self, k: int) -> list[dict]:
+        """Packets wholly inside frame ``k``'s lit rows (SPEC section 2 truth entries)."""
+        if self.cfg.transmit != "data":
+            return []
+        a, b = self.lit_rows
+        if b <= a:
+            return []
+        tau0 = self.row0_start_us(k)
+        pkt_us = self.packet_chips * self.chip_us
+        pkt_rows = pkt_us / self.ts
+        p_first = math.ceil((tau0 + a * self.ts - self.t0_us) / pkt_us - 1e-9)
+        out = []
+        p = p_first
+        while True:
+            row = (self.t0_us + p * pkt_us - tau0) / self.ts
+            if row + pkt_rows > b + 1e-9:
+                break
+            if row >= a - 1e-9:
+                bits = self.payloads[p % len(self.payloads)]
+                out.append({"frame": k, "row": round(row, 4), "data_bits": bits_to_str(bits),
+                            "data_hex": bits_to_hex(bits), "packet": int(p % len(self.payloads))})
+            p += 1
+        return out
+
+    def truth(self, n_frames: int, packets: list[dict] | None = None) -> dict:
+        cfg = self.cfg
+        if packets is None:
+            packets = [t for k in range(n_frames) for t in self.truth_packets(k)]
+        return {
+            "framing": cfg.framing.to_dict(),
+            "packets": packets,
+            "frames": n_frames,
+            "transmit": cfg.transmit,
+            "payloads": [bits_to_str(p) for p in self.payloads],
+            "true_exposure_us": cfg.link.exposure_us,
+            "declared_exposure_us": cfg.declared_exposure,
+            "chip_us": self.chip_us,
+            "snr_db": cfg.snr_db,
+            "lit_rows": list(self.lit_rows),
+            "decoding_columns": list(self.decoding_cols),
+            "row_convention": "row = (start of the header's first chip - start of stored row 0's exposure) / Ts",
+            "sim": cfg.to_dict(),
+        }
+
+
+def simulate_frames(cfg: SimConfig, n_frames: int) -> Iterator[tuple[Frame, list[dict]]]:
+    """Frames ``0 .. n_frames-1`` in memory, each with its truth packet dicts."""
+    sim = Simulator(cfg)
+    for k in range(n_frames):
+        yield sim.render(k), sim.truth_packets(k)
+
+
+def write_capture(cfg: SimConfig, n_frames: int, out_dir: str | Path, fmt: str | None = None,
+                  progress: bool = False) -> Path:
+    """Write a capture directory: frames, ``capture.json`` and ``truth.json``.  Returns ``out_dir``.
+
+    ``fmt`` is ``"png"`` (default) or ``"npy"``; float frames are always NPY.
+    """
+    out = Path(out_dir)
+    if fmt is None:
+        fmt = "npy" if cfg.float_frames else "png"
+    if cfg.float_frames and fmt != "npy":
+        raise SimError("float32 frames can only be stored as NPY (fmt='npy')")
+    sim = Simulator(cfg)
+    extra = {"simulated": True, "generator": "occ-sim", "true_exposure_us": cfg.link.exposure_us}
+    packets: list[dict] = []
+    t_start = time.monotonic()
+    last = t_start
+    with CaptureWriter(out, cfg.scene(), fmt=fmt, extra=extra) as writer:
+        for k in range(n_frames):
+            writer.write(sim.render(k))
+            packets.extend(sim.truth_packets(k))
+            now = time.monotonic()
+            if progress and (now - last > 1.0 or k == n_frames - 1) and n_frames > 1:
+                last = now
+                rate = (k + 1) / max(now - t_start, 1e-9)
+                print(f"\rocc-sim: frame {k + 1}/{n_frames} ({rate:.1f} frames/s)", end="",
+                      file=sys.stderr, flush=True)
+    if progress and n_frames > 1:
+        print(file=sys.stderr)
+    write_truth(out, sim.truth(n_frames, packets))
+    return out
+
+
+# --------------------------------------------------------------------------- command line
+def _gamma_arg(text: str) -> str | float:
+    if text.lower() == "srgb":
+        return "srgb"
+    if text.lower() == "linear":
+        return 1.0
+    try:
+        g = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"gamma must be 'srgb', 'linear' or a number, got {text!r}") from None
+    if not g > 0:
+        raise argparse.ArgumentTypeError(f"gamma must be positive, got {text!r}")
+    return g
+
+
+def _snr_arg(text: str) -> float | None:
+    if text.lower() in ("none", "inf", "off"):
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"SNR must be a number of dB or 'none', got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = SimConfig()
+    lk = d.link
+    p = argparse.ArgumentParser(
+        prog="occ-sim",
+        description="Simulate a rolling-shutter OCC capture: writes OUT_DIR/capture.json, the frames\n"
+                    "and truth.json (SPEC section 2). Defaults are the paper's link: Ts 18.904 us,\n"
+                    "exposure 444 us, chip 94.5 us (ESR 4.70), 1920x1080 at 30 fps; packets 11111 +\n"
+                    "42 stuffed data bits + 0, cycled back to back; the SNR is camera-domain\n"
+                    "(SPEC section 1), measured on the 16 columns at the source's centre.",
+        epilog="examples:\n"
+               "  occ-sim captured/                       10 full frames, 20 dB, 8-bit sRGB PNG\n"
+               "  occ-sim small/ -n 4 --keep-columns 64   small fast test capture\n"
+               "  occ-sim idle/ --transmit on             LED steady on: nothing transmitted\n"
+               "  occ-sim hard/ --exposure-us 661.5 --snr-db 5 --bit-depth 16 --declared-exposure-us 650",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("out_dir", metavar="OUT_DIR", help="capture directory to write (created if needed)")
+    p.add_argument("-n", "--frames", type=int, default=10, help="number of frames (default 10)")
+    p.add_argument("--force", action="store_true", help="overwrite a capture already in OUT_DIR")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress or summary on stderr")
+    g = p.add_argument_group("link")
+    g.add_argument("--row-period-us", type=float, default=lk.row_period_us, help="row period Ts (default %(default)s)")
+    g.add_argument("--exposure-us", type=float, default=lk.exposure_us, help="true exposure (default %(default)s)")
+    g.add_argument("--declared-exposure-us", type=float, default=None,
+                   help="exposure written to capture.json (default: the true one)")
+    g.add_argument("--symbol-us", type=float, default=lk.symbol_us, help="chip time (default %(default)s)")
+    g.add_argument("--fps", type=float, default=d.fps, help="frame rate (default %(default)s)")
+    g.add_argument("--ppm", type=float, default=0.0, help="transmitter clock offset in ppm (default 0)")
+    g = p.add_argument_group("transmitter")
+    g.add_argument("--transmit", choices=TRANSMIT_MODES, default="data",
+                   help="'data' (default), or nothing transmitted: LED steady 'on' or 'off'")
+    g.add_argument("--payload", action="append", metavar="BITS", default=None,
+                   help="data bits of a packet to cycle (repeatable; default: random payloads)")
+    g.add_argument("--packets", type=int, default=d.n_random_packets,
+                   help="number of random payloads in the cycle (default %(default)s)")
+    g.add_argument("--header", default=d.framing.header, help="header bits (default %(default)s)")
+    g.add_argument("--data-bits", type=int, default=d.framing.data_bits, help="data bits (default %(default)s)")
+    g.add_argument("--stuff-every", type=int, default=d.framing.stuff_every,
+                   help="one stuffed bit after every N data bits (default %(default)s)")
+    g.add_argument("--trailer", default=d.framing.trailer, help="trailer bits (default %(default)s)")
+    g = p.add_argument_group("scene")
+    g.add_argument("--width", type=int, default=d.width, help="sensor width (default %(default)s)")
+    g.add_argument("--height", type=int, default=d.height, help="sensor height (default %(default)s)")
+    g.add_argument("--source-rows", type=float, nargs=2, metavar=("TOP", "BOTTOM"), default=d.source_rows,
+                   help="lit rows as fractions of the height (default %(default)s)")
+    g.add_argument("--source-x", type=float, default=d.source_x,
+                   help="centre of the source as a fraction of the width (default %(default)s)")
+    g.add_argument("--source-width", type=int, default=d.source_width,
+                   help="width of the lit column band in pixels (default %(default)s)")
+    g.add_argument("--falloff-v", type=float, default=d.falloff_v,
+                   help="relative loss of light at the top/bottom of the source (default %(default)s)")
+    g.add_argument("--falloff-h", type=float, default=d.falloff_h,
+                   help="relative loss of light at the left/right of the source (default %(default)s)")
+    g.add_argument("--peak", type=float, default=d.peak, help="linear level of the LED on (default %(default)s)")
+    g.add_argument("--background", type=float, default=d.background,
+                   help="linear background level (default %(default)s)")
+    g.add_argument("--extinction", type=float, default=d.extinction,
+                   help="LED off level relative to on (default %(default)s)")
+    g = p.add_argument_group("camera")
+    g.add_argument("--snr-db", type=_snr_arg, default=d.snr_db,
+                   help="camera-domain SNR in dB (SPEC section 1), or 'none' (default %(default)s)")
+    g.add_argument("--shot-fraction", type=float, default=d.shot_fraction,
+                   help="share of the noise variance that is shot noise (default %(default)s)")
+    g.add_argument("--gamma", type=_gamma_arg, default=d.gamma, help="'srgb', 'linear' or a power g (default srgb)")
+    g.add_argument("--bit-depth", type=int, choices=(8, 10, 12, 16), default=d.bit_depth,
+                   help="quantisation (default %(default)s)")
+    g.add_argument("--float", dest="float_frames", action="store_true", help="float32 NPY frames instead")
+    g.add_argument("--format", choices=("png", "npy"), default=None, help="frame files (default png)")
+    g.add_argument("--channel", choices=CHANNELS, default=d.channel,
+                   help="colour plane carrying the signal, or gray frames (default %(default)s)")
+    g = p.add_argument_group("cropping")
+    g.add_argument("--keep-columns", type=int, default=None, metavar="N",
+                   help="store only N columns centred on the source (e.g. 64)")
+    g.add_argument("--crop-x", type=int, default=0, help="first sensor column stored (default 0)")
+    g.add_argument("--crop-y", type=int, default=0, help="first sensor row stored; shifts row timing (default 0)")
+    g.add_argument("--crop-width", type=int, default=None, help="columns stored (default: to the edge)")
+    g.add_argument("--crop-height", type=int, default=None, help="rows stored (default: to the edge)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    return p
+
+
+def config_from_args(a: argparse.Namespace) -> SimConfig:
+    cfg = SimConfig(
+        link=LinkParams(a.row_period_us, a.exposure_us, a.symbol_us),
+        framing=Framing(header=a.header, data_bits=a.data_bits, stuff_every=a.stuff_every, trailer=a.trailer),
+        width=a.width, height=a.height, fps=a.fps, snr_db=a.snr_db, shot_fraction=a.shot_fraction,
+        gamma=a.gamma, bit_depth=a.bit_depth, float_frames=a.float_frames, channel=a.channel,
+        source_rows=tuple(a.source_rows), source_x=a.source_x, source_width=a.source_width,
+        falloff_v=a.falloff_v, falloff_h=a.falloff_h, peak=a.peak, background=a.background,
+        extinction=a.extinction, declared_exposure_us=a.declared_exposure_us, transmit=a.transmit,
+        payloads=tuple(a.payload) if a.payload else None, n_random_packets=a.packets, tx_ppm=a.ppm,
+        crop_x=a.crop_x, crop_y=a.crop_y, crop_width=a.crop_width, crop_height=a.crop_height, seed=a.seed)
+    if a.keep_columns is not None:
+        cfg = cfg.keep_columns(a.keep_columns)
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    if a.frames < 1:
+        parser.error("--frames must be at least 1")
+    try:
+        cfg = config_from_args(a)
+    except (ValueError, TypeError) as e:  # SimError, LinkError, FramingError
+        parser.error(str(e))
+    out = Path(a.out_dir)
+    if out.exists() and not out.is_dir():
+        parser.error(f"{out} exists and is not a directory")
+    old = [p for p in out.glob("*") if p.name in ("capture.json", "truth.json") or
+           (p.name.startswith("frame_") and p.suffix in (".png", ".npy"))] if out.is_dir() else []
+    if old and not a.force:
+        parser.error(f"{out} already holds a capture; pass --force to overwrite it")
+    for p in old:
+        p.unlink()
+    t0 = time.monotonic()
+    try:
+        write_capture(cfg, a.frames, out, fmt=a.format, progress=not a.quiet)
+    except SimError as e:
+        parser.error(str(e))
+    dt = time.monotonic() - t0
+    if not a.quiet:
+        import json
+
+        n_pk = len(json.loads((out / "truth.json").read_text())["packets"])
+        kind = "float32" if cfg.float_frames else f"{cfg.bit_depth}-bit"
+        snr = "noiseless" if cfg.snr_db is None else f"SNR {cfg.snr_db:g} dB"
+        print(f"occ-sim: wrote {a.frames} frames {cfg.out_width}x{cfg.out_height} ({kind} {cfg.gamma} "
+              f"{cfg.channel}) to {out}: exposure {cfg.link.exposure_us:g} us (declared "
+              f"{cfg.declared_exposure:g}), ESR {cfg.link.esr:.2f}, {snr}, transmit={cfg.transmit}, "
+              f"{n_pk} truth packets, {dt:.1f} s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,219 @@
+"""Camera backends: picamera2 against a stand-in module, v4l2 against a real video file, replay."""
+
+from __future__ import annotations
+
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from receiver.io.cameras.base import BadFrame, CameraError, CameraTimeout, CameraUnavailable, EndOfStream
+from receiver.io.cameras.picamera2_backend import Picamera2Camera, import_picamera2
+from receiver.io.cameras.replay import ReplayCamera
+from receiver.io.cameras.v4l2 import V4l2Camera
+from receiver.io.capture import CaptureWriter
+from receiver.phy.link import LinkParams
+from receiver.types import Frame, SceneInfo
+
+import picamera2_standin  # tests/picamera2_standin.py (pytest puts tests/ on sys.path)
+
+
+@pytest.fixture
+def standin(monkeypatch):
+    picamera2_standin.instances.clear()
+    monkeypatch.setattr(picamera2_standin, "NEW_CONTROLS", True)
+    monkeypatch.setitem(sys.modules, "picamera2", picamera2_standin)
+    return picamera2_standin
+
+
+def test_picamera2_missing_gives_install_hint(monkeypatch):
+    monkeypatch.setitem(sys.modules, "picamera2", None)  # makes the import fail
+    with pytest.raises(CameraUnavailable, match="apt install python3-picamera2"):
+        import_picamera2()
+    cam = Picamera2Camera(SceneInfo(width=64, height=48))
+    with pytest.raises(CameraUnavailable, match="--camera v4l2"):
+        cam.start()
+
+
+def test_picamera2_is_imported_only_when_chosen(tmp_path):
+    import subprocess
+
+    (tmp_path / "picamera2.py").write_text("raise SystemExit('picamera2 was imported')\n")
+    code = (
+        "import receiver.service.cli, receiver.service.daemon, receiver.io.cameras.picamera2_backend as pb\n"
+        "from receiver.service.config import resolve\n"
+        "from receiver.service.daemon import default_camera_factory\n"
+        "default_camera_factory(resolve({'camera': 'v4l2'}))\n"
+        "cam = default_camera_factory(resolve({'camera': 'picamera2'}))\n"
+        "print('not imported')\n"
+        "cam.start()\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       env={**__import__("os").environ, "PYTHONPATH": str(tmp_path)})
+    assert r.stdout.strip() == "not imported", r.stderr
+    assert "picamera2 was imported" in r.stderr  # start() is where it is imported
+
+
+@pytest.mark.parametrize("new_controls", [True, False])
+def test_picamera2_controls_fixed_exposure(standin, monkeypatch, new_controls):
+    monkeypatch.setattr(standin, "NEW_CONTROLS", new_controls)
+    scene = SceneInfo(link=LinkParams(exposure_us=444.0), width=64, height=48, fps=30.0)
+    cam = Picamera2Camera(scene, gain=2.0)
+    cam.start()
+    pc = standin.instances[-1]
+    assert pc.configs[0]["main"] == {"size": (64, 48), "format": "RGB888"}
+    ctl = pc.controls_log[-1]
+    assert ctl["ExposureTime"] == 444 and ctl["AnalogueGain"] == 2.0
+    assert ctl["AwbEnable"] is False
+    assert ctl["FrameDurationLimits"] == (33333, 33333)
+    if new_controls:
+        assert ctl["ExposureTimeMode"] == 1 and ctl["AnalogueGainMode"] == 1 and "AeEnable" not in ctl
+    else:
+        assert ctl["AeEnable"] is False and "ExposureTimeMode" not in ctl
+
+    frames = [cam.read() for _ in range(3)]
+    # the first frames still had the old (auto) exposure and were discarded
+    assert cam.discarded == standin.LATENCY_FRAMES
+    rounded = round(444 / standin.ROW_PERIOD_US) * standin.ROW_PERIOD_US
+    for i, f in enumerate(frames):
+        assert f.index == i
+        assert f.exposure_us == pytest.approx(rounded)  # what the sensor used, not what was asked
+        assert f.timestamp_ns == 1_000_000_000 + (standin.LATENCY_FRAMES + i) * 33_333_333
+        assert f.image.shape == (48, 64, 3)
+        assert tuple(f.image[0, 0]) == (200, ((standin.LATENCY_FRAMES + i) * 7) % 256, 10)  # RGB order
+    assert cam.scene.link.exposure_us == pytest.approx(rounded)
+    assert pc.released == pc.handed_out  # every request went back to libcamera
+    cam.stop()
+    assert pc.closed and not pc.started
+
+
+def test_picamera2_stall_is_a_camera_timeout(standin):
+    cam = Picamera2Camera(SceneInfo(width=16, height=8), settle_frames=1)
+    cam.start()
+    pc = standin.instances[-1]
+    cam.read(timeout=0.5)
+    pc.stall_after = pc.frame  # the sensor stops delivering
+    with pytest.raises(CameraTimeout, match="no frame within 0.5 s"):
+        cam.read(timeout=0.5)
+    assert pc.timeouts and set(pc.timeouts) == {0.5}
+    assert pc.released == pc.handed_out
+
+
+def test_picamera2_exposure_out_of_range_is_refused(standin):
+    cam = Picamera2Camera(SceneInfo(link=LinkParams(exposure_us=40000.0), width=64, height=48, fps=30.0))
+    with pytest.raises(CameraUnavailable, match="does not fit in a frame"):
+        cam.start()
+
+
+def _write_video(path, frames, fps=10.0):
+    h, w = frames[0].shape[:2]
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h))
+    assert vw.isOpened()
+    for f in frames:
+        vw.write(f)
+    vw.release()
+
+
+@pytest.fixture
+def video(tmp_path):
+    frames = []
+    for i in range(5):
+        img = np.zeros((48, 64, 3), np.uint8)
+        img[:, 20:36, 1] = 40 + 40 * i  # a green band whose level says the frame number
+        img[:, 20:36, 2] = 10
+        frames.append(img)
+    path = tmp_path / "cam.avi"
+    _write_video(path, frames)
+    return path, frames
+
+
+def test_v4l2_backend_on_a_video_file(video):
+    path, written = video
+    scene = SceneInfo(link=LinkParams(exposure_us=444.0), width=64, height=48, fps=10.0)
+    cam = V4l2Camera(scene, device=str(path), capture_factory=lambda dev: cv2.VideoCapture(dev))
+    cam.start()
+    # a file takes none of the camera settings: each one that did not take is named
+    text = "\n".join(cam.warnings)
+    for name in ("auto_exposure", "exposure=444 us"):
+        assert name in text
+    assert set(cam.readback) >= {"FOURCC", "width", "height", "fps", "auto_exposure", "exposure"}
+    got = []
+    with pytest.raises(CameraError, match="no frame"):
+        while True:
+            got.append(cam.read())
+    assert len(got) == len(written)
+    for i, f in enumerate(got):
+        assert f.index == i and f.image.shape == (48, 64, 3)
+        g = f.image[:, 20:36, 1].mean()  # RGB order: plane 1 is green
+        assert abs(g - (40 + 40 * i)) < 6, (i, g)
+        assert f.image[:, 20:36, 0].mean() < 20  # red is dim (the BGR->RGB swap happened)
+    cam.stop()
+
+
+def test_v4l2_settings_order_and_readback():
+    calls = []
+
+    class RecordingCapture:  # a cv2.VideoCapture-shaped object that takes every setting
+        def __init__(self):
+            self.props = {}
+
+        def isOpened(self):
+            return True
+
+        def set(self, prop, value):
+            calls.append(prop)
+            self.props[prop] = value
+            return True
+
+        def get(self, prop):
+            if prop == cv2.CAP_PROP_EXPOSURE:
+                return 4.0  # the driver rounded 4.44 to 4 (400 us)
+            return self.props.get(prop, 0.0)
+
+        def release(self):
+            pass
+
+    cam = V4l2Camera(SceneInfo(link=LinkParams(exposure_us=444.0)), capture_factory=lambda d: RecordingCapture())
+    cam.start()
+    assert calls.index(cv2.CAP_PROP_FOURCC) < calls.index(cv2.CAP_PROP_FRAME_WIDTH)
+    assert calls.index(cv2.CAP_PROP_AUTO_EXPOSURE) < calls.index(cv2.CAP_PROP_EXPOSURE)
+    assert cam.warnings == []  # 4 vs 4.44 units is within rounding
+    assert cam.scene.link.exposure_us == pytest.approx(400.0)  # the exposure it really uses
+
+
+def test_v4l2_missing_device_is_a_camera_error(tmp_path):
+    cam = V4l2Camera(SceneInfo(), device=str(tmp_path / "nope.avi"), capture_factory=lambda d: cv2.VideoCapture(d))
+    with pytest.raises(CameraError, match="cannot open"):
+        cam.start()
+
+
+def test_replay_reports_bad_frame_and_goes_on(tmp_path):
+    scene = SceneInfo(width=8, height=6, channel="gray")
+    with CaptureWriter(tmp_path, scene, fmt="npy") as w:
+        for i in range(3):
+            w.write(Frame(image=np.full((6, 8), i, np.uint8), index=i, timestamp_ns=i * 100))
+    (tmp_path / "frame_000001.npy").write_bytes(b"not a numpy file")
+    cam = ReplayCamera(tmp_path)
+    cam.start()
+    assert cam.read().index == 0
+    with pytest.raises(BadFrame, match="frame_000001.npy"):
+        cam.read()
+    assert cam.read().index == 2
+    with pytest.raises(EndOfStream):
+        cam.read()
+
+
+def test_replay_missing_directory_is_unavailable(tmp_path):
+    with pytest.raises(CameraUnavailable, match="nope"):
+        ReplayCamera(tmp_path / "nope").start()
+
+
+def test_v4l2_device_names_become_indices(tmp_path):
+    from receiver.io.cameras.v4l2 import device_index
+
+    assert device_index("/dev/video2") == 2 and device_index("3") == 3
+    link = tmp_path / "usb-cam"
+    link.symlink_to("/dev/video7")
+    assert device_index(str(link)) == 7
+    assert device_index(str(tmp_path / "x.avi")) == str(tmp_path / "x.avi")

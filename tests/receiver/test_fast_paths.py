@@ -1,0 +1,203 @@
+"""The per-frame fast paths of issue 8 compute what the straightforward code computes.
+
+Each fast path (a selection network instead of a sort, partial sorts instead of
+percentiles, a cached least-squares operator, OpenCV's table lookup, running sums
+instead of rendered templates, a header check before the full decode, sync lags
+restricted to packets that fit) is checked against a plain reference written here.
+"""
+
+import numpy as np
+import pytest
+from numpy.lib.stride_tricks import sliding_window_view
+
+from receiver import decoder as D
+from receiver.phy import exposure
+from receiver.frontend import preprocess as P
+from receiver.equalizers import windows as win
+from receiver.phy.framing import Framing
+from receiver.phy.link import LinkParams
+from receiver.pipeline import FrameDecoder
+from receiver.tools.simulate import SimConfig, simulate_frames
+from receiver.types import SceneInfo
+
+RNG = np.random.default_rng(8)
+
+
+def test_running_median5_is_the_sliding_median_exactly():
+    for trial in range(400):
+        n = int(RNG.integers(7, 80))
+        x = RNG.integers(0, 4, n).astype(float) if trial % 2 else RNG.standard_normal(n)  # ties and none
+        ref = np.median(sliding_window_view(np.pad(x, 2, mode="edge"), 5), axis=1)
+        assert np.array_equal(P.running_median5(x), ref)
+
+
+def test_percentiles_match_numpy():
+    for trial in range(400):
+        n = int(RNG.integers(1, 300))
+        x = RNG.standard_normal(n) if trial % 3 else RNG.integers(0, 5, n).astype(float)
+        qs = [1, 50, 90, 99, float(RNG.uniform(0, 100))]
+        assert np.allclose(P.percentiles(x, qs), [np.percentile(x, q) for q in qs], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [60, 500, 1036])
+def test_falloff_fit_matches_polyfit(n):
+    level = 0.5 + 0.2 * np.cos(np.linspace(0, 2, n)) + 0.01 * RNG.standard_normal(n)
+    box = max(3, int(round(8 * 5.0)))
+    sm = P._box(level, box)
+    x = np.linspace(-1, 1, n)
+    deg = int(min(4, max(0, n // (4 * box))))
+    core = slice(box // 2, n - box // 2) if n > 2 * box else slice(None)
+    ref = np.polynomial.polynomial.polyval(x, np.polynomial.polynomial.polyfit(x[core], sm[core], deg))
+    ref = np.maximum(ref, 0.2 * max(ref.max(), 1e-6))
+    assert np.allclose(P.falloff_profile(level, 5.0, 4), ref, rtol=0, atol=1e-12)
+
+
+def test_column_search_band_sums_match_cumulative_sums():
+    rng = np.random.default_rng(5)
+    lin = (0.1 * rng.random((200, 60))).astype(np.float32)
+    lin[:, 20:24] += 0.3 * np.sin(np.arange(200) / 2.0)[:, None]  # a modulated band
+    d = np.diff(lin, axis=0)
+    prod = d[:, :-1] * d[:, 1:]
+    k = 4  # 16 columns sampled every 4th
+    cs = np.cumsum(np.insert(prod.astype(np.float64), 0, 0.0, axis=1), axis=1)
+    bandsum = cs[:, k:] - cs[:, :-k]
+    m = bandsum.mean(axis=0)
+    best = int(np.argmax(m))
+    col, modulated, z = P.find_columns(lin, 16, 4, 6.0)
+    assert best in (18, 19, 20) and col == best * 4 and modulated
+    assert z == pytest.approx(m[best] / bandsum.std(axis=0)[best] * np.sqrt(bandsum.shape[0]), rel=1e-4)
+
+
+@pytest.mark.parametrize("gamma", ["srgb", 2.2, 1.0])
+def test_lookup_table_paths_agree(gamma):
+    lin = P.Linearizer(SceneInfo(gamma=gamma, black_level=16))
+    img = RNG.integers(0, 256, (120, 300, 3), dtype=np.uint8)
+    lut = lin._lut(255)
+    for view in (img[:, 5:21, 1], img[..., 1][:, ::4], img[:, 3, 1], img[..., 0]):
+        out = lin(view)
+        assert out.dtype == np.float32 and np.array_equal(out, lut[view])
+    wide = P.Linearizer(SceneInfo(gamma=gamma, bit_depth=12))
+    u = RNG.integers(0, 5000, (50, 16)).astype(np.uint16)  # codes above 4095 are clipped to it
+    assert np.array_equal(wide(u), wide._lut(4095)[np.minimum(u, 4095)])
+
+
+def test_one_pass_zscore_matches_the_two_pass_definition():
+    x = (RNG.random((5, 256, 16)) * 0.3 + 0.2).astype(np.float32)
+    x[2] = 0.5  # a flat window
+    ref = (x - x.mean(axis=(1, 2), keepdims=True)) / np.maximum(x.std(axis=(1, 2), keepdims=True), 1e-6)
+    z, ok = win.zscore_windows(x)
+    assert np.array_equal(z, ref.astype(np.float32)) and ok.tolist() == [True, True, False, True, True]
+
+
+def reference_retime(dec: D.PacketDecoder, v, start, soft):
+    """Every shifted packet waveform rendered row by row, correlated with the signal; the first best shift."""
+    cfg, n = dec.config, dec.link.rows_per_chip
+    chips = dec.framing.packet_chips(dec.framing.destuff((soft[dec._payload] > 0).astype(np.uint8)).data)
+    lo = int(max(0, np.floor(start - cfg.retime_span - 1)))
+    hi = int(min(v.size, np.ceil(start + len(chips) * n + cfg.retime_span + 1)))
+    seg = v[lo:hi] - v[lo:hi].mean()
+    shifts = np.arange(-cfg.retime_span, cfg.retime_span + 1e-9, cfg.retime_step)
+    rel = np.arange(hi - lo, dtype=np.float64)[None, :] - (start + shifts - lo)[:, None]
+    tpl = exposure.sample_levels(chips, 0.0, n, rel)
+    tpl -= tpl.mean(axis=1, keepdims=True)
+    r = tpl @ seg / np.sqrt((tpl * tpl).sum(axis=1) * (seg @ seg))
+    return float(start + shifts[int(np.flatnonzero(r >= r.max() - 1e-12)[0])]), r
+
+
+@pytest.mark.parametrize("symbol_us", [94.5, 60.0, 120.3])
+def test_retime_by_running_sums_matches_rendered_templates(symbol_us):
+    fr = Framing()
+    dec = D.PacketDecoder(LinkParams(exposure_us=444.0, symbol_us=symbol_us), fr)
+    span = fr.chips * dec.link.rows_per_chip
+    for t in range(100):
+        v = RNG.random(int(span) + 60)
+        start = float(RNG.uniform(0, v.size - span - 2))
+        soft = RNG.standard_normal(fr.line_bits)
+        ref, r = reference_retime(dec, v, start, soft)
+        got = dec._retime(v, start, soft)
+        # equal, or an exact tie of the reference's correlation (floating noise picks among equals)
+        k = int(round((got - start - dec.config.retime_span * -1) / dec.config.retime_step))
+        assert got == ref or abs(r[k] - r.max()) < 1e-12
+
+
+def test_packet_chips_from_soft_bits_match_the_framing():
+    for fr in (Framing(), Framing(header="1111", data_bits=40, stuff_every=4, trailer="01"), Framing(stuff_every=0)):
+        dec = D.PacketDecoder(LinkParams(), fr)
+        for t in range(100):
+            soft = RNG.standard_normal(fr.line_bits)
+            data = fr.destuff((soft[dec._payload] > 0).astype(np.uint8)).data
+            assert np.array_equal(dec._data(soft), data)
+            assert np.array_equal(dec._packet_chips(soft), fr.packet_chips(data).astype(float))
+
+
+def equalized_rois(equalizer="none", n=16, snr_db=12.0, exposure_us=444.0):
+    cfg = SimConfig(link=LinkParams(exposure_us=exposure_us), snr_db=snr_db, seed=3,
+                    source_rows=(0.03, 0.97)).keep_columns(64)
+    fd = FrameDecoder(cfg.scene(), equalizer=equalizer)
+    out = []
+    for frame, _ in simulate_frames(cfg, n):
+        pre = fd.preprocessor.process(frame)
+        if pre.roi is not None:
+            eq, _ = fd._equalizer_for(cfg.link)
+            out.append((eq.equalize(pre.roi), pre.roi))
+    return cfg, out
+
+
+def packets(res):
+    return [(p.data_bits, p.row_exact, p.score) for p in res.packets]
+
+
+@pytest.mark.parametrize("equalizer,snr_db", [("none", 12.0), ("none", 25.0), ("mlse", 8.0)])
+def test_header_check_first_and_restricted_lags_change_no_packet(equalizer, snr_db, monkeypatch):
+    cfg, rois = equalized_rois(equalizer, snr_db=snr_db)
+    fast = D.PacketDecoder(cfg.link, cfg.framing)
+    plain = D.PacketDecoder(cfg.link, cfg.framing)
+    # the plain decoder: no header pre-check, sync correlated over every lag
+    plain._header_fails = lambda v, trial, lit: np.zeros(trial.shape, dtype=int)
+    full = plain._candidates
+    plain._candidates = lambda v, lo=-np.inf, hi=np.inf, top=None: (lambda c: c[(c >= lo) & (c <= hi)])(full(v, top=top))
+    found = 0
+    for eq, roi in rois:
+        a = fast.decode(eq, roi.row0, 0, lit=roi.lit)
+        b = plain.decode(eq, roi.row0, 0, lit=roi.lit)
+        assert packets(a) == packets(b) and a.candidates == b.candidates
+        found += len(a.packets)
+    assert found > 0
+
+
+def test_paper_configuration_runs_six_windows():
+    starts = win.window_starts(1036, 256, count=6)
+    assert len(starts) == 6 and starts[0] == 0 and starts[-1] == 1036 - 256
+    assert len(win.window_starts(1036, 256)) == 5  # as few as cover the rows with their overlaps
+    assert len(win.window_starts(1036, 256, count=2)) == 5  # never fewer than coverage needs
+
+
+def test_brightness_fallback_keeps_the_columns_in_use_on_a_wide_source():
+    rng = np.random.default_rng(2)
+    lin = 0.05 + 0.002 * rng.standard_normal((300, 120))  # every 4th column of a 480-column frame
+    lin[:, 40:80] += 0.5  # a wide, steady (unmodulated) source: columns 160..319 of the frame
+    lin[:, 60] += 0.01  # the brightest spot, a little right of where the ROI sits
+    free, modulated, _ = P.find_columns(lin, 16, 4, 6.0)
+    assert not modulated and 160 <= free <= 320 - 16
+    kept, _, _ = P.find_columns(lin, 16, 4, 6.0, prefer=200)
+    assert kept == 200  # nearly as bright as the brightest: no move
+    moved, _, _ = P.find_columns(lin, 16, 4, 6.0, prefer=20)
+    assert moved == free  # off the source: moves to it
+
+
+def test_cae_output_needs_the_header_alone_only_at_the_source_top():
+    """A CAE restores the trailer before each header: sync on the header alone only near the top edge
+    (its default) finds every packet that the search everywhere finds, on 24 frames of two scenes."""
+    for exposure_us, snr_db in ((444.0, 10.0), (633.0, 15.0)):
+        cfg, rois = equalized_rois("cae", n=24, snr_db=snr_db, exposure_us=exposure_us)
+        edge_only = D.PacketDecoder(cfg.link, cfg.framing)
+        everywhere = D.PacketDecoder(cfg.link, cfg.framing, D.DecodeConfig(header_only_everywhere=True))
+        found = 0
+        for eq, roi in rois:
+            assert eq.sync_on_header_alone is False
+            a = edge_only.decode(eq, roi.row0, 0, lit=roi.lit)
+            b = everywhere.decode(eq, roi.row0, 0, lit=roi.lit)
+            assert [p.data_bits for p in a.packets] == [p.data_bits for p in b.packets]
+            assert a.candidates <= b.candidates
+            found += len(a.packets)
+        assert found >= 10

@@ -1,0 +1,186 @@
+"""MLSE detector: exactness on noiseless signals, Viterbi = brute-force ML, the Equalizer contract."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from receiver.phy import exposure as expo
+from receiver.equalizers import make_equalizer
+from receiver.equalizers.base import Equalizer
+from receiver.types import RoiSignal
+from receiver.equalizers.mlse import (
+    Channel,
+    MlseEqualizer,
+    branch_metrics,
+    build_trellis,
+    max_log_bcjr,
+    viterbi,
+)
+from receiver.phy.link import LinkParams
+
+TS, TSYM = 18.904, 94.5
+P = TSYM / TS
+
+
+def synth(esr, n_bits, rng, snr_db=None, cols=16, gain=None, offset=None):
+    """A RoiSignal made directly with the exposure model: random bits, sub-row phase, gain, offset."""
+    e = esr * P
+    bits = rng.integers(0, 2, n_bits)
+    chips = np.stack([1 - bits, bits], -1).ravel().astype(float)
+    c0 = -rng.uniform(0, 2 * P)
+    n_rows = int(n_bits * 2 * P + c0 - e) - 1
+    r = expo.integrate_rows(chips, c0, P, np.arange(n_rows, dtype=float), e)
+    g = rng.uniform(0.3, 1.0) if gain is None else gain
+    o = rng.uniform(0.0, 0.2) if offset is None else offset
+    s = g * r + o
+    col_gain = rng.uniform(0.8, 1.2, cols)  # columns see the source a little differently
+    px = s[:, None] * col_gain[None, :]
+    sigma = 0.0
+    if snr_db is not None:
+        sigma = float(np.sqrt(np.mean(px**2) / 10 ** (snr_db / 10)))
+        px = px + sigma * rng.standard_normal(px.shape)
+    roi = RoiSignal(px.astype(np.float32), 0, LinkParams(TS, esr * TSYM, TSYM))
+    return roi, bits, c0, e, g * col_gain.mean(), o * col_gain.mean(), sigma
+
+
+def bit_errors(res, bits, c0, edge=3):
+    """Errors of the detector's bits against the truth, aligned by the detected bit timing."""
+    off = (res.chip_start - c0) / (2 * P)
+    sh = int(round(off))
+    assert abs(off - sh) < 0.05, f"bit timing off by {off - sh:.3f} bits"
+    k = np.arange(res.bits.size) + sh
+    ok = (k >= 0) & (k < bits.size)
+    ok[:edge] = False
+    ok[res.bits.size - edge:] = False
+    return int((res.bits[ok] != bits[k[ok]]).sum()), int(ok.sum())
+
+
+def test_is_an_equalizer():
+    eq = make_equalizer("mlse")
+    assert isinstance(eq, MlseEqualizer) and isinstance(eq, Equalizer) and eq.name == "mlse"
+
+
+@pytest.mark.parametrize("esr", [1.7, 3.3, 4.7, 6.7, 10.0])
+def test_noiseless_zero_errors(esr):
+    """Noiseless, random phase/gain/offset/column gains: 0 errors over >= 20,000 data bits per ESR."""
+    rng = np.random.default_rng(int(esr * 10))
+    eq = MlseEqualizer()
+    errors = total = 0
+    for _ in range(4):
+        roi, bits, c0, e, g, o, _ = synth(esr, 5100, rng)
+        res = eq.detect(roi)
+        err, n = bit_errors(res, bits, c0)
+        errors += err
+        total += n
+        assert abs(res.exposure_rows - e) < 1e-9 and res.memory_bits >= 2
+        assert res.gain == pytest.approx(g, rel=1e-3) and res.offset == pytest.approx(o, abs=1e-3 * g)
+    assert total >= 20_000
+    assert errors == 0, f"{errors} errors in {total} bits at ESR {esr}"
+
+
+@pytest.mark.parametrize("esr,n_bits", [(1.7, 10), (4.7, 9), (6.7, 8)])
+def test_viterbi_equals_brute_force(esr, n_bits):
+    """On short noisy sequences the Viterbi path is the argmin over all 2^n bit sequences."""
+    rng = np.random.default_rng(int(esr * 100) + n_bits)
+    e = esr * P
+    for trial in range(5):
+        c0 = -rng.uniform(0, 2 * P)
+        n_rows = int(n_bits * 2 * P + c0 - e)  # every row's window lies inside bits 0..n-1
+        t = np.arange(n_rows, dtype=float)
+        bits = rng.integers(0, 2, n_bits)
+        chips = np.stack([1 - bits, bits], -1).ravel().astype(float)
+        g, o = 0.8, 0.1
+        y = g * expo.integrate_rows(chips, c0, P, t, e) + o + 0.15 * rng.standard_normal(n_rows)
+        tr = build_trellis(n_rows, e, P, c0)
+        assert tr.n_bits == n_bits
+        bm = branch_metrics(y, tr, g, o)
+        vit, metric = viterbi(bm)
+        # brute force with the full overlap matrix, independent of the trellis bookkeeping
+        w = expo.overlap_matrix(t, e, c0, P, 2 * n_bits)
+        allb = np.array(list(itertools.product([0, 1], repeat=n_bits)))
+        allc = np.empty((allb.shape[0], 2 * n_bits))
+        allc[:, 0::2] = 1 - allb
+        allc[:, 1::2] = allb
+        sse = (((y[None, :] - o) - g * allc @ w.T) ** 2).sum(axis=1)
+        best = int(np.argmin(sse))
+        assert np.array_equal(vit, allb[best]), f"trial {trial}: Viterbi {vit} != ML {allb[best]}"
+        assert metric == pytest.approx(sse[best], rel=1e-9)
+        llr, hard, m2 = max_log_bcjr(bm, 0.15**2)
+        assert np.array_equal(hard, vit) and m2 == pytest.approx(metric, rel=1e-9)
+        # max-log LLR of a bit = (best metric with the bit flipped - best metric) / (2 s^2)
+        j = int(rng.integers(n_bits))
+        flipped = sse[allb[:, j] != vit[j]].min()
+        assert abs(llr[j]) == pytest.approx(min((flipped - sse[best]) / (2 * 0.15**2), 40.0), rel=1e-6)
+        assert np.sign(llr[j]) == (1 if vit[j] else -1)
+
+
+def test_equalized_follows_the_target_convention():
+    """values[i] is the chip level at the start of row i's window; soft is a reliability in [0, 1]."""
+    rng = np.random.default_rng(3)
+    roi, bits, c0, e, *_ = synth(4.7, 300, rng)
+    out = MlseEqualizer().equalize(roi)
+    chips = np.stack([1 - bits, bits], -1).ravel().astype(float)
+    want = expo.sample_levels(chips, c0, P, np.arange(roi.rows, dtype=float))
+    assert out.values.shape == (roi.rows,) and out.values.dtype == np.float32
+    assert np.all(np.abs(out.values - want) < 0.01)
+    assert out.soft is not None and np.all((out.soft >= 0) & (out.soft <= 1))
+    assert out.valid.all()
+
+
+def test_known_channel_bound_and_soft_output_are_meaningful():
+    """At a noisy SNR the estimated channel comes close to the known one; LLR magnitude predicts errors."""
+    rng = np.random.default_rng(11)
+    eq = MlseEqualizer()
+    e_est = e_known = n = 0
+    wrong_llr, right_llr = [], []
+    for _ in range(3):
+        roi, bits, c0, e, g, o, sigma = synth(4.7, 2000, rng, snr_db=2.0, gain=1.0, offset=0.0)
+        res = eq.detect(roi)
+        err, cnt = bit_errors(res, bits, c0)
+        e_est += err
+        n += cnt
+        bound = eq.detect(roi, Channel(e, P, c0, g, o, sigma / 4))
+        err_b, _ = bit_errors(bound, bits, c0)
+        e_known += err_b
+        k = np.arange(3, bound.bits.size - 3)
+        wrong = bound.bits[k] != bits[k]
+        wrong_llr += list(np.abs(bound.bit_llr[k][wrong]))
+        right_llr += list(np.abs(bound.bit_llr[k][~wrong]))
+    assert n >= 5_900
+    assert 0 < e_known < 0.02 * n  # around the FEC limit, measurable
+    assert e_est <= 1.5 * e_known + 5
+    assert np.median(wrong_llr) < 0.3 * np.median(right_llr)
+
+
+def test_bad_rows_and_tiny_input_never_give_nan():
+    rng = np.random.default_rng(5)
+    roi, *_ = synth(3.3, 200, rng, snr_db=10)
+    px = roi.pixels.copy()
+    px[50:60] = np.nan
+    roi2 = RoiSignal(px, 0, roi.link)
+    out = MlseEqualizer().equalize(roi2)
+    assert np.all(np.isfinite(out.values)) and not out.valid[50:60].any()
+    tiny = RoiSignal(np.ones((5, 16), np.float32), 0, roi.link)
+    out = MlseEqualizer().equalize(tiny)
+    assert np.all(np.isfinite(out.values)) and not out.valid.any() and out.warnings
+
+
+def test_occ_sim_frames_decode_through_the_pipeline():
+    """occ-sim frames, the lead's preprocessing and decoder, equalizer mlse: the truth packets come out."""
+    from receiver.pipeline import FrameDecoder
+    from receiver.tools.simulate import SimConfig, Simulator
+
+    cfg = SimConfig(snr_db=15.0, channel="gray", seed=3, crop_x=700, crop_width=200,
+                    link=LinkParams(exposure_us=633.0), source_rows=(0.02, 0.98))
+    sim = Simulator(cfg)
+    dec = FrameDecoder(cfg.scene(), equalizer="mlse")
+    want = got = 0
+    for k in range(10):
+        r = dec.decode(sim.render(k))
+        truth = {t["data_bits"] for t in sim.truth_packets(k)}
+        want += len(truth)
+        got += len(truth & {p.data_bits for p in r.packets})
+    assert want >= 5 and got == want  # every packet wholly inside a frame is decoded

@@ -1,0 +1,50 @@
+"""The wheel a Pi installs: the receiver, the shipped models, and no torch among its requirements."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("wheel")
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", str(ROOT),
+                    "-w", str(out)], check=True, capture_output=True)
+    (whl,) = out.glob("occ_rx-*.whl")
+    return whl
+
+
+def test_wheel_ships_the_receiver_and_every_model(wheel):
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "receiver/pipeline.py" in names and "receiver/equalizers/cae.py" in names
+    shipped = sorted(p.name for p in (ROOT / "models").glob("*.onnx"))
+    assert shipped, "no model in models/"
+    for name in shipped:
+        assert any(n.endswith(f"share/occ-rx/models/{name}") for n in names), f"{name} is not in the wheel"
+        card = name.replace(".onnx", ".json")
+        assert any(n.endswith(f"share/occ-rx/models/{card}") for n in names), f"{card} is not in the wheel"
+
+
+def test_receiver_requirements_exclude_torch(wheel):
+    meta = zipfile.ZipFile(wheel).read(next(n for n in zipfile.ZipFile(wheel).namelist() if n.endswith("METADATA")))
+    reqs = [line for line in meta.decode().splitlines() if line.startswith("Requires-Dist:")]
+    base = [r for r in reqs if "extra ==" not in r]
+    assert {r.split()[1].split(">")[0].split("=")[0].lower() for r in base} == {
+        "numpy", "onnxruntime", "opencv-contrib-python-headless", "pyserial"}
+    assert any("torch" in r and 'extra == "train"' in r for r in reqs)
+
+
+def test_receiver_never_imports_torch_or_trainer():
+    code = ("import sys, receiver.service.cli, receiver.pipeline, receiver.service.daemon, receiver.tools.bench, receiver.tools.simulate, "
+            "receiver.equalizers.cae, receiver.equalizers.mlse, receiver.equalizers.calibration, receiver.equalizers.models; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'trainer')]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr

@@ -1,0 +1,50 @@
+"""Every shipped model: its card, its metadata, and its accuracy through onnxruntime.
+
+The accuracy bar (issue 3): on fresh synthetic windows of the model's own
+exposure at high SNR (30 dB, camera domain, SPEC section 1), hard chip
+decisions (mean output over each chip's central rows) are right for at least
+99.9 % of at least 20,000 chips.  Every chip wholly inside a 256-row window
+counts, the window-edge chips included.
+"""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from receiver.equalizers import models
+from trainer import make_models, nets
+
+MODELS = Path(__file__).resolve().parents[2] / "models"
+REQUIRED = [f"{t}_{e:g}us" for t in ("cae2", "cae3") for e in make_models.EXPOSURES_US]
+SHIPPED = sorted(p.stem for p in MODELS.glob("*.onnx"))
+
+
+@pytest.mark.parametrize("name", REQUIRED)
+def test_required_model_is_shipped(name):
+    assert (MODELS / f"{name}.onnx").is_file(), f"models/{name}.onnx is missing (make models)"
+    assert (MODELS / f"{name}.json").is_file(), f"models/{name}.json (its card) is missing"
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_card_and_metadata_agree(name):
+    m = models.load_onnx(MODELS / f"{name}.onnx")
+    card = json.loads((MODELS / f"{name}.json").read_text())
+    info = m.info
+    assert info.topology == card["topology"] and name.startswith(info.topology)
+    assert info.exposure_us == card["scene"]["exposure_us"] == float(name.split("_")[1][:-2])
+    assert info.row_period_us == pytest.approx(18.904) and info.symbol_us == pytest.approx(94.5)
+    if info.topology in nets.EXPECTED_PARAMS:
+        assert info.params == nets.EXPECTED_PARAMS[info.topology]
+    assert info.val_loss == pytest.approx(card["val_loss"])
+    for key in ("data", "training", "reproduce", "chip_check"):
+        assert key in card, f"card of {name} lacks {key}"
+    assert card["training"]["machine"] and card["training"]["seconds"] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_model_decides_chips_at_high_snr(name):
+    acc = make_models.measure_chip_accuracy(MODELS / f"{name}.onnx", n_chips=20_000, snr_db=30.0, seed=777)
+    assert acc["chips"] >= 20_000
+    assert acc["accuracy"] >= 0.999, f"{name}: {acc['errors']} chip errors in {acc['chips']} chips"

@@ -1,11 +1,12 @@
 """Export a trained model to ONNX with its facts in the metadata, plus a JSON model card.
 
 The ONNX graph takes ``input`` (N, 1, 256, 16) float32, z-scored per window,
-and gives ``output`` of the same shape: sigmoid chip levels.  The batch axis is
-dynamic.  The MLP baseline takes ``input`` (N, 1, L) (one z-scored column, any
-L) and gives ``output`` (N, 1, L).  ``metadata_props`` carry the scene and
-training facts that ``receiver.equalizers.models`` reads back (all values are strings;
-``card`` holds the whole card as JSON).
+and gives ``output`` of the same shape (or (N, 1, 256, 1) for a one-column
+head): sigmoid chip levels.  The batch axis is dynamic.  The MLP baseline takes
+``input`` (N, 1, L) (one z-scored column, any L) and gives ``output`` (N, 1, L).
+``metadata_props`` carry the scene and training facts that
+``receiver.equalizers.models`` reads back (all values are strings; ``card``
+holds the whole card as JSON).  The card format is in docs/spec.md.
 
     python -m trainer.export build/train/cae2_444us.pt models/cae2_444us.onnx
 """
@@ -19,48 +20,24 @@ import sys
 import warnings
 from pathlib import Path
 
+import onnx
 import torch
+from onnx import numpy_helper
 from torch import nn
 
-from . import nets
+from . import check, checkpoint, nets
+from .config import TrainResult, machine_description
 
 OPSET = 17
 FORMAT_VERSION = "occ-rx-model/1"
 
 
-class _MLPColumn(nn.Module):
-    """The MLP as exported: (N, 1, L) -> (N, 1, L), zero-padded so every row gets a value."""
-
-    def __init__(self, mlp: nets.MLPEqualizer):
-        super().__init__()
-        self.mlp = mlp
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        t = self.mlp.taps
-        return self.mlp(nn.functional.pad(x, ((t - 1) // 2, t // 2)))
-
-
-def model_topology(model: nn.Module) -> str:
-    if isinstance(model, nets.MLPEqualizer):
-        return "mlp"
-    return model.cfg.name
-
-
 def export_onnx(model: nn.Module, path: str | Path, metadata: dict[str, object]) -> Path:
     """Write ``model`` to ``path`` (opset 17, dynamic batch) with ``metadata`` as metadata_props."""
-    import onnx
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.cpu().eval()
-    if isinstance(model, nets.MLPEqualizer):
-        net: nn.Module = _MLPColumn(model).eval()
-        example = torch.zeros(2, 1, 256)
-        axes = {"input": {0: "batch", 2: "rows"}, "output": {0: "batch", 2: "rows"}}
-    else:
-        net = model
-        example = torch.zeros(2, 1, *nets.WINDOW)
-        axes = {"input": {0: "batch"}, "output": {0: "batch"}}
+    net, example, axes = nets.family_of(model).export_graph(model)
     tmp = path.with_suffix(".tmp.onnx")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -98,22 +75,30 @@ def metadata_from_card(card: dict) -> dict[str, object]:
     }
 
 
-def make_card(res, version: str | None = None, reproduce: str = "", extra: dict | None = None) -> dict:
-    from . import train as _train
+def make_card(res: TrainResult, version: str | None = None, reproduce: str = "", extra: dict | None = None) -> dict:
+    """The model card of a result (docs/spec.md, "Model cards").
 
+    The network's fields come from its family (``nets.Family.card_fields``); fields a
+    family adds follow ``params``.  The edge augmentation is recorded when it was on.
+    """
     cfg = res.config
     model = res.model
-    topo = model_topology(model)
+    fields = nets.family_of(model).card_fields(model)
     if version is None:
         version = _dt.date.today().isoformat()
     train_losses = [h["train_loss"] for h in res.history if h.get("train_loss") is not None]
+    data_fields: dict = {"generator": "trainer.generator (paper Section 4.1)", "pairs": cfg.pairs}
+    edge = cfg.edge()
+    if edge is not None:
+        data_fields["edge_augmentation"] = {"fraction": edge, "max_dark_rows": cfg.edge_rows}
+    own = {k: v for k, v in fields.items() if k not in ("architecture", "input", "output")}
     card = {
         "format": FORMAT_VERSION,
-        "name": f"{topo}_{cfg.exposure_us:g}us",
-        "topology": topo,
-        "architecture": model.cfg.to_dict() if hasattr(model, "cfg") else
-        {"taps": model.taps, "hidden": model.hidden_units},
+        "name": f"{nets.topology_of(model)}_{cfg.exposure_us:g}us",
+        "topology": nets.topology_of(model),
+        "architecture": fields["architecture"],
         "params": nets.count_params(model),
+        **own,
         "version": version,
         "scene": {
             "exposure_us": cfg.exposure_us,
@@ -122,12 +107,9 @@ def make_card(res, version: str | None = None, reproduce: str = "", extra: dict 
             "esr": round(cfg.exposure_us / cfg.symbol_us, 4),
             "window": list(nets.WINDOW),
         },
-        "input": ("(N,1,L) float32: one column, z-scored per window" if topo == "mlp"
-                  else "(N,1,256,16) float32, z-scored per window (mean 0, std 1)"),
-        "output": "same shape as input: sigmoid chip level at the start of each row's exposure",
-        "data": {
-            "generator": "trainer.generator (paper Section 4.1)",
-            "pairs": cfg.pairs,
+        "input": fields["input"],
+        "output": fields["output"],
+        "data": data_fields | {
             "val_fraction": cfg.val_fraction,
             "snr_db": list(cfg.snr_db),
             "snr_domain": cfg.snr_domain,
@@ -148,7 +130,7 @@ def make_card(res, version: str | None = None, reproduce: str = "", extra: dict 
             "init_from": cfg.init_from,
             "history": res.history,
             "seconds": round(res.seconds, 1),
-            "machine": _train.machine_description(),
+            "machine": machine_description(),
             "threads": cfg.threads or torch.get_num_threads(),
         },
         "train_loss": train_losses[-1] if train_losses else None,
@@ -160,33 +142,47 @@ def make_card(res, version: str | None = None, reproduce: str = "", extra: dict 
     return card
 
 
-def export_trained(res, out: str | Path, version: str | None = None, reproduce: str = "",
-                   extra: dict | None = None) -> dict:
-    """Export a :class:`trainer.train.TrainResult` to ``out`` and its card to ``out`` with .json."""
-    out = Path(out)
-    card = make_card(res, version, reproduce, extra)
-    export_onnx(res.model, out, metadata_from_card(card))
-    write_card(card, out.with_suffix(".json"))
-    return card
-
-
 def write_card(card: dict, path: Path) -> None:
     path.write_text(json.dumps(card, indent=2, sort_keys=False) + "\n")
 
 
-def result_from_checkpoint(ckpt: str | Path):
-    """A TrainResult rebuilt from a checkpoint (best weights), for exporting an interrupted run."""
-    from . import train as _train
+def export_trained(res: TrainResult, out: str | Path, version: str | None = None, reproduce: str = "",
+                   extra: dict | None = None, check_chips: bool = False, threads: int = 1) -> dict:
+    """Export ``res`` to ``out`` (ONNX) and its card beside it (.json); returns the card.
 
-    st = torch.load(ckpt, map_location="cpu", weights_only=False)
-    c = dict(st["config"])
-    c["snr_db"] = tuple(c["snr_db"])
-    cfg = _train.TrainConfig(**c)
-    model = _train.build_model(cfg, st["arch"])
-    model.load_state_dict(st["best_state"] or st["model"])
-    model.eval()
-    return _train.TrainResult(model, st["history"], st["best_val"], st["best_epoch"],
-                              len(st["history"]), st["seconds"], "exported from checkpoint", cfg)
+    With ``check_chips``, the exported model's hard chip decisions are measured on fresh
+    windows of its exposure at 30 dB (``trainer.check``, the shipped-model bar) and the
+    figure goes into the card and the ONNX metadata.
+    """
+    out = Path(out)
+    card = make_card(res, version, reproduce, extra)
+    export_onnx(res.model, out, metadata_from_card(card))
+    if check_chips:
+        card["chip_check"] = check.chip_check(out, threads=threads)
+        export_onnx(res.model, out, metadata_from_card(card))  # the embedded card carries it too
+    write_card(card, out.with_suffix(".json"))
+    return card
+
+
+def load_onnx_weights(path: str | Path) -> nn.Module:
+    """A torch model holding the weights of an ONNX file exported here (its card gives topology and layout)."""
+    proto = onnx.load(str(path))
+    meta = {p.key: p.value for p in proto.metadata_props}
+    card = json.loads(meta.get("card", "{}"))
+    arch = card.get("architecture")
+    if not arch or card.get("topology") not in nets.TOPOLOGIES:
+        raise ValueError(f"{path}: no architecture of a known topology in its card; not exported by trainer.export")
+    model = nets.build(card["topology"], arch)
+    prefix = nets.family_of(model).onnx_prefix
+    weights = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in proto.graph.initializer}
+    state = {}
+    for name in model.state_dict():
+        key = prefix + name
+        if key not in weights:
+            raise ValueError(f"{path}: weight {key} not found in the ONNX graph")
+        state[name] = weights[key]
+    model.load_state_dict(state)
+    return model
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -196,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("out")
     p.add_argument("--version", default=None)
     a = p.parse_args(argv)
-    res = result_from_checkpoint(a.checkpoint)
+    res = checkpoint.result_of(a.checkpoint)
     card = export_trained(res, a.out, a.version, reproduce=f"python -m trainer.export {a.checkpoint} {a.out}")
     print(f"wrote {a.out} (val mse {card['val_loss']:.5f})")
     return 0

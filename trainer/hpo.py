@@ -19,7 +19,10 @@ import argparse
 import sys
 from pathlib import Path
 
+import optuna
+
 from . import data, nets, train
+from .config import DEFAULT_SNR_DB, TrainConfig
 
 FILTERS = list(range(8, 65, 8))
 KERNEL_SIDES = [2, 3, 4, 5]
@@ -28,11 +31,11 @@ LEARNING_RATES = [0.01, 0.001]
 DEFAULT_STORAGE = "sqlite:///build/hpo/occ-hpo.db"
 
 
-def suggest_arch(trial) -> tuple[nets.CAEConfig, float]:
+def suggest_arch(trial) -> tuple[nets.cae.CAEConfig, float]:
     n = trial.suggest_categorical("stages", [2, 3])
     stages = []
     for i in range(n):
-        stages.append(nets.Stage(
+        stages.append(nets.cae.Stage(
             trial.suggest_int(f"filters_{i}", 8, 64, step=8),
             (trial.suggest_categorical(f"kernel_rows_{i}", KERNEL_SIDES),
              trial.suggest_categorical(f"kernel_cols_{i}", KERNEL_SIDES)),
@@ -42,16 +45,14 @@ def suggest_arch(trial) -> tuple[nets.CAEConfig, float]:
     out_k = (trial.suggest_categorical("out_kernel_rows", KERNEL_SIDES),
              trial.suggest_categorical("out_kernel_cols", KERNEL_SIDES))
     lr = trial.suggest_categorical("lr", LEARNING_RATES)
-    return nets.CAEConfig(tuple(stages), out_k, name=f"cae{n}"), lr
+    return nets.cae.CAEConfig(tuple(stages), out_k, name=f"cae{n}"), lr
 
 
 def run_search(exposure_us: float = 444.0, trials: int = 20, pairs: int = 4000, max_epochs: int = 9,
                min_epochs: int = 1, storage: str | None = DEFAULT_STORAGE, study_name: str = "occ-cae",
-               seed: int = 0, snr_db=train.DEFAULT_SNR_DB, threads: int = 0, timeout_s: float | None = None,
+               seed: int = 0, snr_db=DEFAULT_SNR_DB, threads: int = 0, timeout_s: float | None = None,
                progress: bool = False):
     """Run (or continue) a study; returns the Optuna study."""
-    import optuna
-
     if storage and storage.startswith("sqlite:///"):
         Path(storage[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
     gcfg = data.make_config(exposure_us, snr_db=snr_db)
@@ -59,10 +60,10 @@ def run_search(exposure_us: float = 444.0, trials: int = 20, pairs: int = 4000, 
 
     def objective(trial):
         arch, lr = suggest_arch(trial)
-        if not nets.valid_for_window(arch):
-            raise optuna.TrialPruned(f"poolings {nets.pooling_factor(arch)} do not divide the window {nets.WINDOW}")
-        trial.set_user_attr("params", nets.count_params(nets.CAE(arch)))
-        cfg = train.TrainConfig(topology=arch.name, exposure_us=exposure_us, pairs=pairs, epochs=max_epochs,
+        if not nets.cae.valid_for_window(arch):
+            raise optuna.TrialPruned(f"poolings {nets.cae.pooling_factor(arch)} do not divide the window {nets.WINDOW}")
+        trial.set_user_attr("params", nets.count_params(nets.from_config(arch)))
+        cfg = TrainConfig(topology=arch.name, exposure_us=exposure_us, pairs=pairs, epochs=max_epochs,
                                 lr=lr, patience=max_epochs, seed=seed, threads=threads, progress=progress,
                                 snr_db=tuple(snr_db))
 
@@ -93,12 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--storage", default=DEFAULT_STORAGE, help="Optuna storage URL ('' for in-memory)")
     p.add_argument("--study", default="occ-cae", help="study name (workers sharing a storage share it)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--snr-db", type=float, nargs=2, default=list(train.DEFAULT_SNR_DB), metavar=("LO", "HI"))
+    p.add_argument("--snr-db", type=float, nargs=2, default=list(DEFAULT_SNR_DB), metavar=("LO", "HI"))
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--timeout-s", type=float, default=None, help="stop starting trials after this long")
     a = p.parse_args(argv)
-    import optuna
-
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = run_search(a.exposure_us, a.trials, a.pairs, a.max_epochs, a.min_epochs, a.storage or None, a.study,
                        a.seed, tuple(a.snr_db), a.threads, a.timeout_s, progress=True)

@@ -26,8 +26,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import onnx
+from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
+from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from . import data
+from receiver.equalizers.models import load_onnx, read_info
+
+from . import check, data
+from .generator import generate
 
 AGREEMENT_BAR = 0.999
 BARRED_SNRS = ("20dB", "30dB")  # where the agreement bar applies (see main)
@@ -47,8 +53,6 @@ def calibration_windows(exposure_us: float, n: int = 512, snr_db: tuple[float, f
     the top or bottom), as the receiver's first and last windows do: calibrated without them,
     the activation ranges clip there and the int8 model lost packets ending near the edge.
     """
-    from .generator import generate
-
     cfg = data.make_config(exposure_us, row_period_us, symbol_us, snr_db, "camera")
     x, _ = generate(cfg, n, seed=seed)
     z = data.zscore(x)
@@ -57,29 +61,21 @@ def calibration_windows(exposure_us: float, n: int = 512, snr_db: tuple[float, f
     return z
 
 
-def _reader(windows: np.ndarray, input_name: str, batch: int = 32):
-    from onnxruntime.quantization import CalibrationDataReader
+class _Reader(CalibrationDataReader):
+    """The calibration windows, ``batch`` at a time, as onnxruntime's calibration asks for them."""
 
-    class Reader(CalibrationDataReader):
-        def __init__(self):
-            self._it = iter(range(0, len(windows), batch))
+    def __init__(self, windows: np.ndarray, input_name: str, batch: int = 32):
+        self._windows, self._name, self._batch = windows, input_name, batch
+        self._it = iter(range(0, len(windows), batch))
 
-        def get_next(self):
-            i = next(self._it, None)
-            return None if i is None else {input_name: windows[i : i + batch]}
-
-    return Reader()
+    def get_next(self):
+        i = next(self._it, None)
+        return None if i is None else {self._name: self._windows[i : i + self._batch]}
 
 
 def quantize_file(src: str | Path, dst: str | Path, n_calib: int = 512, seed: int = 2024,
                   per_channel: bool = True) -> Path:
     """Quantise ``src`` (a float occ-rx CAE) to ``dst``; metadata copied, topology renamed ``<topology>-int8``."""
-    import onnx
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
-    from onnxruntime.quantization.shape_inference import quant_pre_process
-
-    from receiver.equalizers.models import read_info
-
     src, dst = Path(src), Path(dst)
     info = read_info(src)
     if info.topology == "mlp" or info.topology.endswith("-int8"):
@@ -89,7 +85,7 @@ def quantize_file(src: str | Path, dst: str | Path, n_calib: int = 512, seed: in
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
-        quantize_static(str(pre), str(dst), _reader(windows, "input"), quant_format=QuantFormat.QDQ,
+        quantize_static(str(pre), str(dst), _Reader(windows, "input"), quant_format=QuantFormat.QDQ,
                         per_channel=per_channel, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
                         calibrate_method=CalibrationMethod.MinMax)
     q = onnx.load(str(dst))
@@ -114,8 +110,6 @@ def chip_agreement(float_path: str | Path, quant_path: str | Path, n_chips: int 
 
     Returns chips compared, how many decisions agree, and each model's errors against the truth.
     """
-    from receiver.equalizers.models import load_onnx
-
     fm, qm = load_onnx(float_path), load_onnx(quant_path)
     cfg = data.make_config(fm.info.exposure_us, fm.info.row_period_us, fm.info.symbol_us, (snr_db, snr_db), "camera")
     chips = agree = ferr = qerr = 0
@@ -136,8 +130,6 @@ def chip_agreement(float_path: str | Path, quant_path: str | Path, n_chips: int 
 
 def make_quantized(src: str | Path, dst: str | Path | None = None, n_calib: int = 512) -> dict:
     """Quantise, measure, and write the card beside ``dst``; returns the card."""
-    from . import make_models
-
     src = Path(src)
     if dst is None:
         topo, rest = src.stem.split("_", 1)
@@ -157,10 +149,7 @@ def make_quantized(src: str | Path, dst: str | Path | None = None, n_calib: int 
                                            f"(1..{CALIBRATION_EDGE_ROWS} dark rows)",
                             "seconds": round(time.monotonic() - t0, 1)}
     card["agreement"] = {f"{s:g}dB": chip_agreement(src, dst, snr_db=s) for s in (10.0, 20.0, 30.0)}
-    acc = make_models.measure_chip_accuracy(dst)
-    acc["bar"] = make_models.CHECK_BAR
-    acc["passed"] = acc["accuracy"] >= make_models.CHECK_BAR
-    card["chip_check"] = acc
+    card["chip_check"] = check.chip_check(dst)
     card["reproduce"] = f"python -m trainer.quantize {src.relative_to(src.parent.parent) if src.is_absolute() else src}"
     dst.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
     return card

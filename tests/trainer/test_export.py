@@ -9,13 +9,14 @@ import torch
 
 from receiver.equalizers import models
 from receiver.phy.link import LinkParams
-from trainer import data, export, nets, train
+from trainer import data, export, nets
+from trainer.config import TrainConfig, TrainResult
 
 
 def _result(topology, exposure_us=444.0, val=0.0123, seed=0):
     torch.manual_seed(seed)
-    cfg = train.TrainConfig(topology=topology, exposure_us=exposure_us, pairs=100, epochs=1, snr_db=(5.0, 35.0))
-    return train.TrainResult(nets.build(topology).eval(), [{"epoch": 0, "train_loss": 0.02, "val_loss": val,
+    cfg = TrainConfig(topology=topology, exposure_us=exposure_us, pairs=100, epochs=1, snr_db=(5.0, 35.0))
+    return TrainResult(nets.build(topology).eval(), [{"epoch": 0, "train_loss": 0.02, "val_loss": val,
                                                             "seconds": 1.0}], val, 0, 1, 1.5, "test", cfg)
 
 

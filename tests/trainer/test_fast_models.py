@@ -17,7 +17,7 @@ from receiver.equalizers import EQUALIZERS
 from receiver.phy.link import LinkParams
 from receiver.pipeline import FrameDecoder
 from receiver.tools.simulate import SimConfig, simulate_frames
-from trainer import nets1d
+from trainer import nets
 from receiver.tools.scoring import Score, score_packets
 
 MODELS = Path(__file__).resolve().parents[2] / "models"
@@ -25,7 +25,7 @@ FAST = ["cae1d", "cae1d-int8", "cae1d-lite", "cae1d-lite-int8"]
 
 
 def test_column_cae_shapes_and_identical_columns():
-    net = nets1d.build().eval()
+    net = nets.build("cae1d").eval()
     x = torch.randn(3, 1, 256, 16)
     with torch.no_grad():
         y = net(x)
@@ -38,41 +38,39 @@ def test_column_cae_shapes_and_identical_columns():
 
 
 def test_column_cae_mac_count_by_hand():
-    cfg = nets1d.CAE1DConfig(filters=(4, 8), kernels=(3, 5), out_kernel=7)
+    cfg = nets.column.CAE1DConfig(filters=(4, 8), kernels=(3, 5), out_kernel=7)
     by_hand = (256 * 4 * 1 * 3 * 16  # 3x16 valid over the columns, 256 rows
                + 128 * 8 * 4 * 5  # after a 2x1 pool
                + 64 * 8 * 8 * 5  # decoder, innermost
                + 128 * 4 * 8 * 3  # decoder, after 2x1 upsampling
                + 256 * 1 * 4 * 7)  # head
-    assert nets1d.macs_per_window(cfg, 256, 16) == by_hand
+    assert nets.column.macs_per_window(cfg, 256, 16) == by_hand
 
 
 def test_lite_layout_shapes_and_mac_count():
-    cfg = nets1d.TOPOLOGIES["cae1d-lite"]
-    net = nets1d.build("cae1d-lite").eval()
+    cfg = nets.TOPOLOGIES["cae1d-lite"].config
+    net = nets.build("cae1d-lite").eval()
     with torch.no_grad():
         y = net(torch.randn(2, 1, 256, 16))
     assert y.shape == (2, 1, 256, 1)  # one output column, no in-graph broadcast
     by_hand = (256 * 16 * 1 * 9 * 16 + 128 * 32 * 16 * 7 + 64 * 32 * 32 * 5  # encoder
                + 32 * 32 * 32 * 5 + 64 * 32 * 32 * 7 + 128 * 16 * 32 * 9  # decoder, conv before each upsampling
                + 256 * 1 * 16 * 5)  # the 5-row head at full resolution
-    assert nets1d.macs_per_window(cfg) == by_hand == 2_609_152
-    assert nets1d.count_params(net) == 28_145
-    assert nets1d.CAE1DConfig.from_dict(cfg.to_dict()) == cfg
-    assert "out_columns" not in nets1d.CAE1D.to_dict()  # cae1d's cards keep their fields
+    assert nets.column.macs_per_window(cfg) == by_hand == 2_609_152
+    assert nets.count_params(net) == 28_145
+    assert nets.column.CAE1DConfig.from_dict(cfg.to_dict()) == cfg
+    assert "out_columns" not in nets.column.CAE1D.to_dict()  # cae1d's cards keep their fields
 
 
 def test_cae1d_frame_is_over_ten_times_cheaper_than_the_papers_in_macs():
-    from trainer import nets
-
     cae2 = nets.build("cae2")
     # the two-stage CAE, counted the same way: 46.8 M MACs per 256x16 window
     macs2 = 256 * 16 * (16 * 20) + 128 * 8 * (56 * 16 * 15) + 64 * 4 * (56 * 56 * 15) + 128 * 8 * (16 * 56 * 20) \
         + 256 * 16 * (1 * 16 * 20)
     assert nets.count_params(cae2) == 79_185
-    assert macs2 > 8 * nets1d.macs_per_window()
+    assert macs2 > 8 * nets.column.macs_per_window()
     # the paper: six windows per 1080-row frame; cae1d over the lit rows of a 3/4-height source: four
-    assert 6 * macs2 > 10 * 4 * nets1d.macs_per_window()
+    assert 6 * macs2 > 10 * 4 * nets.column.macs_per_window()
 
 
 @pytest.mark.parametrize("equalizer", FAST)

@@ -8,7 +8,7 @@ from trainer import nets
 
 @pytest.mark.parametrize("topology,expected", [("cae2", 79_185), ("cae3", 114_689)])
 def test_parameter_counts_match_the_paper(topology, expected):
-    assert nets.count_params(nets.build(topology)) == expected == nets.EXPECTED_PARAMS[topology]
+    assert nets.count_params(nets.build(topology)) == expected == nets.TOPOLOGIES[topology].params
 
 
 @pytest.mark.parametrize("topology", ["cae2", "cae3"])
@@ -55,15 +55,15 @@ def test_even_kernel_pads_like_keras_same():
 
 
 def test_window_validity_of_layouts():
-    assert nets.valid_for_window(nets.CAE2) and nets.valid_for_window(nets.CAE3)
-    bad = nets.CAEConfig((nets.Stage(8, (3, 3), (4, 4)), nets.Stage(8, (3, 3), (4, 4)), nets.Stage(8, (3, 3), (4, 4))),
+    assert nets.cae.valid_for_window(nets.cae.CAE2) and nets.cae.valid_for_window(nets.cae.CAE3)
+    bad = nets.cae.CAEConfig((nets.cae.Stage(8, (3, 3), (4, 4)), nets.cae.Stage(8, (3, 3), (4, 4)), nets.cae.Stage(8, (3, 3), (4, 4))),
                          (3, 3))
-    assert not nets.valid_for_window(bad)  # 64 columns of pooling on a 16-column window
+    assert not nets.cae.valid_for_window(bad)  # 64 columns of pooling on a 16-column window
 
 
 def test_config_round_trips_through_dict():
-    for cfg in (nets.CAE2, nets.CAE3):
-        assert nets.CAEConfig.from_dict(cfg.to_dict()) == cfg
+    for cfg in (nets.cae.CAE2, nets.cae.CAE3):
+        assert nets.cae.CAEConfig.from_dict(cfg.to_dict()) == cfg
 
 
 def test_mlp_is_younus_layout_and_slides_one_row_at_a_time():
@@ -83,3 +83,27 @@ def test_mlp_is_younus_layout_and_slides_one_row_at_a_time():
 def test_unknown_topology_is_refused():
     with pytest.raises(ValueError, match="unknown topology"):
         nets.build("cae9")
+
+
+@pytest.mark.parametrize("name", sorted(nets.TOPOLOGIES))
+def test_every_registered_topology_builds_exports_and_reads_back(tmp_path, name):
+    """The registry is the one place a topology is added: building, the card's fields, the ONNX export and
+    reading its weights back all go through it (no test per family needed)."""
+    from trainer import export
+    from trainer.config import TrainConfig, TrainResult
+
+    torch.manual_seed(0)
+    model = nets.build(name).eval()
+    assert nets.topology_of(model) == name
+    if nets.TOPOLOGIES[name].params is not None:
+        assert nets.count_params(model) == nets.TOPOLOGIES[name].params
+    arch = nets.family_of(model).card_fields(model)["architecture"]
+    assert nets.build(name, arch).state_dict().keys() == model.state_dict().keys()
+    res = TrainResult(model, [{"epoch": 0, "train_loss": 0.1, "val_loss": 0.1, "seconds": 1.0}], 0.1, 0, 1, 1.0,
+                      "test", TrainConfig(topology=name, pairs=10, epochs=1))
+    card = export.export_trained(res, tmp_path / f"{name}.onnx", version="t")
+    assert card["topology"] == name and card["architecture"] == arch
+    back = export.load_onnx_weights(tmp_path / f"{name}.onnx")
+    assert type(back) is type(model)
+    for a, b in zip(model.state_dict().values(), back.state_dict().values()):
+        assert torch.equal(a, b)

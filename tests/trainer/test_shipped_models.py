@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from receiver.equalizers import models
-from trainer import make_models, nets
+from trainer import check, make_models, nets
 
 MODELS = Path(__file__).resolve().parents[2] / "models"
 REQUIRED = [f"{t}_{e:g}us" for t in ("cae2", "cae3") for e in make_models.EXPOSURES_US]
@@ -34,8 +34,9 @@ def test_card_and_metadata_agree(name):
     assert info.topology == card["topology"] and name.startswith(info.topology)
     assert info.exposure_us == card["scene"]["exposure_us"] == float(name.split("_")[1][:-2])
     assert info.row_period_us == pytest.approx(18.904) and info.symbol_us == pytest.approx(94.5)
-    if info.topology in nets.EXPECTED_PARAMS:
-        assert info.params == nets.EXPECTED_PARAMS[info.topology]
+    expected = nets.TOPOLOGIES[info.topology].params if info.topology in nets.TOPOLOGIES else None
+    if expected is not None:
+        assert info.params == expected
     assert info.val_loss == pytest.approx(card["val_loss"])
     for key in ("data", "training", "reproduce", "chip_check"):
         assert key in card, f"card of {name} lacks {key}"
@@ -45,6 +46,6 @@ def test_card_and_metadata_agree(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_model_decides_chips_at_high_snr(name):
-    acc = make_models.measure_chip_accuracy(MODELS / f"{name}.onnx", n_chips=20_000, snr_db=30.0, seed=777)
+    acc = check.measure_chip_accuracy(MODELS / f"{name}.onnx", n_chips=20_000, snr_db=30.0, seed=777)
     assert acc["chips"] >= 20_000
     assert acc["accuracy"] >= 0.999, f"{name}: {acc['errors']} chip errors in {acc['chips']} chips"

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from trainer import data, nets, train
+from trainer import data, export, nets, train
+from trainer.config import TrainConfig
 
 TINY = dict(pairs=200, batch_size=16, threads=1, progress=False, seed=3, patience=10, snr_db=(20.0, 40.0))
 
@@ -46,7 +47,7 @@ def test_chip_truth_matches_the_generators_targets():
 def test_short_training_lowers_validation_loss(tiny_split):
     torch.manual_seed(3)
     before = train.evaluate(nets.build("cae2"), tiny_split.x_val, tiny_split.y_val, torch.device("cpu"))
-    res = train.train(train.TrainConfig(epochs=3, **TINY), split=tiny_split)
+    res = train.train(TrainConfig(epochs=3, **TINY), split=tiny_split)
     assert [h["epoch"] for h in res.history] == [0, 1, 2]
     assert res.best_val < 0.75 * before, (before, res.history)
     assert res.history[-1]["val_loss"] < res.history[0]["val_loss"]
@@ -54,26 +55,26 @@ def test_short_training_lowers_validation_loss(tiny_split):
 
 def test_checkpoint_resumes_to_the_same_weights(tmp_path, tiny_split):
     ck = tmp_path / "run.pt"
-    full = train.train(train.TrainConfig(epochs=3, **TINY), split=tiny_split)
-    part = train.train(train.TrainConfig(epochs=2, **TINY), checkpoint=ck, split=tiny_split)
+    full = train.train(TrainConfig(epochs=3, **TINY), split=tiny_split)
+    part = train.train(TrainConfig(epochs=2, **TINY), checkpoint=ck, split=tiny_split)
     assert len(part.history) == 2
-    resumed = train.train(train.TrainConfig(epochs=3, **TINY), checkpoint=ck, resume=True, split=tiny_split)
+    resumed = train.train(TrainConfig(epochs=3, **TINY), checkpoint=ck, resume=True, split=tiny_split)
     assert [h["epoch"] for h in resumed.history] == [0, 1, 2]
     assert resumed.best_val == pytest.approx(full.best_val, rel=1e-5)
     for a, b in zip(full.model.state_dict().values(), resumed.model.state_dict().values()):
         assert torch.allclose(a, b, atol=1e-6)
     # resuming a run that already reached its epochs trains no further
-    again = train.train(train.TrainConfig(epochs=3, **TINY), checkpoint=ck, resume=True, split=tiny_split)
+    again = train.train(TrainConfig(epochs=3, **TINY), checkpoint=ck, resume=True, split=tiny_split)
     assert len(again.history) == 3 and again.best_val == resumed.best_val
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
-        train.train(train.TrainConfig(epochs=1, **TINY), checkpoint=tmp_path / "none.pt", resume=True)
+        train.train(TrainConfig(epochs=1, **TINY), checkpoint=tmp_path / "none.pt", resume=True)
 
 
 def test_early_stopping_stops_and_keeps_best(tiny_split):
-    cfg = train.TrainConfig(epochs=30, **{**TINY, "patience": 1, "lr": 0.05, "pairs": 200})
+    cfg = TrainConfig(epochs=30, **{**TINY, "patience": 1, "lr": 0.05, "pairs": 200})
     res = train.train(cfg, split=tiny_split)
     vals = [h["val_loss"] for h in res.history]
     assert res.best_val == min(vals)
@@ -91,11 +92,11 @@ def test_weight_penalty_counts_weights_not_biases():
 
 
 def test_mlp_trains_on_tall_windows_and_answers_for_256_rows():
-    sp = train.mlp_split(data.make_config(444.0, snr_db=(20.0, 40.0)), 60, 0.1, seed=1)
+    sp = nets.mlp.tall_split(data.make_config(444.0, snr_db=(20.0, 40.0)), 60, 0.1, seed=1)
     assert sp.x_train.shape[2] == 256 + 499 and sp.y_train.shape[2] == 256
-    res = train.train(train.TrainConfig(topology="mlp", epochs=2, **{**TINY, "lr": 3e-4}), split=sp)
+    res = train.train(TrainConfig(topology="mlp", epochs=2, **{**TINY, "lr": 3e-4}), split=sp)
     xb = torch.from_numpy(sp.x_val[:3])
-    assert train.forward(res.model, xb).shape == (3, 1, 256, 16)
+    assert nets.family_of(res.model).predict(res.model, xb).shape == (3, 1, 256, 16)
     assert res.history[-1]["val_loss"] < res.history[0]["val_loss"]
 
 
@@ -136,14 +137,12 @@ def test_hpo_runs_at_a_tiny_budget(tmp_path):
 
 
 def test_fine_tune_from_an_exported_onnx_starts_from_its_weights(tmp_path, tiny_split):
-    from trainer import export
-
-    res = train.train(train.TrainConfig(epochs=1, **TINY), split=tiny_split)
+    res = train.train(TrainConfig(epochs=1, **TINY), split=tiny_split)
     path = tmp_path / "parent.onnx"
     export.export_trained(res, path, version="t")
-    back = train.load_onnx_weights(path)
+    back = export.load_onnx_weights(path)
     for a, b in zip(res.model.state_dict().values(), back.state_dict().values()):
         assert torch.equal(a, b)
-    child = train.train(train.TrainConfig(epochs=1, init_from=str(path), **TINY), split=tiny_split)
+    child = train.train(TrainConfig(epochs=1, init_from=str(path), **TINY), split=tiny_split)
     assert child.history[0]["epoch"] == -1
     assert child.history[0]["val_loss"] == pytest.approx(res.best_val, rel=1e-5)

@@ -15,7 +15,8 @@ import pytest
 import torch
 
 from receiver.equalizers import models
-from trainer import data, nets1d, reproduce, train
+from trainer import data, export, nets, reproduce, train
+from trainer.config import TrainConfig
 
 MODELS = Path(__file__).resolve().parents[2] / "models"
 TINY = dict(topology="cae1d", pairs=80, val_fraction=0.2, batch_size=16, threads=1, progress=False, seed=4,
@@ -58,7 +59,7 @@ def _loop_masks(cfg, sp):
 
 
 def test_the_loop_takes_no_loss_on_masked_rows(split):
-    cfg = train.TrainConfig(epochs=1, **TINY)
+    cfg = TrainConfig(epochs=1, **TINY)
     masks, val_x, val_mask = _loop_masks(cfg, split)
     assert (masks == 0).any() and (val_mask == 0).any()
     ref = train.train(cfg, split=split)
@@ -83,7 +84,7 @@ def test_the_loop_takes_no_loss_on_masked_rows(split):
 
 
 def test_cae1d_checkpoint_resumes_to_the_same_weights_and_onnx_fine_tunes(tmp_path, split):
-    cfg = train.TrainConfig(epochs=2, **{**TINY, "edge_fraction": 0.3})
+    cfg = TrainConfig(epochs=2, **{**TINY, "edge_fraction": 0.3})
     full = train.train(cfg, split=split)
     ck = tmp_path / "run.pt"
     train.train(replace(cfg, epochs=1), checkpoint=ck, split=split)
@@ -93,9 +94,9 @@ def test_cae1d_checkpoint_resumes_to_the_same_weights_and_onnx_fine_tunes(tmp_pa
         assert torch.equal(a, b)
     # an exported cae1d is a starting point for the next exposure, as its checkpoint is
     onnx_path = tmp_path / "parent.onnx"
-    train.export_checked(full, onnx_path, check=False)
-    back = train.load_onnx_weights(onnx_path)
-    assert isinstance(back, nets1d.ColumnCAE)
+    export.export_trained(full, onnx_path)
+    back = export.load_onnx_weights(onnx_path)
+    assert isinstance(back, nets.column.ColumnCAE)
     for a, b in zip(full.model.state_dict().values(), back.state_dict().values()):
         assert torch.equal(a, b)
     for init in (onnx_path, ck):
@@ -115,7 +116,7 @@ def test_occ_train_cae1d_writes_a_model_the_receiver_loads_and_a_card_like_the_s
     assert y.shape == (3, 1, 256, 16) and np.isfinite(y).all() and np.all(y == y[..., :1])
     card = json.loads(out.with_suffix(".json").read_text())
     assert card["topology"] == "cae1d" and card["name"] == "cae1d_444us"
-    assert card["macs_per_window"] == nets1d.macs_per_window() and card["architecture"]["layout"] == nets1d.LAYOUT
+    assert card["macs_per_window"] == nets.column.macs_per_window() and card["architecture"]["layout"] == nets.column.LAYOUT
     assert card["data"]["edge_augmentation"] == {"fraction": 0.3, "max_dark_rows": 60}  # cae1d's default
     assert card["chip_check"]["chips"] >= 20_000 and "passed" in card["chip_check"]
     assert card["reproduce"] == "occ-train " + " ".join(argv) and (tmp_path / "cae1d_444us.pt").exists()

@@ -1,4 +1,4 @@
-"""A column-combining CAE ("cae1d"): takes the paper's 256x16 windows, then works in one dimension.
+"""The column-combining CAEs (cae1d, cae1d-lite): they take the paper's 256x16 windows, then work in one dimension.
 
 Every column of the ROI carries the same rolling-shutter signal, so the first
 layer is a convolution whose kernel spans all 16 columns ("valid" across the
@@ -6,18 +6,15 @@ columns, "same" along the rows): it learns the column weighting and the first
 row filter at once and leaves a (C, 256, 1) feature map.  The rest of the
 autoencoder is the paper's layout (Conv/ReLU/MaxPool encoder, Conv/ReLU/
 UpSampling decoder, 1-filter sigmoid head) with row-only kernels (k x 1) and
-row-only pooling (2 x 1).  The head's (N, 1, 256, 1) output is broadcast back
-to (N, 1, 256, 16) inside the graph, so the model keeps the shipped-model
-contract of ``receiver.equalizers.models`` (input and output (N, 1, 256, 16)) and the CAE
-equalizer runs it unchanged.
+row-only pooling (2 x 1).  cae1d broadcasts the head's (N, 1, 256, 1) output
+back to (N, 1, 256, 16) inside the graph; cae1d-lite returns the one column
+(``out_columns=1``), which the receiver's CAE equalizer also accepts.
 
-It costs about 5.4 M multiply-accumulates per window against the two-stage
+cae1d costs about 5.4 M multiply-accumulates per window against the two-stage
 CAE's 46.8 M (``macs_per_window``); docs/speed.md has the measured figures.
-
-This module is the network only.  It is trained, checkpointed and exported by
-occ-train (``trainer.train``) like the other topologies, with the edge
-augmentation of ``trainer.data.edge_augment`` on by default and the loss taken
-on the head's one column (``ColumnCAE.profile``):
+occ-train trains them like the other topologies, with the edge augmentation of
+``trainer.data.edge_augment`` on by default (the registry's ``edge_fraction``)
+and the loss taken on the head's one column (``ColumnCAE.profile``):
 
     occ-train --topology cae1d --exposure-us 444             # -> models/cae1d_444us.onnx + .json
     occ-train --topology cae1d --exposure-us 161 --init-from models/cae1d_444us.onnx   # fine-tune
@@ -27,13 +24,12 @@ The shipped models' cards (models/cae1d_*.json) record their exact commands.
 
 from __future__ import annotations
 
-import sys
 from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
 
-WINDOW = (256, 16)
+from .base import INPUT_DOC, WINDOW, Family, conv_same
 
 
 @dataclass(frozen=True)
@@ -68,17 +64,10 @@ CAE1D = CAE1DConfig()
 # two thirds of the filters, a 5-row head (it still interpolates the last 2x upsampling) and one
 # output column (no in-graph broadcast); chosen on onnxruntime int8 timings, docs/speed.md
 CAE1D_LITE = CAE1DConfig(filters=(16, 32, 32), kernels=(9, 7, 5), out_kernel=5, name="cae1d-lite", out_columns=1)
-TOPOLOGIES = {"cae1d": CAE1D, "cae1d-lite": CAE1D_LITE}
-
-
-def _rows_conv(cin: int, cout: int, k: int, cols: int = 1, transposed: bool = False) -> nn.Sequential:
-    """'same' along the rows (Keras padding for even k, as ``trainer.nets``), 'valid' across ``cols`` columns."""
-    top, bottom = ((k // 2, (k - 1) // 2) if transposed else ((k - 1) // 2, k // 2))
-    return nn.Sequential(nn.ZeroPad2d((0, 0, top, bottom)), nn.Conv2d(cin, cout, (k, cols)))
 
 
 class ColumnCAE(nn.Module):
-    """(N, 1, 256, 16) z-scored windows -> (N, 1, 256, 16) sigmoid chip levels (identical columns)."""
+    """(N, 1, 256, 16) z-scored windows -> (N, 1, 256, 16) sigmoid chip levels (identical columns), or one column."""
 
     def __init__(self, cfg: CAE1DConfig = CAE1D, cols: int = WINDOW[1]):
         super().__init__()
@@ -87,16 +76,16 @@ class ColumnCAE(nn.Module):
         layers: list[nn.Module] = []
         cin, width = 1, cols
         for f, k in zip(cfg.filters, cfg.kernels):
-            layers += [_rows_conv(cin, f, k, width), nn.ReLU(), nn.MaxPool2d((2, 1), (2, 1))]
+            layers += [conv_same(cin, f, (k, width), valid_columns=True), nn.ReLU(), nn.MaxPool2d((2, 1), (2, 1))]
             cin, width = f, 1
         self.encoder = nn.Sequential(*layers)
         layers = []
         for f, k in zip(reversed(cfg.filters), reversed(cfg.kernels)):
-            layers += [_rows_conv(cin, f, k, transposed=True), nn.ReLU(),
+            layers += [conv_same(cin, f, (k, 1), transposed=True, valid_columns=True), nn.ReLU(),
                        nn.Upsample(scale_factor=(2.0, 1.0), mode="nearest")]
             cin = f
         self.decoder = nn.Sequential(*layers)
-        self.head = nn.Sequential(_rows_conv(cin, 1, cfg.out_kernel), nn.Sigmoid())
+        self.head = nn.Sequential(conv_same(cin, 1, (cfg.out_kernel, 1), valid_columns=True), nn.Sigmoid())
 
     def profile(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 1, rows, cols) -> (N, 1, rows, 1): the chip level per row."""
@@ -105,18 +94,6 @@ class ColumnCAE(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.profile(x)
         return y.expand(-1, -1, -1, self.cols) if self.cfg.out_columns > 1 else y
-
-
-def build(topology: str | CAE1DConfig = "cae1d") -> ColumnCAE:
-    if isinstance(topology, CAE1DConfig):
-        return ColumnCAE(topology)
-    if topology not in TOPOLOGIES:
-        raise ValueError(f"unknown 1-D topology {topology!r}; known: {sorted(TOPOLOGIES)}")
-    return ColumnCAE(TOPOLOGIES[topology])
-
-
-def count_params(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters() if p.requires_grad)
 
 
 def macs_per_window(cfg: CAE1DConfig = CAE1D, rows: int = WINDOW[0], cols: int = WINDOW[1]) -> int:
@@ -135,20 +112,26 @@ LAYOUT = ("Conv (k x 16, valid across columns) then row-only Conv/MaxPool 2x1 en
           "sigmoid head broadcast to 16 columns")
 OUTPUT = ("same shape as input (all 16 columns equal): sigmoid chip level at the start of each row's "
           "exposure")
-
-
 OUTPUT_ONE_COLUMN = ("(N, 1, 256, 1): the sigmoid chip level at the start of each row's exposure, once per row "
                      "(every column carries the same signal)")
 
 
-def card_fields(model: ColumnCAE) -> dict:
-    """What a model card says about this network beyond the fields every card has (``trainer.train`` merges them)."""
-    one = model.cfg.out_columns == 1
-    layout = LAYOUT.replace("broadcast to 16 columns", "one output column") if one else LAYOUT
-    return {"architecture": model.cfg.to_dict() | {"layout": layout}, "macs_per_window": macs_per_window(model.cfg),
-            "output": OUTPUT_ONE_COLUMN if one else OUTPUT}
+class ColumnFamily(Family):
+    name = "cae1d"
+    module_type = ColumnCAE
+    config_type = CAE1DConfig
+
+    def card_fields(self, model: nn.Module) -> dict:
+        assert isinstance(model, ColumnCAE)
+        one = model.cfg.out_columns == 1
+        layout = LAYOUT.replace("broadcast to 16 columns", "one output column") if one else LAYOUT
+        return {"architecture": model.cfg.to_dict() | {"layout": layout}, "input": INPUT_DOC,
+                "macs_per_window": macs_per_window(model.cfg), "output": OUTPUT_ONE_COLUMN if one else OUTPUT}
+
+    def loss_pair(self, model: nn.Module, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The head's one column against one target column (all the target's columns are equal)."""
+        assert isinstance(model, ColumnCAE)
+        return model.profile(x), y[..., :1]
 
 
-if __name__ == "__main__":
-    sys.exit("python -m trainer.nets1d no longer trains; use occ-train --topology cae1d (occ-train --help; "
-             "models/cae1d_*.json record the shipped models' commands)")
+FAMILY = ColumnFamily()

@@ -37,10 +37,10 @@ models: $(STAMP)
 	$(BIN)/python -m trainer.reproduce $(FAST_CARDS)
 
 bench: $(STAMP)
-	$(BIN)/python -m trainer.evaluate --grid reduced --out build/bench
+	$(BIN)/occ-eval --grid reduced --out build/bench
 
 report: $(STAMP)
-	$(BIN)/python -m trainer.evaluate --grid full --out docs/report
+	$(BIN)/occ-eval --grid full --out docs/report
 
 clean:
 	rm -rf build .pytest_cache

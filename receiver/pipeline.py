@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from receiver.decoder import DecodeConfig, PacketDecoder
-from receiver.equalizers import make_equalizer, model_topology
+from receiver.equalizers import Equalizer, make_equalizer, model_topology
 from receiver.phy.link import LinkParams
 from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
 from receiver.types import Frame, Packet, SceneInfo
@@ -39,7 +39,9 @@ class FrameDecoder:
 
     Args:
         scene: how the camera made the frames (link timing, gamma, ...).
-        equalizer: ``cae`` (default), ``cae2``, ``cae3``, ``mlp``, ``none`` or ``mlse``.
+        equalizer: a name of ``receiver.equalizers.EQUALIZERS`` (``cae``, the default, ``cae2``, ``mlse``,
+            ...), or an equalizer instance, used for every frame as it is (``model`` and
+            ``equalizer_options`` then do not apply).
         model: path of an ONNX model; overrides the automatic choice.
         threads: onnxruntime intra-op threads.
         models_dir: where to look for shipped models (default: the package's ``models/``).
@@ -52,7 +54,7 @@ class FrameDecoder:
     def __init__(
         self,
         scene: SceneInfo,
-        equalizer: str = "cae",
+        equalizer: str | Equalizer = "cae",
         model: str | Path | None = None,
         threads: int = 1,
         models_dir: str | Path | None = None,
@@ -62,8 +64,10 @@ class FrameDecoder:
         calibrate_every: int = 0,
     ):
         self.scene = scene
-        self.equalizer_name = equalizer
-        self.topology = model_topology(equalizer)
+        #: the equalizer instance given, if one was (else None: built by name, per model and link)
+        self.equalizer: Equalizer | None = None if isinstance(equalizer, str) else equalizer
+        self.equalizer_name = equalizer if isinstance(equalizer, str) else equalizer.name
+        self.topology = model_topology(equalizer) if isinstance(equalizer, str) else None
         self.model_path = Path(model) if model else None
         self.threads = int(threads)
         self.models_dir = models_dir
@@ -81,6 +85,8 @@ class FrameDecoder:
 
     # -- stage construction, cached per exposure -----------------------------
     def _equalizer_for(self, link: LinkParams):
+        if self.equalizer is not None:
+            return self.equalizer, None
         if self.topology is None:
             key = self.equalizer_name
             if key not in self._equalizers:

@@ -2,12 +2,19 @@
 
 import json
 import math
+import sys
+from pathlib import Path
 
 import pytest
 
 from receiver.equalizers.models import available_models
 from receiver.tools.simulate import Simulator
-from trainer.evaluate import GRIDS, Grid, ber_cell, evaluate, fec_crossing, read_csv, scene_config
+from receiver.tools.evaluation.grids import GRIDS, Grid, scene_config
+from receiver.tools.evaluation.report import ber_cell, fec_crossing, read_csv
+from receiver.tools.evaluation import plots, run
+from receiver.tools.evaluation.run import evaluate
+
+REPORT = Path(__file__).resolve().parents[2] / "docs" / "report"
 
 FRAMES = 4
 
@@ -103,3 +110,35 @@ def test_grids_are_well_formed():
         snr_scenes = {(e, s) for e in g.snr_exposures for s in g.snrs}
         assert set(g.reference_scenes) <= snr_scenes, g.name
     assert GRIDS["full"].speed_frames >= 100 and GRIDS["reduced"].speed_frames >= 100
+
+
+def test_replot_draws_the_plots_again_from_the_csv_files(report):
+    _, out, _, _ = report
+    pytest.importorskip("matplotlib")
+    for png in out.glob("*.png"):
+        png.unlink()
+    assert run.main(["--replot", str(out), "-q"]) == 0
+    for name in plots.PNGS:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+
+
+def test_replot_without_matplotlib_or_of_a_wrong_folder_is_one_clear_line(report, tmp_path, monkeypatch, capsys):
+    _, out, _, _ = report
+    assert run.main(["--replot", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "no summary.json" in err
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if not installed
+    assert run.main(["--replot", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "matplotlib" in err and "occ-rx[plots]" in err
+
+
+def test_the_exposure_figure_has_small_panels_covering_every_method():
+    # the committed full report: 20 series; no panel may carry more than 7 (the bound included)
+    rows = read_csv(REPORT / "ber_vs_exposure.csv")
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    assert len(methods) >= 15
+    panels = plots.exposure_panels(methods)
+    assert all(len(ms) <= 7 for _, ms in panels), panels
+    assert {m for _, ms in panels for m in ms} == set(methods)
+    assert all(ms[-1] == "mlse-bound" for _, ms in panels)  # the reference line in every panel

@@ -1,0 +1,7 @@
+"""``python -m receiver.tools.evaluation``: occ-eval."""
+
+import sys
+
+from receiver.tools.evaluation.run import main
+
+sys.exit(main())

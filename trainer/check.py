@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from receiver.equalizers.models import load_onnx
+from receiver.equalizers.windows import zscore
 
 from . import data
 
@@ -44,7 +45,7 @@ def measure_chip_accuracy(model_path: str | Path, n_chips: int = CHECK_CHIPS, sn
     k = 0
     while total < n_chips:
         x, y, truth = data.generate_with_truth(cfg, 200, seed=seed + k)
-        z = data.zscore(x)
+        z = zscore(x)
         if mlp:
             out = m.run(z.mean(axis=3))[..., None]
             truth.inside &= (truth.first_row >= lo) & (truth.first_row + truth.rows_per_chip <= lo + 256)

@@ -1,9 +1,9 @@
 """Training data around the paper's generator: z-scoring, splits, chip truth.
 
 ``trainer.generator.generate`` makes the (input, target) pairs; this module
-adds what training and the model checks need: per-window z-scoring (the
-paper's input normalisation, the convention of the shipped ONNX models), a
-reproducible train/validation split, the ground-truth chips and their row
+adds what training and the model checks need: the pairs z-scored per window
+(``receiver.equalizers.windows.zscore``, the receiver's own function, so
+training and inference normalise identically), a reproducible train/validation split, the ground-truth chips and their row
 boundaries for each generated window (to score hard chip decisions), and the
 edge augmentation (windows that cross a source's edge, loss masked on the dark rows).
 """
@@ -14,20 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from receiver.equalizers.windows import standardize
+from receiver.equalizers.windows import zscore
 from receiver.phy.link import LinkParams
 
 from . import generator
 from .generator import GeneratorConfig
-
-
-def zscore(x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
-    """Standardise each window (all axes but the first) to mean 0, std 1 (float32).
-
-    The receiver's own function (:func:`receiver.equalizers.windows.standardize`), so training and
-    inference normalise identically.  Idempotent up to rounding; a flat window becomes all zeros.
-    """
-    return standardize(x, eps)
 
 
 def make_config(

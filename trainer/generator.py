@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from receiver.phy import exposure
+from receiver.phy import exposure, manchester
 from receiver.phy.link import LinkParams
 
 SNR_DOMAINS = ("normalised", "camera")
@@ -56,7 +56,7 @@ def _waveforms(cfg: GeneratorConfig, n: int, rng: np.random.Generator) -> tuple[
     span = cfg.rows * ts + exp + sym
     n_bits = -(-span // (2 * sym)) + 1
     bits = rng.integers(0, 2, size=(n, n_bits), dtype=np.uint8)
-    chips = np.stack([1 - bits, bits], axis=-1).reshape(n, 2 * n_bits)  # Manchester, per row of the batch
+    chips = manchester.encode(bits).reshape(n, 2 * n_bits)  # each row of the batch its own chips
     offset = rng.integers(0, sym, size=(n, 1))
     row_starts = offset + ts * np.arange(cfg.rows)[None, :]
     return chips.astype(np.float64), row_starts.astype(np.float64), sym

@@ -31,6 +31,7 @@ from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, Q
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from receiver.equalizers.models import load_onnx, read_info
+from receiver.equalizers.windows import zscore
 
 from . import check, data
 from .generator import generate
@@ -55,7 +56,7 @@ def calibration_windows(exposure_us: float, n: int = 512, snr_db: tuple[float, f
     """
     cfg = data.make_config(exposure_us, row_period_us, symbol_us, snr_db, "camera")
     x, _ = generate(cfg, n, seed=seed)
-    z = data.zscore(x)
+    z = zscore(x)
     if edge_fraction > 0:
         z, _ = data.edge_augment(z, np.random.default_rng(seed + 7), edge_fraction, edge_rows)
     return z
@@ -116,7 +117,7 @@ def chip_agreement(float_path: str | Path, quant_path: str | Path, n_chips: int 
     k = 0
     while chips < n_chips:
         x, _, truth = data.generate_with_truth(cfg, 200, seed=seed + k)
-        z = data.zscore(x)
+        z = zscore(x)
         fd, tru = data.chip_decisions(fm.run(z), truth)
         qd, _ = data.chip_decisions(qm.run(z), truth)
         chips += int(fd.size)

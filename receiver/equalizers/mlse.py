@@ -42,6 +42,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from receiver.phy import exposure as expo
+from receiver.phy import manchester
 from receiver.equalizers.base import Equalized
 from receiver.frontend.columns import combine_columns
 from receiver.types import RoiSignal
@@ -128,10 +129,7 @@ class MlseResult:
 
     @property
     def chips(self) -> np.ndarray:
-        c = np.empty(2 * self.bits.size, dtype=np.uint8)
-        c[0::2] = 1 - self.bits
-        c[1::2] = self.bits
-        return c
+        return manchester.encode(self.bits)
 
     @property
     def bit_start_rows(self) -> np.ndarray:
@@ -171,10 +169,7 @@ def _hypothesis_chips(k: int) -> np.ndarray:
     """Chips (2K, 2**K) of branch ``h``: bit ``m`` (oldest first) is ``(h >> (K-1-m)) & 1``."""
     h = np.arange(1 << k)
     bits = (h[None, :] >> (k - 1 - np.arange(k))[:, None]) & 1  # (K, 2**K)
-    chips = np.empty((2 * k, 1 << k))
-    chips[0::2] = 1 - bits
-    chips[1::2] = bits
-    return chips
+    return np.ascontiguousarray(manchester.encode(bits.T).reshape(1 << k, 2 * k).T, dtype=np.float64)
 
 
 def build_trellis(n_rows: int, exposure_rows: float, chip_period_rows: float, chip_start: float,
@@ -319,7 +314,7 @@ def _model_variance(exposure_rows: float, chip_period_rows: float) -> float:
     if key not in _VAR_CACHE:
         rng = np.random.default_rng(12345)
         bits = rng.integers(0, 2, 4000)
-        chips = np.stack([1 - bits, bits], axis=-1).ravel().astype(np.float64)
+        chips = manchester.encode(bits).astype(np.float64)
         n = int((chips.size * chip_period_rows - exposure_rows) // 1) - 2
         n = max(n, 16)
         t = np.arange(n) + rng.uniform(0, 2 * chip_period_rows)
@@ -412,7 +407,7 @@ class MlseEqualizer:
             for _ in range(max(cfg.iterations, 1)):
                 tr = build_trellis(m, e, p, c0, cfg.max_memory_bits)
                 bits, _ = viterbi(branch_metrics(ys, tr, g, o, vs))
-                chips = _chips(bits)
+                chips = manchester.encode(bits)
                 if cfg.refine_timing:
                     c0 = self._refine_phase(ys, vs, chips, c0, e, p, bitlen / cfg.n_phase / 2)
                 if channel.gain is None or channel.offset is None:
@@ -429,7 +424,7 @@ class MlseEqualizer:
         bm = branch_metrics(y, tr, g, o, v)
         if (channel.gain is None or channel.offset is None) and (n > cfg.search_rows or channel.chip_start is not None):
             bits, _ = viterbi(bm)
-            gf, of, _ = _fit_affine(y, model_rows(_chips(bits), c0, p, e, n), v)
+            gf, of, _ = _fit_affine(y, model_rows(manchester.encode(bits), c0, p, e, n), v)
             if math.isfinite(gf) and gf > 0:
                 g = gf if channel.gain is None else g
                 o = of if channel.offset is None else o
@@ -546,13 +541,6 @@ class MlseEqualizer:
             noise_std=float("nan"), path_metric=float("nan"), signal=y, valid=np.zeros(y.size, dtype=bool),
             memory_bits=0, warnings=warnings,
         )
-
-
-def _chips(bits: np.ndarray) -> np.ndarray:
-    c = np.empty(2 * bits.size, dtype=np.uint8)
-    c[0::2] = 1 - bits
-    c[1::2] = bits
-    return c
 
 
 def channel_from_link(link, **kw) -> Channel:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from receiver.equalizers.windows import standardize
+from receiver.equalizers.windows import zscore
 from receiver.phy.link import LinkParams
 
 WINDOW = (256, 16)
@@ -181,9 +181,6 @@ def _check_io(path: Path, sess, info: ModelInfo) -> None:
         raise ModelError(f"{path}: the batch axis is fixed at {shape[0]}; occ-rx models need a dynamic batch")
 
 
-zscore_windows = standardize  # per-window standardisation, the models' input contract
-
-
 class OnnxModel:
     """One loaded model: ``run`` maps a batch of windows to chip levels."""
 
@@ -196,7 +193,7 @@ class OnnxModel:
     def run(self, batch: np.ndarray, standardize: bool = False) -> np.ndarray:
         """(N, 1, 256, 16) float32 -> (N, 1, 256, 16) or (N, 1, 256, 1) (the MLP: (N, 1, L) -> (N, 1, L)).
 
-        The input must be z-scored per window (``zscore_windows``), or pass
+        The input must be z-scored per window (``receiver.equalizers.windows.zscore``), or pass
         ``standardize=True`` to have it done here.  Non-finite inputs are refused.
         """
         x = np.asarray(batch, dtype=np.float32)
@@ -210,7 +207,7 @@ class OnnxModel:
         if not np.isfinite(x).all():
             raise ValueError(f"{self.info.path.name}: input holds NaN or inf")
         if standardize:
-            x = zscore_windows(x)
+            x = zscore(x)
         y = self._sess.run([self._out], {self._in: np.ascontiguousarray(x)})[0]
         if self.info.topology != "mlp" and (y.shape[:3] != x.shape[:3] or y.shape[3] not in (1, WINDOW[1])):
             raise ModelError(f"{self.info.path.name}: output shape {y.shape} is neither (N, 1, {WINDOW[0]}, "

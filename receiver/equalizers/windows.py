@@ -70,17 +70,18 @@ def _standardized(x: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray, np
     return d, mean, std
 
 
-def standardize(x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+def zscore(x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     """Each window (all axes but the first) to mean 0, std 1, float32; a flat window becomes 0.
 
-    The one definition of the CAE's input normalisation: training (``trainer.data.zscore``),
-    ``receiver.equalizers.models`` and the equalizers all call it.
+    The one definition of the models' input normalisation (docs/spec.md, model cards): the
+    trainer's data, the chip check and the int8 calibration, ``OnnxModel.run(standardize=True)``
+    and, through :func:`zscore_windows`, the equalizers all call it.  Idempotent up to rounding.
     """
     return _standardized(x, eps)[0]
 
 
 def zscore_windows(windows: np.ndarray, min_std: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`standardize` plus ``ok``, False for windows without variance (never to be decoded)."""
+    """:func:`zscore` plus ``ok`` (n,), False for windows without variance (never to be decoded)."""
     z, mean, std = _standardized(windows, 1e-6)
     ok = (std > min_std * np.maximum(1.0, np.abs(mean))).reshape(len(z))
     return z, ok

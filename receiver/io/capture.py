@@ -43,6 +43,7 @@ import cv2
 import numpy as np
 
 from receiver.phy.framing import Framing, FramingError
+from receiver.phy.gamma import parse_gamma
 from receiver.phy.link import LinkError, LinkParams
 from receiver.types import Frame, SceneInfo
 
@@ -103,16 +104,10 @@ def _integer(d: dict, key: str, path: Path, default: int | None = None, *, minim
 
 
 def _gamma(d: dict, path: Path) -> str | float:
-    g = d.get("gamma", "srgb")
-    if isinstance(g, str):
-        if g.lower() == "srgb":
-            return "srgb"
-        if g.lower() == "linear":
-            return 1.0
-        raise CaptureError(path, f"unknown gamma {g!r} (expected \"srgb\", \"linear\" or a positive number)")
-    if isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g) or g <= 0:
-        raise CaptureError(path, f"gamma must be \"srgb\" or a positive number, got {g!r}")
-    return float(g)
+    try:
+        return parse_gamma(d.get("gamma", "srgb"), text_numbers=False)
+    except ValueError as e:
+        raise CaptureError(path, str(e)) from None
 
 
 def scene_from_dict(d: dict, path: str | os.PathLike = CAPTURE_JSON) -> SceneInfo:

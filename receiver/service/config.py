@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from receiver.phy.gamma import parse_gamma
+
 DEFAULT_CONFIG_PATH = Path("/etc/occ-rx/occ-rx.toml")
 
 
@@ -219,16 +221,10 @@ def scene_overrides(s: Settings) -> dict:
     """The SceneInfo fields that options set (only those given)."""
     out: dict[str, Any] = {}
     if s.gamma is not None:
-        g = s.gamma
-        if g == "linear":
-            out["gamma"] = 1.0
-        elif g == "srgb":
-            out["gamma"] = "srgb"
-        else:
-            try:
-                out["gamma"] = float(g)
-            except ValueError:
-                raise ConfigError(f"gamma must be srgb, linear or a number, got {g!r}") from None
+        try:
+            out["gamma"] = parse_gamma(s.gamma)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
     if s.channel is not None:
         out["channel"] = s.channel
     if s.black_level is not None:

@@ -46,7 +46,7 @@ import numpy as np
 from receiver.phy import exposure
 from receiver.io.capture import CaptureWriter, write_truth
 from receiver.phy.framing import Framing, bits_to_hex, bits_to_str
-from receiver.phy.gamma import check_gamma, decode_gamma, encode_gamma
+from receiver.phy.gamma import check_gamma, decode_gamma, encode_gamma, parse_gamma
 from receiver.phy.link import LinkParams
 from receiver.types import Frame, SceneInfo
 
@@ -491,17 +491,10 @@ def write_capture(cfg: SimConfig, n_frames: int, out_dir: str | Path, fmt: str |
 
 # --------------------------------------------------------------------------- command line
 def _gamma_arg(text: str) -> str | float:
-    if text.lower() == "srgb":
-        return "srgb"
-    if text.lower() == "linear":
-        return 1.0
     try:
-        g = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"gamma must be 'srgb', 'linear' or a number, got {text!r}") from None
-    if not g > 0:
-        raise argparse.ArgumentTypeError(f"gamma must be positive, got {text!r}")
-    return g
+        return parse_gamma(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _snr_arg(text: str) -> float | None:

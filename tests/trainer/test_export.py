@@ -9,6 +9,7 @@ import torch
 
 from receiver.equalizers import models
 from receiver.phy.link import LinkParams
+from receiver.equalizers.windows import zscore
 from trainer import data, export, nets
 from trainer.config import TrainConfig, TrainResult
 
@@ -40,7 +41,7 @@ def test_onnxruntime_matches_torch_on_random_and_synthetic_inputs(exported, topo
     rng = np.random.default_rng(1)
     x_rand = rng.standard_normal((5, 1, 256, 16)).astype(np.float32)
     x_syn, _ = data.generator.generate(data.make_config(res.config.exposure_us, snr_db=(0.0, 30.0)), 7, seed=2)
-    for x in (x_rand, data.zscore(x_syn)):
+    for x in (x_rand, zscore(x_syn)):
         with torch.no_grad():
             ref = res.model(torch.from_numpy(x)).numpy()
         got = m.run(x)
@@ -96,7 +97,7 @@ def test_run_refuses_wrong_shapes_and_nan(exported):
 def test_standardize_option_is_the_documented_zscore(exported):
     m = models.load_onnx(exported[1]["cae2"][1])
     x = np.random.default_rng(5).uniform(0.2, 0.9, (3, 1, 256, 16)).astype(np.float32)
-    np.testing.assert_allclose(m.run(x, standardize=True), m.run(data.zscore(x)), atol=1e-6)
+    np.testing.assert_allclose(m.run(x, standardize=True), m.run(zscore(x)), atol=1e-6)
 
 
 def test_corrupt_file_is_refused_naming_it(tmp_path, exported):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from receiver.equalizers.windows import zscore
 from trainer import data, export, nets, train
 from trainer.config import TrainConfig
 
@@ -21,11 +22,11 @@ def tiny_split():
 def test_zscore_is_per_window_and_idempotent():
     rng = np.random.default_rng(0)
     x = (rng.normal(5, 3, size=(4, 1, 256, 16)) * np.arange(1, 5)[:, None, None, None]).astype(np.float32)
-    z = data.zscore(x)
+    z = zscore(x)
     assert np.allclose(z.mean(axis=(1, 2, 3)), 0, atol=1e-5)
     assert np.allclose(z.std(axis=(1, 2, 3)), 1, atol=1e-4)
-    assert np.allclose(data.zscore(z), z, atol=1e-5)
-    assert np.all(data.zscore(np.ones((1, 1, 256, 16))) == 0)  # a flat window: zeros, not NaN
+    assert np.allclose(zscore(z), z, atol=1e-5)
+    assert np.all(zscore(np.ones((1, 1, 256, 16))) == 0)  # a flat window: zeros, not NaN
 
 
 def test_split_is_reproducible_and_sized(tiny_split):

@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from receiver.equalizers import models
+from receiver.equalizers.windows import zscore
 from trainer import data, export, nets, reproduce, train
 from trainer.config import TrainConfig
 
@@ -29,7 +30,7 @@ def split():
 
 
 def test_edge_augment_darkens_a_block_at_one_end_and_masks_exactly_it():
-    x = data.zscore(np.random.default_rng(1).normal(size=(40, 1, 256, 16)).astype(np.float32))
+    x = zscore(np.random.default_rng(1).normal(size=(40, 1, 256, 16)).astype(np.float32))
     xa, mask = data.edge_augment(x, np.random.default_rng(2), 1.0, 30)
     assert mask.shape == (40, 1, 256, 1) and set(np.unique(mask)) == {0.0, 1.0}
     for i in range(40):
@@ -111,7 +112,7 @@ def test_occ_train_cae1d_writes_a_model_the_receiver_loads_and_a_card_like_the_s
     assert train.main(argv) == 0
     m = models.load_onnx(out)
     assert m.info.topology == "cae1d" and m.info.exposure_us == 444.0 and m.info.params == 61_513
-    z = data.zscore(np.random.default_rng(0).normal(size=(3, 1, 256, 16)).astype(np.float32))
+    z = zscore(np.random.default_rng(0).normal(size=(3, 1, 256, 16)).astype(np.float32))
     y = m.run(z)
     assert y.shape == (3, 1, 256, 16) and np.isfinite(y).all() and np.all(y == y[..., :1])
     card = json.loads(out.with_suffix(".json").read_text())

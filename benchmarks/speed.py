@@ -5,12 +5,12 @@
 Speed: ``receiver.tools.bench`` (what ``occ-rx bench`` runs): simulated 1920x1080 sRGB
 frames at 444 us, 20 dB, decoded by ``FrameDecoder`` with every variant and with
 the paper's configuration (cae2, float, over six 256x16 windows per frame, then the
-same sync and decoding), interleaved frame by frame so that every ratio compares
-two figures taken under the same load.  One onnxruntime thread.
+same sync and decoding), the rows taking turns of 20 frames so that every ratio
+compares two figures taken under the same load.  One onnxruntime thread.
 
 Accuracy: the reference scenes of docs/speed.md (occ-sim, lit rows 0.03..0.97,
 64 columns, sRGB 8-bit, seed 21), each decoded by every variant and scored with
-``receiver.tools.scoring.score_packets`` (SPEC section 1: a missed packet counts half
+``receiver.tools.scoring.score_packets`` (docs/spec.md: a missed packet counts half
 its data bits); bit counts are printed beside every BER.
 """
 
@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     scene, frames = synth_frames(444.0, 20.0, 12)
     results, paper_ms = run_bench(scene, frames, a.variants, [1], a.frames, progress=say) if a.frames else ([], {})
     print(f"# machine: {out['machine']}")
-    print(f"## speed: 12 simulated 1920x1080 frames, 444 us, 20 dB; {a.frames} frames per row, interleaved\n")
+    print(f"## speed: 12 simulated 1920x1080 frames, 444 us, 20 dB; {a.frames} frames per row, rows in turns of 20 frames\n")
     print(format_table(results, paper_ms))
     out["speed"] = [r.to_dict(paper_ms.get(r.threads)) for r in results]
     if a.ber_frames:

@@ -77,7 +77,6 @@ class RoiSignal:
     row0: int  # frame row of pixels[0] (stored-frame coordinates, i.e. after crop_y)
     link: LinkParams  # timing to use (declared or calibrated)
     valid: np.ndarray | None = None  # bool (rows,): rows carrying usable light
-    column_weights: np.ndarray | None = None  # (M,) noise-based weights for column combining, optional
     lit: tuple[int, int] | None = None  # rows [start, stop) of pixels that the source lights (None: all)
 
     def __post_init__(self) -> None:

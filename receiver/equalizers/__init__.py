@@ -21,7 +21,6 @@ EQUALIZERS: dict[str, tuple[str, str | None]] = {
     "cae1d-int8": ("cae1d with static int8 (QDQ, per-channel) quantisation", "cae1d-int8"),
     "cae1d-lite": ("a lighter cae1d: 16/32/32 filters, one output column (2.6 M MACs per window)", "cae1d-lite"),
     "cae1d-lite-int8": ("cae1d-lite with static int8 (QDQ, per-channel) quantisation", "cae1d-lite-int8"),
-    "cae2-int8": ("cae2 with static int8 (QDQ, per-channel) quantisation", "cae2-int8"),
     "mlp": ("the 1-D MLP baseline of Younus et al.", "mlp"),
     "none": ("no equalization: standardise and threshold", None),
     "mlse": ("Viterbi sequence detection over the known exposure filter", None),

@@ -22,7 +22,6 @@ class Equalized:
     values: np.ndarray  # float32 (rows,): chip level per ROI row, ~0..1
     valid: np.ndarray  # bool (rows,): False where the equalizer could not produce a value
     warnings: list[str] = field(default_factory=list)
-    soft: np.ndarray | None = None  # optional per-row reliability in [0, 1]
     # whether sync should also look for the header alone away from the source's edges: needed where
     # the output smears the trailer's two chips into the header (no or weak equalization)
     sync_on_header_alone: bool = True

@@ -267,9 +267,8 @@ class ExposureCalibrator:
             current estimate at no cost).
         min_rows: frames with fewer valid ROI rows are not measured.
 
-    Use: ``est = cal.update(roi)`` per frame, then ``cal.apply(roi)`` (or
-    ``est.link``) gives the ROI with the calibrated timing for any equalizer;
-    ``MlseEqualizer(calibrator=cal)`` does both itself.
+    Use: ``est = cal.update(roi)`` per frame; ``est.link`` (or ``cal.link``) is the calibrated
+    timing for any equalizer; ``MlseEqualizer(calibrator=cal)`` does both itself.
     """
 
     def __init__(self, link: LinkParams, search: float = 0.25, fit_period: bool = True, every: int = 1,
@@ -310,13 +309,6 @@ class ExposureCalibrator:
         """The declared link with the calibrated exposure and chip time (the declared one before any frame)."""
         return self.estimate.link if self.frames else self.declared
 
-    def reset(self) -> None:
-        self.__init__(self.declared, self.search, self.fit_period, self.every, self.min_rows,
-                      self._e.q_rel, self._p.q_rel)
-
-    def apply(self, roi: RoiSignal) -> RoiSignal:
-        return replace(roi, link=self.link)
-
     # -- measuring -----------------------------------------------------------------
     def update(self, signal: RoiSignal | np.ndarray, valid: np.ndarray | None = None, row0: int = 0) -> CalibrationEstimate:
         """Measure one frame (a RoiSignal, a (rows, M) pixel array or a combined (rows,) signal)."""
@@ -324,7 +316,7 @@ class ExposureCalibrator:
         if isinstance(signal, RoiSignal):
             pixels = np.asarray(signal.pixels, dtype=np.float64)
             v = np.asarray(signal.valid, dtype=bool)
-            weights, row0 = signal.column_weights, signal.row0
+            row0 = signal.row0
         else:
             pixels = np.asarray(signal, dtype=np.float64)
             if pixels.ndim == 1:
@@ -332,14 +324,13 @@ class ExposureCalibrator:
             if pixels.ndim != 2:
                 raise ValueError(f"calibration input must be a RoiSignal, (rows,) or (rows, columns); got {pixels.shape}")
             v = np.ones(pixels.shape[0], dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
-            weights = None
         if (self._n_updates - 1) % self.every:
             return self.estimate
         v = v & np.all(np.isfinite(pixels), axis=1)
         if v.sum() < self.min_rows:
             return replace(self.estimate, warnings=(f"calibration: only {int(v.sum())} valid rows, frame not measured",))
         pixels = np.where(np.isfinite(pixels), pixels, 0.0)
-        y, _ = combine_columns(pixels, v, weights)
+        y, _ = combine_columns(pixels, v)
         cur = self.estimate
         first = self._e.x is None  # scan the exposure on the first frame only
         # after an outlier the exposure may have changed: start from the outlying measurement

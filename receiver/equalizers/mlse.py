@@ -37,7 +37,7 @@ of the exposure window of ``pixels[0]``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -359,7 +359,6 @@ class MlseEqualizer:
             values=res.chip_levels.astype(np.float32),
             valid=res.valid.copy(),
             warnings=list(res.warnings),
-            soft=res.row_reliability.astype(np.float32),
         )
 
     def detect(self, roi: RoiSignal, channel: Channel | None = None) -> MlseResult:
@@ -376,7 +375,7 @@ class MlseEqualizer:
         pixels = np.asarray(roi.pixels, dtype=np.float64)
         valid = np.asarray(roi.valid, dtype=bool) & np.all(np.isfinite(pixels), axis=1)
         pixels = np.where(np.isfinite(pixels), pixels, 0.0)
-        y, _ = combine_columns(pixels, valid, roi.column_weights)
+        y, _ = combine_columns(pixels, valid)
         return self.detect_signal(y, ch, valid)
 
     def detect_signal(self, y: np.ndarray, channel: Channel, valid: np.ndarray | None = None) -> MlseResult:
@@ -541,8 +540,3 @@ class MlseEqualizer:
             noise_std=float("nan"), path_metric=float("nan"), signal=y, valid=np.zeros(y.size, dtype=bool),
             memory_bits=0, warnings=warnings,
         )
-
-
-def channel_from_link(link, **kw) -> Channel:
-    """A :class:`Channel` with the link's exposure and chip period in rows; keyword fields fixed."""
-    return replace(Channel(link.exposure_rows, link.rows_per_chip), **kw)

@@ -15,6 +15,7 @@ z-scored column of any length L, and returns (N, 1, L).
 
 from __future__ import annotations
 
+import importlib.resources
 import json
 import os
 from dataclasses import dataclass, field
@@ -22,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
+from receiver.equalizers import EQUALIZERS
 from receiver.equalizers.windows import zscore
 from receiver.phy.link import LinkParams
 
 WINDOW = (256, 16)
-CAE_TOPOLOGIES = ("cae2", "cae3")
 REQUIRED_KEYS = ("exposure_us", "row_period_us", "symbol_us", "topology")
 
 
@@ -60,21 +61,28 @@ class ModelInfo:
 
 
 def default_models_dir() -> Path:
-    """``$OCC_RX_MODELS``; else the checkout's ``models/`` (editable installs, tests); else the
-    models a wheel installs under ``<prefix>/share/occ-rx/models`` (pyproject's data-files)."""
+    """``$OCC_RX_MODELS``; else the models installed with the package (the package data of
+    ``receiver.models``, found by importlib.resources: a wheel maps the checkout's ``models/``
+    there); else the checkout's ``models/`` (a source tree run without installing)."""
     env = os.environ.get("OCC_RX_MODELS")
     if env:
         return Path(env)
-    checkout = Path(__file__).resolve().parents[2] / "models"
-    if checkout.is_dir():
-        return checkout
-    import sys
+    packaged = _packaged_models()
+    if packaged is not None and packaged.is_dir():
+        return packaged
+    return Path(__file__).resolve().parents[2] / "models"
 
-    for prefix in (sys.prefix, "/usr/local", "/usr"):
-        installed = Path(prefix) / "share" / "occ-rx" / "models"
-        if installed.is_dir():
-            return installed
-    return checkout
+
+def _packaged_models() -> Path | None:
+    try:
+        res = importlib.resources.files("receiver.models")
+    except ModuleNotFoundError:
+        return None
+    if isinstance(res, Path):
+        return res
+    for child in res.iterdir():  # a folder without __init__.py: its children are real paths
+        return Path(str(child)).parent
+    return None
 
 
 def _json_or_str(v: str):
@@ -249,15 +257,18 @@ def available_models(models_dir: str | Path | None = None) -> list[ModelInfo]:
     return sorted(out, key=lambda m: (m.topology, m.exposure_us))
 
 
-def choose_model(link: LinkParams, topology: str = "cae2",
+def choose_model(link: LinkParams, topology: str | None = None,
                  models_dir: str | Path | None = None) -> tuple[ModelInfo, str | None]:
-    """The model of ``topology`` whose training ESR is nearest ``link.esr``.
+    """The model of ``topology`` (default: that of the default equalizer, ``cae``) whose training ESR is
+    nearest ``link.esr``.
 
     The second item is a warning (else None) when the link's ESR lies more than
     10 % from the model's training ESR (the paper's tolerance), or the row period
     differs by more than 10 %, listing
     what exists.  Raises :class:`ModelError` when no model of that topology exists.
     """
+    if topology is None:
+        topology = EQUALIZERS["cae"][1]
     models = [m for m in available_models(models_dir) if m.topology == topology]
     d = Path(models_dir) if models_dir is not None else default_models_dir()
     if not models:

@@ -11,8 +11,7 @@ import numpy as np
 _TINY = 1e-12
 
 
-def combine_columns(pixels: np.ndarray, valid: np.ndarray | None = None,
-                    weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def combine_columns(pixels: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Noise-weighted combination of the ROI's columns into one row signal.
 
     Each column is modelled as ``a_m * z + b_m + noise_m`` (one common waveform
@@ -20,19 +19,13 @@ def combine_columns(pixels: np.ndarray, valid: np.ndarray | None = None,
     residual, a high-pass of everything the columns do not share, gives each
     column's noise variance ``s_m``; the maximum-ratio weights ``a_m / s_m`` are
     normalised so that the combined signal keeps the scale of an average
-    column.  Given ``weights`` they are used as they are (normalised to sum 1).
+    column.
 
     Returns (signal (rows,), weights (M,)).
     """
     x = np.asarray(pixels, dtype=np.float64)
     rows, m = x.shape
     v = np.ones(rows, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
-    if weights is not None:
-        w = np.asarray(weights, dtype=np.float64).ravel()
-        if w.size != m or not np.all(np.isfinite(w)) or abs(w.sum()) < _TINY:
-            raise ValueError(f"column_weights must be {m} finite numbers with a non-zero sum")
-        w = w / w.sum()
-        return x @ w, w
     if m == 1 or v.sum() < 8:
         w = np.full(m, 1.0 / m)
         return x @ w, w

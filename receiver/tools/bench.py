@@ -271,8 +271,8 @@ def format_table(results: list[SpeedResult], paper_ms: dict[int, float]) -> str:
 
 def run_bench(scene: SceneInfo, frames: list[Frame], equalizers: list[str], threads: list[int],
               n_frames: int = 100, models_dir=None, progress=None) -> tuple[list[SpeedResult], dict[int, float]]:
-    """The paper row and every equalizer at every thread count, interleaved frame by frame;
-    returns (results, paper median per thread count)."""
+    """The paper row and every equalizer at every thread count, the rows taking turns of 20 frames
+    (:func:`measure`); returns (results, paper median per thread count)."""
     from receiver.equalizers.models import ModelError
 
     results: list[SpeedResult] = []

@@ -118,7 +118,7 @@ def test_viterbi_equals_brute_force(esr, n_bits):
 
 
 def test_equalized_follows_the_target_convention():
-    """values[i] is the chip level at the start of row i's window; soft is a reliability in [0, 1]."""
+    """values[i] is the chip level at the start of row i's window; each row's reliability lies in [0, 1]."""
     rng = np.random.default_rng(3)
     roi, bits, c0, e, *_ = synth(4.7, 300, rng)
     out = MlseEqualizer().equalize(roi)
@@ -126,7 +126,8 @@ def test_equalized_follows_the_target_convention():
     want = expo.sample_levels(chips, c0, P, np.arange(roi.rows, dtype=float))
     assert out.values.shape == (roi.rows,) and out.values.dtype == np.float32
     assert np.all(np.abs(out.values - want) < 0.01)
-    assert out.soft is not None and np.all((out.soft >= 0) & (out.soft <= 1))
+    rel = MlseEqualizer().detect(roi).row_reliability
+    assert rel.shape == (roi.rows,) and np.all((rel >= 0) & (rel <= 1))
     assert out.valid.all()
 
 

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from receiver.equalizers import EQUALIZERS
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -26,10 +28,38 @@ def test_wheel_ships_the_receiver_and_every_model(wheel):
     assert "receiver/pipeline.py" in names and "receiver/equalizers/cae.py" in names
     shipped = sorted(p.name for p in (ROOT / "models").glob("*.onnx"))
     assert shipped, "no model in models/"
-    for name in shipped:
-        assert any(n.endswith(f"share/occ-rx/models/{name}") for n in names), f"{name} is not in the wheel"
+    for name in shipped:  # package data of receiver.models, beside the code (not a guessed data-files prefix)
+        assert f"receiver/models/{name}" in names, f"{name} is not in the wheel"
         card = name.replace(".onnx", ".json")
-        assert any(n.endswith(f"share/occ-rx/models/{card}") for n in names), f"{card} is not in the wheel"
+        assert f"receiver/models/{card}" in names, f"{card} is not in the wheel"
+    assert not any(".data/data/" in n for n in names), "nothing goes to the install prefix"
+
+
+def test_installed_wheel_finds_its_models_by_importlib_resources(wheel, tmp_path):
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), str(wheel)],
+                   check=True, capture_output=True)
+    deps = [p for p in sys.path if p.endswith("site-packages")]
+    code = ("import sys; sys.path[:0] = [sys.argv[1]]; sys.path += sys.argv[2:]; "
+            "from receiver.equalizers.models import default_models_dir, available_models, choose_model; "
+            "from receiver.phy.link import LinkParams; "
+            "d = default_models_dir(); info, _ = choose_model(LinkParams()); "
+            "print(d, len(available_models()), info.path.name)")
+    # -S: no site-packages .pth files (the checkout's editable install stays out); run away from the checkout
+    r = subprocess.run([sys.executable, "-S", "-c", code, str(target), *deps], capture_output=True, text=True,
+                       cwd=tmp_path, env={"PATH": "/usr/bin:/bin"})
+    assert r.returncode == 0, r.stderr
+    d, n, chosen = r.stdout.split()
+    assert Path(d) == target / "receiver" / "models"
+    assert int(n) == len(list((ROOT / "models").glob("*.onnx")))
+    assert chosen.startswith(EQUALIZERS["cae"][1] + "_")  # the default equalizer's topology (no cae2 default)
+
+
+def test_models_dir_environment_variable_wins(tmp_path, monkeypatch):
+    from receiver.equalizers.models import default_models_dir
+
+    monkeypatch.setenv("OCC_RX_MODELS", str(tmp_path))
+    assert default_models_dir() == tmp_path
 
 
 def test_receiver_requirements_exclude_torch(wheel):

@@ -146,7 +146,7 @@ def test_available_models_and_choose_model(exported, tmp_path, monkeypatch):
     assert [(m.topology, m.exposure_us) for m in found] == [("cae2", 444.0), ("cae3", 161.0), ("mlp", 312.0)]
     monkeypatch.setenv("OCC_RX_MODELS", str(d))
     assert len(models.available_models()) == 3
-    info, warn = models.choose_model(LinkParams(exposure_us=430.0))
+    info, warn = models.choose_model(LinkParams(exposure_us=430.0), topology="cae2")
     assert info.exposure_us == 444.0 and warn is None
     info, warn = models.choose_model(LinkParams(exposure_us=200.0), topology="cae2")
     assert info.exposure_us == 444.0 and "10 %" in warn and "cae2_444us.onnx" in warn
@@ -161,7 +161,7 @@ def test_choose_model_picks_nearest_esr_among_shipped():
     if len(cae2) < 2:
         pytest.skip("needs at least two shipped cae2 models")
     for m in cae2:
-        got, warn = models.choose_model(m.link.with_exposure(m.exposure_us * 1.02))
+        got, warn = models.choose_model(m.link.with_exposure(m.exposure_us * 1.02), topology=m.topology)
         assert got.exposure_us == m.exposure_us and warn is None
 
 

@@ -71,8 +71,7 @@ class TrueChannelMlse:
         n_bits = int(math.ceil((roi.rows + e) / (2 * p))) + 3
         chips = sim.stream[(jb + np.arange(2 * n_bits)) % sim.stream.size]
         valid = np.asarray(roi.valid, bool) & np.isfinite(roi.pixels).all(axis=1)
-        y, _ = combine_columns(np.where(np.isfinite(roi.pixels), roi.pixels, 0.0).astype(np.float64), valid,
-                               roi.column_weights)
+        y, _ = combine_columns(np.where(np.isfinite(roi.pixels), roi.pixels, 0.0).astype(np.float64), valid)
         r = model_rows(chips, c0, p, e, roi.rows)
         a = np.stack([r[valid], np.ones(int(valid.sum()))], axis=1)
         (g, o), *_ = np.linalg.lstsq(a, y[valid], rcond=None)
@@ -82,7 +81,7 @@ class TrueChannelMlse:
     def equalize(self, roi: RoiSignal) -> Equalized:
         res = self.detector.detect(roi, self.channel(roi))
         return Equalized(values=res.chip_levels.astype(np.float32), valid=res.valid.copy(),
-                         warnings=list(res.warnings), soft=res.row_reliability.astype(np.float32))
+                         warnings=list(res.warnings))
 
 
 # --------------------------------------------------------------------------- running scenes

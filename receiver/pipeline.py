@@ -12,7 +12,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from receiver.decoder import DecodeConfig, PacketDecoder
-from receiver.equalizers import Equalizer, make_equalizer, model_topology
+from receiver.equalizers import Equalizer, make_equalizer, model_topology, models
+from receiver.equalizers.calibration import ExposureCalibrator
 from receiver.phy.link import LinkParams
 from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
 from receiver.types import Frame, Packet, SceneInfo
@@ -74,13 +75,13 @@ class FrameDecoder:
         self.decode_config = decode_config or DecodeConfig()
         self.preprocessor = Preprocessor(scene, preprocess_config)
         self.equalizer_options = equalizer_options or {}
-        self._equalizers: dict[object, object] = {}
+        self._equalizers: dict[object, Equalizer] = {}
         self._chosen: dict[LinkParams, Path] = {}  # the model chosen for each link timing seen
         self._decoders: dict[LinkParams, PacketDecoder] = {}
         self._warned: set[str] = set()
         self.model_warning: str | None = None
         self.calibrate_every = max(0, int(calibrate_every))
-        self._calibrator = None
+        self._calibrator: ExposureCalibrator | None = None
         self._equalizer_for(scene.link)  # load and check the model now, not at the first frame
 
     # -- stage construction, cached per exposure -----------------------------
@@ -92,8 +93,6 @@ class FrameDecoder:
             if key not in self._equalizers:
                 self._equalizers[key] = make_equalizer(self.equalizer_name, **self.equalizer_options)
             return self._equalizers[key], None
-        from receiver.equalizers import models
-
         if self.model_path is not None:
             path = self.model_path
         elif link in self._chosen:
@@ -131,8 +130,6 @@ class FrameDecoder:
 
     def _calibrated(self, roi, link: LinkParams) -> tuple[LinkParams, dict | None]:
         """Update the self-calibration (every N-th frame) and the link to decode with."""
-        from receiver.equalizers.calibration import ExposureCalibrator
-
         cal = self._calibrator
         if cal is None or abs(cal.declared.exposure_us - link.exposure_us) > 0.01 * link.exposure_us:
             cal = self._calibrator = ExposureCalibrator(link, every=self.calibrate_every)

@@ -71,18 +71,22 @@ class Packet:
         return json.dumps(self.to_dict(), separators=(", ", ": ")) + "\n"
 
 
+_EVERY_ROW = np.ones(0, dtype=bool)  # RoiSignal's default: replaced by one True per row
+
+
 @dataclass
 class RoiSignal:
     pixels: np.ndarray  # float32 (rows, M): linear light, fall-off compensated
     row0: int  # frame row of pixels[0] (stored-frame coordinates, i.e. after crop_y)
     link: LinkParams  # timing to use (declared or calibrated)
-    valid: np.ndarray | None = None  # bool (rows,): rows carrying usable light
+    # bool (rows,): rows carrying usable light; not given (or None): every row
+    valid: np.ndarray = field(default_factory=lambda: _EVERY_ROW)
     lit: tuple[int, int] | None = None  # rows [start, stop) of pixels that the source lights (None: all)
 
     def __post_init__(self) -> None:
         if self.pixels.ndim != 2:
             raise ValueError(f"RoiSignal.pixels must be 2-D (rows, columns), got shape {self.pixels.shape}")
-        if self.valid is None:
+        if self.valid is None or self.valid is _EVERY_ROW:
             self.valid = np.ones(self.pixels.shape[0], dtype=bool)
 
     @property

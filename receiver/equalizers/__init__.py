@@ -10,11 +10,14 @@ from receiver.equalizers.base import Equalized, Equalizer
 
 from receiver.types import RoiSignal
 
+#: the topology of the default equalizer ``cae``: the best CAE measured (docs/speed.md): more accurate
+#: than the paper's configuration on the reference scenes and about 10x cheaper per whole frame (23x
+#: in the equalize stage)
+DEFAULT_CAE = "cae1d-lite-int8"
+
 #: name -> (description, needs an ONNX model of this topology or None)
 EQUALIZERS: dict[str, tuple[str, str | None]] = {
-    # the default: the best CAE measured (docs/speed.md): more accurate than the paper's configuration
-    # on the reference scenes and about 10x cheaper per whole frame (23x in the equalize stage)
-    "cae": ("the default CAE: cae1d-lite-int8 (column-combining, one output column, int8)", "cae1d-lite-int8"),
+    "cae": (f"the default CAE: {DEFAULT_CAE} (column-combining, one output column, int8)", DEFAULT_CAE),
     "cae2": ("the paper's two-stage CAE", "cae2"),
     "cae3": ("the paper's three-stage CAE", "cae3"),
     "cae1d": ("the column-combining CAE: 256x16 windows, first layer spans the columns, then 1-D", "cae1d"),
@@ -57,4 +60,4 @@ def make_equalizer(name: str, model=None, **options) -> Equalizer:
     raise AssertionError(name)
 
 
-__all__ = ["EQUALIZERS", "Equalized", "Equalizer", "RoiSignal", "make_equalizer", "model_topology"]
+__all__ = ["DEFAULT_CAE", "EQUALIZERS", "Equalized", "Equalizer", "RoiSignal", "make_equalizer", "model_topology"]

@@ -39,11 +39,12 @@ class CaeEqualizer:
 
     def _layout(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Window starts and merge weights for an ROI of ``n`` rows (kept: ROIs rarely change height)."""
-        if self._layout_key != n:
+        cache = self._layout_cache
+        if cache is None or self._layout_key != n:
             starts = win.window_starts(n, WINDOW_ROWS, count=self.windows)
-            self._layout_cache = (starts, win.window_weights(starts, n, WINDOW_ROWS))
+            cache = self._layout_cache = (starts, win.window_weights(starts, n, WINDOW_ROWS))
             self._layout_key = n
-        return self._layout_cache
+        return cache
 
     def equalize(self, roi: RoiSignal) -> Equalized:
         n = roi.rows

@@ -124,7 +124,7 @@ def fit_timing(y: np.ndarray, valid: np.ndarray, chips: np.ndarray, exposure_row
     nb = lv.size // 2
     e, p, c0, g, o = map(float, (exposure_rows, chip_period_rows, chip_start, gain, offset))
     np_ = 5 if fit_period else 4
-    cov = None
+    cov: np.ndarray | None = None
     sse = float("nan")
     used = 0
     for _ in range(iterations):
@@ -165,6 +165,8 @@ def fit_timing(y: np.ndarray, valid: np.ndarray, chips: np.ndarray, exposure_row
             return None
         if abs(de) < 1e-5 * e and abs(dc) < 1e-5 and abs(dp) < 1e-7 * p:
             break
+    if cov is None:  # no iteration ran
+        return None
     s2 = sse / max(used - np_, 1)
     se = np.sqrt(np.maximum(np.diag(cov) * s2, 0.0))
     return TimingFit(e, p, c0, g, o, float(se[0]), float(se[2]) if fit_period else 0.0, float(se[1]),

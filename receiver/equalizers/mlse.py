@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal, overload
 
 import numpy as np
 
@@ -215,6 +216,10 @@ def branch_metrics(y: np.ndarray, tr: Trellis, gain: float, offset: float,
 # Viterbi and max-log BCJR over bits
 # --------------------------------------------------------------------------------------
 # Branch h (K bits, oldest = MSB, newest = LSB) leaves state h >> 1 and enters state h & (S-1).
+@overload
+def viterbi(bm: np.ndarray, traceback: Literal[True] = True) -> tuple[np.ndarray, float]: ...
+@overload
+def viterbi(bm: np.ndarray, traceback: bool) -> tuple[np.ndarray | None, float]: ...
 def viterbi(bm: np.ndarray, traceback: bool = True) -> tuple[np.ndarray | None, float]:
     """Minimum-metric bit sequence through branch metrics ``bm`` (n_bits, 2S).
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from receiver.equalizers import EQUALIZERS
+from receiver.equalizers import DEFAULT_CAE
 from receiver.equalizers.windows import zscore
 from receiver.phy.link import LinkParams
 
@@ -246,7 +246,7 @@ def available_models(models_dir: str | Path | None = None) -> list[ModelInfo]:
     Sorted by topology, then exposure.
     """
     d = Path(models_dir) if models_dir is not None else default_models_dir()
-    out = []
+    out: list[ModelInfo] = []
     if not d.is_dir():
         return out
     for p in sorted(d.glob("*.onnx")):
@@ -268,7 +268,7 @@ def choose_model(link: LinkParams, topology: str | None = None,
     what exists.  Raises :class:`ModelError` when no model of that topology exists.
     """
     if topology is None:
-        topology = EQUALIZERS["cae"][1]
+        topology = DEFAULT_CAE
     models = [m for m in available_models(models_dir) if m.topology == topology]
     d = Path(models_dir) if models_dir is not None else default_models_dir()
     if not models:

@@ -262,10 +262,10 @@ class Simulator:
         self.sigma2 = 0.0  # mean noise variance over the decoding pixels (camera domain)
         self.noise_scale = 1.0
         if cfg.snr_db is not None:
-            self._calibrate_noise()
+            self._calibrate_noise(cfg.snr_db)
 
-    def _calibrate_noise(self) -> None:
-        """Set read and shot noise so that frame 0's decoding pixels have the requested SNR.
+    def _calibrate_noise(self, snr_db: float) -> None:
+        """Set read and shot noise so that frame 0's decoding pixels have the SNR ``snr_db``.
 
         The target is the SNR one measures on the delivered frame (invert the gamma, compare with
         the noiseless light), so clipping at 0 / full scale and quantisation are accounted for:
@@ -275,7 +275,7 @@ class Simulator:
         s = self._decoding_pixels(self.linear_frame(0, transmit="data"))
         if s.size == 0:
             raise SimError("the decoding columns or lit rows lie outside the stored frame: cannot set the SNR")
-        sigma2 = float(np.mean(s**2)) / 10 ** (cfg.snr_db / 10)
+        sigma2 = float(np.mean(s**2)) / 10 ** (snr_db / 10)
         read = (1.0 - cfg.shot_fraction) * sigma2
         shot = cfg.shot_fraction * sigma2 / float(np.mean(s))
         z = np.random.default_rng([cfg.seed, 3]).standard_normal((4,) + s.shape)

@@ -23,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 
-from receiver.equalizers import EQUALIZERS, model_topology
+from receiver.equalizers import DEFAULT_CAE, EQUALIZERS, model_topology
 from receiver.equalizers.base import Equalized
 from receiver.equalizers.calibration import ExposureCalibrator
 from receiver.equalizers.mlse import Channel, MlseEqualizer, model_rows
@@ -184,7 +184,7 @@ def plan_methods(grid: Grid, models_dir: str | Path | None = None) -> tuple[list
 
 def mismatch_methods(base: list[Method]) -> list[Method]:
     """The methods of the exposure-mismatch grid: the default CAE and the MLSE also with self-calibration."""
-    default_cae = EQUALIZERS["cae"][1]
+    default_cae = DEFAULT_CAE
     ms = [m for m in base if m.equalizer in ("none", "cae2", "cae3", default_cae, "mlse", "mlse-bound", "mlp")]
     if any(m.equalizer == default_cae for m in base):
         ms.insert(0, Method("cae-cal", default_cae, calibrate=True))

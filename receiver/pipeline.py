@@ -82,10 +82,12 @@ class FrameDecoder:
         self.model_warning: str | None = None
         self.calibrate_every = max(0, int(calibrate_every))
         self._calibrator: ExposureCalibrator | None = None
-        self._equalizer_for(scene.link)  # load and check the model now, not at the first frame
+        self.equalizer_for(scene.link)  # load and check the model now, not at the first frame
 
     # -- stage construction, cached per exposure -----------------------------
-    def _equalizer_for(self, link: LinkParams):
+    def equalizer_for(self, link: LinkParams) -> tuple[Equalizer, Path | None]:
+        """The equalizer this decoder uses for frames of ``link`` (built and cached on first use) and the
+        model file it runs, if any."""
         if self.equalizer is not None:
             return self.equalizer, None
         if self.topology is None:
@@ -158,7 +160,7 @@ class FrameDecoder:
             link, result.calibration = self._calibrated(pre.roi, link)
             pre.roi.link = link
             result.exposure_us = link.exposure_us
-        equalizer, path = self._equalizer_for(link)
+        equalizer, path = self.equalizer_for(link)
         result.model = path.name if path else None
         eq = equalizer.equalize(pre.roi)
         t2 = time.perf_counter()

@@ -44,7 +44,7 @@ class Frame:
 
 @dataclass(frozen=True)
 class Packet:
-    """A decoded packet, published as one JSON line (SPEC section 3)."""
+    """A decoded packet, published as one JSON line (docs/spec.md section 3)."""
 
     frame: int
     row: int

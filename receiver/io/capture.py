@@ -1,4 +1,4 @@
-"""Capture directories (SPEC section 2): the reader behind ``occ-rx --replay`` and the writer
+"""Capture directories (docs/spec.md section 2): the reader behind ``occ-rx --replay`` and the writer
 behind ``--record`` and ``occ-sim``.
 
 A capture directory holds ``capture.json`` (required), the frames (PNG 8/16-bit gray or colour,
@@ -188,7 +188,7 @@ def read_capture_json(path: str | os.PathLike) -> tuple[SceneInfo, dict]:
     if path.is_dir():
         path = path / CAPTURE_JSON
     if not path.exists():
-        raise CaptureError(path, "missing capture.json (every capture directory needs one, SPEC section 2)")
+        raise CaptureError(path, "missing capture.json (every capture directory needs one, docs/spec.md section 2)")
     raw = _load_json(path)
     return scene_from_dict(raw, path), raw
 
@@ -431,7 +431,7 @@ class CaptureWriter:
 
 # --------------------------------------------------------------------------- truth.json
 def write_truth(directory: str | os.PathLike, truth: dict) -> Path:
-    """Write ``truth.json`` (SPEC section 2) into ``directory``."""
+    """Write ``truth.json`` (docs/spec.md section 2) into ``directory``."""
     path = Path(directory) / TRUTH_JSON
     _write_json_atomic(path, truth)
     return path

@@ -27,7 +27,7 @@ class SinkError(RuntimeError):
 
 
 def packet_line(packet) -> str:
-    """The SPEC section 3 JSON line of a packet (``\\n``-terminated)."""
+    """The docs/spec.md section 3 JSON line of a packet (``\\n``-terminated)."""
     return packet.to_json_line()
 
 

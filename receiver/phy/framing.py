@@ -1,4 +1,4 @@
-"""The paper's packet framing with bit stuffing (SPEC section 1).
+"""The paper's packet framing with bit stuffing (docs/spec.md section 1).
 
 A packet is ``header + stuffed(data) + trailer``.  In the stuffed payload one
 stuffed bit follows every ``stuff_every`` data bits and is the complement of the

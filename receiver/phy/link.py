@@ -1,4 +1,4 @@
-"""Link parameters of a rolling-shutter OCC link (SPEC section 1).
+"""Link parameters of a rolling-shutter OCC link (docs/spec.md section 1).
 
 Times are in microseconds.  A row ``i`` of a frame integrates the LED over
 ``[t_frame + i * Ts, t_frame + i * Ts + t_exp)``; a Manchester chip lasts

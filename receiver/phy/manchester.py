@@ -1,4 +1,4 @@
-"""NRZ Manchester line code, IEEE 802.3 convention (SPEC section 1).
+"""NRZ Manchester line code, IEEE 802.3 convention (docs/spec.md section 1).
 
 Data bit 0 is sent as chips (1, 0) and bit 1 as chips (0, 1); chip 1 is LED on.
 """

@@ -5,7 +5,7 @@
     occ-rx --config /etc/occ-rx/occ-rx.toml        (what the systemd unit runs)
     occ-rx SUBCOMMAND ...                          tools, see SUBCOMMANDS below
 
-Packets go to standard output as JSON lines (SPEC section 3) unless a serial port is set;
+Packets go to standard output as JSON lines (docs/spec.md section 3) unless a serial port is set;
 the log goes to standard error (with ``<N>`` syslog priority prefixes and no timestamps
 under systemd, so journald keeps the levels).
 """

@@ -17,7 +17,7 @@ ways, so the count works wherever the receiver does:
   shapes each node recorded in the profile.
 
 Both read the real shapes, so "same" padding, pooling and upsampling need no reimplementation
-here; ``tests/test_bench.py`` checks both against a hand count of the two-stage CAE (SPEC
+here; ``tests/receiver/test_bench.py`` checks both against a hand count of the two-stage CAE (docs/spec.md
 section 4): 46,776,320 MACs per 256x16 window.
 """
 

@@ -1,4 +1,4 @@
-"""BER scoring of decoded packets against ``truth.json`` (SPEC section 1).
+"""BER scoring of decoded packets against ``truth.json`` (docs/spec.md section 1).
 
 BER counts the data bits of the packets that should have been decoded (those
 in the truth).  A truth packet with no decoded packet near its row counts every
@@ -135,7 +135,7 @@ def clopper_pearson(errors: float, bits: int, confidence: float = 0.95) -> tuple
 
 
 def read_jsonl(path) -> list[dict]:
-    """Decoded packets from a JSON-lines file (SPEC section 3); blank lines are skipped."""
+    """Decoded packets from a JSON-lines file (docs/spec.md section 3); blank lines are skipped."""
     import json
     from pathlib import Path
 

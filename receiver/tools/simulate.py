@@ -14,7 +14,7 @@ The scene
     none) and quantises to 8/10/12/16 bits (or keeps float32).  The signal sits in one colour
     plane (or a gray plane); the other planes hold scaled copies with their own noise.
 
-SNR (SPEC section 1, camera domain)
+SNR (docs/spec.md section 1, camera domain)
     ``s`` = noiseless linear pixel values in the decoding columns (the 16 columns at the source's
     centre over its lit rows, DC included); the noise variance averaged over those pixels is
     ``mean(s^2) / 10^(snr/10)``, split into read noise (constant variance) and shot noise
@@ -23,7 +23,7 @@ SNR (SPEC section 1, camera domain)
     capture has the same noise as a transmitting one.  Gamma quantisation and clipping at 0 and
     full scale add to this (negligible at 16 bits and at the default levels).
 
-Truth (SPEC section 2)
+Truth (docs/spec.md section 2)
     ``row`` = (start of the header's first chip - start of stored row 0's exposure) / Ts.  A
     packet is listed when all its chips fall inside the frame's lit rows (continuous row
     coordinates ``[lit_top, lit_bottom)``, clipped to the stored frame).
@@ -76,7 +76,7 @@ class SimError(ValueError):
 # --------------------------------------------------------------------------- configuration
 @dataclass(frozen=True)
 class SimConfig:
-    """Everything that makes a simulated capture.  Defaults: the paper's link (SPEC Table)."""
+    """Everything that makes a simulated capture.  Defaults: the paper's link (docs/spec.md section 1)."""
 
     link: LinkParams = field(default_factory=LinkParams)  # the TRUE timing
     framing: Framing = field(default_factory=Framing)
@@ -406,7 +406,7 @@ class Simulator:
 
     # -- truth -------------------------------------------------------------
     def truth_packets(self, k: int) -> list[dict]:
-        """Packets wholly inside frame ``k``'s lit rows (SPEC section 2 truth entries)."""
+        """Packets wholly inside frame ``k``'s lit rows (docs/spec.md section 2 truth entries)."""
         if self.cfg.transmit != "data":
             return []
         a, b = self.lit_rows
@@ -512,10 +512,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="occ-sim",
         description="Simulate a rolling-shutter OCC capture: writes OUT_DIR/capture.json, the frames\n"
-                    "and truth.json (SPEC section 2). Defaults are the paper's link: Ts 18.904 us,\n"
+                    "and truth.json (docs/spec.md section 2). Defaults are the paper's link: Ts 18.904 us,\n"
                     "exposure 444 us, chip 94.5 us (ESR 4.70), 1920x1080 at 30 fps; packets 11111 +\n"
                     "42 stuffed data bits + 0, cycled back to back; the SNR is camera-domain\n"
-                    "(SPEC section 1), measured on the 16 columns at the source's centre.",
+                    "(docs/spec.md section 1), measured on the 16 columns at the source's centre.",
         epilog="examples:\n"
                "  occ-sim captured/                       10 full frames, 20 dB, 8-bit sRGB PNG\n"
                "  occ-sim small/ -n 4 --keep-columns 64   small fast test capture\n"
@@ -566,7 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="LED off level relative to on (default %(default)s)")
     g = p.add_argument_group("camera")
     g.add_argument("--snr-db", type=_snr_arg, default=d.snr_db,
-                   help="camera-domain SNR in dB (SPEC section 1), or 'none' (default %(default)s)")
+                   help="camera-domain SNR in dB (docs/spec.md section 1), or 'none' (default %(default)s)")
     g.add_argument("--shot-fraction", type=float, default=d.shot_fraction,
                    help="share of the noise variance that is shot noise (default %(default)s)")
     g.add_argument("--gamma", type=_gamma_arg, default=d.gamma, help="'srgb', 'linear' or a power g (default srgb)")

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def same_conv_macs(h, w, kernel, cin, cout):
-    """'same' stride-1 convolution: output positions x kernel area x in x out channels (SPEC section 4)."""
+    """'same' stride-1 convolution: output positions x kernel area x in x out channels (docs/spec.md section 4)."""
     return h * w * kernel[0] * kernel[1] * cin * cout
 
 

@@ -138,7 +138,7 @@ def equalized_rois(equalizer="none", n=16, snr_db=12.0, exposure_us=444.0):
     for frame, _ in simulate_frames(cfg, n):
         pre = fd.preprocessor.process(frame)
         if pre.roi is not None:
-            eq, _ = fd._equalizer_for(cfg.link)
+            eq, _ = fd.equalizer_for(cfg.link)
             out.append((eq.equalize(pre.roi), pre.roi))
     return cfg, out
 

@@ -33,7 +33,7 @@ def stages_finite(dec: FrameDecoder, frame: Frame):
     pre = dec.preprocessor.process(frame, link)
     if pre.roi is not None:
         assert np.isfinite(pre.roi.pixels).all()
-        eq, _ = dec._equalizer_for(link)
+        eq, _ = dec.equalizer_for(link)
         out = eq.equalize(pre.roi)
         assert np.isfinite(out.values).all()
         assert out.values.shape == (pre.roi.rows,)

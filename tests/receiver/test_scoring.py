@@ -1,4 +1,4 @@
-"""The BER scorer (SPEC section 1) against hand-made truth and decoded packets."""
+"""The BER scorer (docs/spec.md section 1) against hand-made truth and decoded packets."""
 
 import json
 import math

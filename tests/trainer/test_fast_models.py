@@ -1,7 +1,7 @@
 """The cheaper CAE variants (issue 8): the column-combining cae1d, cae1d-lite and their int8-quantised models.
 
 Each shipped variant goes through the real decode pipeline (occ-sim frames ->
-FrameDecoder -> packets scored per SPEC section 1) and must decode the
+FrameDecoder -> packets scored per docs/spec.md section 1) and must decode the
 reference scene (444 us, 20 dB camera-domain SNR, sRGB 8-bit) without a bit
 error over at least 20,000 data bits.
 """

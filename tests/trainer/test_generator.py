@@ -81,7 +81,7 @@ def test_camera_domain_snr():
 
 @pytest.mark.parametrize("exp_us,offset_db", [(161.0, 0.0), (444.0, 9.8), (633.0, 12.8)])
 def test_domain_offset_matches_spec(exp_us, offset_db):
-    """SPEC section 1: normalised SNR = camera SNR minus ~0.0 / 9.8 / 12.8 dB (median of windows)."""
+    """docs/spec.md section 1: normalised SNR = camera SNR minus ~0.0 / 9.8 / 12.8 dB (median of windows)."""
     cfg = GeneratorConfig(link=LinkParams(exposure_us=exp_us), snr_db=(20.0, 20.0), snr_domain="camera")
     noisy, clean = _noise(cfg, 300, seed=7)
     normalised = 10 * np.log10(np.mean(clean**2, axis=(1, 2)) / np.mean((noisy - clean) ** 2, axis=(1, 2)))

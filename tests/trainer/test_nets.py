@@ -1,4 +1,4 @@
-"""The CAE topologies of SPEC section 4 and the MLP baseline."""
+"""The CAE topologies of docs/spec.md section 4 and the MLP baseline."""
 
 import pytest
 import torch

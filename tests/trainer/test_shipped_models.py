@@ -1,7 +1,7 @@
 """Every shipped model: its card, its metadata, and its accuracy through onnxruntime.
 
 The accuracy bar (issue 3): on fresh synthetic windows of the model's own
-exposure at high SNR (30 dB, camera domain, SPEC section 1), hard chip
+exposure at high SNR (30 dB, camera domain, docs/spec.md section 1), hard chip
 decisions (mean output over each chip's central rows) are right for at least
 99.9 % of at least 20,000 chips.  Every chip wholly inside a 256-row window
 counts, the window-edge chips included.

@@ -1,4 +1,4 @@
-"""Replay a capture directory (SPEC section 2) as if it were a camera."""
+"""Replay a capture directory (docs/spec.md section 2) as if it were a camera."""
 
 from __future__ import annotations
 

@@ -41,6 +41,9 @@ class DecodeConfig:
     # edge, where the trailer before it is out of view (packets follow each other back to back);
     # None: as the equalizer says (``Equalized.sync_on_header_alone``; the CAEs: near the edge only)
     header_only_everywhere: bool | None = None
+    # correlate the sync templates at every lag and decode every candidate in full, without the
+    # header pre-check: slower, and the same packets (the reference the fast paths are tested against)
+    exhaustive: bool = False
 
 
 @dataclass
@@ -150,6 +153,8 @@ class PacketDecoder:
             last = hi if j == 0 else min(hi, head_hi)
             a = int(max(0, np.floor(lo - lead) - radius))  # first lag correlated
             b = int(min(v.size - tpl.size, np.ceil(last - lead) + radius))  # last lag correlated
+            if self.config.exhaustive:
+                a, b = 0, v.size - tpl.size
             if b < a:
                 continue
             seg = slice(a, b + tpl.size)
@@ -324,7 +329,9 @@ class PacketDecoder:
         # trial whose header fails cannot pass, and most chance sync peaks fail there.  The rest is
         # decoded in full, the sync peaks first, the offsets only for candidates that failed there.
         trial = cands[:, None] + self._nudges[None, :]
-        ok = inside(trial) & (self._header_fails(v, trial, lit) <= self.config.max_violations)
+        ok = inside(trial)
+        if not self.config.exhaustive:
+            ok &= self._header_fails(v, trial, lit) <= self.config.max_violations
         soft = np.zeros(trial.shape + (self.framing.line_bits,))
         passed = np.zeros(trial.shape, dtype=bool)
         for cols in (slice(0, 1), slice(1, None)):

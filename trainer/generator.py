@@ -78,7 +78,7 @@ def generate(cfg: GeneratorConfig, n: int, seed: int = 0) -> tuple[np.ndarray, n
     snr = rng.uniform(cfg.snr_db[0], cfg.snr_db[1], size=(n, 1))
     if cfg.snr_domain == "normalised":
         sigma = np.sqrt(np.mean(x**2, axis=1, keepdims=True) / 10 ** (snr / 10))
-    else:  # camera domain (SPEC section 1): noise relative to the raw linear signal, DC included
+    else:  # camera domain (docs/spec.md section 1): noise relative to the raw linear signal, DC included
         sigma_cam = np.sqrt(np.mean(raw**2, axis=1, keepdims=True) / 10 ** (snr / 10))
         sigma = sigma_cam * cfg.compression / span
     img = rng.standard_normal((n, cfg.rows, cfg.cols), dtype=np.float32)

@@ -148,14 +148,11 @@ def packets(res):
 
 
 @pytest.mark.parametrize("equalizer,snr_db", [("none", 12.0), ("none", 25.0), ("mlse", 8.0)])
-def test_header_check_first_and_restricted_lags_change_no_packet(equalizer, snr_db, monkeypatch):
+def test_header_check_first_and_restricted_lags_change_no_packet(equalizer, snr_db):
     cfg, rois = equalized_rois(equalizer, snr_db=snr_db)
     fast = D.PacketDecoder(cfg.link, cfg.framing)
-    plain = D.PacketDecoder(cfg.link, cfg.framing)
     # the plain decoder: no header pre-check, sync correlated over every lag
-    plain._header_fails = lambda v, trial, lit: np.zeros(trial.shape, dtype=int)
-    full = plain._candidates
-    plain._candidates = lambda v, lo=-np.inf, hi=np.inf, top=None: (lambda c: c[(c >= lo) & (c <= hi)])(full(v, top=top))
+    plain = D.PacketDecoder(cfg.link, cfg.framing, D.DecodeConfig(exhaustive=True))
     found = 0
     for eq, roi in rois:
         a = fast.decode(eq, roi.row0, 0, lit=roi.lit)

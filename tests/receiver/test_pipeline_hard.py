@@ -135,10 +135,15 @@ def test_nan_and_inf_in_float_frames_are_ignored_with_a_warning():
 @pytest.mark.parametrize("equalizer", EQUALIZERS)
 @pytest.mark.parametrize("snr", [0.0, -3.0])
 def test_snr_at_or_below_0db_is_stable(equalizer, snr):
+    """20 frames at ESR 4.7 hold 13 packets, 546 data bits.  Measured (2026-12-16, every equalizer): none
+    of them is decoded at 0 or -3 dB (BER 0.5 by the missed-packet rule; the FEC limit needs about 6 dB
+    and more, docs/report).  What a working decoder must do here: publish nothing wrong."""
     cfg = SimConfig(link=LinkParams(exposure_us=444.0), snr_db=snr, source_rows=(0.03, 0.97), seed=8).keep_columns(64)
     score, _ = _decode_all(cfg, 20, equalizer)
-    assert score.false_packets == 0
-    assert 0.0 <= score.ber <= 0.5
+    assert score.packets == 13 and score.bits == 546, score.describe()  # the scene is what it claims
+    assert score.false_packets == 0 and score.extra_packets == 0
+    assert score.packet_errors == 0, f"a wrong packet was published: {score.describe()}"
+    assert score.errors == 0.5 * 42 * score.missed  # every error is a missed packet's half of its 42 bits
 
 
 @pytest.mark.skipif(not HAVE_CAE, reason="no shipped CAE")
@@ -148,7 +153,19 @@ def test_esr_beyond_the_shipped_models_warns_and_stays_stable(exposure):
     dec = FrameDecoder(cfg.scene(), equalizer="cae")
     assert dec.model_warning and "available" in dec.model_warning
     score, _ = _decode_all(cfg, 20, "cae")
-    assert score.false_packets == 0 and 0.0 <= score.ber <= 0.5
+    # 13 packets, 546 data bits; measured (2026-12-16): the default CAE decodes none of them beyond its
+    # models' ESR; the MLSE decodes all of them at 700 us (next test).  The CAE must warn and publish nothing wrong.
+    assert score.packets == 13 and score.bits == 546, score.describe()
+    assert score.false_packets == 0 and score.packet_errors == 0, score.describe()
+
+
+def test_mlse_decodes_an_esr_beyond_the_shipped_models():
+    """ESR 7.4 (700 us), 30 dB, 20 frames: 13 packets, 546 data bits.  Measured (2026-12-16): the MLSE
+    decodes all 13 without error (at ESR 10, 950 us, it decodes none: the test above holds there)."""
+    cfg = SimConfig(link=LinkParams(exposure_us=700.0), snr_db=30, source_rows=(0.03, 0.97), seed=9).keep_columns(64)
+    score, _ = _decode_all(cfg, 20, "mlse")
+    assert score.packets == 13 and score.bits == 546
+    assert score.decoded >= 12 and score.packet_errors == 0 and score.false_packets == 0, score.describe()
 
 
 @pytest.mark.skipif(not HAVE_CAE, reason="no shipped CAE")
@@ -177,9 +194,14 @@ def test_declared_exposure_off_without_calibration_stays_stable(error):
         cfg = SimConfig(link=LinkParams(exposure_us=444.0), declared_exposure_us=444.0 * (1 + error), snr_db=25,
                         transmit=transmit, source_rows=(0.03, 0.97), seed=10).keep_columns(64)
         score, _ = _decode_all(cfg, 30, "cae")
-        assert 0.0 <= (score.ber if score.bits else 0.0) <= 0.5
-        if transmit == "on":
-            assert score.false_packets == 0 and score.extra_packets == 0
+        if transmit == "on":  # nothing sent: nothing may appear
+            assert score.packets == 0 and score.false_packets == 0 and score.extra_packets == 0
+        else:
+            # 20 packets, 840 data bits; measured (2026-12-16): with the exposure declared 10 or 20 % long
+            # and no calibration the default CAE decodes none of them (the calibrated test above decodes
+            # >= 90 %).  A wrong declaration may cost packets, never a wrong one.
+            assert score.packets == 20 and score.bits == 840, score.describe()
+            assert score.false_packets == 0 and score.packet_errors == 0, score.describe()
 
 
 @pytest.mark.parametrize("equalizer", EQUALIZERS)

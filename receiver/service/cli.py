@@ -25,7 +25,7 @@ from receiver.service.sdnotify import under_systemd
 # Subcommands: ``occ-rx NAME ARGS...`` calls ``module:function(ARGS)``, which returns an exit
 # code.  Add a tool by adding a line here; the module is imported only when it is run.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "bench": ("receiver.tools.bench:main", "measure decode speed on this machine (issue 6)"),
+    "bench": ("receiver.tools.bench:main", "measure decode speed on this machine"),
 }
 
 EXAMPLES = f"""\

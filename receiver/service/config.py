@@ -9,17 +9,54 @@ default ``/etc/occ-rx/occ-rx.toml`` is read if it exists.
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import stat
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, Callable
+
+from receiver.phy.framing import Framing, FramingError
+from receiver.phy.link import LinkError, LinkParams
+from receiver.service.sdnotify import under_systemd
 
 DEFAULT_CONFIG_PATH = Path("/etc/occ-rx/occ-rx.toml")
 
 
 class ConfigError(ValueError):
     """A bad setting; the message names the file or option and the problem."""
+
+
+ROI_COLUMNS = 16  # the preprocessing's ROI width (PreprocessConfig.columns): narrower recordings never decode
+MAX_CONFIG_BYTES = 1 << 20  # a config file is a few hundred bytes; anything larger is a mistake
+
+
+def _gamma_text(v: str) -> str | None:
+    if v in ("srgb", "linear"):
+        return None
+    try:
+        g = float(v)
+    except ValueError:
+        return "must be srgb, linear or a positive number"
+    return None if math.isfinite(g) and 0.1 <= g <= 10 else "must be srgb, linear or a number from 0.1 to 10"
+
+
+def _bits_text(v: str) -> str | None:
+    if not 1 <= len(v) <= 64 or set(v) - {"0", "1"}:
+        return "must be 1 to 64 characters 0 and 1"
+    return None
+
+
+def _record_columns(v: int) -> str | None:
+    if v == 0 or ROI_COLUMNS <= v <= 65535:
+        return None
+    return f"must be 0 (whole frames) or {ROI_COLUMNS} to 65535 (the decoder needs a {ROI_COLUMNS}-column ROI)"
+
+
+def _fourcc(v: str) -> str | None:
+    return None if len(v) == 4 and v.isascii() and v.isprintable() else "must be 4 printable characters"
 
 
 @dataclass(frozen=True)
@@ -29,9 +66,10 @@ class Option:
     default: Any
     help: str
     group: str
-    choices: tuple | None = None
+    choices: tuple[str, ...] | None = None
     metavar: str | None = None
-    cli_only: bool = False
+    range: tuple[float, float] | None = None  # inclusive bounds of a number
+    check: Callable[[Any], str | None] | None = None  # returns what is wrong, or None
 
     @property
     def key(self) -> str:
@@ -48,58 +86,69 @@ OPTIONS: tuple[Option, ...] = (
     Option("camera", str, "picamera2", "live camera backend: picamera2 (Pi CSI camera, libcamera) or v4l2 "
            "(USB camera)", SOURCE, choices=("picamera2", "v4l2")),
     Option("device", str, "/dev/video0", "V4L2 device (v4l2 backend)", SOURCE, metavar="DEV"),
-    Option("camera-num", int, 0, "camera index (picamera2 backend)", SOURCE, metavar="N"),
-    Option("fourcc", str, "MJPG", "V4L2 pixel format (v4l2 backend)", SOURCE),
-    Option("width", int, 1920, "live frame width in pixels", SOURCE, metavar="PX"),
-    Option("height", int, 1080, "live frame height in pixels", SOURCE, metavar="PX"),
-    Option("fps", float, 30.0, "live frame rate", SOURCE),
-    Option("gain", float, 1.0, "analogue gain (picamera2 backend)", SOURCE),
+    Option("camera-num", int, 0, "camera index (picamera2 backend)", SOURCE, metavar="N", range=(0, 16)),
+    Option("fourcc", str, "MJPG", "V4L2 pixel format (v4l2 backend)", SOURCE, check=_fourcc),
+    Option("width", int, 1920, "live frame width in pixels", SOURCE, metavar="PX", range=(16, 16384)),
+    Option("height", int, 1080, "live frame height in pixels", SOURCE, metavar="PX", range=(16, 16384)),
+    Option("fps", float, 30.0, "live frame rate", SOURCE, range=(0.1, 1000)),
+    Option("gain", float, 1.0, "analogue gain (picamera2 backend)", SOURCE, range=(1, 64)),
     Option("gamma", str, None, "camera transfer function: srgb, linear or a power g "
-           "(live default srgb; replay: capture.json)", SOURCE),
+           "(live default srgb; replay: capture.json)", SOURCE, check=_gamma_text),
     Option("channel", str, None, "colour plane carrying the signal (live default green)", SOURCE,
            choices=("red", "green", "blue", "gray")),
-    Option("black-level", float, None, "black level in pixel units (live default 0)", SOURCE, metavar="DN"),
+    Option("black-level", float, None, "black level in pixel units (live default 0)", SOURCE, metavar="DN",
+           range=(0, 65535)),
     Option("exposure-us", float, None, "exposure in microseconds (live: requested, default 444; replay: "
-           "overrides the declared one)", LINK, metavar="US"),
-    Option("row-period-us", float, None, "row period Ts in microseconds (default 18.904)", LINK, metavar="US"),
-    Option("symbol-us", float, None, "Manchester chip time in microseconds (default 94.5)", LINK, metavar="US"),
-    Option("header", str, None, "packet header bits (default 11111)", LINK, metavar="BITS"),
-    Option("data-bits", int, None, "data bits per packet (default 42)", LINK, metavar="N"),
-    Option("stuff-every", int, None, "a stuffed bit after every N data bits (default 3)", LINK, metavar="N"),
-    Option("trailer", str, None, "packet trailer bits (default 0)", LINK, metavar="BITS"),
+           "overrides the declared one)", LINK, metavar="US", range=(1, 1e6)),
+    Option("row-period-us", float, None, "row period Ts in microseconds (default 18.904)", LINK, metavar="US",
+           range=(0.1, 1000)),
+    Option("symbol-us", float, None, "Manchester chip time in microseconds (default 94.5)", LINK, metavar="US",
+           range=(0.1, 1e5)),
+    Option("header", str, None, "packet header bits (default 11111)", LINK, metavar="BITS", check=_bits_text),
+    Option("data-bits", int, None, "data bits per packet (default 42)", LINK, metavar="N", range=(1, 1024)),
+    Option("stuff-every", int, None, "a stuffed bit after every N data bits (default 3)", LINK, metavar="N",
+           range=(0, 1024)),
+    Option("trailer", str, None, "packet trailer bits (default 0)", LINK, metavar="BITS", check=_bits_text),
     Option("equalizer", str, "cae", "equalizer: cae (the convolutional autoencoder), none (plain "
            "threshold) or any other the receiver offers", DECODE, metavar="NAME"),
     Option("model", str, None, "ONNX model file (default: the shipped model nearest the scene's ESR)",
            DECODE, metavar="PATH"),
-    Option("threads", int, 1, "onnxruntime threads", DECODE, metavar="N"),
+    Option("threads", int, 1, "onnxruntime threads", DECODE, metavar="N", range=(1, 64)),
     Option("sync-threshold", float, 0.5, "Pearson correlation with the trailer+header template that makes a "
-           "sync candidate", DECODE, metavar="R"),
+           "sync candidate", DECODE, metavar="R", range=(0, 1)),
     Option("min-bit-margin", float, 0.05, "publish a packet only if its weakest payload bit's chip difference "
            "(0..1 scale) is at least this; together with the header, stuffed-bit and trailer checks",
-           DECODE, metavar="M"),
+           DECODE, metavar="M", range=(0, 1)),
     Option("max-violations", int, 0, "header, stuffed-bit and trailer checks a published packet may fail",
-           DECODE, metavar="N"),
+           DECODE, metavar="N", range=(0, 64)),
     Option("calibrate-every", int, 0, "measure the true exposure and chip time from every N-th frame and "
-           "decode with the tracked estimate (0: off, trust the declared figures)", DECODE, metavar="N"),
+           "decode with the tracked estimate (0: off, trust the declared figures)", DECODE, metavar="N",
+           range=(0, 100000)),
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",
            OUTPUT, metavar="PORT"),
-    Option("baud", int, 115200, "serial line speed", OUTPUT),
+    Option("baud", int, 115200, "serial line speed", OUTPUT, range=(50, 4000000)),
     Option("serial-format", str, "jsonl", "jsonl: the JSON lines of standard output; kiss: KISS data "
            "frames carrying the packet's data bytes", OUTPUT, choices=("jsonl", "kiss")),
     Option("serial-queue", int, 1024, "packets that may wait while the port is gone; beyond, the oldest "
-           "are dropped and counted", OUTPUT, metavar="N"),
-    Option("serial-write-timeout", float, 2.0, "seconds a serial write may take", OUTPUT, metavar="S"),
+           "are dropped and counted", OUTPUT, metavar="N", range=(1, 1000000)),
+    Option("serial-write-timeout", float, 2.0, "seconds a serial write may take", OUTPUT, metavar="S",
+           range=(0.01, 3600)),
     Option("stdout", bool, None, "also write JSON lines to standard output (default: only when no "
            "serial port is set)", OUTPUT),
     Option("record", str, None, "record the frames as a capture directory (replayable)", RECORD, metavar="DIR"),
     Option("record-columns", int, 64, "columns kept around the source when recording (0 = whole frame)",
-           RECORD, metavar="N"),
+           RECORD, metavar="N", check=_record_columns),
     Option("record-format", str, "png", "frame files of the recording", RECORD, choices=("png", "npy")),
+    Option("record-force", bool, False, "record into a directory that is not empty (files there may be "
+           "overwritten)", RECORD),
     Option("frame-queue", int, 4, "frames that may wait for the decoder; beyond, frames are dropped and "
-           "counted", DAEMON, metavar="N"),
+           "counted", DAEMON, metavar="N", range=(1, 1024)),
     Option("stats-interval", float, 30.0, "seconds between statistics lines in the log (0 = off)",
-           DAEMON, metavar="S"),
-    Option("flush-timeout", float, 5.0, "seconds to flush the serial queue when stopping", DAEMON, metavar="S"),
+           DAEMON, metavar="S", range=(0, 86400)),
+    Option("flush-timeout", float, 5.0, "seconds to flush the serial queue when stopping", DAEMON, metavar="S",
+           range=(0, 3600)),
+    Option("stall-timeout", float, 20.0, "seconds without a frame from a streaming camera after which it counts "
+           "as hung and is reopened", DAEMON, metavar="S", range=(1, 3600)),
     Option("log-level", str, "info", "log level", DAEMON,
            choices=("debug", "info", "warning", "error")),
 )
@@ -117,8 +166,12 @@ class Settings(dict):
             raise AttributeError(key) from None
 
 
+def _fmt(x: float) -> str:
+    return f"{x:g}"
+
+
 def check_value(opt: Option, value: Any, where: str) -> Any:
-    """Validate one value against its option's type and choices."""
+    """Validate one value against its option's type, range and choices; ConfigError names the option."""
     t = opt.type
     if t is bool:
         ok = isinstance(value, bool)
@@ -131,39 +184,53 @@ def check_value(opt: Option, value: Any, where: str) -> Any:
         ok = isinstance(value, str)
     if not ok:
         raise ConfigError(f"{where}: {opt.name} must be {t.__name__}, got {value!r}")
+    if t is float and not math.isfinite(value):
+        raise ConfigError(f"{where}: {opt.name} must be a finite number"
+                          + (f" from {_fmt(opt.range[0])} to {_fmt(opt.range[1])}" if opt.range else "")
+                          + f", got {value!r}")
     if opt.choices and value not in opt.choices:
         raise ConfigError(f"{where}: {opt.name} must be one of {', '.join(opt.choices)}, got {value!r}")
-    if t in (int, float) and opt.name not in ("black-level",) and value < 0:
-        raise ConfigError(f"{where}: {opt.name} must not be negative, got {value!r}")
+    if opt.range is not None and not opt.range[0] <= value <= opt.range[1]:
+        raise ConfigError(f"{where}: {opt.name} must be from {_fmt(opt.range[0])} to {_fmt(opt.range[1])}, "
+                          f"got {value!r}")
+    if opt.check is not None:
+        problem = opt.check(value)
+        if problem:
+            raise ConfigError(f"{where}: {opt.name} {problem}, got {value!r}")
     return value
 
 
-def read_config_file(path: str | os.PathLike) -> dict:
+def read_config_file(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Settings from a TOML file; unknown keys and wrong types are errors naming the file."""
     p = Path(path)
     try:
+        st = os.stat(p)
+        if not stat.S_ISREG(st.st_mode):  # a FIFO or a device would block or never end
+            raise ConfigError(f"{p}: the config file is not a regular file")
+        if st.st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{p}: the config file is {st.st_size} bytes, more than {MAX_CONFIG_BYTES} allowed")
         with open(p, "rb") as f:
             raw = tomllib.load(f)
     except FileNotFoundError:
         raise ConfigError(f"{p}: config file not found") from None
     except OSError as e:
         raise ConfigError(f"{p}: cannot read the config file: {e.strerror}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {e.start}); TOML files must be UTF-8") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
     out = {}
     for k, v in raw.items():
         opt = BY_KEY.get(k.replace("-", "_"))
-        if opt is None or opt.cli_only:
-            near = ", ".join(sorted(o.name for o in OPTIONS if not o.cli_only))
+        if opt is None:
+            near = ", ".join(sorted(o.name for o in OPTIONS))
             raise ConfigError(f"{p}: unknown key {k!r} (known keys: {near})")
         out[opt.key] = check_value(opt, v, str(p))
     return out
 
 
-def default_config_path(env: dict | None = None) -> Path | None:
+def default_config_path(env: Mapping[str, str] | None = None) -> Path | None:
     """``/etc/occ-rx/occ-rx.toml`` when running under systemd and the file exists."""
-    from receiver.service.sdnotify import under_systemd
-
     env = os.environ if env is None else env
     explicit = env.get("OCC_RX_CONFIG")
     if explicit:
@@ -192,7 +259,7 @@ def add_options(parser: argparse.ArgumentParser) -> None:
             g.add_argument(flag, **kw)
 
 
-def resolve(cli: dict, file_values: dict | None = None) -> Settings:
+def resolve(cli: Mapping[str, Any], file_values: Mapping[str, Any] | None = None) -> Settings:
     """Defaults, then the file's values, then the command line's."""
     s = Settings({o.key: o.default for o in OPTIONS})
     for src, where in ((file_values or {}, "config"), (cli, "command line")):
@@ -201,13 +268,11 @@ def resolve(cli: dict, file_values: dict | None = None) -> Settings:
                 s[k] = check_value(BY_KEY[k], v, where)
     if s.stdout is None:
         s["stdout"] = s.serial is None
-    for k in ("frame_queue", "serial_queue", "threads"):
-        if s[k] < 1:
-            raise ConfigError(f"{BY_KEY[k].name} must be at least 1, got {s[k]}")
     return s
 
 
-def load_settings(cli: dict, config_path: str | os.PathLike | None, env: dict | None = None
+def load_settings(cli: Mapping[str, Any], config_path: str | os.PathLike[str] | None,
+                  env: Mapping[str, str] | None = None
                   ) -> tuple[Settings, Path | None]:
     """Resolve the settings, reading ``config_path`` (or the service default)."""
     path = Path(config_path) if config_path else default_config_path(env)
@@ -215,7 +280,7 @@ def load_settings(cli: dict, config_path: str | os.PathLike | None, env: dict | 
     return resolve(cli, file_values), path
 
 
-def scene_overrides(s: Settings) -> dict:
+def scene_overrides(s: Settings) -> dict[str, Any]:
     """The SceneInfo fields that options set (only those given)."""
     out: dict[str, Any] = {}
     if s.gamma is not None:
@@ -236,12 +301,8 @@ def scene_overrides(s: Settings) -> dict:
     return out
 
 
-def link_from(s: Settings, base):
+def link_from(s: Settings, base: LinkParams) -> LinkParams:
     """``base`` LinkParams with the given overrides applied (validated)."""
-    from dataclasses import replace
-
-    from receiver.phy.link import LinkError
-
     kw = {k: s[k] for k in ("exposure_us", "row_period_us", "symbol_us") if s[k] is not None}
     try:
         return replace(base, **kw) if kw else base
@@ -249,11 +310,8 @@ def link_from(s: Settings, base):
         raise ConfigError(str(e)) from None
 
 
-def framing_from(s: Settings, base):
-    from dataclasses import replace
-
-    from receiver.phy.framing import FramingError
-
+def framing_from(s: Settings, base: Framing) -> Framing:
+    """``base`` Framing with the given overrides applied (validated)."""
     kw = {k: s[k] for k in ("header", "data_bits", "stuff_every", "trailer") if s[k] is not None}
     try:
         return replace(base, **kw) if kw else base

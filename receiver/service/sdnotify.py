@@ -13,18 +13,19 @@ import os
 import socket
 import threading
 import time
+from collections.abc import Mapping
 
 log = logging.getLogger("occ-rx.sdnotify")
 
 
-def under_systemd(env: dict | None = None) -> bool:
+def under_systemd(env: Mapping[str, str] | None = None) -> bool:
     """True when this process was started by systemd (as a service or with systemd-run)."""
     env = os.environ if env is None else env
     return bool(env.get("NOTIFY_SOCKET") or env.get("INVOCATION_ID") or env.get("JOURNAL_STREAM"))
 
 
 class Notifier:
-    def __init__(self, env: dict | None = None) -> None:
+    def __init__(self, env: Mapping[str, str] | None = None) -> None:
         env = os.environ if env is None else env
         self.address = env.get("NOTIFY_SOCKET") or None
         self._sock: socket.socket | None = None

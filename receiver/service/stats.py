@@ -10,6 +10,9 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
 
 
 @dataclass
@@ -29,18 +32,47 @@ class StageTime:
 
 
 COUNTERS = (
+    # every frame read is counted once in frames_in and ends in exactly one of the next four:
+    # frames_in == frames_decoded + decoder_errors + frames_dropped + frames_unprocessed
     "frames_in",  # frames the camera delivered
     "frames_decoded",  # frames the decoder finished
+    "decoder_errors",  # frames the decoder failed on (reported and skipped)
     "frames_dropped",  # frames the decoder could not keep up with (frame queue full)
-    "frames_bad",  # corrupt/unreadable frames reported and skipped
-    "frames_unprocessed",  # frames still queued when a stop was requested
+    "frames_unprocessed",  # frames read but not decoded because a stop or reload came first
+    "frames_bad",  # corrupt/unreadable frames the source reported and skipped (never in frames_in)
     "frames_recorded",
+    "record_errors",  # frames (or capture.json) the recorder failed to write
     "packets",  # packets published
     "candidates",
     "rejected",  # header candidates that failed the checks
-    "camera_restarts",
-    "decoder_errors",
+    "camera_restarts",  # camera faults and failed (re)starts
+    "warnings",  # warnings of the decoder and the source, logged or rolled up
 )
+
+
+class FrameTimes:
+    """Decode time per frame in bounded memory: exact count and mean over the whole run, median and
+    95th percentile over the last ``window`` frames (a ring buffer)."""
+
+    def __init__(self, window: int = 4096) -> None:
+        self._ring = np.zeros(int(window), dtype=np.float64)
+        self.count = 0
+        self.total_ms = 0.0
+
+    def add(self, ms: float) -> None:
+        self._ring[self.count % self._ring.size] = ms
+        self.count += 1
+        self.total_ms += ms
+
+    def recent(self) -> np.ndarray:
+        return self._ring[: min(self.count, self._ring.size)]
+
+    def describe(self) -> str:
+        if not self.count:
+            return "no frame decoded"
+        r = self.recent()
+        return (f"{self.total_ms / self.count:.1f} ms mean, {np.median(r):.1f} ms median, "
+                f"{np.percentile(r, 95):.1f} ms 95th percentile")
 
 
 @dataclass
@@ -66,7 +98,7 @@ class Stats:
         with self._lock:
             return self.counts.get(name, 0)
 
-    def snapshot(self) -> dict:
+    def snapshot(self) -> dict[str, Any]:
         with self._lock:
             return {
                 "counts": dict(self.counts),
@@ -74,7 +106,7 @@ class Stats:
                 "elapsed_s": time.monotonic() - self.started,
             }
 
-    def window(self) -> dict:
+    def window(self) -> dict[str, Any]:
         """Rates since the previous call (fps in/out, packets per second)."""
         with self._lock:
             now = time.monotonic()
@@ -85,7 +117,7 @@ class Stats:
                 "packets_per_s": d["packets"] / dt, "delta": d}
 
 
-def format_status(stats: Stats, sink_info: str = "", window: dict | None = None) -> str:
+def format_status(stats: Stats, sink_info: str = "", window: dict[str, Any] | None = None) -> str:
     """One line of live counters (the periodic log line and systemd's STATUS=)."""
     c = stats.snapshot()["counts"]
     parts = []
@@ -96,6 +128,10 @@ def format_status(stats: Stats, sink_info: str = "", window: dict | None = None)
     parts.append(f"dropped frames {c['frames_dropped']}")
     if c["frames_bad"]:
         parts.append(f"bad frames {c['frames_bad']}")
+    if c["decoder_errors"]:
+        parts.append(f"decoder errors {c['decoder_errors']}")
+    if c["record_errors"]:
+        parts.append(f"record errors {c['record_errors']}")
     if c["camera_restarts"]:
         parts.append(f"camera restarts {c['camera_restarts']}")
     if sink_info:

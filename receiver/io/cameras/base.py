@@ -7,8 +7,10 @@ told apart, because the daemon treats them differently:
 * :class:`EndOfStream` - a finite source (replay) has no more frames: stop normally;
 * :class:`BadFrame` - this one frame is corrupt: report it, skip it, go on;
 * :class:`CameraError` (and :class:`CameraTimeout`) - the camera failed: restart it with
-  back-off.  :class:`CameraUnavailable` is a configuration problem (a missing library, a
-  device that does not exist at all) and stops the daemon with a clear message.
+  back-off.  The daemon treats any other exception of ``start()`` or ``read()`` the same way
+  (a backend may raise ``RuntimeError`` or ``OSError``).  :class:`CameraUnavailable` is a
+  configuration problem (a missing library, bad settings) and stops the daemon with a clear
+  message and exit status 2.
 """
 
 from __future__ import annotations
@@ -50,13 +52,15 @@ class Camera(abc.ABC):
     #: True for sources that run in real time (frames are lost when the decoder lags);
     #: False for replay at full speed (the reader waits for the decoder instead).
     live: bool = True
+    MAX_WARNINGS = 32
 
     def __init__(self) -> None:
         self.log = logging.getLogger(f"occ-rx.camera.{self.name}")
-        self.warnings: list[str] = []
+        self.warnings: list[str] = []  # the latest MAX_WARNINGS warnings (bounded: a daemon runs for months)
 
     def warn(self, message: str) -> None:
         self.warnings.append(message)
+        del self.warnings[:-self.MAX_WARNINGS]
         self.log.warning("%s", message)
 
     @property
@@ -76,9 +80,12 @@ class Camera(abc.ABC):
     def stop(self) -> None:
         """Stop streaming and release the device (safe to call twice)."""
 
+    def skip_to(self, index: int) -> None:
+        """Begin at frame ``index`` (a replay resumed after SIGHUP); live cameras have no position."""
+
     def __enter__(self) -> "Camera":
         self.start()
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()

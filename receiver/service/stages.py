@@ -1,0 +1,92 @@
+"""The daemon's stages built from the settings: the frame source and the frame decoder.
+
+The daemon takes both as factories (tests inject stand-ins); these are the real ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Callable, Protocol
+
+from receiver.io.cameras.base import Camera
+from receiver.phy.link import LinkParams
+from receiver.pipeline import FrameResult
+from receiver.service.config import ConfigError, Settings, framing_from, link_from, scene_overrides
+from receiver.types import Frame, SceneInfo
+
+
+class Decoder(Protocol):
+    """What the daemon needs of a decoder (:class:`receiver.pipeline.FrameDecoder` is one)."""
+
+    def decode(self, frame: Frame) -> FrameResult: ...
+
+
+DecoderFactory = Callable[[SceneInfo, Settings], Decoder]
+CameraFactory = Callable[[Settings], Camera]
+
+
+def live_scene(s: Settings) -> SceneInfo:
+    base = SceneInfo(width=s.width, height=s.height, fps=s.fps)
+    return replace(base, link=link_from(s, LinkParams()), framing=framing_from(s, base.framing),
+                   **scene_overrides(s))
+
+
+def adjust_scene(s: Settings) -> Callable[[SceneInfo], SceneInfo]:
+    """Command-line/config overrides applied to a capture's declared scene."""
+
+    def adjust(scene: SceneInfo) -> SceneInfo:
+        return replace(scene, link=link_from(s, scene.link), framing=framing_from(s, scene.framing),
+                       **scene_overrides(s))
+
+    return adjust
+
+
+def default_camera_factory(s: Settings) -> Camera:
+    if s.replay:
+        from receiver.io.cameras.replay import ReplayCamera
+
+        return ReplayCamera(s.replay, pace=s.pace, adjust=adjust_scene(s))
+    scene = live_scene(s)
+    if s.camera == "picamera2":
+        from receiver.io.cameras.picamera2_backend import Picamera2Camera
+
+        return Picamera2Camera(scene, gain=s.gain, camera_num=s.camera_num)
+    if s.camera == "v4l2":
+        from receiver.io.cameras.v4l2 import V4l2Camera
+
+        return V4l2Camera(scene, device=s.device, fourcc=s.fourcc)
+    raise ConfigError(f"unknown camera backend {s.camera!r}")
+
+
+def check_model_fits(equalizer: str, model: str | None) -> None:
+    """``--model`` must be a model the chosen equalizer runs (a settings error at start, not per frame)."""
+    if not model:
+        return
+    from receiver.equalizers import model_topology
+    from receiver.equalizers.models import ModelError, read_info
+
+    try:
+        wanted = model_topology(equalizer)
+    except ValueError as e:
+        raise ConfigError(f"--equalizer: {e}") from None
+    if wanted is None:
+        raise ConfigError(f"--model {model}: the {equalizer!r} equalizer uses no model; drop --model or choose "
+                          f"a model-based equalizer")
+    try:
+        info = read_info(model)
+    except (ModelError, OSError, ValueError) as e:
+        raise ConfigError(f"cannot build the decoder: --model {model}: {e}") from None
+    if (info.topology == "mlp") != (wanted == "mlp"):
+        raise ConfigError(f"--model {model}: a {info.topology} model, which the {equalizer!r} equalizer cannot "
+                          f"run (it needs a {wanted} model)")
+
+
+def default_decoder_factory(scene: SceneInfo, s: Settings) -> Decoder:
+    from receiver.decoder import DecodeConfig
+    from receiver.pipeline import FrameDecoder
+
+    check_model_fits(s.equalizer, s.model)
+    decode = DecodeConfig(sync_threshold=s.sync_threshold, min_bit_margin=s.min_bit_margin,
+                          max_violations=s.max_violations)
+    return FrameDecoder(scene, equalizer=s.equalizer, model=s.model, threads=s.threads, decode_config=decode,
+                        calibrate_every=s.calibrate_every)

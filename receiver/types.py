@@ -29,6 +29,7 @@ class SceneInfo:
     crop_x: int = 0
     crop_y: int = 0
     framing: Framing = field(default_factory=Framing)
+    camera_model: str | None = None  # camera table entry (receiver.phy.sensors) the frames came from
 
 
 @dataclass

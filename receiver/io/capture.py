@@ -14,7 +14,7 @@ a bad frame and goes on, so a replay reports a corrupt frame and keeps every goo
 key                 required  value
 ==================  ========  ==========================================================
 width, height       yes       positive integers: the stored frames' size
-row_period_us       yes       row period ``Ts`` (µs)
+row_period_us       yes [1]_  row period ``Ts`` (µs)
 exposure_us         yes       exposure the camera reported (µs)
 symbol_us           yes       chip time (µs)
 format              no        ``"occ-capture/1"``
@@ -27,7 +27,11 @@ crop_x, crop_y      no        where the stored frames sit in the sensor, default
 framing             no        packet format, default the paper's
 frames              no        list of file names; default ``*.png`` + ``*.npy`` in name order
 timestamps_ns       no        one integer per frame; default ``round(i * 1e9 / fps)``
+camera_model        no        a camera table entry (``receiver.phy.sensors``, e.g. ``imx708-1080p``)
 ==================  ========  ==========================================================
+
+.. [1] ``row_period_us`` may be left out when ``camera_model`` names a table entry: the entry's
+   row period is used.  When both are given, ``row_period_us`` (what was recorded) wins.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ import numpy as np
 
 from receiver.phy.framing import Framing, FramingError
 from receiver.phy.link import LinkError, LinkParams
+from receiver.phy.sensors import SensorError, lookup
 from receiver.types import Frame, SceneInfo
 
 FORMAT = "occ-capture/1"
@@ -123,6 +128,17 @@ def scene_from_dict(d: dict, path: str | os.PathLike = CAPTURE_JSON) -> SceneInf
     fmt = d.get("format", FORMAT)
     if not isinstance(fmt, str) or fmt.split("/")[0] != "occ-capture" or fmt.split("/")[-1] != "1":
         raise CaptureError(path, f"unsupported format {fmt!r} (this reader reads {FORMAT!r})")
+    camera_model = None
+    if d.get("camera_model") is not None:
+        if not isinstance(d["camera_model"], str):
+            raise CaptureError(path, f"'camera_model' must be a string, got {d['camera_model']!r}")
+        try:
+            mode = lookup(d["camera_model"])
+        except SensorError as e:
+            raise CaptureError(path, str(e)) from None
+        camera_model = mode.name
+        if "row_period_us" not in d:
+            d = {**d, "row_period_us": mode.row_period_us}
     for key in REQUIRED_KEYS:
         if key not in d:
             raise CaptureError(path, f"missing required key {key!r}")
@@ -153,7 +169,7 @@ def scene_from_dict(d: dict, path: str | os.PathLike = CAPTURE_JSON) -> SceneInf
             raise CaptureError(path, f"invalid 'framing': {e}") from None
     return SceneInfo(link=link, width=width, height=height, fps=fps, gamma=_gamma(d, path),
                      black_level=black, bit_depth=bit_depth, channel=channel, crop_x=crop_x,
-                     crop_y=crop_y, framing=framing)
+                     crop_y=crop_y, framing=framing, camera_model=camera_model)
 
 
 def scene_to_dict(scene: SceneInfo) -> dict:
@@ -171,6 +187,7 @@ def scene_to_dict(scene: SceneInfo) -> dict:
         "crop_x": scene.crop_x,
         "crop_y": scene.crop_y,
         "framing": scene.framing.to_dict(),
+        **({"camera_model": scene.camera_model} if scene.camera_model else {}),
     }
 
 

@@ -104,7 +104,27 @@ OPTIONS: tuple[Option, ...] = (
            choices=("debug", "info", "warning", "error")),
 )
 
+# The camera table (receiver/phy/sensors.py, issue 12): a named sensor mode gives the row period
+# and, for a live camera, the exposure step the sensor applies.  --row-period-us still wins.
+OPTIONS += (
+    Option("camera-model", str, None, "camera table entry giving the row period (and, live, the exposure "
+           "step), e.g. imx219-1080p, imx477-2028x1080, imx708-1080p, ov5647-1080p, uvc-1080p30; "
+           "--row-period-us overrides its row period (docs/cameras.md)", LINK, metavar="NAME"),
+)
+
 BY_KEY = {o.key: o for o in OPTIONS}
+
+
+def camera_mode(s: "Settings"):
+    """The camera table entry ``--camera-model`` names, or None; a wrong name is a ConfigError."""
+    from receiver.phy.sensors import SensorError, lookup
+
+    if not s.get("camera_model"):
+        return None
+    try:
+        return lookup(s["camera_model"])
+    except SensorError as e:
+        raise ConfigError(f"camera-model: {e}") from None
 
 
 class Settings(dict):
@@ -204,6 +224,7 @@ def resolve(cli: dict, file_values: dict | None = None) -> Settings:
     for k in ("frame_queue", "serial_queue", "threads"):
         if s[k] < 1:
             raise ConfigError(f"{BY_KEY[k].name} must be at least 1, got {s[k]}")
+    camera_mode(s)  # a wrong camera model name fails here, with the known names
     return s
 
 
@@ -233,6 +254,9 @@ def scene_overrides(s: Settings) -> dict:
         out["channel"] = s.channel
     if s.black_level is not None:
         out["black_level"] = float(s.black_level)
+    mode = camera_mode(s)
+    if mode is not None:
+        out["camera_model"] = mode.name
     return out
 
 
@@ -243,6 +267,9 @@ def link_from(s: Settings, base):
     from receiver.phy.link import LinkError
 
     kw = {k: s[k] for k in ("exposure_us", "row_period_us", "symbol_us") if s[k] is not None}
+    mode = camera_mode(s)
+    if mode is not None and s.row_period_us is None:
+        kw["row_period_us"] = mode.row_period_us
     try:
         return replace(base, **kw) if kw else base
     except LinkError as e:

@@ -27,7 +27,8 @@ import numpy as np
 
 from receiver import __version__
 from receiver.io.cameras.base import BadFrame, Camera, CameraError, CameraUnavailable, EndOfStream
-from receiver.service.config import ConfigError, Settings, framing_from, link_from, load_settings, scene_overrides
+from receiver.service.config import (ConfigError, Settings, camera_mode, framing_from, link_from, load_settings,
+                                     scene_overrides)
 from receiver.phy.link import LinkParams
 from receiver.service.sdnotify import Notifier
 from receiver.io.sinks import SerialSink, StdoutSink
@@ -54,6 +55,12 @@ def live_scene(s: Settings) -> SceneInfo:
     base = SceneInfo(width=s.width, height=s.height, fps=s.fps)
     scene = replace(base, link=link_from(s, LinkParams()), framing=framing_from(s, base.framing),
                     **scene_overrides(s))
+    mode = camera_mode(s)
+    if mode is not None:  # the sensor applies whole exposure steps: expect what it will apply
+        applied = mode.quantize_exposure(scene.link.exposure_us)
+        log.info("camera %s: row period %.4f us, exposure %g us requested, %g us applied (steps of %.3f us)",
+                 mode.name, scene.link.row_period_us, scene.link.exposure_us, applied, mode.exposure_step_us)
+        scene = replace(scene, link=scene.link.with_exposure(applied))
     return scene
 
 

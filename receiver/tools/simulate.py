@@ -109,6 +109,7 @@ class SimConfig:
     crop_width: int | None = None  # None = up to the sensor's edge
     crop_height: int | None = None
     seed: int = 0
+    camera_model: str | None = None  # camera table entry written to capture.json (informational)
 
     def __post_init__(self) -> None:
         def bad(msg: str) -> None:
@@ -202,7 +203,7 @@ class SimConfig:
         return SceneInfo(link=self.link.with_exposure(self.declared_exposure), width=self.out_width,
                          height=self.out_height, fps=self.fps, gamma=self.gamma, black_level=0.0,
                          bit_depth=self.bit_depth, channel=self.channel, crop_x=self.crop_x,
-                         crop_y=self.crop_y, framing=self.framing)
+                         crop_y=self.crop_y, framing=self.framing, camera_model=self.camera_model)
 
     def keep_columns(self, n: int) -> "SimConfig":
         """The same scene cropped to ``n`` columns centred on the source (full height)."""
@@ -527,19 +528,25 @@ def build_parser() -> argparse.ArgumentParser:
                "  occ-sim captured/                       10 full frames, 20 dB, 8-bit sRGB PNG\n"
                "  occ-sim small/ -n 4 --keep-columns 64   small fast test capture\n"
                "  occ-sim idle/ --transmit on             LED steady on: nothing transmitted\n"
-               "  occ-sim hard/ --exposure-us 661.5 --snr-db 5 --bit-depth 16 --declared-exposure-us 650",
+               "  occ-sim hard/ --exposure-us 661.5 --snr-db 5 --bit-depth 16 --declared-exposure-us 650\n"
+               "  occ-sim cm3/ --camera-model imx708-1080p --keep-columns 64   Camera Module 3 timing",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("out_dir", metavar="OUT_DIR", help="capture directory to write (created if needed)")
     p.add_argument("-n", "--frames", type=int, default=10, help="number of frames (default 10)")
     p.add_argument("--force", action="store_true", help="overwrite a capture already in OUT_DIR")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress or summary on stderr")
     g = p.add_argument_group("link")
-    g.add_argument("--row-period-us", type=float, default=lk.row_period_us, help="row period Ts (default %(default)s)")
+    g.add_argument("--row-period-us", type=float, default=None,
+                   help=f"row period Ts (default: the camera model's, else {lk.row_period_us})")
+    g.add_argument("--camera-model", default=None, metavar="NAME",
+                   help="camera table entry (receiver/phy/sensors.py): its row period, sensor size (unless "
+                        "--width/--height), exposure step (the true exposure is the requested one rounded to "
+                        "it) and, if the readout needs it, a lower frame rate (unless --fps)")
     g.add_argument("--exposure-us", type=float, default=lk.exposure_us, help="true exposure (default %(default)s)")
     g.add_argument("--declared-exposure-us", type=float, default=None,
                    help="exposure written to capture.json (default: the true one)")
     g.add_argument("--symbol-us", type=float, default=lk.symbol_us, help="chip time (default %(default)s)")
-    g.add_argument("--fps", type=float, default=d.fps, help="frame rate (default %(default)s)")
+    g.add_argument("--fps", type=float, default=None, help=f"frame rate (default {d.fps:g})")
     g.add_argument("--ppm", type=float, default=0.0, help="transmitter clock offset in ppm (default 0)")
     g = p.add_argument_group("transmitter")
     g.add_argument("--transmit", choices=TRANSMIT_MODES, default="data",
@@ -554,8 +561,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="one stuffed bit after every N data bits (default %(default)s)")
     g.add_argument("--trailer", default=d.framing.trailer, help="trailer bits (default %(default)s)")
     g = p.add_argument_group("scene")
-    g.add_argument("--width", type=int, default=d.width, help="sensor width (default %(default)s)")
-    g.add_argument("--height", type=int, default=d.height, help="sensor height (default %(default)s)")
+    g.add_argument("--width", type=int, default=None, help=f"sensor width (default {d.width}, or the camera model's)")
+    g.add_argument("--height", type=int, default=None,
+                   help=f"sensor height (default {d.height}, or the camera model's)")
     g.add_argument("--source-rows", type=float, nargs=2, metavar=("TOP", "BOTTOM"), default=d.source_rows,
                    help="lit rows as fractions of the height (default %(default)s)")
     g.add_argument("--source-x", type=float, default=d.source_x,
@@ -594,11 +602,36 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _camera_defaults(a: argparse.Namespace) -> dict:
+    """Row period, sensor size, frame rate and true exposure: the options given, else the camera
+    model's (``--camera-model``), else the paper's defaults."""
+    from receiver.phy.sensors import lookup
+
+    d = SimConfig()
+    out = {"row_period_us": a.row_period_us, "width": a.width, "height": a.height, "fps": a.fps,
+           "exposure_us": a.exposure_us, "camera_model": None}
+    if a.camera_model:
+        mode = lookup(a.camera_model)  # SensorError (a ValueError) lists the known names
+        out["camera_model"] = mode.name
+        out["exposure_us"] = mode.quantize_exposure(a.exposure_us)
+        for k, v in (("row_period_us", mode.row_period_us), ("width", mode.width), ("height", mode.height)):
+            if out[k] is None:
+                out[k] = v
+    for k, v in (("row_period_us", d.link.row_period_us), ("width", d.width), ("height", d.height)):
+        if out[k] is None:
+            out[k] = v
+    if out["fps"] is None:
+        readout_s = out["height"] * out["row_period_us"] * 1e-6
+        out["fps"] = d.fps if readout_s * d.fps <= 1 or not a.camera_model else math.floor(10 / readout_s) / 10
+    return out
+
+
 def config_from_args(a: argparse.Namespace) -> SimConfig:
+    c = _camera_defaults(a)
     cfg = SimConfig(
-        link=LinkParams(a.row_period_us, a.exposure_us, a.symbol_us),
+        link=LinkParams(c["row_period_us"], c["exposure_us"], a.symbol_us),
         framing=Framing(header=a.header, data_bits=a.data_bits, stuff_every=a.stuff_every, trailer=a.trailer),
-        width=a.width, height=a.height, fps=a.fps, snr_db=a.snr_db, shot_fraction=a.shot_fraction,
+        width=c["width"], height=c["height"], fps=c["fps"], camera_model=c["camera_model"], snr_db=a.snr_db, shot_fraction=a.shot_fraction,
         gamma=a.gamma, bit_depth=a.bit_depth, float_frames=a.float_frames, channel=a.channel,
         source_rows=tuple(a.source_rows), source_x=a.source_x, source_width=a.source_width,
         falloff_v=a.falloff_v, falloff_h=a.falloff_h, peak=a.peak, background=a.background,

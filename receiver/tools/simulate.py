@@ -46,7 +46,7 @@ import numpy as np
 from receiver.phy import exposure
 from receiver.io.capture import CaptureWriter, write_truth
 from receiver.phy.framing import Framing, bits_to_hex, bits_to_str
-from receiver.phy.gamma import check_gamma, decode_gamma, encode_gamma
+from receiver.phy.gamma import check_gamma, decode_gamma, encode_gamma, parse_gamma
 from receiver.phy.link import LinkParams
 from receiver.types import Frame, SceneInfo
 
@@ -263,10 +263,10 @@ class Simulator:
         self.sigma2 = 0.0  # mean noise variance over the decoding pixels (camera domain)
         self.noise_scale = 1.0
         if cfg.snr_db is not None:
-            self._calibrate_noise()
+            self._calibrate_noise(cfg.snr_db)
 
-    def _calibrate_noise(self) -> None:
-        """Set read and shot noise so that frame 0's decoding pixels have the requested SNR.
+    def _calibrate_noise(self, snr_db: float) -> None:
+        """Set read and shot noise so that frame 0's decoding pixels have the SNR ``snr_db``.
 
         The target is the SNR one measures on the delivered frame (invert the gamma, compare with
         the noiseless light), so clipping at 0 / full scale and quantisation are accounted for:
@@ -276,7 +276,7 @@ class Simulator:
         s = self._decoding_pixels(self.linear_frame(0, transmit="data"))
         if s.size == 0:
             raise SimError("the decoding columns or lit rows lie outside the stored frame: cannot set the SNR")
-        sigma2 = float(np.mean(s**2)) / 10 ** (cfg.snr_db / 10)
+        sigma2 = float(np.mean(s**2)) / 10 ** (snr_db / 10)
         read = (1.0 - cfg.shot_fraction) * sigma2
         shot = cfg.shot_fraction * sigma2 / float(np.mean(s))
         z = np.random.default_rng([cfg.seed, 3]).standard_normal((4,) + s.shape)
@@ -492,17 +492,10 @@ def write_capture(cfg: SimConfig, n_frames: int, out_dir: str | Path, fmt: str |
 
 # --------------------------------------------------------------------------- command line
 def _gamma_arg(text: str) -> str | float:
-    if text.lower() == "srgb":
-        return "srgb"
-    if text.lower() == "linear":
-        return 1.0
     try:
-        g = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"gamma must be 'srgb', 'linear' or a number, got {text!r}") from None
-    if not g > 0:
-        raise argparse.ArgumentTypeError(f"gamma must be positive, got {text!r}")
-    return g
+        return parse_gamma(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _snr_arg(text: str) -> float | None:

@@ -236,6 +236,28 @@ class PacketDecoder:
         stuffed_bad = payload[:, pos] == payload[:, pos - 1]
         return known.sum(axis=1) + stuffed_bad.sum(axis=1), soft
 
+    def _doubts(self, v: np.ndarray, starts: np.ndarray, soft: np.ndarray, lit) -> np.ndarray:
+        """(K,) known bits of passing packets that only passed by doubt: header/trailer bits forgiven
+        near the source's edge, and the previous packet's trailer (packets follow back to back) read
+        wrong where it lies wholly in view."""
+        fr = self.framing
+        bits = soft > 0
+        h, p = len(fr.header), fr.payload_bits
+        wrong = np.zeros(bits.shape, dtype=bool)
+        wrong[:, :h] = bits[:, :h] != self._header_true
+        wrong[:, h + p :] = bits[:, h + p :] != self._trailer_true
+        doubts = wrong.sum(axis=1).astype(np.float64)  # forgiven ones: passing packets failed none other
+        t = len(fr.trailer)
+        if t:
+            n = self.link.rows_per_chip
+            prev = starts - 2 * t * n  # where the previous packet's trailer began
+            lo = 0.0 if lit is None else float(lit[0]) + self.config.edge_rows
+            seen = (prev + self._offsets[0] * n >= max(lo, 0.0)) & (starts + self._offsets[-1] * n <= v.size - 1)
+            if seen.any():
+                before = self._soft_bits(v, prev[seen], self._chip_grid[: 2 * t]) > 0
+                doubts[seen] += (before != self._trailer_true).sum(axis=1)
+        return doubts
+
     def _passing(self, fails: np.ndarray, soft: np.ndarray) -> np.ndarray:
         margin = np.abs(soft[..., self._payload]).min(axis=-1)
         return (fails <= self.config.max_violations) & (margin >= self.config.min_bit_margin)
@@ -337,12 +359,17 @@ class PacketDecoder:
         found = passed.any(axis=1)
         res.rejected = int((~found).sum())
         first = passed.argmax(axis=1)
-        # overlapping passing candidates (both sync templates see most packets): the best one only
+        # overlapping passing candidates (both sync templates see most packets): the best one only.
+        # Best = fewest doubts (known bits forgiven at the source's edge, a previous packet's trailer
+        # in view that does not read as one), then the strongest.  Strength alone cannot tell a packet
+        # from itself shifted by a bit where the header is followed by ones and the shifted trailer
+        # falls near the edge: a sharp equalizer (mlse) gives both |soft| = 1 (issue 12).
         idx = np.flatnonzero(found)
         strength = np.abs(soft[idx, first[idx]]).mean(axis=1)
-        picks = sorted(zip(strength.tolist(), idx.tolist()), reverse=True)
+        doubts = self._doubts(v, trial[idx, first[idx]], soft[idx, first[idx]], lit) if idx.size > 1 else np.zeros(idx.size)
+        picks = sorted(zip((-doubts).tolist(), strength.tolist(), idx.tolist()), reverse=True)
         chosen: list[int] = []
-        for _, k in picks:
+        for _, _, k in picks:
             if all(abs(trial[k, first[k]] - trial[c, first[c]]) >= span / 2 for c in chosen):
                 chosen.append(k)
             else:

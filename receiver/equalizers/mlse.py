@@ -96,6 +96,7 @@ class MlseConfig:
     search_rows: int = 2048  # the timing search looks at most at this many rows (phase is global)
     max_memory_bits: int = 9  # refuse channels whose window spans more bits (2**8 states)
     llr_clip: float = 40.0
+    lit_rows_only: bool = True  # detect from the ROI's lit rows only (RoiSignal.lit), not its dark margins
 
 
 @dataclass
@@ -382,7 +383,19 @@ class MlseEqualizer:
         valid = np.asarray(roi.valid, dtype=bool) & np.all(np.isfinite(pixels), axis=1)
         pixels = np.where(np.isfinite(pixels), pixels, 0.0)
         y, _ = combine_columns(pixels, valid, roi.column_weights)
-        return self.detect_signal(y, ch, valid)
+        if roi.lit is None or not self.config.lit_rows_only:
+            return self.detect_signal(y, ch, valid)
+        # Only the rows the source lights are evidence: the dark rows the preprocessor keeps around
+        # the source (two chips either side) are not an exposure of Manchester chips, and fitting
+        # them biased the gain and pulled the path, so that the last bits before the source's
+        # bottom edge came out wrong (a packet lost, or published late with wrong data: issue 12).
+        # Their chip levels still come out (from the bits the lit rows' windows see), marked valid.
+        lit = np.zeros(roi.rows, dtype=bool)
+        lit[max(0, roi.lit[0]) : max(0, roi.lit[1])] = True
+        res = self.detect_signal(y, ch, valid & lit)
+        if res.bits.size:
+            res.valid = valid & np.isfinite(y)
+        return res
 
     def detect_signal(self, y: np.ndarray, channel: Channel, valid: np.ndarray | None = None) -> MlseResult:
         """Detect from an already combined row signal ``y`` (rows,)."""

@@ -184,3 +184,39 @@ def test_occ_sim_frames_decode_through_the_pipeline():
         want += len(truth)
         got += len(truth & {p.data_bits for p in r.packets})
     assert want >= 5 and got == want  # every packet wholly inside a frame is decoded
+
+
+# -- issue 12, item 5: a packet lost near the source's bottom edge, or published a bit late -----------
+def _long_run(exposure_us, snr_db, seed, n_frames):
+    from receiver.phy.framing import Framing
+    from receiver.pipeline import FrameDecoder
+    from receiver.tools.scoring import score_packets
+    from receiver.tools.simulate import SimConfig, simulate_frames
+
+    cfg = SimConfig(link=LinkParams(TS, exposure_us), framing=Framing(data_bits=18), snr_db=snr_db,
+                    source_rows=(0.05, 0.95), seed=seed).keep_columns(48)
+    dec = FrameDecoder(cfg.scene(), equalizer="mlse")
+    truth, got = [], []
+    for frame, tr in simulate_frames(cfg, n_frames):
+        truth += tr
+        got += [p.to_dict() for p in dec.decode(frame).packets]
+    return score_packets(truth, got), truth, got
+
+
+@pytest.mark.parametrize("exposure_us, snr_db, seed, n_frames", [
+    (380.0, 15.0, 1, 16),  # frames 6 and 15: the packet at rows 682 / 709 was lost (3 wrong bits at its end)
+    (380.0, 30.0, 3, 12),  # frame 11: the packet at row 720.8 came out at 730.1 with wrong data
+])
+def test_packets_near_the_bottom_edge_are_found_once_at_their_row(exposure_us, snr_db, seed, n_frames):
+    """Before the fix, mlse lost these mid-frame packets (its detector fitted the dark rows below the
+    source as if they were chips, biasing the gain and the path's last bits) and the decoder published
+    a copy of one shifted by a bit (its header followed by ones, its shifted trailer forgiven at the edge,
+    both at |soft| = 1, the tie won by the later).  Bit counts: 18 data bits a packet, about 30 packets."""
+    score, truth, got = _long_run(exposure_us, snr_db, seed, n_frames)
+    assert score.bits >= 500, score.describe()
+    assert score.errors == 0 and score.missed == 0 and score.false_packets == 0, score.describe()
+    # every published packet lying wholly in the lit rows sits where a transmitted one does (to 2 rows)
+    inside = [g for g in got if g["row"] > 0.05 * 1080 and g["row"] + 60 * P <= 0.95 * 1080]
+    late = [g for g in inside if not any(abs(g["row_exact"] - t["row"]) < 2 and g["frame"] == t["frame"]
+                                         for t in truth)]
+    assert len(inside) >= 25 and not late, late

@@ -15,6 +15,7 @@ the driver's exposure step.  docs/cameras.md lists the table.
 from __future__ import annotations
 
 import math
+from typing import Any
 from dataclasses import dataclass
 
 
@@ -67,10 +68,10 @@ def _mode(name: str, sensor: str, camera: str, width: int, height: int, *, line_
 
 
 _RPI = "raspberrypi/linux drivers/media/i2c/"
-_IMX219 = dict(sensor="IMX219", camera="Raspberry Pi Camera Module v2", pixel_rate_hz=182.4e6)
-_IMX477 = dict(sensor="IMX477", camera="Raspberry Pi HQ Camera", pixel_rate_hz=840e6,
+_IMX219: dict[str, Any] = dict(sensor="IMX219", camera="Raspberry Pi Camera Module v2", pixel_rate_hz=182.4e6)
+_IMX477: dict[str, Any] = dict(sensor="IMX477", camera="Raspberry Pi HQ Camera", pixel_rate_hz=840e6,
                driver=_RPI + "imx477.c (IMX477_PIXEL_RATE 840 MHz, fixed for all modes; mode line_length_pix)")
-_IMX708 = dict(sensor="IMX708", camera="Raspberry Pi Camera Module 3 (standard, wide and NoIR: same driver "
+_IMX708: dict[str, Any] = dict(sensor="IMX708", camera="Raspberry Pi Camera Module 3 (standard, wide and NoIR: same driver "
                "modes and timings)")
 
 SENSORS: dict[str, SensorMode] = {

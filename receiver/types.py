@@ -6,7 +6,9 @@ source (camera or replay) -> preprocessing -> equalizer -> sync/decoding -> sink
 from __future__ import annotations
 
 import json
+import time as _time
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 
 import numpy as np
 
@@ -42,9 +44,28 @@ class Frame:
     source: str = ""  # file name or camera name, for messages
 
 
+LINE_CLASSES = ("packet", "message", "stats")  # the ``class`` of each kind of line the receiver writes
+
+
+def utc_time(t: float | None = None) -> str:
+    """Wall-clock time ``t`` (default: now) in ISO 8601 UTC with milliseconds, as gpsd writes it
+    (``2026-12-16T14:40:34.123Z``)."""
+    t = _time.time() if t is None else float(t)
+    return datetime.fromtimestamp(t, timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+
+
+def json_line(d: dict) -> str:
+    """One ``\n``-terminated JSON line, the format of every line the receiver publishes."""
+    return json.dumps(d, separators=(", ", ": ")) + "\n"
+
+
 @dataclass(frozen=True)
 class Packet:
-    """A decoded packet, published as one JSON line (SPEC section 3)."""
+    """A decoded packet, published as one JSON line (SPEC section 3).
+
+    ``time`` is the wall clock (ISO 8601 UTC, :func:`utc_time`) at which the receiver published it;
+    the daemon sets it, a packet straight from the decoder has none (the line then has no ``time``).
+    """
 
     frame: int
     row: int
@@ -53,9 +74,15 @@ class Packet:
     timestamp_ns: int | None = None
     score: float = 0.0
     row_exact: float | None = None
+    time: str | None = None
+
+    line_class = "packet"
 
     def to_dict(self) -> dict:
-        d = {
+        d = {"class": self.line_class}
+        if self.time is not None:
+            d["time"] = self.time
+        d |= {
             "frame": self.frame,
             "row": self.row,
             "data_bits": self.data_bits,
@@ -68,7 +95,32 @@ class Packet:
         return d
 
     def to_json_line(self) -> str:
-        return json.dumps(self.to_dict(), separators=(", ", ": ")) + "\n"
+        return json_line(self.to_dict())
+
+
+@dataclass(frozen=True)
+class Line:
+    """Any other line of the stream (SPEC section 3): a ``class`` other than "packet" (e.g.
+    "stats"), its wall-clock ``time`` and its fields.  A reader of packets skips it."""
+
+    line_class: str
+    fields: dict
+    time: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.line_class == "packet":
+            raise ValueError("a packet line is a Packet, not a Line")
+        if "class" in self.fields or "time" in self.fields:
+            raise ValueError("a Line's fields may not hold the keys 'class' or 'time'")
+
+    def to_dict(self) -> dict:
+        d = {"class": self.line_class}
+        if self.time is not None:
+            d["time"] = self.time
+        return d | self.fields
+
+    def to_json_line(self) -> str:
+        return json_line(self.to_dict())
 
 
 @dataclass

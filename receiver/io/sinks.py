@@ -1,7 +1,9 @@
 """Where decoded packets go: standard output and a serial port.
 
-Every sink has ``publish(packet)`` (never blocks the decoder for long), ``close(timeout)``
-and ``info()``.  :class:`SerialSink` writes from its own thread: packets wait in a
+Every sink has ``publish(line)`` (never blocks the decoder for long), ``close(timeout)``
+and ``info()``.  A line is a :class:`receiver.types.Packet` or any other object with
+``to_dict()``/``to_json_line()`` whose dict has a ``class`` (a message, a stats line): every
+sink carries every class.  :class:`SerialSink` writes from its own thread: packets wait in a
 bounded queue while the port is missing, the port is reopened with back-off, nothing
 is lost within the queue's capacity, and every packet dropped beyond it is counted.
 """
@@ -15,11 +17,11 @@ import time
 from collections import deque
 from typing import Callable, Protocol, TextIO
 
-from receiver.io import kiss
+from receiver.io import ax25, kiss
 
 log = logging.getLogger("occ-rx.sinks")
 
-SERIAL_FORMATS = ("jsonl", "kiss")
+SERIAL_FORMATS = ("jsonl", "kiss", "ax25")
 
 
 class SinkError(RuntimeError):
@@ -31,17 +33,34 @@ def packet_line(packet) -> str:
     return packet.to_json_line()
 
 
-def encode_packet(packet, fmt: str) -> bytes:
-    """The bytes a packet becomes on a serial port.
+def line_payload(line) -> bytes | None:
+    """The data bytes a binary format carries for a line: its ``data_hex`` (a packet's data bits,
+    MSB first, zero-padded to whole bytes; a message's bytes), or None for a line without data
+    (a stats line)."""
+    hex_ = line.to_dict().get("data_hex")
+    return None if hex_ is None else bytes.fromhex(hex_)
 
-    ``jsonl``: the JSON line, UTF-8.  ``kiss``: one KISS data frame (port 0) whose payload
-    is the packet's data bits as bytes, MSB first, zero-padded to whole bytes (``data_hex``).
+
+def encode_packet(packet, fmt: str, framer: ax25.UiFramer | None = None) -> bytes:
+    """The bytes a line (a packet, a message, a stats line) becomes on a serial port.
+
+    ``jsonl``: the JSON line, UTF-8.  ``kiss``: one KISS data frame (port 0) whose payload is
+    :func:`line_payload`.  ``ax25``: one KISS data frame holding an AX.25 UI frame from
+    ``framer``'s callsigns whose information field is :func:`line_payload`.  A line without data
+    becomes ``b""`` (nothing is sent) in the binary formats.
     """
     if fmt == "jsonl":
         return packet_line(packet).encode("utf-8")
+    if fmt not in SERIAL_FORMATS:
+        raise SinkError(f"unknown serial format {fmt!r} (choose from {', '.join(SERIAL_FORMATS)})")
+    payload = line_payload(packet)
+    if payload is None:
+        return b""
     if fmt == "kiss":
-        return kiss.encode(bytes.fromhex(packet.data_hex))
-    raise SinkError(f"unknown serial format {fmt!r} (choose from {', '.join(SERIAL_FORMATS)})")
+        return kiss.encode(payload)
+    if framer is None:
+        raise SinkError("the ax25 serial format needs the callsigns (--ax25-source)")
+    return kiss.encode(framer.frame(payload))
 
 
 class Sink(Protocol):
@@ -85,6 +104,9 @@ class StdoutSink:
     def info(self) -> str:
         return f"stdout {self.written}"
 
+    def counters(self) -> dict:
+        return {"written": self.written}
+
 
 def _default_opener(port: str, baudrate: int, write_timeout: float):
     import serial  # pyserial
@@ -104,15 +126,19 @@ class SerialSink:
         write_timeout: seconds a write may take before the port counts as failed.
         backoff_initial, backoff_max: reopen delays, doubling from the first to the second.
         opener: ``opener() -> serial-like`` with ``write``/``close`` (default: pyserial).
+        framer: the AX.25 callsigns, for ``fmt="ax25"``.
     """
 
     name = "serial"
 
     def __init__(self, port: str, baudrate: int = 115200, fmt: str = "jsonl", capacity: int = 1024,
                  write_timeout: float = 2.0, backoff_initial: float = 0.5, backoff_max: float = 10.0,
-                 opener: Callable[[], object] | None = None) -> None:
+                 opener: Callable[[], object] | None = None, framer: ax25.UiFramer | None = None) -> None:
         if fmt not in SERIAL_FORMATS:
             raise SinkError(f"unknown serial format {fmt!r} (choose from {', '.join(SERIAL_FORMATS)})")
+        if fmt == "ax25" and framer is None:
+            raise SinkError("the ax25 serial format needs the callsigns (--ax25-source)")
+        self.framer = framer
         if capacity < 1:
             raise SinkError(f"serial queue capacity must be at least 1, got {capacity}")
         self.port_name = port
@@ -131,6 +157,7 @@ class SerialSink:
         self.sent = 0
         self.dropped = 0
         self.lost_at_exit = 0
+        self.unsendable = 0  # lines the format cannot carry (an AX.25 information field too long)
         self.reconnects = 0
         self.failures = 0
         self.connected = False
@@ -145,7 +172,17 @@ class SerialSink:
             return len(self._queue) + (self._inflight is not None)
 
     def publish(self, packet) -> None:
-        self.publish_bytes(encode_packet(packet, self.fmt))
+        try:
+            data = encode_packet(packet, self.fmt, self.framer)
+        except ax25.Ax25Error as e:  # e.g. a message too long for one AX.25 frame
+            self.unsendable += 1
+            if self.unsendable <= 10 or self.unsendable % 100 == 0:
+                log.warning("serial %s: a %s line cannot be sent as %s (%s); %d such lines so far",
+                            self.port_name, packet.to_dict().get("class", "packet"), self.fmt, e,
+                            self.unsendable)
+            return
+        if data:  # a line without data (stats) has no binary form
+            self.publish_bytes(data)
 
     def publish_bytes(self, data: bytes) -> None:
         with self._cond:
@@ -255,6 +292,10 @@ class SerialSink:
         if self.lost_at_exit:
             log.warning("serial %s: %d packets could not be written before the %.1f s flush limit",
                         self.port_name, self.lost_at_exit, timeout)
+
+    def counters(self) -> dict:
+        return {"connected": self.connected, "sent": self.sent, "queued": self.pending, "dropped": self.dropped,
+                "reconnects": self.reconnects}
 
     def info(self) -> str:
         state = "up" if self.connected else "down"

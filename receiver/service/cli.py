@@ -119,7 +119,11 @@ def main(argv: list[str] | None = None, *, daemon_kwargs: dict | None = None) ->
 
     from receiver.service.daemon import Daemon  # after argument parsing, so --help stays fast
 
-    daemon = Daemon(settings, cli_values=cli_values, config_path=config_path, **(daemon_kwargs or {}))
+    try:
+        daemon = Daemon(settings, cli_values=cli_values, config_path=config_path, **(daemon_kwargs or {}))
+    except ConfigError as e:  # a sink that cannot be built from these settings (a bad callsign, broker)
+        log.error("%s", e)
+        return 2
     previous = daemon.install_signal_handlers()
     try:
         code = daemon.run()

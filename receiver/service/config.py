@@ -84,8 +84,9 @@ OPTIONS: tuple[Option, ...] = (
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",
            OUTPUT, metavar="PORT"),
     Option("baud", int, 115200, "serial line speed", OUTPUT),
-    Option("serial-format", str, "jsonl", "jsonl: the JSON lines of standard output; kiss: KISS data "
-           "frames carrying the packet's data bytes", OUTPUT, choices=("jsonl", "kiss")),
+    Option("serial-format", str, "jsonl", "jsonl: the JSON lines of standard output; kiss: raw KISS data "
+           "frames carrying the packet's data bytes; ax25: the same bytes in AX.25 UI frames inside KISS "
+           "(for direwolf's kissutil, kissattach, APRS clients)", OUTPUT, choices=("jsonl", "kiss", "ax25")),
     Option("serial-queue", int, 1024, "packets that may wait while the port is gone; beyond, the oldest "
            "are dropped and counted", OUTPUT, metavar="N"),
     Option("serial-write-timeout", float, 2.0, "seconds a serial write may take", OUTPUT, metavar="S"),
@@ -103,6 +104,29 @@ OPTIONS: tuple[Option, ...] = (
     Option("log-level", str, "info", "log level", DAEMON,
            choices=("debug", "info", "warning", "error")),
 )
+
+# -- consumers (issue 14, item 5): line classes, stats lines, the MQTT sink, AX.25 over KISS ---------
+CONSUMERS, MQTT = "consumers (stats lines, AX.25)", "mqtt (one topic per receiver)"
+
+CONSUMER_OPTIONS: tuple[Option, ...] = (
+    Option("stats-lines", bool, False, "publish a stats line (\"class\": \"stats\") on every sink every "
+           "stats-interval seconds and when the run ends", CONSUMERS),
+    Option("ax25-source", str, None, "source callsign of the AX.25 UI frames of --serial-format ax25 "
+           "(your callsign, e.g. N0CALL-1)", CONSUMERS, metavar="CALL"),
+    Option("ax25-dest", str, "OCCRX", "destination callsign of the AX.25 UI frames", CONSUMERS, metavar="CALL"),
+    Option("mqtt", str, None, "publish every line to this MQTT broker (HOST or HOST:PORT; needs paho-mqtt: "
+           "pip install 'occ-rx[mqtt]')", MQTT, metavar="HOST[:PORT]"),
+    Option("mqtt-id", str, None, "this receiver's topic level (default: the host name)", MQTT, metavar="ID"),
+    Option("mqtt-topic", str, "occ-rx", "topic prefix: lines go to PREFIX/ID/packet, /message, /stats; "
+           "PREFIX/ID/status is a retained online/offline", MQTT, metavar="PREFIX"),
+    Option("mqtt-qos", int, 1, "MQTT quality of service of the lines", MQTT, choices=(0, 1, 2)),
+    Option("mqtt-queue", int, 1024, "lines that may wait while the broker is gone (unacknowledged ones "
+           "included); beyond, the oldest are dropped and counted", MQTT, metavar="N"),
+    Option("mqtt-username", str, None, "MQTT user name", MQTT, metavar="NAME"),
+    Option("mqtt-password", str, None, "MQTT password (better in the config file than on the command line)",
+           MQTT, metavar="PASSWORD"),
+)
+OPTIONS = OPTIONS + CONSUMER_OPTIONS
 
 BY_KEY = {o.key: o for o in OPTIONS}
 
@@ -200,8 +224,10 @@ def resolve(cli: dict, file_values: dict | None = None) -> Settings:
             if k in BY_KEY:
                 s[k] = check_value(BY_KEY[k], v, where)
     if s.stdout is None:
-        s["stdout"] = s.serial is None
-    for k in ("frame_queue", "serial_queue", "threads"):
+        s["stdout"] = s.serial is None and s.mqtt is None
+    if s.serial_format == "ax25" and not s.ax25_source:
+        raise ConfigError("serial-format ax25 needs ax25-source, the callsign the frames come from (e.g. N0CALL-1)")
+    for k in ("frame_queue", "serial_queue", "threads", "mqtt_queue"):
         if s[k] < 1:
             raise ConfigError(f"{BY_KEY[k].name} must be at least 1, got {s[k]}")
     return s

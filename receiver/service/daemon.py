@@ -31,8 +31,8 @@ from receiver.service.config import ConfigError, Settings, framing_from, link_fr
 from receiver.phy.link import LinkParams
 from receiver.service.sdnotify import Notifier
 from receiver.io.sinks import SerialSink, StdoutSink
-from receiver.service.stats import Stats, format_stages, format_status
-from receiver.types import Frame, SceneInfo
+from receiver.service.stats import Stats, format_stages, format_status, stats_line
+from receiver.types import Frame, SceneInfo, utc_time
 
 log = logging.getLogger("occ-rx")
 
@@ -241,17 +241,45 @@ class Daemon:
 
     # -- sinks ---------------------------------------------------------------
     def _sink_key(self, s: Settings) -> tuple:
-        return (s.serial, s.baud, s.serial_format, s.serial_queue, s.serial_write_timeout, s.stdout)
+        return (s.serial, s.baud, s.serial_format, s.serial_queue, s.serial_write_timeout, s.stdout,
+                s.ax25_source, s.ax25_dest, s.mqtt, s.mqtt_id, s.mqtt_topic, s.mqtt_qos, s.mqtt_queue,
+                s.mqtt_username, s.mqtt_password)
 
     def _make_sinks(self, s: Settings) -> list:
         sinks: list = []
         if s.stdout:
             sinks.append(StdoutSink(self.stdout))
         if s.serial:
+            framer = None
+            if s.serial_format == "ax25":
+                from receiver.io.ax25 import Ax25Error, UiFramer
+
+                try:
+                    framer = UiFramer.parse(s.ax25_source, s.ax25_dest)
+                except Ax25Error as e:
+                    raise ConfigError(str(e)) from None
             sinks.append(SerialSink(s.serial, baudrate=s.baud, fmt=s.serial_format, capacity=s.serial_queue,
-                                    write_timeout=s.serial_write_timeout))
+                                    write_timeout=s.serial_write_timeout, framer=framer))
             log.info("publishing %s on %s at %d baud", s.serial_format, s.serial, s.baud)
+        if s.mqtt:
+            from receiver.io.mqtt import MqttSink
+            from receiver.io.sinks import SinkError
+
+            try:
+                sinks.append(MqttSink(s.mqtt, receiver_id=s.mqtt_id, topic_prefix=s.mqtt_topic, qos=s.mqtt_qos,
+                                      capacity=s.mqtt_queue, username=s.mqtt_username, password=s.mqtt_password))
+            except SinkError as e:
+                for sink in sinks:
+                    sink.close(0.0)
+                raise ConfigError(str(e)) from None
         return sinks
+
+    def publish_stats(self) -> None:
+        """One stats line (``"class": "stats"``) on every sink (``--stats-lines``)."""
+        line = stats_line(self.stats, {s.name: s.counters() for s in self.sinks if hasattr(s, "counters")},
+                          time=utc_time())
+        for sink in self.sinks:
+            sink.publish(line)
 
     def _close_sinks(self, timeout: float) -> None:
         for sink in self.sinks:
@@ -343,9 +371,11 @@ class Daemon:
                       type(e).__name__, e)
             return
         t1 = time.perf_counter()
+        now = utc_time()  # one wall-clock time for the lines of a frame
         for packet in result.packets:
+            line = replace(packet, time=now) if getattr(packet, "time", "") is None else packet
             for sink in self.sinks:
-                sink.publish(packet)
+                sink.publish(line)
         t2 = time.perf_counter()
         self.stats.add("frames_decoded")
         self.stats.add("packets", len(result.packets))
@@ -379,6 +409,8 @@ class Daemon:
         if self.calibration:
             log.info("calibration: %s", self.calibration)
         self.notifier.status(status)
+        if self.settings.get("stats_lines"):
+            self.publish_stats()
 
     # -- one session (until the end of the source, a stop, or a reload) -------
     def _session(self) -> int | None:
@@ -487,6 +519,8 @@ class Daemon:
             code = EXIT_CONFIG
         finally:
             self.notifier.stopping()
+            if self.settings.get("stats_lines"):
+                self.publish_stats()  # the run's final counts
             self._close_sinks(self.settings.flush_timeout)
             self.notifier.close()
         return EXIT_OK if code is None else code

@@ -106,3 +106,15 @@ def format_status(stats: Stats, sink_info: str = "", window: dict | None = None)
 def format_stages(stats: Stats) -> str:
     st = stats.snapshot()["stages"]
     return ", ".join(f"{k} {mean:.1f} ms (max {mx:.1f})" for k, (n, mean, mx) in sorted(st.items()))
+
+
+def stats_line(stats: Stats, sinks: dict | None = None, time: str | None = None):
+    """The counters as a stats line (``"class": "stats"``, SPEC section 3) for the sinks: every
+    counter since the start, the uptime, and each sink's own counters (``sinks``)."""
+    from receiver.types import Line
+
+    snap = stats.snapshot()
+    fields = {"uptime_s": round(snap["elapsed_s"], 3), **snap["counts"]}
+    if sinks:
+        fields["sinks"] = sinks
+    return Line("stats", fields, time=time)

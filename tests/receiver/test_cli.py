@@ -36,6 +36,13 @@ def key(line: str) -> tuple:
     return d["frame"], d["row"], d["data_bits"]
 
 
+def untimed(line: str) -> dict:
+    """A line without its wall-clock ``time`` (which differs from run to run)."""
+    d = json.loads(line)
+    assert d.pop("time").endswith("Z")
+    return d
+
+
 @pytest.fixture(scope="module")
 def reference(capture):
     code, out = run(["--replay", str(capture), "--log-level", "warning"])
@@ -90,7 +97,7 @@ def test_record_then_replay_gives_the_same_packets(capture, reference, tmp_path)
     rec = tmp_path / "rec"
     code, out = run(["--replay", str(capture), "--record", str(rec), "--record-columns", "32",
                      "--log-level", "warning"])
-    assert code == 0 and out == "".join(reference)
+    assert code == 0 and [untimed(l) for l in out.splitlines()] == [untimed(l) for l in reference]
     meta = json.loads((rec / "capture.json").read_text())
     src = json.loads((capture / "capture.json").read_text())
     assert meta["width"] == 32 and meta["height"] == src["height"]

@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import json
+import re
 import time
 
 import pytest
@@ -18,6 +19,15 @@ from receiver.io import kiss
 from receiver.service.cli import main
 from receiver.io.sinks import SerialSink
 from receiver.types import Packet
+
+# the wall-clock "time" of a line (ISO 8601 UTC, always 24 characters): equal up to it
+TIME = re.compile(rb'"time": "\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z"')
+
+
+def _timeless(data: bytes, lines: int) -> bytes:
+    out, n = TIME.subn(b'"time": "T"', data)
+    assert n == lines, f"{n} time stamps in {lines} lines"
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +78,10 @@ def test_replay_to_pty_byte_for_byte(capture, stdout_lines, modem, consumer, fmt
     got = read_exactly(consumer, len(expected))
     time.sleep(0.2)
     got += consumer.read(4096)  # nothing more may follow
-    assert got == expected
+    if fmt == "jsonl":
+        assert _timeless(got, len(stdout_lines)) == _timeless(expected, len(stdout_lines))
+    else:
+        assert got == expected
     if fmt == "kiss":
         frames = kiss.KissDecoder().feed(got)
         assert [(p, c) for p, c, _ in frames] == [(0, 0)] * len(stdout_lines)

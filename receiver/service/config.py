@@ -156,7 +156,7 @@ def check_value(opt: Option, value: Any, where: str) -> Any:
     if not ok:
         raise ConfigError(f"{where}: {opt.name} must be {t.__name__}, got {value!r}")
     if opt.choices and value not in opt.choices:
-        raise ConfigError(f"{where}: {opt.name} must be one of {', '.join(opt.choices)}, got {value!r}")
+        raise ConfigError(f"{where}: {opt.name} must be one of {', '.join(map(str, opt.choices))}, got {value!r}")
     if t in (int, float) and opt.name not in ("black-level",) and value < 0:
         raise ConfigError(f"{where}: {opt.name} must not be negative, got {value!r}")
     return value

@@ -93,10 +93,11 @@ class Subscriber:
         self.topic, self.qos = topic, qos
         self.messages: list[tuple[str, bytes, bool]] = []
         self.subscribed = threading.Event()
+        self.subscribes = 0  # SUBACKs so far (one per connection that had no session)
         self._lock = threading.Lock()
         self.client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=client_id, protocol=mqtt.MQTTv5)
         self.client.on_connect = self._on_connect
-        self.client.on_subscribe = lambda *a: self.subscribed.set()
+        self.client.on_subscribe = self._on_subscribe
         self.client.on_message = self._on_message
         self.client.reconnect_delay_set(1, 1)
         props = Properties(PacketTypes.CONNECT)
@@ -111,6 +112,10 @@ class Subscriber:
             client.subscribe(self.topic, qos=self.qos)
         else:
             self.subscribed.set()
+
+    def _on_subscribe(self, *args) -> None:
+        self.subscribes += 1
+        self.subscribed.set()
 
     def _on_message(self, client, userdata, msg) -> None:
         with self._lock:

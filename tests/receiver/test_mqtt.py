@@ -1,0 +1,158 @@
+"""The MQTT sink against a REAL mosquitto broker (Debian package mosquitto) that each test starts
+on 127.0.0.1 at a free port with its own config, and stops.
+
+* ``occ-rx --replay ... --mqtt ...`` end to end: every packet line once under
+  ``occ-rx/ID/packet``, byte for byte the line of standard output, one final stats line under
+  ``occ-rx/ID/stats``, the retained status ``online`` then ``offline``;
+* the broker goes away and comes back while the daemon runs: the lines that fit the queue
+  arrive, each exactly once and in order, those beyond it are dropped oldest first and counted;
+* bad settings are one-line errors (exit 2), and a missing paho-mqtt says how to install it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import sys
+import time
+
+import pytest
+
+from daemon_support import make_capture
+from mqtt_support import Broker, Subscriber
+from receiver.io.sinks import SinkError
+from receiver.service.cli import main
+from receiver.service.config import resolve
+from receiver.service.daemon import Daemon
+from test_daemon import SlowDecoder, tiny_capture
+from tools_support import need_program
+
+
+@pytest.fixture
+def broker(tmp_path):
+    need_program("mosquitto", "mosquitto")
+    b = Broker(tmp_path / "broker")
+    yield b
+    b.stop()
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    return make_capture(tmp_path_factory.mktemp("mqtt") / "cap")
+
+
+def _run_cli(argv) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(argv)
+    return code, out.getvalue(), err.getvalue()
+
+
+def _by_topic(messages, topic):
+    return [payload for t, payload, _ in messages if t == topic]
+
+
+def test_replay_publishes_every_line_once(broker, capture):
+    sub = Subscriber(broker.port, "occ-rx/rx-test/#")
+    try:
+        code, out, err = _run_cli(["--replay", str(capture), "--mqtt", broker.address, "--mqtt-id", "rx-test",
+                                   "--stats-lines", "--stdout", "--log-level", "warning"])
+        assert code == 0, err
+        lines = out.splitlines()
+        packets = [l for l in lines if json.loads(l)["class"] == "packet"]
+        assert len(packets) >= 12 and len(lines) == len(packets) + 1  # one stats line at the end
+        assert sub.wait_for(lambda m: len(_by_topic(m, "occ-rx/rx-test/stats")) == 1)
+        time.sleep(0.3)  # anything extra would have arrived by now
+        got = sub.received()
+        assert [p.decode() for p in _by_topic(got, "occ-rx/rx-test/packet")] == packets
+        (stats,) = _by_topic(got, "occ-rx/rx-test/stats")
+        assert stats.decode() == lines[-1]
+        st = json.loads(stats)
+        assert st["class"] == "stats" and st["packets"] == len(packets) and st["frames_decoded"] == 4
+        assert st["time"].endswith("Z") and "mqtt" in st["sinks"] and "stdout" in st["sinks"]
+        assert _by_topic(got, "occ-rx/rx-test/status") == [b"online", b"offline"]
+        assert {t for t, _, _ in got} == {"occ-rx/rx-test/packet", "occ-rx/rx-test/stats", "occ-rx/rx-test/status"}
+    finally:
+        sub.close()
+    # a subscriber that comes later learns from the retained status that the receiver is gone
+    late = Subscriber(broker.port, "occ-rx/rx-test/status", client_id="late")
+    try:
+        assert late.wait_for(lambda m: m == [("occ-rx/rx-test/status", b"offline", True)], timeout=5)
+    finally:
+        late.close()
+
+
+def test_broker_goes_away_and_comes_back(broker, tmp_path):
+    """30 frames, one packet each (a decoder STAND-IN); the broker stops before frame 10's line and
+    starts again before frame 22's; 8 lines fit the queue, so frames 10-13 are dropped; frame 22
+    waits until the sink is back."""
+    cap = tiny_capture(tmp_path / "c", 30, fps=30.0)
+    sub = Subscriber(broker.port, "occ-rx/rx-out/#")
+    s = resolve({"replay": str(cap), "stats_interval": 0.0, "stdout": False, "mqtt": broker.address,
+                 "mqtt_id": "rx-out", "mqtt_queue": 8, "flush_timeout": 20.0})
+    state = {}
+
+    def on_frame(frame):
+        sink = d.sinks[0]
+        if frame.index == 10:  # frames 0-9 acknowledged, nothing in flight: the broker goes away
+            assert _wait(lambda: sink.sent == 10 and sink.pending == 0), sink.counters()
+            broker.stop()
+            state["down"] = time.monotonic()
+            assert _wait(lambda: not sink.connected)
+        if frame.index == 22:  # frames 10-21 queued (capacity 8): the broker comes back
+            time.sleep(max(0.0, 3.5 - (time.monotonic() - state["down"])))
+            broker.start()
+            assert sub.wait_for(lambda m: sub.subscribes == 2, timeout=10), "the subscriber did not come back"
+            # the sink's back-off (1, 2, 4 s) brings it back after the subscriber (every 1 s)
+            state["sink_was_down"] = not sink.connected
+            assert _wait(lambda: sink.connected and sink.pending == 0, timeout=15), sink.counters()
+
+    dec = SlowDecoder(delay=0.02, on_frame=on_frame)  # 50 frames/s: each line acknowledged before the next
+    d = Daemon(s, decoder_factory=lambda scene, st: dec)
+    assert d.run() == 0
+    assert state["sink_was_down"], "the sink reconnected before the subscriber: the test could not tell"
+    sink = d.sinks[0]
+    expected = [i for i in range(30) if not 10 <= i <= 13]
+    assert sub.wait_for(lambda m: len(_by_topic(m, "occ-rx/rx-out/packet")) >= len(expected))
+    time.sleep(0.5)
+    frames = [json.loads(p)["frame"] for p in _by_topic(sub.received(), "occ-rx/rx-out/packet")]
+    sub.close()
+    assert frames == expected  # nothing that fitted the queue lost, no duplicate, in order
+    assert sink.dropped == 4 and sink.sent == len(expected) and sink.lost_at_exit == 0
+    assert sink.reconnects == 1
+
+
+def _wait(pred, timeout=10.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return pred()
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--mqtt", "localhost:99999"], "is not HOST or HOST:PORT"),
+    (["--mqtt", "localhost", "--mqtt-id", "a/b"], "mqtt-id 'a/b' must be one topic level"),
+    (["--mqtt", "localhost", "--mqtt-topic", "x/+/y"], "mqtt-topic 'x/+/y'"),
+])
+def test_bad_mqtt_settings(capture, args, words):
+    code, _, err = _run_cli(["--replay", str(capture), *args])
+    assert code == 2 and words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_bad_mqtt_qos_in_a_config_file(tmp_path):
+    from receiver.service.config import ConfigError, load_settings
+
+    (tmp_path / "c.toml").write_text('mqtt = "localhost"\nmqtt-qos = 3\n')
+    with pytest.raises(ConfigError, match="mqtt-qos must be one of 0, 1, 2, got 3"):
+        load_settings({}, tmp_path / "c.toml")
+
+
+def test_without_paho_the_sink_says_how_to_install_it(monkeypatch):
+    from receiver.io import mqtt
+
+    monkeypatch.setitem(sys.modules, "paho.mqtt.client", None)
+    with pytest.raises(SinkError, match=r"pip install 'occ-rx\[mqtt\]'"):
+        mqtt.MqttSink("localhost")

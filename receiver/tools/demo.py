@@ -9,14 +9,13 @@ compares what it printed with the simulator's ``truth.json``.
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 from pathlib import Path
 
 from receiver.io.capture import read_truth
 from receiver.phy.link import LinkParams
-from receiver.tools.scoring import score_packets
+from receiver.tools.scoring import packet_lines, score_packets
 from receiver.tools.simulate import SimConfig, write_capture
 
 
@@ -44,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"occ-rx failed with exit status {run.returncode}", file=sys.stderr)
         return run.returncode
 
-    decoded = [json.loads(line) for line in run.stdout.splitlines() if line.strip()]
+    decoded = packet_lines(run.stdout)  # other classes of line (messages, stats) are skipped
     truth = (read_truth(out) or {}).get("packets", [])
     s = score_packets(truth, decoded)
     print(f"\n{len(decoded)} packets decoded; truth lists {s.packets} packets wholly inside the lit rows: "

@@ -134,19 +134,28 @@ def clopper_pearson(errors: float, bits: int, confidence: float = 0.95) -> tuple
     return lower, upper
 
 
-def read_jsonl(path) -> list[dict]:
-    """Decoded packets from a JSON-lines file (SPEC section 3); blank lines are skipped."""
+def packet_lines(text: str, where: str = "<stream>") -> list[dict]:
+    """The packet lines of a JSON-lines stream (SPEC section 3): blank lines are skipped, and so is
+    every line whose ``class`` is not "packet" (a message, a stats line)."""
     import json
-    from pathlib import Path
 
     out = []
-    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+    for n, line in enumerate(text.splitlines(), 1):
         if line.strip():
             try:
-                out.append(json.loads(line))
+                d = json.loads(line)
             except ValueError as e:
-                raise ValueError(f"{path}:{n}: not a JSON line ({e})") from None
+                raise ValueError(f"{where}:{n}: not a JSON line ({e})") from None
+            if d.get("class", "packet") == "packet":
+                out.append(d)
     return out
+
+
+def read_jsonl(path) -> list[dict]:
+    """Decoded packets from a JSON-lines file (SPEC section 3), other classes of line skipped."""
+    from pathlib import Path
+
+    return packet_lines(Path(path).read_text(), str(path))
 
 
 def score_files(truth_path, decoded_path, row_tolerance: float = 10.0) -> Score:

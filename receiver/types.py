@@ -5,6 +5,7 @@ source (camera or replay) -> preprocessing -> equalizer -> sync/decoding -> sink
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time as _time
 from dataclasses import dataclass, field
@@ -97,6 +98,36 @@ class Packet:
 
     def to_json_line(self) -> str:
         return json_line(self.to_dict())
+
+
+def with_time(line, now: str):
+    """``line`` (a Packet, a Line or any object with ``to_dict()``) with its wall-clock ``time``
+    set to ``now``, unless it has one already; placed after ``class`` as gpsd does."""
+    if getattr(line, "time", None) is not None:
+        return line
+    if dataclasses.is_dataclass(line) and "time" in {f.name for f in dataclasses.fields(line)}:
+        return dataclasses.replace(line, time=now)
+    return _Timed(line, now)
+
+
+class _Timed:
+    """A line of another module (e.g. a message) with the receiver's wall-clock time added."""
+
+    def __init__(self, line, time: str) -> None:
+        self.line, self.time = line, time
+
+    def to_dict(self) -> dict:
+        d = self.line.to_dict()
+        if "time" in d:
+            return d
+        out = {"class": d.pop("class")} if "class" in d else {}
+        return out | {"time": self.time} | d
+
+    def to_json_line(self) -> str:
+        return json_line(self.to_dict())
+
+    def __getattr__(self, name: str):
+        return getattr(self.line, name)
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,6 @@ WATCHDOG=1 from the main loop, STATUS= with the live counters.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import queue
 import signal
@@ -46,11 +45,6 @@ from receiver.service.stats import FrameTimes, Stats, format_stages, format_stat
 from receiver.types import Frame, SceneInfo, utc_time
 
 log = logging.getLogger("occ-rx")
-
-
-def stamped(line, now: str):
-    """``line`` with its wall-clock ``time`` set to ``now`` if it has none yet (SPEC section 3)."""
-    return dataclasses.replace(line, time=now) if getattr(line, "time", "") is None else line
 
 EXIT_OK, EXIT_FAILURE, EXIT_CONFIG = 0, 1, 2
 _RESTART = -1  # a session's outcome: start a new session with the same settings (a hung camera)
@@ -142,7 +136,7 @@ class Daemon:
         t1 = time.perf_counter()
         now = utc_time()  # one wall-clock time for the lines of a frame
         for packet in result.packets:
-            self.outputs.publish(stamped(packet, now))
+            self.outputs.publish(packet, now)
         t2 = time.perf_counter()
         self.stats.add("frames_decoded")
         self.stats.add("packets", len(result.packets))

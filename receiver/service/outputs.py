@@ -13,7 +13,7 @@ from typing import Callable, Iterable, TextIO
 
 from receiver.io.sinks import SerialSink, Sink, SinkError, StdoutSink
 from receiver.service.config import ConfigError, Settings
-from receiver.types import Packet, utc_time
+from receiver.types import Packet, utc_time, with_time
 
 log = logging.getLogger("occ-rx")
 
@@ -93,10 +93,12 @@ class Outputs:
     def _settings_key(s: Settings) -> tuple:
         return tuple(s.get(k) for k in SINK_SETTINGS)
 
-    def publish(self, packet: Packet) -> None:
-        """A packet or any other line (a message, a stats line) to every sink."""
+    def publish(self, packet: Packet, now: str | None = None) -> None:
+        """A packet or any other line (a message, a stats line) to every sink, with the wall-clock
+        ``time`` ``now`` (default: this moment; the daemon passes one per frame) unless it has one."""
+        line = with_time(packet, now or utc_time())
         for sink in self.sinks:
-            sink.publish(packet)
+            sink.publish(line)
 
     def publish_stats(self, stats) -> None:
         """One stats line (``"class": "stats"``, ``--stats-lines``) with the counters of ``stats``

@@ -109,3 +109,34 @@ def test_periodic_stats_lines(tmp_path):
     assert [x["packets"] for x in stats] == sorted(x["packets"] for x in stats)
     assert stats[-1]["packets"] == 24 == sum(x["class"] == "packet" for x in lines)
     assert lines[-1]["class"] == "stats"
+
+
+class _Message:
+    """A line of another module (the message layer's shape: class, data_hex, no time field)."""
+
+    def to_dict(self) -> dict:
+        return {"class": "message", "id": 7, "data_hex": "4869", "text": "Hi"}
+
+    def to_json_line(self) -> str:
+        return json.dumps(self.to_dict()) + "\n"
+
+
+def test_any_line_gets_the_wall_clock_time_once():
+    from receiver.io import kiss
+    from receiver.io.sinks import encode_packet
+    from receiver.types import with_time
+
+    t = utc_time(0)
+    m = with_time(_Message(), t)
+    assert list(m.to_dict()) == ["class", "time", "id", "data_hex", "text"] and m.to_dict()["time"] == t
+    assert json.loads(m.to_json_line()) == m.to_dict() and m.to_json_line().endswith("}\n")
+    assert kiss.KissDecoder().feed(encode_packet(m, "kiss"))[0][2] == b"Hi"
+    p = with_time(Packet(frame=0, row=1, data_bits="1", data_hex="80"), t)
+    assert isinstance(p, Packet) and p.time == t
+    assert with_time(p, utc_time(5)) is p  # a line keeps the time it has
+    out = io.StringIO()
+    d = Daemon(resolve({"replay": "unused"}), stdout=out)
+    d.outputs.publish(_Message())
+    d.outputs.close(1.0)
+    line = json.loads(out.getvalue())
+    assert line["class"] == "message" and line["time"].endswith("Z") and line["text"] == "Hi"

@@ -136,7 +136,7 @@ OPTIONS: tuple[Option, ...] = (
     Option("serial-write-timeout", float, 2.0, "seconds a serial write may take", OUTPUT, metavar="S",
            range=(0.01, 3600)),
     Option("stdout", bool, None, "also write JSON lines to standard output (default: only when no "
-           "serial port is set)", OUTPUT),
+           "serial port or MQTT broker is set)", OUTPUT),
     Option("record", str, None, "record the frames as a capture directory (replayable)", RECORD, metavar="DIR"),
     Option("record-columns", int, 64, "columns kept around the source when recording (0 = whole frame)",
            RECORD, metavar="N", check=_record_columns),

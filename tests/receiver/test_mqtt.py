@@ -156,3 +156,45 @@ def test_without_paho_the_sink_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "paho.mqtt.client", None)
     with pytest.raises(SinkError, match=r"pip install 'occ-rx\[mqtt\]'"):
         mqtt.MqttSink("localhost")
+
+
+def test_systemd_dropin_opens_the_network_for_a_broker(tmp_path):
+    """The unit with systemd/occ-rx.service.d/mqtt.conf applied (its [Service] section appended,
+    as systemd merges a drop-in): systemd-analyze verifies it, and its security score is the one
+    docs/consumers.md records."""
+    import re
+    import subprocess
+    from pathlib import Path
+
+    analyze = need_program("systemd-analyze", "systemd")
+    root = Path(__file__).resolve().parents[2]
+    dropin = (root / "systemd" / "occ-rx.service.d" / "mqtt.conf").read_text()
+    assert "PrivateNetwork=no" in dropin and "RestrictAddressFamilies=AF_INET AF_INET6" in dropin
+    occ_rx = Path(sys.executable).with_name("occ-rx")
+    unit = tmp_path / "occ-rx.service"
+    unit.write_text((root / "systemd" / "occ-rx.service").read_text().replace("/opt/occ-rx/bin/occ-rx", str(occ_rx))
+                    + "\n" + dropin)
+    r = subprocess.run([analyze, "verify", str(unit)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "occ-rx.service" not in r.stdout + r.stderr, r.stdout + r.stderr
+    r = subprocess.run([analyze, "security", "--offline=yes", "--no-pager", str(unit)], capture_output=True,
+                       text=True, timeout=60)
+    m = re.search(r"Overall exposure level for \S+: (\d+\.\d+) (\w+)", r.stdout + r.stderr)
+    assert m and float(m.group(1)) <= 2.0, r.stdout[-2000:]
+    assert "✗ PrivateNetwork=" in r.stdout  # the drop-in took effect: the service has the network
+    assert f"**{float(m.group(1)):.1f} {m.group(2)}**" in (root / "docs" / "consumers.md").read_text()
+
+
+def test_the_example_config_names_known_keys(tmp_path):
+    """systemd/occ-rx.toml's commented consumer keys, uncommented, are valid settings."""
+    import re
+    from pathlib import Path
+
+    from receiver.service.config import read_config_file
+
+    text = (Path(__file__).resolve().parents[2] / "systemd" / "occ-rx.toml").read_text()
+    on = re.sub(r"(?m)^# ((?:mqtt|ax25|stats-lines)[\w-]* = )", r"\1", text)
+    assert on.count("\nmqtt") == 7 and on.count("\nax25") == 2
+    (tmp_path / "c.toml").write_text(on.replace('serial-format = "jsonl"', 'serial-format = "ax25"'))
+    values = read_config_file(tmp_path / "c.toml")
+    s = resolve(values)
+    assert s.mqtt == "192.168.1.10:1883" and s.ax25_source == "N0CALL-1" and s.stats_lines is True

@@ -30,7 +30,7 @@ import threading
 import time
 from collections import OrderedDict, deque
 
-from receiver.io.sinks import SinkError
+from receiver.io.sinks import QueuedSink, SinkError
 
 log = logging.getLogger("occ-rx.mqtt")
 
@@ -69,7 +69,7 @@ def _import_paho():
     return mqtt
 
 
-class MqttSink:
+class MqttSink(QueuedSink):
     """Publish every line to an MQTT broker.
 
     Args:
@@ -102,6 +102,7 @@ class MqttSink:
         self.capacity = int(capacity)
         self.window = max(1, int(window))
         self.base = f"{self.prefix}/{self.receiver_id}"
+        self.label = f"mqtt {self.host}:{self.port}"
         self.status_topic = f"{self.base}/status"
         self._mqtt = mqtt
         self._cond = threading.Condition()
@@ -182,8 +183,11 @@ class MqttSink:
             self._cond.notify_all()
 
     # -- producer side (decoder thread) -----------------------------------------
+    def _in_flight(self) -> int:
+        return (self._taking is not None) + len(self._unacked)
+
     def _pending(self) -> int:
-        return len(self._queue) + (self._taking is not None) + len(self._unacked)
+        return len(self._queue) + self._in_flight()
 
     @property
     def pending(self) -> int:
@@ -196,23 +200,7 @@ class MqttSink:
     def publish(self, line) -> None:
         d = line.to_dict()
         item = (self.topic(str(d.get("class", "packet"))), line.to_json_line().rstrip("\n").encode("utf-8"))
-        with self._cond:
-            if self._closing:
-                self.lost_at_exit += 1
-                return
-            if self._pending() >= self.capacity:
-                self.dropped += 1
-                n = self.dropped
-                if self._queue:
-                    self._queue.popleft()  # the oldest waiting line gives way to the newest
-                    self._queue.append(item)
-            else:
-                self._queue.append(item)
-                n = 0
-            self._cond.notify_all()
-        if n and (n <= 10 or n % 100 == 0):
-            log.warning("mqtt %s:%d: queue full (%d lines), dropped the oldest; %d dropped so far",
-                        self.host, self.port, self.capacity, n)
+        self._enqueue(item)
 
     # -- writer thread ---------------------------------------------------------
     def _run(self) -> None:
@@ -245,11 +233,7 @@ class MqttSink:
     # -- shutdown --------------------------------------------------------------
     def close(self, timeout: float = 5.0) -> None:
         """Send what is queued for at most ``timeout`` seconds, mark the receiver offline, stop."""
-        with self._cond:
-            self._closing = True
-            self._deadline = time.monotonic() + max(0.0, timeout)
-            self._cond.notify_all()
-        self._thread.join(timeout + 2.0)
+        self._stop_thread(timeout)
         with self._cond:
             self.lost_at_exit += len(self._queue) + len(self._unacked)
             self._queue.clear()

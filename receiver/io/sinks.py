@@ -114,7 +114,50 @@ def _default_opener(port: str, baudrate: int, write_timeout: float):
     return serial.serial_for_url(port, baudrate=baudrate, write_timeout=write_timeout, timeout=0)
 
 
-class SerialSink:
+class QueuedSink:
+    """The bounded queue of a sink that writes from its own thread (serial, MQTT).
+
+    A subclass sets ``_queue`` (a deque), ``_cond``, ``_closing``, ``_deadline``, ``capacity``,
+    ``dropped``, ``lost_at_exit``, ``_thread`` and :attr:`label`, and says in :meth:`_in_flight` how
+    many items its writer holds outside the queue.  Beyond ``capacity`` items the oldest waiting
+    one gives way to the newest, and every drop is counted and logged.
+    """
+
+    label = "sink"
+    unit = "lines"
+
+    def _in_flight(self) -> int:
+        raise NotImplementedError
+
+    def _enqueue(self, item) -> None:
+        with self._cond:
+            if self._closing:
+                self.lost_at_exit += 1
+                return
+            if len(self._queue) + self._in_flight() >= self.capacity:
+                self.dropped += 1
+                if self._queue:
+                    self._queue.popleft()  # the oldest waiting item gives way to the newest
+                    self._queue.append(item)
+                n = self.dropped
+            else:
+                self._queue.append(item)
+                n = 0
+            self._cond.notify_all()
+        if n and (n <= 10 or n % 100 == 0):
+            log.warning("%s: queue full (%d %s), dropped the oldest; %d dropped so far", self.label,
+                        self.capacity, self.unit, n)
+
+    def _stop_thread(self, timeout: float) -> None:
+        """Let the writer send what is queued for at most ``timeout`` seconds, then wait for it."""
+        with self._cond:
+            self._closing = True
+            self._deadline = time.monotonic() + max(0.0, timeout)
+            self._cond.notify_all()
+        self._thread.join(timeout + 2.0)
+
+
+class SerialSink(QueuedSink):
     """Publish packets on a serial port from a writer thread.
 
     Args:
@@ -130,6 +173,7 @@ class SerialSink:
     """
 
     name = "serial"
+    unit = "packets"
 
     def __init__(self, port: str, baudrate: int = 115200, fmt: str = "jsonl", capacity: int = 1024,
                  write_timeout: float = 2.0, backoff_initial: float = 0.5, backoff_max: float = 10.0,
@@ -142,6 +186,7 @@ class SerialSink:
         if capacity < 1:
             raise SinkError(f"serial queue capacity must be at least 1, got {capacity}")
         self.port_name = port
+        self.label = f"serial {port}"
         self.fmt = fmt
         self.capacity = int(capacity)
         self.backoff_initial = float(backoff_initial)
@@ -185,24 +230,10 @@ class SerialSink:
             self.publish_bytes(data)
 
     def publish_bytes(self, data: bytes) -> None:
-        with self._cond:
-            if self._closing:
-                self.lost_at_exit += 1
-                return
-            pending = len(self._queue) + (self._inflight is not None)
-            if pending >= self.capacity:
-                self.dropped += 1
-                if self._queue:
-                    self._queue.popleft()  # the oldest waiting packet gives way to the newest
-                    self._queue.append(data)
-                n = self.dropped
-            else:
-                self._queue.append(data)
-                n = 0
-            self._cond.notify_all()
-        if n and (n <= 10 or n % 100 == 0):
-            log.warning("serial %s: queue full (%d packets), dropped the oldest; %d dropped so far",
-                        self.port_name, self.capacity, n)
+        self._enqueue(data)
+
+    def _in_flight(self) -> int:
+        return self._inflight is not None
 
     # -- writer thread -------------------------------------------------------
     def _sleep(self, seconds: float) -> None:
@@ -284,18 +315,14 @@ class SerialSink:
     # -- shutdown ------------------------------------------------------------
     def close(self, timeout: float = 5.0) -> None:
         """Write what is queued for at most ``timeout`` seconds, then stop."""
-        with self._cond:
-            self._closing = True
-            self._deadline = time.monotonic() + max(0.0, timeout)
-            self._cond.notify_all()
-        self._thread.join(timeout + 2.0)
+        self._stop_thread(timeout)
         if self.lost_at_exit:
             log.warning("serial %s: %d packets could not be written before the %.1f s flush limit",
                         self.port_name, self.lost_at_exit, timeout)
 
     def counters(self) -> dict:
         return {"connected": self.connected, "sent": self.sent, "queued": self.pending, "dropped": self.dropped,
-                "reconnects": self.reconnects}
+                "reconnects": self.reconnects, "unsendable": self.unsendable}
 
     def info(self) -> str:
         state = "up" if self.connected else "down"

@@ -198,3 +198,36 @@ def test_the_example_config_names_known_keys(tmp_path):
     values = read_config_file(tmp_path / "c.toml")
     s = resolve(values)
     assert s.mqtt == "192.168.1.10:1883" and s.ax25_source == "N0CALL-1" and s.stats_lines is True
+
+
+class _Message:
+    """A line of the message layer's shape (class message, data_hex, text)."""
+
+    def to_dict(self):
+        return {"class": "message", "id": 1, "data_hex": "6869", "text": "hi"}
+
+    def to_json_line(self):
+        return json.dumps(self.to_dict()) + "\n"
+
+
+def test_every_class_has_its_topic(broker):
+    from receiver.io.mqtt import MqttSink
+    from receiver.types import Line, Packet, utc_time, with_time
+
+    sub = Subscriber(broker.port, "fleet/site-a/#")
+    sink = MqttSink(broker.address, receiver_id="site-a", topic_prefix="fleet/", qos=1)
+    try:
+        now = utc_time()
+        lines = [with_time(x, now) for x in (Packet(frame=1, row=2, data_bits="1", data_hex="80"), _Message(),
+                                              Line("stats", {"packets": 1}), Line("weather", {"rain_mm": 0}))]
+        for line in lines:
+            sink.publish(line)
+        assert _wait(lambda: sink.sent == 4 and sink.pending == 0), sink.counters()
+    finally:
+        sink.close(5.0)
+    assert sub.wait_for(lambda m: len(m) == 6)  # four lines and the status online, offline
+    sub.close()
+    got = [(t, p) for t, p, _ in sub.received() if not t.endswith("/status")]
+    assert got == [(f"fleet/site-a/{c}", line.to_json_line().rstrip("\n").encode())
+                   for c, line in zip(("packet", "message", "stats", "weather"), lines)]
+    assert all(json.loads(p)["time"] == now for _, p in got)

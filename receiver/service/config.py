@@ -130,14 +130,15 @@ OPTIONS: tuple[Option, ...] = (
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",
            OUTPUT, metavar="PORT"),
     Option("baud", int, 115200, "serial line speed", OUTPUT, range=(50, 4000000)),
-    Option("serial-format", str, "jsonl", "jsonl: the JSON lines of standard output; kiss: KISS data "
-           "frames carrying the packet's data bytes", OUTPUT, choices=("jsonl", "kiss")),
+    Option("serial-format", str, "jsonl", "jsonl: the JSON lines of standard output; kiss: raw KISS data "
+           "frames carrying the packet's data bytes; ax25: the same bytes in AX.25 UI frames inside KISS "
+           "(for direwolf's kissutil, kissattach, APRS clients)", OUTPUT, choices=("jsonl", "kiss", "ax25")),
     Option("serial-queue", int, 1024, "packets that may wait while the port is gone; beyond, the oldest "
            "are dropped and counted", OUTPUT, metavar="N", range=(1, 1000000)),
     Option("serial-write-timeout", float, 2.0, "seconds a serial write may take", OUTPUT, metavar="S",
            range=(0.01, 3600)),
     Option("stdout", bool, None, "also write JSON lines to standard output (default: only when no "
-           "serial port is set)", OUTPUT),
+           "serial port or MQTT broker is set)", OUTPUT),
     Option("record", str, None, "record the frames as a capture directory (replayable)", RECORD, metavar="DIR"),
     Option("record-columns", int, 64, "columns kept around the source when recording (0 = whole frame)",
            RECORD, metavar="N", check=_record_columns),
@@ -163,6 +164,52 @@ OPTIONS += (
            "step), e.g. imx219-1080p, imx477-2028x1080, imx708-1080p, ov5647-1080p, uvc-1080p30; "
            "--row-period-us overrides its row period (docs/cameras.md)", LINK, metavar="NAME"),
 )
+
+# -- consumers (issue 14, item 5): line classes, stats lines, the MQTT sink, AX.25 over KISS ---------
+CONSUMERS, MQTT = "consumers (stats lines, AX.25)", "mqtt (one topic per receiver)"
+
+CONSUMER_OPTIONS: tuple[Option, ...] = (
+    Option("stats-lines", bool, False, "publish a stats line (\"class\": \"stats\") on every sink every "
+           "stats-interval seconds and when the run ends", CONSUMERS),
+    Option("ax25-source", str, None, "source callsign of the AX.25 UI frames of --serial-format ax25 "
+           "(your callsign, e.g. N0CALL-1)", CONSUMERS, metavar="CALL"),
+    Option("ax25-dest", str, "OCCRX", "destination callsign of the AX.25 UI frames", CONSUMERS, metavar="CALL"),
+    Option("mqtt", str, None, "publish every line to this MQTT broker (HOST or HOST:PORT; needs paho-mqtt: "
+           "pip install 'occ-rx[mqtt]')", MQTT, metavar="HOST[:PORT]"),
+    Option("mqtt-id", str, None, "this receiver's topic level (default: the host name)", MQTT, metavar="ID"),
+    Option("mqtt-topic", str, "occ-rx", "topic prefix: lines go to PREFIX/ID/packet, /message, /stats; "
+           "PREFIX/ID/status is a retained online/offline", MQTT, metavar="PREFIX"),
+    Option("mqtt-qos", int, 1, "MQTT quality of service of the lines", MQTT, choices=(0, 1, 2)),
+    Option("mqtt-queue", int, 1024, "lines that may wait while the broker is gone (unacknowledged ones "
+           "included); beyond, the oldest are dropped and counted", MQTT, metavar="N", range=(1, 1000000)),
+    Option("mqtt-username", str, None, "MQTT user name", MQTT, metavar="NAME"),
+    Option("mqtt-password", str, None, "MQTT password (better in the config file than on the command line)",
+           MQTT, metavar="PASSWORD"),
+)
+OPTIONS += CONSUMER_OPTIONS
+
+
+def check_consumers(s: "Settings") -> None:
+    """The AX.25 callsigns and the MQTT broker and topic, checked when the settings are resolved
+    (so that a bad value in a reloaded config file keeps the previous settings)."""
+    if s.serial_format == "ax25" and not s.ax25_source:
+        raise ConfigError("serial-format ax25 needs ax25-source, the callsign the frames come from (e.g. N0CALL-1)")
+    if s.ax25_source:
+        from receiver.io.ax25 import Ax25Error, UiFramer
+
+        try:
+            UiFramer.parse(s.ax25_source, s.ax25_dest)
+        except Ax25Error as e:
+            raise ConfigError(str(e)) from None
+    if s.mqtt:
+        from receiver.io.mqtt import check_topic, parse_broker
+        from receiver.io.sinks import SinkError
+
+        try:
+            parse_broker(s.mqtt)
+            check_topic(s.mqtt_topic, s.mqtt_id if s.mqtt_id is not None else "receiver")
+        except SinkError as e:
+            raise ConfigError(str(e)) from None
 
 BY_KEY = {o.key: o for o in OPTIONS}
 
@@ -210,7 +257,7 @@ def check_value(opt: Option, value: Any, where: str) -> Any:
                           + (f" from {_fmt(opt.range[0])} to {_fmt(opt.range[1])}" if opt.range else "")
                           + f", got {value!r}")
     if opt.choices and value not in opt.choices:
-        raise ConfigError(f"{where}: {opt.name} must be one of {', '.join(opt.choices)}, got {value!r}")
+        raise ConfigError(f"{where}: {opt.name} must be one of {', '.join(map(str, opt.choices))}, got {value!r}")
     if opt.range is not None and not opt.range[0] <= value <= opt.range[1]:
         raise ConfigError(f"{where}: {opt.name} must be from {_fmt(opt.range[0])} to {_fmt(opt.range[1])}, "
                           f"got {value!r}")
@@ -288,7 +335,8 @@ def resolve(cli: Mapping[str, Any], file_values: Mapping[str, Any] | None = None
             if k in BY_KEY:
                 s[k] = check_value(BY_KEY[k], v, where)
     if s.stdout is None:
-        s["stdout"] = s.serial is None
+        s["stdout"] = s.serial is None and s.mqtt is None
+    check_consumers(s)
     camera_mode(s)  # a wrong camera model name fails here, with the known names
     return s
 

@@ -42,7 +42,7 @@ from receiver.service.sdnotify import Notifier
 from receiver.service.stages import (CameraFactory, Decoder, DecoderFactory, adjust_scene, default_camera_factory,
                                      default_decoder_factory, live_scene)
 from receiver.service.stats import FrameTimes, Stats, format_stages, format_status
-from receiver.types import Frame, SceneInfo
+from receiver.types import Frame, SceneInfo, utc_time
 
 log = logging.getLogger("occ-rx")
 
@@ -134,8 +134,9 @@ class Daemon:
                                where=f"frame {frame.index} ({frame.source})", level=logging.ERROR)
             return
         t1 = time.perf_counter()
+        now = utc_time()  # one wall-clock time for the lines of a frame
         for packet in result.packets:
-            self.outputs.publish(packet)
+            self.outputs.publish(packet, now)
         t2 = time.perf_counter()
         self.stats.add("frames_decoded")
         self.stats.add("packets", len(result.packets))
@@ -167,6 +168,8 @@ class Daemon:
         if self.calibration:
             log.info("calibration: %s", self.calibration)
         self.notifier.status(status)
+        if self.settings.get("stats_lines"):
+            self.outputs.publish_stats(self.stats)
 
     # -- one session (until the end of the source, a stop, a reload or a hung camera) --
     def _notify_ready(self, status: str) -> None:
@@ -337,6 +340,8 @@ class Daemon:
             code = EXIT_CONFIG
         finally:
             self.notifier.stopping()
+            if self.settings.get("stats_lines"):
+                self.outputs.publish_stats(self.stats)  # the run's final counts
             self.outputs.close(self.settings.flush_timeout)
             self.notifier.close()
         return EXIT_OK if code in (None, _RESTART) else int(code)

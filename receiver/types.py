@@ -10,6 +10,7 @@ import json
 import time as _time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
+from typing import Any
 
 import numpy as np
 
@@ -81,7 +82,7 @@ class Packet:
     line_class = "packet"
 
     def to_dict(self) -> dict:
-        d = {"class": self.line_class}
+        d: dict[str, Any] = {"class": self.line_class}
         if self.time is not None:
             d["time"] = self.time
         d |= {
@@ -105,7 +106,8 @@ def with_time(line, now: str):
     set to ``now``, unless it has one already; placed after ``class`` as gpsd does."""
     if getattr(line, "time", None) is not None:
         return line
-    if dataclasses.is_dataclass(line) and "time" in {f.name for f in dataclasses.fields(line)}:
+    if (dataclasses.is_dataclass(line) and not isinstance(line, type)
+            and "time" in {f.name for f in dataclasses.fields(line)}):
         return dataclasses.replace(line, time=now)
     return _Timed(line, now)
 
@@ -146,7 +148,7 @@ class Line:
             raise ValueError("a Line's fields may not hold the keys 'class' or 'time'")
 
     def to_dict(self) -> dict:
-        d = {"class": self.line_class}
+        d: dict[str, Any] = {"class": self.line_class}
         if self.time is not None:
             d["time"] = self.time
         return d | self.fields

@@ -89,7 +89,7 @@ def generate_with_truth(cfg: GeneratorConfig, n: int, seed: int = 0):
     """
     x, y = generator.generate(cfg, n, seed)
     rng = np.random.default_rng(seed)
-    chips, row_starts, sym = generator._waveforms(cfg, n, rng)
+    chips, row_starts, sym = generator.waveforms(cfg, n, rng)
     ts = cfg.ticks[0]
     offset = row_starts[:, :1]  # ticks: start of row 0 relative to chip 0
     n_chips = chips.shape[1]

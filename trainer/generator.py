@@ -51,7 +51,9 @@ class GeneratorConfig:
         return ts, sym, exp
 
 
-def _waveforms(cfg: GeneratorConfig, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
+def waveforms(cfg: GeneratorConfig, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
+    """The draws behind ``n`` windows: (chips (n, 2 * bits) as float, each row's start in ticks (n, rows),
+    ticks per chip).  ``generate`` and ``trainer.data.generate_with_truth`` draw through it, in this order."""
     ts, sym, exp = cfg.ticks
     span = cfg.rows * ts + exp + sym
     n_bits = -(-span // (2 * sym)) + 1
@@ -66,7 +68,7 @@ def generate(cfg: GeneratorConfig, n: int, seed: int = 0) -> tuple[np.ndarray, n
     """Make ``n`` (input, target) pairs, each (n, 1, rows, cols) float32."""
     rng = np.random.default_rng(seed)
     ts, sym, exp = cfg.ticks
-    chips, row_starts, _ = _waveforms(cfg, n, rng)
+    chips, row_starts, _ = waveforms(cfg, n, rng)
     raw = exposure.integrate_rows(chips, 0.0, sym, row_starts, exp)  # (n, rows), linear light 0..1
     target = exposure.integrate_rows(chips, 0.0, sym, row_starts, 1.0)
 

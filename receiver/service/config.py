@@ -37,13 +37,11 @@ MAX_CONFIG_BYTES = 1 << 20  # a config file is a few hundred bytes; anything lar
 
 
 def _gamma_text(v: str) -> str | None:
-    if v in ("srgb", "linear"):
-        return None
     try:
-        g = float(v)
+        g = parse_gamma(v)  # the one reading of a gamma (receiver.phy.gamma)
     except ValueError:
         return "must be srgb, linear or a positive number"
-    return None if math.isfinite(g) and 0.1 <= g <= 10 else "must be srgb, linear or a number from 0.1 to 10"
+    return None if g == "srgb" or 0.1 <= g <= 10 else "must be srgb, linear or a number from 0.1 to 10"
 
 
 def _bits_text(v: str) -> str | None:

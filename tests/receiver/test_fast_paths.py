@@ -14,6 +14,8 @@ from receiver import decoder as D
 from receiver.phy import exposure
 from receiver.frontend import preprocess as P
 from receiver.equalizers import windows as win
+from receiver.equalizers.base import Equalized
+from receiver.phy.gamma import decode_gamma
 from receiver.phy.framing import Framing
 from receiver.phy.link import LinkParams
 from receiver.pipeline import FrameDecoder
@@ -43,7 +45,8 @@ def test_percentiles_match_numpy():
 def test_falloff_fit_matches_polyfit(n):
     level = 0.5 + 0.2 * np.cos(np.linspace(0, 2, n)) + 0.01 * RNG.standard_normal(n)
     box = max(3, int(round(8 * 5.0)))
-    sm = P._box(level, box)
+    # the centred moving average, ends normalised over the rows they have
+    sm = np.array([level[max(0, i - box // 2): min(n, i + box - box // 2)].mean() for i in range(n)])
     x = np.linspace(-1, 1, n)
     deg = int(min(4, max(0, n // (4 * box))))
     core = slice(box // 2, n - box // 2) if n > 2 * box else slice(None)
@@ -70,15 +73,19 @@ def test_column_search_band_sums_match_cumulative_sums():
 
 @pytest.mark.parametrize("gamma", ["srgb", 2.2, 1.0])
 def test_lookup_table_paths_agree(gamma):
+    # the reference: the inverse gamma of every code, black level removed (receiver.phy.gamma)
+    def table(full, black):
+        return decode_gamma((np.arange(full + 1) - black) / (full - black), gamma).astype(np.float32)
+
     lin = P.Linearizer(SceneInfo(gamma=gamma, black_level=16))
     img = RNG.integers(0, 256, (120, 300, 3), dtype=np.uint8)
-    lut = lin._lut(255)
+    lut = table(255, 16)
     for view in (img[:, 5:21, 1], img[..., 1][:, ::4], img[:, 3, 1], img[..., 0]):
         out = lin(view)
         assert out.dtype == np.float32 and np.array_equal(out, lut[view])
     wide = P.Linearizer(SceneInfo(gamma=gamma, bit_depth=12))
     u = RNG.integers(0, 5000, (50, 16)).astype(np.uint16)  # codes above 4095 are clipped to it
-    assert np.array_equal(wide(u), wide._lut(4095)[np.minimum(u, 4095)])
+    assert np.array_equal(wide(u), table(4095, 0)[np.minimum(u, 4095)])
 
 
 def test_one_pass_zscore_matches_the_two_pass_definition():
@@ -120,14 +127,26 @@ def test_retime_by_running_sums_matches_rendered_templates(symbol_us):
         assert got == ref or abs(r[k] - r.max()) < 1e-12
 
 
-def test_packet_chips_from_soft_bits_match_the_framing():
-    for fr in (Framing(), Framing(header="1111", data_bits=40, stuff_every=4, trailer="01"), Framing(stuff_every=0)):
-        dec = D.PacketDecoder(LinkParams(), fr)
-        for t in range(100):
-            soft = RNG.standard_normal(fr.line_bits)
-            data = fr.destuff((soft[dec._payload] > 0).astype(np.uint8)).data
-            assert np.array_equal(dec._data(soft), data)
-            assert np.array_equal(dec._packet_chips(soft), fr.packet_chips(data).astype(float))
+@pytest.mark.parametrize("fr", [Framing(), Framing(header="1111", data_bits=40, stuff_every=4, trailer="01")],
+                         ids=["paper", "other"])
+def test_packet_data_and_chips_read_from_soft_bits_match_the_framing(fr):
+    """The data bits and the re-stuffed chips (which the re-timing correlates) are taken from the soft bits
+    without a round trip through the framing: an ideal signal of three back-to-back packets decodes to the
+    middle payload, at its start to within the row grid, for 30 random payloads and starts per framing."""
+    link = LinkParams()
+    dec = D.PacketDecoder(link, fr)
+    n = link.rows_per_chip
+    for t in range(30):
+        data = [RNG.integers(0, 2, fr.data_bits).astype(np.uint8) for _ in range(3)]
+        chips = np.concatenate([fr.packet_chips(d) for d in data]).astype(float)
+        start = float(RNG.uniform(20, 40))
+        v = exposure.sample_levels(chips, start - fr.chips * n, n, np.arange(int(3 * fr.chips * n) - 40, dtype=float))
+        res = dec.decode(Equalized(values=v.astype(np.float32), valid=np.ones(v.size, bool)), 0, 0)
+        middle = [p for p in res.packets if abs(p.row_exact - start) < 1.0]
+        assert len(middle) == 1, (t, [p.row_exact for p in res.packets], start)
+        assert middle[0].data_bits == "".join(map(str, data[1]))
+        # on a row grid every start between the same chip-edge rows fits equally: within one row
+        assert -1.0 < middle[0].row_exact - start <= dec.config.retime_step
 
 
 def equalized_rois(equalizer="none", n=16, snr_db=12.0, exposure_us=444.0):

@@ -7,7 +7,7 @@ import pytest
 
 from receiver.phy import exposure
 from receiver.phy.link import LinkParams
-from trainer.generator import GeneratorConfig, _waveforms, generate
+from trainer.generator import GeneratorConfig, waveforms, generate
 
 CLEAN = (300.0, 300.0)  # noise 150 dB below the signal: the clean image to float32 precision
 
@@ -32,7 +32,7 @@ def test_target_is_the_chips_and_input_is_their_exposure():
     ts, sym, exp = cfg.ticks
     assert (ts, sym, exp) == (189, 945, 4440)
     rng = np.random.default_rng(11)
-    chips, rows, _ = _waveforms(cfg, 8, rng)
+    chips, rows, _ = waveforms(cfg, 8, rng)
     x, y = generate(cfg, 8, seed=11)
     at_row_start = np.take_along_axis(chips, (rows // sym).astype(int), axis=1)  # chip at each row's start
     np.testing.assert_array_equal(y[:, 0, :, 0], at_row_start)
@@ -71,7 +71,7 @@ def test_normalised_domain_snr(snr):
 def test_camera_domain_snr():
     cfg = GeneratorConfig(snr_db=(10.0, 10.0), snr_domain="camera")
     noisy, clean = _noise(cfg, 200, seed=6)
-    chips, rows, sym = _waveforms(cfg, 200, np.random.default_rng(6))
+    chips, rows, sym = waveforms(cfg, 200, np.random.default_rng(6))
     raw = exposure.integrate_rows(chips, 0.0, sym, rows, cfg.ticks[2])  # linear light, DC included
     gain = np.ptp(raw, axis=1) / cfg.compression  # normalised units -> camera units
     sigma_cam = np.std(noisy - clean, axis=(1, 2)) * gain

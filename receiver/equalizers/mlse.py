@@ -37,11 +37,13 @@ of the exposure window of ``pixels[0]``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
+from typing import Literal, overload
 
 import numpy as np
 
 from receiver.phy import exposure as expo
+from receiver.phy import manchester
 from receiver.equalizers.base import Equalized
 from receiver.frontend.columns import combine_columns
 from receiver.types import RoiSignal
@@ -96,6 +98,7 @@ class MlseConfig:
     search_rows: int = 2048  # the timing search looks at most at this many rows (phase is global)
     max_memory_bits: int = 9  # refuse channels whose window spans more bits (2**8 states)
     llr_clip: float = 40.0
+    lit_rows_only: bool = True  # detect from the ROI's lit rows only (RoiSignal.lit), not its dark margins
 
 
 @dataclass
@@ -128,10 +131,7 @@ class MlseResult:
 
     @property
     def chips(self) -> np.ndarray:
-        c = np.empty(2 * self.bits.size, dtype=np.uint8)
-        c[0::2] = 1 - self.bits
-        c[1::2] = self.bits
-        return c
+        return manchester.encode(self.bits)
 
     @property
     def bit_start_rows(self) -> np.ndarray:
@@ -171,10 +171,7 @@ def _hypothesis_chips(k: int) -> np.ndarray:
     """Chips (2K, 2**K) of branch ``h``: bit ``m`` (oldest first) is ``(h >> (K-1-m)) & 1``."""
     h = np.arange(1 << k)
     bits = (h[None, :] >> (k - 1 - np.arange(k))[:, None]) & 1  # (K, 2**K)
-    chips = np.empty((2 * k, 1 << k))
-    chips[0::2] = 1 - bits
-    chips[1::2] = bits
-    return chips
+    return np.ascontiguousarray(manchester.encode(bits.T).reshape(1 << k, 2 * k).T, dtype=np.float64)
 
 
 def build_trellis(n_rows: int, exposure_rows: float, chip_period_rows: float, chip_start: float,
@@ -220,6 +217,10 @@ def branch_metrics(y: np.ndarray, tr: Trellis, gain: float, offset: float,
 # Viterbi and max-log BCJR over bits
 # --------------------------------------------------------------------------------------
 # Branch h (K bits, oldest = MSB, newest = LSB) leaves state h >> 1 and enters state h & (S-1).
+@overload
+def viterbi(bm: np.ndarray, traceback: Literal[True] = True) -> tuple[np.ndarray, float]: ...
+@overload
+def viterbi(bm: np.ndarray, traceback: bool) -> tuple[np.ndarray | None, float]: ...
 def viterbi(bm: np.ndarray, traceback: bool = True) -> tuple[np.ndarray | None, float]:
     """Minimum-metric bit sequence through branch metrics ``bm`` (n_bits, 2S).
 
@@ -319,7 +320,7 @@ def _model_variance(exposure_rows: float, chip_period_rows: float) -> float:
     if key not in _VAR_CACHE:
         rng = np.random.default_rng(12345)
         bits = rng.integers(0, 2, 4000)
-        chips = np.stack([1 - bits, bits], axis=-1).ravel().astype(np.float64)
+        chips = manchester.encode(bits).astype(np.float64)
         n = int((chips.size * chip_period_rows - exposure_rows) // 1) - 2
         n = max(n, 16)
         t = np.arange(n) + rng.uniform(0, 2 * chip_period_rows)
@@ -364,7 +365,6 @@ class MlseEqualizer:
             values=res.chip_levels.astype(np.float32),
             valid=res.valid.copy(),
             warnings=list(res.warnings),
-            soft=res.row_reliability.astype(np.float32),
         )
 
     def detect(self, roi: RoiSignal, channel: Channel | None = None) -> MlseResult:
@@ -381,8 +381,20 @@ class MlseEqualizer:
         pixels = np.asarray(roi.pixels, dtype=np.float64)
         valid = np.asarray(roi.valid, dtype=bool) & np.all(np.isfinite(pixels), axis=1)
         pixels = np.where(np.isfinite(pixels), pixels, 0.0)
-        y, _ = combine_columns(pixels, valid, roi.column_weights)
-        return self.detect_signal(y, ch, valid)
+        y, _ = combine_columns(pixels, valid)
+        if roi.lit is None or not self.config.lit_rows_only:
+            return self.detect_signal(y, ch, valid)
+        # Only the rows the source lights are evidence: the dark rows the preprocessor keeps around
+        # the source (two chips either side) are not an exposure of Manchester chips, and fitting
+        # them biased the gain and pulled the path, so that the last bits before the source's
+        # bottom edge came out wrong (a packet lost, or published late with wrong data: issue 12).
+        # Their chip levels still come out (from the bits the lit rows' windows see), marked valid.
+        lit = np.zeros(roi.rows, dtype=bool)
+        lit[max(0, roi.lit[0]) : max(0, roi.lit[1])] = True
+        res = self.detect_signal(y, ch, valid & lit)
+        if res.bits.size:
+            res.valid = valid & np.isfinite(y)
+        return res
 
     def detect_signal(self, y: np.ndarray, channel: Channel, valid: np.ndarray | None = None) -> MlseResult:
         """Detect from an already combined row signal ``y`` (rows,)."""
@@ -412,7 +424,7 @@ class MlseEqualizer:
             for _ in range(max(cfg.iterations, 1)):
                 tr = build_trellis(m, e, p, c0, cfg.max_memory_bits)
                 bits, _ = viterbi(branch_metrics(ys, tr, g, o, vs))
-                chips = _chips(bits)
+                chips = manchester.encode(bits)
                 if cfg.refine_timing:
                     c0 = self._refine_phase(ys, vs, chips, c0, e, p, bitlen / cfg.n_phase / 2)
                 if channel.gain is None or channel.offset is None:
@@ -429,7 +441,7 @@ class MlseEqualizer:
         bm = branch_metrics(y, tr, g, o, v)
         if (channel.gain is None or channel.offset is None) and (n > cfg.search_rows or channel.chip_start is not None):
             bits, _ = viterbi(bm)
-            gf, of, _ = _fit_affine(y, model_rows(_chips(bits), c0, p, e, n), v)
+            gf, of, _ = _fit_affine(y, model_rows(manchester.encode(bits), c0, p, e, n), v)
             if math.isfinite(gf) and gf > 0:
                 g = gf if channel.gain is None else g
                 o = of if channel.offset is None else o
@@ -546,15 +558,3 @@ class MlseEqualizer:
             noise_std=float("nan"), path_metric=float("nan"), signal=y, valid=np.zeros(y.size, dtype=bool),
             memory_bits=0, warnings=warnings,
         )
-
-
-def _chips(bits: np.ndarray) -> np.ndarray:
-    c = np.empty(2 * bits.size, dtype=np.uint8)
-    c[0::2] = 1 - bits
-    c[1::2] = bits
-    return c
-
-
-def channel_from_link(link, **kw) -> Channel:
-    """A :class:`Channel` with the link's exposure and chip period in rows; keyword fields fixed."""
-    return replace(Channel(link.exposure_rows, link.rows_per_chip), **kw)

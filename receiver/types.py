@@ -10,6 +10,7 @@ import json
 import time as _time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -81,7 +82,7 @@ class Packet:
     line_class = "packet"
 
     def to_dict(self) -> dict:
-        d = {"class": self.line_class}
+        d: dict[str, Any] = {"class": self.line_class}
         if self.time is not None:
             d["time"] = self.time
         d |= {
@@ -100,12 +101,21 @@ class Packet:
         return json_line(self.to_dict())
 
 
-def with_time(line, now: str):
+class JsonLine(Protocol):
+    """What every sink publishes: a packet, a message, a stats line (SPEC section 3)."""
+
+    def to_dict(self) -> dict: ...
+
+    def to_json_line(self) -> str: ...
+
+
+def with_time(line: JsonLine, now: str) -> JsonLine:
     """``line`` (a Packet, a Line or any object with ``to_dict()``) with its wall-clock ``time``
     set to ``now``, unless it has one already; placed after ``class`` as gpsd does."""
     if getattr(line, "time", None) is not None:
         return line
-    if dataclasses.is_dataclass(line) and "time" in {f.name for f in dataclasses.fields(line)}:
+    if (dataclasses.is_dataclass(line) and not isinstance(line, type)
+            and "time" in {f.name for f in dataclasses.fields(line)}):
         return dataclasses.replace(line, time=now)
     return _Timed(line, now)
 
@@ -113,7 +123,7 @@ def with_time(line, now: str):
 class _Timed:
     """A line of another module (e.g. a message) with the receiver's wall-clock time added."""
 
-    def __init__(self, line, time: str) -> None:
+    def __init__(self, line: JsonLine, time: str) -> None:
         self.line, self.time = line, time
 
     def to_dict(self) -> dict:
@@ -126,7 +136,7 @@ class _Timed:
     def to_json_line(self) -> str:
         return json_line(self.to_dict())
 
-    def __getattr__(self, name: str):
+    def __getattr__(self, name: str) -> Any:
         return getattr(self.line, name)
 
 

@@ -102,6 +102,7 @@ def main(argv=None) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)  # also where it was started with SIGINT ignored (a background job)
     try:
         if args.port == "-":
             consume(sys.stdin, counts, args.stats)

@@ -75,7 +75,7 @@ def test_python_consumer_on_a_pty(tmp_path, capture, reference):
         _extra_lines(modem.port_a)
         time.sleep(1.5)  # the consumer reads every 0.5 s at most
     finally:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=10)
         modem.close()
     assert proc.returncode == 0, err

@@ -64,7 +64,7 @@ def json_line(d: dict) -> str:
 
 @dataclass(frozen=True)
 class Packet:
-    """A decoded packet, published as one JSON line (SPEC section 3).
+    """A decoded packet, published as one JSON line (docs/spec.md section 3).
 
     ``time`` is the wall clock (ISO 8601 UTC, :func:`utc_time`) at which the receiver published it;
     the daemon sets it, a packet straight from the decoder has none (the line then has no ``time``).
@@ -142,7 +142,7 @@ class _Timed:
 
 @dataclass(frozen=True)
 class Line:
-    """Any other line of the stream (SPEC section 3): a ``class`` other than "packet" (e.g.
+    """Any other line of the stream (docs/spec.md section 3): a ``class`` other than "packet" (e.g.
     "stats"), its wall-clock ``time`` and its fields.  A reader of packets skips it."""
 
     line_class: str
@@ -156,7 +156,7 @@ class Line:
             raise ValueError("a Line's fields may not hold the keys 'class' or 'time'")
 
     def to_dict(self) -> dict:
-        d = {"class": self.line_class}
+        d: dict[str, Any] = {"class": self.line_class}
         if self.time is not None:
             d["time"] = self.time
         return d | self.fields

@@ -145,7 +145,7 @@ def format_stages(stats: Stats) -> str:
 
 
 def stats_line(stats: Stats, sinks: dict | None = None, time: str | None = None):
-    """The counters as a stats line (``"class": "stats"``, SPEC section 3) for the sinks: every
+    """The counters as a stats line (``"class": "stats"``, docs/spec.md section 3) for the sinks: every
     counter since the start, the uptime, and each sink's own counters (``sinks``)."""
     from receiver.types import Line
 

@@ -1,4 +1,4 @@
-"""Line classes and wall-clock times (SPEC section 3, issue 14 item 5).
+"""Line classes and wall-clock times (docs/spec.md section 3, issue 14 item 5).
 
 * every packet line says ``"class": "packet"``; the daemon stamps a wall-clock ``time`` (ISO 8601
   UTC with milliseconds, as gpsd writes it), one per frame;

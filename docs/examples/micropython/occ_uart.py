@@ -8,7 +8,7 @@
 # json and machine modules are used.  Lines are bounded (MAX_LINE bytes): a longer line, or one
 # that is not JSON (half a line after the receiver's port came back), is dropped and counted.
 # Lines of a class other than packet and message (stats, or any later class) are skipped, as
-# SPEC section 3 asks of a reader.  The parsing part (LineReader, parse) runs under CPython too,
+# docs/spec.md section 3 asks of a reader.  The parsing part (LineReader, parse) runs under CPython too,
 # which is how the project tests it.
 
 import json

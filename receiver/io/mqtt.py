@@ -37,14 +37,17 @@ log = logging.getLogger("occ-rx.mqtt")
 _TOPIC_LEVEL = re.compile(r"^[^/+#\x00]+$")
 
 
-def parse_broker(text: str) -> tuple[str, int]:
-    """``HOST``, ``HOST:PORT`` or ``mqtt://HOST[:PORT]`` -> (host, port); port 1883 by default."""
+def parse_broker(text: str, tls: bool = False) -> tuple[str, int]:
+    """``HOST``, ``HOST:PORT``, ``mqtt://HOST[:PORT]`` or ``mqtts://...`` -> (host, port); the port
+    is 1883 by default, 8883 with TLS."""
     t = str(text).strip()
-    if t.startswith("mqtt://"):
-        t = t[len("mqtt://"):].rstrip("/")
+    for scheme in ("mqtt://", "mqtts://"):
+        if t.startswith(scheme):
+            t = t[len(scheme):].rstrip("/")
+            tls = tls or scheme == "mqtts://"
     host, sep, port = t.rpartition(":") if t.count(":") == 1 else (t, "", "")
     if not sep:
-        host, port = t, "1883"
+        host, port = t, "8883" if tls else "1883"
     if not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise SinkError(f"mqtt broker {text!r} is not HOST or HOST:PORT (e.g. localhost:1883)")
     return host, int(port)
@@ -87,10 +90,12 @@ class MqttSink(QueuedSink):
 
     def __init__(self, broker: str, receiver_id: str | None = None, topic_prefix: str = "occ-rx", qos: int = 1,
                  capacity: int = 1024, window: int = 16, username: str | None = None,
-                 password: str | None = None, keepalive: int = 30, backoff_initial: float = 0.5,
+                 password: str | None = None, tls: bool = False, ca_file: str | None = None,
+                 keepalive: int = 30, backoff_initial: float = 0.5,
                  backoff_max: float = 10.0, session_expiry: int = 3600) -> None:
         mqtt = _import_paho()
-        self.host, self.port = parse_broker(broker)
+        self.tls = bool(tls or ca_file or str(broker).strip().startswith("mqtts://"))
+        self.host, self.port = parse_broker(broker, self.tls)
         self.receiver_id = receiver_id or socket.gethostname().split(".")[0]
         self.prefix = topic_prefix.strip("/") if topic_prefix else topic_prefix
         check_topic(self.prefix, self.receiver_id)
@@ -129,6 +134,13 @@ class MqttSink(QueuedSink):
         props.SessionExpiryInterval = int(session_expiry)
         if username:
             c.username_pw_set(username, password)
+        if self.tls:  # the broker's certificate is verified: against ca_file, or the system's CAs
+            import ssl
+
+            try:
+                c.tls_set(ca_certs=ca_file or None, cert_reqs=ssl.CERT_REQUIRED)
+            except (OSError, ssl.SSLError, ValueError) as e:
+                raise SinkError(f"mqtt-ca {ca_file!r}: cannot use it for TLS: {e}") from None
         c.will_set(self.status_topic, b"offline", qos=max(1, self.qos), retain=True)
         c.reconnect_delay_set(min_delay=max(1, round(backoff_initial)), max_delay=max(1, round(backoff_max)))
         c.max_inflight_messages_set(self.window + 1)  # the window plus the status message
@@ -136,6 +148,8 @@ class MqttSink(QueuedSink):
         c.on_connect = self._on_connect
         c.on_disconnect = self._on_disconnect
         c.on_publish = self._on_publish
+        c.on_connect_fail = self._on_connect_fail
+        self._fail_logged = False
         self._client = c
         try:
             c.connect_async(self.host, self.port, keepalive=keepalive,
@@ -145,7 +159,8 @@ class MqttSink(QueuedSink):
         c.loop_start()  # paho's network thread: connects, reconnects with back-off
         self._thread = threading.Thread(target=self._run, name="mqtt-sink", daemon=True)
         self._thread.start()
-        log.info("publishing to mqtt://%s:%d under %s/ (QoS %d)", self.host, self.port, self.base, self.qos)
+        log.info("publishing to %s://%s:%d under %s/ (QoS %d)", "mqtts" if self.tls else "mqtt", self.host,
+                 self.port, self.base, self.qos)
 
     # -- paho callbacks (network thread) ----------------------------------------
     def _on_connect(self, client, userdata, flags, reason_code, properties=None) -> None:
@@ -161,7 +176,15 @@ class MqttSink(QueuedSink):
                          time.monotonic() - (self._down_since or time.monotonic()), self._pending())
             self._was_connected = True
             self._down_since = None
+            self._fail_logged = False
             self._cond.notify_all()
+
+    def _on_connect_fail(self, client, userdata) -> None:
+        if not self._fail_logged:  # once until the next successful connection
+            self._fail_logged = True
+            log.warning("mqtt %s:%d: cannot connect%s; retrying with back-off while lines wait in the queue",
+                        self.host, self.port, " (TLS: does mqtt-ca hold the CA that signed the broker's "
+                        "certificate, and does the certificate name this host?)" if self.tls else "")
 
     def _on_disconnect(self, client, userdata, flags, reason_code, properties=None) -> None:
         with self._cond:

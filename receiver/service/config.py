@@ -185,6 +185,10 @@ CONSUMER_OPTIONS: tuple[Option, ...] = (
     Option("mqtt-username", str, None, "MQTT user name", MQTT, metavar="NAME"),
     Option("mqtt-password", str, None, "MQTT password (better in the config file than on the command line)",
            MQTT, metavar="PASSWORD"),
+    Option("mqtt-tls", bool, False, "connect with TLS (default port 8883), verifying the broker's certificate "
+           "against the system's CAs or mqtt-ca", MQTT),
+    Option("mqtt-ca", str, None, "CA certificate file (PEM) that signed the broker's certificate; implies "
+           "mqtt-tls", MQTT, metavar="FILE"),
 )
 OPTIONS += CONSUMER_OPTIONS
 
@@ -206,7 +210,7 @@ def check_consumers(s: "Settings") -> None:
         from receiver.io.sinks import SinkError
 
         try:
-            parse_broker(s.mqtt)
+            parse_broker(s.mqtt, bool(s.mqtt_tls or s.mqtt_ca))
             check_topic(s.mqtt_topic, s.mqtt_id if s.mqtt_id is not None else "receiver")
         except SinkError as e:
             raise ConfigError(str(e)) from None

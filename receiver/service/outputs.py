@@ -47,7 +47,8 @@ def build_mqtt(s: Settings, stdout: TextIO | None) -> Sink | None:
 
     try:
         return MqttSink(s.mqtt, receiver_id=s.mqtt_id, topic_prefix=s.mqtt_topic, qos=s.mqtt_qos,
-                        capacity=s.mqtt_queue, username=s.mqtt_username, password=s.mqtt_password)
+                        capacity=s.mqtt_queue, username=s.mqtt_username, password=s.mqtt_password,
+                        tls=s.mqtt_tls, ca_file=s.mqtt_ca)
     except SinkError as e:
         raise ConfigError(str(e)) from None
 
@@ -57,7 +58,7 @@ SINK_BUILDERS: list[SinkBuilder] = [build_stdout, build_serial, build_mqtt]
 #: the settings the builders read: a reload that changes none of them keeps the sinks (and their queues)
 SINK_SETTINGS: list[str] = ["stdout", "serial", "baud", "serial_format", "serial_queue", "serial_write_timeout",
                             "ax25_source", "ax25_dest", "mqtt", "mqtt_id", "mqtt_topic", "mqtt_qos", "mqtt_queue",
-                            "mqtt_username", "mqtt_password"]
+                            "mqtt_username", "mqtt_password", "mqtt_tls", "mqtt_ca"]
 
 
 class Outputs:

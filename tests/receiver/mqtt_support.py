@@ -22,11 +22,29 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def make_certs(directory: Path, name: str = "occ-test") -> dict[str, Path]:
+    """A CA and a server certificate for 127.0.0.1/localhost signed by it, made with openssl."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+    (d / "san.ext").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=d)
+
+    run("req", "-x509", *ec, "-keyout", "ca.key", "-out", "ca.crt", "-days", "2", "-subj", f"/CN={name}-ca")
+    run("req", *ec, "-keyout", "server.key", "-out", "server.csr", "-subj", "/CN=localhost")
+    run("x509", "-req", "-in", "server.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial",
+        "-out", "server.crt", "-days", "2", "-extfile", "san.ext")
+    return {"ca": d / "ca.crt", "cert": d / "server.crt", "key": d / "server.key"}
+
+
 class Broker:
     """``mosquitto -c DIR/mosquitto.conf``: loopback only, anonymous, with persistence in DIR (so
-    sessions and queued messages survive :meth:`restart`, as on a real installation)."""
+    sessions and queued messages survive :meth:`restart`, as on a real installation); with
+    ``certs`` (:func:`make_certs`), a TLS listener."""
 
-    def __init__(self, directory: Path, port: int | None = None) -> None:
+    def __init__(self, directory: Path, port: int | None = None, certs: dict[str, Path] | None = None) -> None:
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.port = port or free_port()
@@ -40,7 +58,8 @@ class Broker:
             "autosave_interval 0\n"  # the database is written when the broker stops
             f"user {pwd.getpwuid(os.getuid()).pw_name}\n"  # root would otherwise become 'mosquitto'
             "log_dest stderr\n"
-            "log_type error\nlog_type warning\nlog_type notice\n")
+            "log_type error\nlog_type warning\nlog_type notice\n"
+            + (f"cafile {certs['ca']}\ncertfile {certs['cert']}\nkeyfile {certs['key']}\n" if certs else ""))
         self.proc: subprocess.Popen | None = None
         self.start()
 
@@ -85,7 +104,8 @@ class Subscriber:
     """A paho client subscribed to ``topic`` with a persistent MQTT 5 session (it gets what was
     published while it or the broker was away), recording ``(topic, payload, retain)``."""
 
-    def __init__(self, port: int, topic: str, client_id: str = "test-subscriber", qos: int = 2) -> None:
+    def __init__(self, port: int, topic: str, client_id: str = "test-subscriber", qos: int = 2,
+                 ca: Path | None = None) -> None:
         import paho.mqtt.client as mqtt
         from paho.mqtt.packettypes import PacketTypes
         from paho.mqtt.properties import Properties
@@ -100,6 +120,8 @@ class Subscriber:
         self.client.on_subscribe = self._on_subscribe
         self.client.on_message = self._on_message
         self.client.reconnect_delay_set(1, 1)
+        if ca is not None:
+            self.client.tls_set(ca_certs=str(ca))
         props = Properties(PacketTypes.CONNECT)
         props.SessionExpiryInterval = 600
         self.client.connect("127.0.0.1", port, keepalive=10, clean_start=mqtt.MQTT_CLEAN_START_FIRST_ONLY,

@@ -193,7 +193,7 @@ def test_the_example_config_names_known_keys(tmp_path):
 
     text = (Path(__file__).resolve().parents[2] / "systemd" / "occ-rx.toml").read_text()
     on = re.sub(r"(?m)^# ((?:mqtt|ax25|stats-lines)[\w-]* = )", r"\1", text)
-    assert on.count("\nmqtt") == 7 and on.count("\nax25") == 2
+    assert on.count("\nmqtt") == 8 and on.count("\nax25") == 2
     (tmp_path / "c.toml").write_text(on.replace('serial-format = "jsonl"', 'serial-format = "ax25"'))
     values = read_config_file(tmp_path / "c.toml")
     s = resolve(values)
@@ -231,3 +231,37 @@ def test_every_class_has_its_topic(broker):
     assert got == [(f"fleet/site-a/{c}", line.to_json_line().rstrip("\n").encode())
                    for c, line in zip(("packet", "message", "stats", "weather"), lines)]
     assert all(json.loads(p)["time"] == now for _, p in got)
+
+
+def test_tls_with_the_brokers_ca(tmp_path, capture):
+    """A TLS listener with a certificate from a CA made here (openssl): with --mqtt-ca the replay's
+    lines arrive; with another CA the sink never connects (the certificate is verified) and says
+    what it lost at exit."""
+    from mqtt_support import make_certs
+
+    need_program("openssl", "openssl")
+    need_program("mosquitto", "mosquitto")
+    certs = make_certs(tmp_path / "pki")
+    other = make_certs(tmp_path / "other", name="other")
+    b = Broker(tmp_path / "tls-broker", certs=certs)
+    try:
+        sub = Subscriber(b.port, "occ-rx/rx-tls/#", client_id="tls-sub", ca=certs["ca"])
+        try:
+            code, out, err = _run_cli(["--replay", str(capture), "--mqtt", b.address, "--mqtt-id", "rx-tls",
+                                       "--mqtt-ca", str(certs["ca"]), "--stdout", "--log-level", "warning"])
+            assert code == 0, err
+            packets = out.splitlines()
+            assert sub.wait_for(lambda m: len(_by_topic(m, "occ-rx/rx-tls/packet")) == len(packets) >= 12)
+            assert [p.decode() for p in _by_topic(sub.received(), "occ-rx/rx-tls/packet")] == packets
+            code, out, err = _run_cli(["--replay", str(capture), "--mqtt", b.address, "--mqtt-id", "rx-bad",
+                                       "--mqtt-ca", str(other["ca"]), "--flush-timeout", "2", "--stdout"])
+            assert code == 0
+            assert "mqtt down sent 0 queued 0 dropped 0" in err and "could not be delivered" in err
+            assert "cannot connect (TLS: does mqtt-ca hold the CA" in err
+            assert not any(t.startswith("occ-rx/rx-bad/") for t, _, _ in sub.received())
+        finally:
+            sub.close()
+    finally:
+        b.stop()
+    code, _, err = _run_cli(["--replay", str(capture), "--mqtt", "localhost", "--mqtt-ca", str(tmp_path / "none.pem")])
+    assert code == 2 and "cannot use it for TLS" in err and "Traceback" not in err

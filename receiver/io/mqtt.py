@@ -164,8 +164,11 @@ class MqttSink(QueuedSink):
 
     # -- paho callbacks (network thread) ----------------------------------------
     def _on_connect(self, client, userdata, flags, reason_code, properties=None) -> None:
-        if reason_code.is_failure:
-            log.warning("mqtt %s:%d refused the connection: %s", self.host, self.port, reason_code)
+        if reason_code.is_failure:  # e.g. bad credentials: paho retries with back-off; say it once
+            if not self._fail_logged:
+                self._fail_logged = True
+                log.warning("mqtt %s:%d refused the connection: %s; retrying with back-off", self.host,
+                            self.port, reason_code)
             return
         client.publish(self.status_topic, b"online", qos=max(1, self.qos), retain=True)
         with self._cond:

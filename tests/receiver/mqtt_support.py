@@ -44,16 +44,23 @@ class Broker:
     sessions and queued messages survive :meth:`restart`, as on a real installation); with
     ``certs`` (:func:`make_certs`), a TLS listener."""
 
-    def __init__(self, directory: Path, port: int | None = None, certs: dict[str, Path] | None = None) -> None:
+    def __init__(self, directory: Path, port: int | None = None, certs: dict[str, Path] | None = None,
+                 users: dict[str, str] | None = None) -> None:
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.port = port or free_port()
         self.conf = self.dir / "mosquitto.conf"
         self.log = self.dir / "mosquitto.log"
+        if users:  # a password file made by mosquitto's own mosquitto_passwd
+            pw = self.dir / "passwd"
+            for i, (user, password) in enumerate(users.items()):
+                subprocess.run(["mosquitto_passwd", "-b", *(["-c"] if i == 0 else []), str(pw), user, password],
+                               check=True, capture_output=True)
         self.conf.write_text(
             f"listener {self.port} 127.0.0.1\n"
-            "allow_anonymous true\n"
-            "persistence true\n"
+            + ("allow_anonymous false\n" f"password_file {self.dir / 'passwd'}\n" if users else
+               "allow_anonymous true\n")
+            + "persistence true\n"
             f"persistence_location {self.dir}/\n"
             "autosave_interval 0\n"  # the database is written when the broker stops
             f"user {pwd.getpwuid(os.getuid()).pw_name}\n"  # root would otherwise become 'mosquitto'
@@ -105,7 +112,7 @@ class Subscriber:
     published while it or the broker was away), recording ``(topic, payload, retain)``."""
 
     def __init__(self, port: int, topic: str, client_id: str = "test-subscriber", qos: int = 2,
-                 ca: Path | None = None) -> None:
+                 ca: Path | None = None, user: tuple[str, str] | None = None) -> None:
         import paho.mqtt.client as mqtt
         from paho.mqtt.packettypes import PacketTypes
         from paho.mqtt.properties import Properties
@@ -122,6 +129,8 @@ class Subscriber:
         self.client.reconnect_delay_set(1, 1)
         if ca is not None:
             self.client.tls_set(ca_certs=str(ca))
+        if user is not None:
+            self.client.username_pw_set(*user)
         props = Properties(PacketTypes.CONNECT)
         props.SessionExpiryInterval = 600
         self.client.connect("127.0.0.1", port, keepalive=10, clean_start=mqtt.MQTT_CLEAN_START_FIRST_ONLY,

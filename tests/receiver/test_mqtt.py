@@ -265,3 +265,31 @@ def test_tls_with_the_brokers_ca(tmp_path, capture):
         b.stop()
     code, _, err = _run_cli(["--replay", str(capture), "--mqtt", "localhost", "--mqtt-ca", str(tmp_path / "none.pem")])
     assert code == 2 and "cannot use it for TLS" in err and "Traceback" not in err
+
+
+def test_user_name_and_password(tmp_path, capture):
+    """A broker that wants a password (mosquitto_passwd): the right one from the config file
+    delivers every line; a wrong one is refused, said once in the log, and nothing arrives."""
+    need_program("mosquitto", "mosquitto")
+    b = Broker(tmp_path / "auth-broker", users={"occ": "s3cret", "reader": "r"})
+    try:
+        sub = Subscriber(b.port, "occ-rx/#", client_id="auth-sub", user=("reader", "r"))
+        try:
+            conf = tmp_path / "occ-rx.toml"
+            conf.write_text(f'mqtt = "{b.address}"\nmqtt-id = "rx-auth"\nmqtt-username = "occ"\n'
+                            'mqtt-password = "s3cret"\n')
+            code, out, err = _run_cli(["--config", str(conf), "--replay", str(capture), "--stdout",
+                                       "--log-level", "warning"])
+            assert code == 0, err
+            packets = out.splitlines()
+            assert sub.wait_for(lambda m: len(_by_topic(m, "occ-rx/rx-auth/packet")) == len(packets) >= 12)
+            code, out, err = _run_cli(["--replay", str(capture), "--mqtt", b.address, "--mqtt-id", "rx-wrong",
+                                       "--mqtt-username", "occ", "--mqtt-password", "wrong", "--flush-timeout", "3",
+                                       "--stdout", "--log-level", "warning"])
+            assert code == 0
+            assert err.count("refused the connection") == 1 and "s3cret" not in err and "wrong" not in err
+            assert not any(t.startswith("occ-rx/rx-wrong/") for t, _, _ in sub.received())
+        finally:
+            sub.close()
+    finally:
+        b.stop()

@@ -4,6 +4,7 @@
 * ``occ-rx --replay`` into a real pty, ``kissutil`` (Debian package direwolf) on the other end:
   every packet arrives as ``N0CALL-1>OCCRX:`` with the packet's data bytes as information field,
   while the raw KISS format is what kissutil rejects ("Frame length 6 not in allowable range");
+* direwolf itself, headless, takes every frame on its TCP KISS port for transmission;
 * bad callsigns are one-line errors.
 """
 
@@ -133,3 +134,47 @@ def test_a_line_too_long_for_one_frame_is_counted_not_raised(tmp_path):
         assert sink.unsendable == 1 and sink.pending == 1
     finally:
         sink.close(timeout=0.1)
+
+
+def test_direwolf_takes_every_frame_for_transmission(tmp_path, capture):
+    """direwolf itself (headless: audio in from an idle pipe, audio out to null) as the TNC at
+    the other end: occ-rx writes to its TCP KISS port through pyserial's socket:// URL, and
+    direwolf queues every packet for transmission on channel 0 ("[0L] N0CALL-1>OCCRX:..."),
+    where it rejects raw KISS frames."""
+    from mqtt_support import free_port
+
+    direwolf = need_program("direwolf", "direwolf")
+    port = free_port()
+    (tmp_path / "dw.conf").write_text("ADEVICE stdin null\nACHANNELS 1\nCHANNEL 0\nMYCALL N0CALL-1\n"
+                                      f"MODEM 1200\nKISSPORT {port}\nAGWPORT 0\n")
+    proc = subprocess.Popen([direwolf, "-c", "dw.conf", "-t", "0", "-"], cwd=tmp_path, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        import socket
+
+        for _ in range(100):  # until its KISS port listens
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        url = f"socket://127.0.0.1:{port}"
+        code, out, err = _run_cli(["--replay", str(capture), "--serial", url, "--serial-format", "ax25",
+                                   "--ax25-source", "N0CALL-1", "--stdout", "--log-level", "warning"])
+        assert code == 0, err
+        code, out_raw, err = _run_cli(["--replay", str(capture), "--serial", url, "--serial-format", "kiss",
+                                       "--stdout", "--log-level", "warning"])
+        assert code == 0, err
+        time.sleep(1.0)
+    finally:
+        proc.terminate()
+        got = proc.communicate(timeout=10)[0]
+    packets = [json.loads(l) for l in out.splitlines()]
+    assert len(packets) >= 12
+    sent = []
+    for line in got.split(b"\n"):
+        m = re.match(rb"^\[0L\] N0CALL-1>OCCRX:(.*)$", line)
+        if m:
+            sent.append(re.sub(rb"<0x([0-9a-f]{2})>", lambda g: bytes.fromhex(g[1].decode()), m[1]).hex())
+    assert sent == [p["data_hex"] for p in packets], got.decode(errors="replace")[-2000:]
+    assert got.count(b"not in allowable range of 15 to 2123") == len(out_raw.splitlines())

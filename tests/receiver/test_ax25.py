@@ -136,28 +136,44 @@ def test_a_line_too_long_for_one_frame_is_counted_not_raised(tmp_path):
         sink.close(timeout=0.1)
 
 
+def _free_port_below_49152(rng) -> int:
+    """A free TCP port that direwolf takes (it refuses the ephemeral range as a KISSPORT)."""
+    import socket
+
+    for _ in range(200):
+        port = rng.randrange(20000, 49152)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+                return port
+            except OSError:
+                continue
+    raise RuntimeError("no free port in 20000-49151")
+
+
 def test_direwolf_takes_every_frame_for_transmission(tmp_path, capture):
     """direwolf itself (headless: audio in from an idle pipe, audio out to null) as the TNC at
     the other end: occ-rx writes to its TCP KISS port through pyserial's socket:// URL, and
     direwolf queues every packet for transmission on channel 0 ("[0L] N0CALL-1>OCCRX:..."),
     where it rejects raw KISS frames."""
-    from mqtt_support import free_port
+    import random
+    import socket
 
     direwolf = need_program("direwolf", "direwolf")
-    port = free_port()
+    port = _free_port_below_49152(random.Random())
     (tmp_path / "dw.conf").write_text("ADEVICE stdin null\nACHANNELS 1\nCHANNEL 0\nMYCALL N0CALL-1\n"
                                       f"MODEM 1200\nKISSPORT {port}\nAGWPORT 0\n")
     proc = subprocess.Popen([direwolf, "-c", "dw.conf", "-t", "0", "-"], cwd=tmp_path, stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        import socket
-
         for _ in range(100):  # until its KISS port listens
             try:
                 socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
                 break
             except OSError:
                 time.sleep(0.1)
+        else:
+            pytest.fail(f"direwolf did not listen on {port}")
         url = f"socket://127.0.0.1:{port}"
         code, out, err = _run_cli(["--replay", str(capture), "--serial", url, "--serial-format", "ax25",
                                    "--ax25-source", "N0CALL-1", "--stdout", "--log-level", "warning"])

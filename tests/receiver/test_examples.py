@@ -66,8 +66,11 @@ def _extra_lines(port: str) -> None:
 
 def test_python_consumer_on_a_pty(tmp_path, capture, reference):
     modem = NullModem(tmp_path)
+    # SIGINT at its default even when this run was started in the background (which ignores SIGINT, and a
+    # child inherits that): the consumer is stopped with it below
     proc = subprocess.Popen([sys.executable, str(CONSUMER), modem.port_b, "--stats"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         time.sleep(0.5)
         assert main(["--replay", str(capture), "--serial", modem.port_a, "--stats-lines",

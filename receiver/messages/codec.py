@@ -167,6 +167,7 @@ class Message:
 @dataclass
 class _Pending:
     shards: dict[int, bytes] = field(default_factory=dict)
+    first_ns: int = 0
     last_ns: int = 0
     tried: int = 0  # shard count at the last failed decode
 
@@ -197,8 +198,10 @@ class MessageReceiver:
 
     Args:
         profile: the profile the transmitter uses (name or :class:`Profile`).
-        timeout_s: a block still short of shards this long after its last shard is dropped;
-            a decoded block is forgotten this long after its last copy was seen.
+        timeout_s: a block's shards must arrive within this time of its first (default: its
+            transmission time, 1.25 n packets, + 0.1 s): older shards belong to an earlier block
+            with the same (wrapping) seq and are dropped; a decoded block is forgotten this long
+            after its last copy was seen.
         max_pending: at most this many blocks wait for shards (the oldest is evicted).
         remember: message (id, CRC-32) pairs kept to suppress repeats of a cyclic transmitter
             (by count, not time: a beacon repeating one message for hours publishes it once).
@@ -208,7 +211,8 @@ class MessageReceiver:
                  remember: int = 64):
         self.profile = get_profile(profile)
         p = self.profile
-        self.timeout_ns = int(1e9 * (timeout_s if timeout_s is not None else max(2.0, 3 * p.block_us() * 1e-6)))
+        # a block's shards all arrive within its transmission (n packets) plus a frame or two
+        self.timeout_ns = int(1e9 * (timeout_s if timeout_s is not None else 1.25 * p.block_us() * 1e-6 + 0.1))
         self.max_pending = max_pending if max_pending is not None else 1 << p.seq_bits
         if self.max_pending < 1:
             raise ProfileError("max_pending must be at least 1")
@@ -237,11 +241,16 @@ class MessageReceiver:
             self.stats.duplicate_shards += 1
             return []
         pend = self._pending.get(pp.seq)
+        if pend is not None and t - pend.first_ns > self.timeout_ns:
+            # older than one block's transmission: shards of an earlier block with the same seq
+            del self._pending[pp.seq]
+            self.stats.dropped_blocks += 1
+            pend = None
         if pend is None:
             if len(self._pending) >= self.max_pending:
                 self._pending.popitem(last=False)
                 self.stats.dropped_blocks += 1
-            pend = self._pending[pp.seq] = _Pending()
+            pend = self._pending[pp.seq] = _Pending(first_ns=t)
         else:
             self._pending.move_to_end(pp.seq)
         if pp.index in pend.shards:
@@ -356,7 +365,7 @@ class MessageReceiver:
     def expire(self, now_ns: int) -> None:
         """Drop blocks that waited longer than the timeout for shards, forget old decoded blocks."""
         limit = now_ns - self.timeout_ns
-        for seq in [s for s, pd in self._pending.items() if pd.last_ns < limit]:
+        for seq in [s for s, pd in self._pending.items() if pd.first_ns < limit]:
             del self._pending[seq]
             self.stats.dropped_blocks += 1
         for seq in [s for s, d in self._decoded.items() if d.last_ns < limit]:

@@ -649,3 +649,139 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# --------------------------------------------------------------------------- any transmitted waveform
+class WaveformSimulator(Simulator):
+    """The same scene and camera, lit by an arbitrary transmitted waveform
+    (:class:`receiver.tx.waveform.Waveform`: occ-tx's output, or a file of levels against time)
+    instead of the configured packet cycle.
+
+    The waveform's cycle repeats from ``t0_us``; the transmitter's clock runs ``cfg.tx_ppm`` fast
+    (every time of the waveform divided by ``1 + ppm``), and every edge of every cycle moves by
+    Gaussian ``jitter_us`` RMS.  Rows integrate it through :func:`receiver.phy.exposure.running_integral`
+    (the one exposure model): ``(I(t + t_exp) - I(t)) / t_exp``.
+    """
+
+    def __init__(self, cfg: SimConfig, wave, jitter_us: float = 0.0):
+        self.wave = wave
+        self.jitter_us = float(jitter_us)
+        if not (math.isfinite(self.jitter_us) and self.jitter_us >= 0):
+            raise SimError(f"jitter_us must be a non-negative number, got {jitter_us}")
+        if cfg.transmit != "data":
+            raise SimError("a waveform is a transmission: transmit must be 'data'")
+        self._scale = 1.0 / (1.0 + cfg.tx_ppm * 1e-6)
+        self.period_us = wave.period_us * self._scale
+        rng = np.random.default_rng([cfg.seed, 5])
+        self.w_t0_us = -(rng.uniform(0.0, self.period_us) if cfg.tx_phase_us is None else float(cfg.tx_phase_us))
+        super().__init__(cfg)  # the scene, the camera and its noise (calibrated on this waveform's frame 0)
+
+    def _edges(self, c0: int, c1: int) -> tuple[np.ndarray, np.ndarray]:
+        """Edges (us, scene time) and levels of cycles c0 .. c1-1, jittered per cycle."""
+        from receiver.tx.waveform import jittered_edges
+
+        base = (self.wave.edges_us - self.wave.edges_us[0]) * self._scale
+        es, ls = [], []
+        for c in range(c0, c1):
+            e = base
+            if self.jitter_us > 0:
+                e = jittered_edges(base, self.jitter_us, np.random.default_rng([self.cfg.seed, 6, c % (1 << 62)]))
+            es.append(self.w_t0_us + c * self.period_us + e[:-1])
+            ls.append(self.wave.levels)
+        es.append(np.array([self.w_t0_us + c1 * self.period_us]))
+        return np.concatenate(es), np.concatenate(ls)
+
+    def row_light(self, k: int, transmit: str | None = None) -> np.ndarray:
+        mode = "data" if transmit is None else transmit
+        if mode != "data":
+            return super().row_light(k, mode)
+        h = self.cfg.out_height
+        tau0 = self.row0_start_us(k)
+        exp = self.cfg.link.exposure_us
+        starts = tau0 + np.arange(h) * self.ts
+        c0 = math.floor((starts[0] - self.w_t0_us) / self.period_us)
+        c1 = math.floor((starts[-1] + exp - self.w_t0_us) / self.period_us) + 1
+        edges, levels = self._edges(c0, c1)
+        lv = (exposure.running_integral(levels, edges, starts + exp) -
+              exposure.running_integral(levels, edges, starts)) / exp
+        ext = self.cfg.extinction
+        return ext + (1.0 - ext) * lv
+
+    def truth_packets(self, k: int) -> list[dict]:
+        wave = self.wave
+        if not wave.packets or not wave.packet_us:
+            return []
+        a, b = self.lit_rows
+        tau0 = self.row0_start_us(k)
+        pkt_rows = wave.packet_us * self._scale / self.ts
+        lo_t, hi_t = tau0 + a * self.ts, tau0 + b * self.ts
+        c0 = math.floor((lo_t - self.w_t0_us) / self.period_us) - 1
+        c1 = math.floor((hi_t - self.w_t0_us) / self.period_us) + 1
+        out = []
+        base0 = self.wave.edges_us[0]
+        for c in range(c0, c1 + 1):
+            for i, (start, bits) in enumerate(wave.packets):
+                t = self.w_t0_us + c * self.period_us + (start - base0) * self._scale
+                row = (t - tau0) / self.ts
+                if row >= a - 1e-9 and row + pkt_rows <= b + 1e-9:
+                    out.append({"frame": k, "row": round(row, 4), "data_bits": bits,
+                                "data_hex": bits_to_hex(np.frombuffer(bits.encode(), np.uint8) - ord("0")),
+                                "packet": i})
+        out.sort(key=lambda d: d["row"])
+        return out
+
+    def truth(self, n_frames: int, packets: list[dict] | None = None) -> dict:
+        t = super().truth(n_frames, packets)
+        t["payloads"] = [bits for _, bits in self.wave.packets]
+        t["waveform"] = {"period_us": self.wave.period_us, "edges": int(self.wave.edges_us.size),
+                         "tx_ppm": self.cfg.tx_ppm, "jitter_us": self.jitter_us}
+        return t
+
+
+def load_waveform(path: str | Path):
+    """A waveform file for ``occ-sim --waveform``: occ-tx's CSV (``time_us,level``) or WAV.  When an
+    ``occ_tx.json`` lies beside it, its packets become the truth."""
+    import json
+
+    from receiver.tx.waveform import Waveform
+
+    p = Path(path)
+    if p.suffix.lower() == ".wav":
+        from receiver.tx.targets import read_wav
+
+        wave = read_wav(p)
+    else:
+        wave = Waveform.read_csv(p)
+    meta = p.with_name("occ_tx.json")
+    if meta.is_file():
+        m = json.loads(meta.read_text())
+        chip = float(m["plan"]["actual_chip_us"])
+        fr = Framing.from_dict(m["framing"])
+        wave = Waveform(wave.edges_us, wave.levels,
+                        tuple((wave.edges_us[0] + s * chip, b) for s, b in zip(m["packet_starts_chip"], m["packets"])),
+                        fr.chips * chip)
+    return wave
+
+
+def simulate_waveform_frames(cfg: SimConfig, wave, n_frames: int, jitter_us: float = 0.0
+                             ) -> Iterator[tuple[Frame, list[dict]]]:
+    """Frames ``0 .. n_frames-1`` of a scene lit by ``wave``, each with its truth packet dicts."""
+    sim = WaveformSimulator(cfg, wave, jitter_us)
+    for k in range(n_frames):
+        yield sim.render(k), sim.truth_packets(k)
+
+
+def write_waveform_capture(cfg: SimConfig, wave, n_frames: int, out_dir: str | Path, jitter_us: float = 0.0,
+                           fmt: str | None = None) -> Path:
+    """:func:`write_capture` for a scene lit by ``wave``."""
+    out = Path(out_dir)
+    fmt = fmt or ("npy" if cfg.float_frames else "png")
+    sim = WaveformSimulator(cfg, wave, jitter_us)
+    extra = {"simulated": True, "generator": "occ-sim --waveform", "true_exposure_us": cfg.link.exposure_us}
+    packets: list[dict] = []
+    with CaptureWriter(out, cfg.scene(), fmt=fmt, extra=extra) as writer:
+        for k in range(n_frames):
+            writer.write(sim.render(k))
+            packets.extend(sim.truth_packets(k))
+    write_truth(out, sim.truth(n_frames, packets))
+    return out

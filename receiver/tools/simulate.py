@@ -553,6 +553,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--stuff-every", type=int, default=d.framing.stuff_every,
                    help="one stuffed bit after every N data bits (default %(default)s)")
     g.add_argument("--trailer", default=d.framing.trailer, help="trailer bits (default %(default)s)")
+    g.add_argument("--waveform", metavar="FILE", default=None,
+                   help="transmit this waveform instead (occ-tx's CSV of time_us,level, or its WAV), "
+                        "cycled; with --ppm and --jitter-us")
+    g.add_argument("--jitter-us", type=float, default=0.0,
+                   help="RMS jitter of every --waveform edge in microseconds (default 0)")
     g = p.add_argument_group("scene")
     g.add_argument("--width", type=int, default=d.width, help="sensor width (default %(default)s)")
     g.add_argument("--height", type=int, default=d.height, help="sensor height (default %(default)s)")
@@ -630,8 +635,11 @@ def main(argv: list[str] | None = None) -> int:
         p.unlink()
     t0 = time.monotonic()
     try:
-        write_capture(cfg, a.frames, out, fmt=a.format, progress=not a.quiet)
-    except SimError as e:
+        if a.waveform is not None:
+            _write_from_waveform(a, cfg, out)
+        else:
+            write_capture(cfg, a.frames, out, fmt=a.format, progress=not a.quiet)
+    except (SimError, ValueError) as e:  # WaveformError is a ValueError
         parser.error(str(e))
     dt = time.monotonic() - t0
     if not a.quiet:
@@ -646,9 +654,6 @@ def main(argv: list[str] | None = None) -> int:
               f"{n_pk} truth packets, {dt:.1f} s", file=sys.stderr)
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())
 
 
 # --------------------------------------------------------------------------- any transmitted waveform
@@ -785,3 +790,18 @@ def write_waveform_capture(cfg: SimConfig, wave, n_frames: int, out_dir: str | P
             packets.extend(sim.truth_packets(k))
     write_truth(out, sim.truth(n_frames, packets))
     return out
+
+
+def _write_from_waveform(a: argparse.Namespace, cfg: SimConfig, out: Path) -> None:
+    """``occ-sim --waveform FILE``: the scene lit by a waveform file; framing from occ_tx.json beside it."""
+    import json
+
+    wave = load_waveform(a.waveform)
+    meta = Path(a.waveform).with_name("occ_tx.json")
+    if meta.is_file():
+        cfg = replace(cfg, framing=Framing.from_dict(json.loads(meta.read_text())["framing"]))
+    write_waveform_capture(cfg, wave, a.frames, out, jitter_us=a.jitter_us, fmt=a.format)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -24,6 +24,7 @@ def wheel(tmp_path_factory) -> Path:
 def test_wheel_ships_the_receiver_and_every_model(wheel):
     names = zipfile.ZipFile(wheel).namelist()
     assert "receiver/pipeline.py" in names and "receiver/equalizers/cae.py" in names
+    assert "receiver/messages/codec.py" in names and "receiver/tx/cli.py" in names  # occ-tx runs on a Pi too
     shipped = sorted(p.name for p in (ROOT / "models").glob("*.onnx"))
     assert shipped, "no model in models/"
     for name in shipped:
@@ -37,13 +38,14 @@ def test_receiver_requirements_exclude_torch(wheel):
     reqs = [line for line in meta.decode().splitlines() if line.startswith("Requires-Dist:")]
     base = [r for r in reqs if "extra ==" not in r]
     assert {r.split()[1].split(">")[0].split("=")[0].lower() for r in base} == {
-        "numpy", "onnxruntime", "opencv-contrib-python-headless", "pyserial"}
+        "numpy", "onnxruntime", "opencv-contrib-python-headless", "pyserial", "reedsolo"}
     assert any("torch" in r and 'extra == "train"' in r for r in reqs)
 
 
 def test_receiver_never_imports_torch_or_trainer():
     code = ("import sys, receiver.service.cli, receiver.pipeline, receiver.service.daemon, receiver.tools.bench, receiver.tools.simulate, "
-            "receiver.equalizers.cae, receiver.equalizers.mlse, receiver.equalizers.calibration, receiver.equalizers.models; "
+            "receiver.equalizers.cae, receiver.equalizers.mlse, receiver.equalizers.calibration, receiver.equalizers.models, "
+            "receiver.tx.cli, receiver.tx.targets, receiver.messages.codec; "
             "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'trainer')]; "
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)

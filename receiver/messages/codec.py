@@ -150,6 +150,10 @@ class Message:
     profile: str
     blocks: int = 1
 
+    @property
+    def data_hex(self) -> str:  # what a KISS serial sink sends
+        return self.data.hex()
+
     def to_dict(self) -> dict:
         d = {"class": "message", "id": self.msg_id, "bytes": len(self.data), "data_hex": self.data.hex(),
              "frame": self.frame, "timestamp_ns": self.timestamp_ns, "profile": self.profile,

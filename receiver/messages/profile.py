@@ -131,6 +131,32 @@ def model(profile: Profile, lit_rows: float, fps: float = 30.0, link: LinkParams
             "raw_limit_bps": raw}
 
 
+FIT_LAYOUTS = ((18, 2), (27, 3), (36, 4), (45, 5))  # (data bits, CRC bits) with seq 2, index 6: payload 8/16/24/32
+
+
+def fit_profile(lit_rows: float, fps: float = 30.0, link: LinkParams | None = None, margin: float = 1.25,
+                n: int = 64) -> tuple[Profile, dict]:
+    """The profile that maximises the computed goodput for a source over ``lit_rows`` rows: for each
+    packet length of :data:`FIT_LAYOUTS`, ``k`` is the largest with ``n * seen >= margin * k``
+    (``seen`` from :func:`model`).  Raises when no packet of these lengths lands whole."""
+    best = None
+    for d, r in FIT_LAYOUTS:
+        probe = Profile("probe", data_bits=d, seq_bits=2, index_bits=6, crc_bits=r, k=2, n=n)
+        seen = model(probe, lit_rows, fps, link)["seen"]
+        k = min(n, int(n * seen / margin))
+        if k < 1 or k * probe.payload_bytes < 2:
+            continue
+        prof = Profile(f"fit-d{d}-k{k}", data_bits=d, seq_bits=2, index_bits=6, crc_bits=r, k=k, n=n,
+                       source_height=round(lit_rows / 1080, 3))
+        m = model(prof, lit_rows, fps, link)
+        if best is None or m["stream_goodput_bps"] > best[1]["stream_goodput_bps"]:
+            best = (prof, m)
+    if best is None:
+        raise ProfileError(f"no packet of {', '.join(str(d) for d, _ in FIT_LAYOUTS)} data bits lands whole "
+                           f"in {lit_rows:g} lit rows")
+    return best
+
+
 # Sized with model() for the paper's link (Ts 18.904 us, chip 94.5 us, 30 fps, 1080 rows) and
 # then measured (docs/link.md): n * seen >= 1.25 k at the height each is meant for.
 PROFILES: dict[str, Profile] = {p.name: p for p in (

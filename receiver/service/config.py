@@ -18,6 +18,7 @@ from pathlib import Path
 from collections.abc import Mapping
 from typing import Any, Callable
 
+from receiver.messages.profile import DEFAULT_PROFILE, PROFILES, get_profile
 from receiver.phy.framing import Framing, FramingError
 from receiver.phy.link import LinkError, LinkParams
 from receiver.phy.sensors import SensorError, SensorMode, lookup
@@ -136,6 +137,11 @@ OPTIONS: tuple[Option, ...] = (
            range=(0.01, 3600)),
     Option("stdout", bool, None, "also write JSON lines to standard output (default: only when no "
            "serial port is set)", OUTPUT),
+    Option("output", str, "packets", "packets: every verified packet (SPEC section 3 lines); messages: the "
+           "messages occ-tx sent, reassembled, checked and published once each (class message)", OUTPUT,
+           choices=("packets", "messages")),
+    Option("profile", str, DEFAULT_PROFILE, "message profile, the transmitter's (occ-tx --profile); sets the "
+           "packets' data bits", OUTPUT, choices=tuple(PROFILES)),
     Option("record", str, None, "record the frames as a capture directory (replayable)", RECORD, metavar="DIR"),
     Option("record-columns", int, 64, "columns kept around the source when recording (0 = whole frame)",
            RECORD, metavar="N", check=_record_columns),
@@ -288,6 +294,7 @@ def resolve(cli: Mapping[str, Any], file_values: Mapping[str, Any] | None = None
     if s.stdout is None:
         s["stdout"] = s.serial is None
     camera_mode(s)  # a wrong camera model name fails here, with the known names
+    framing_from(s, Framing())  # so does a data-bits that contradicts the message profile
     return s
 
 
@@ -337,8 +344,14 @@ def link_from(s: Settings, base: LinkParams) -> LinkParams:
 
 
 def framing_from(s: Settings, base: Framing) -> Framing:
-    """``base`` Framing with the given overrides applied (validated)."""
+    """``base`` Framing with the given overrides applied (validated); with ``--output messages``
+    the data bits are the profile's."""
     kw = {k: s[k] for k in ("header", "data_bits", "stuff_every", "trailer") if s[k] is not None}
+    if s.get("output") == "messages":
+        prof = get_profile(s.get("profile") or DEFAULT_PROFILE)
+        if kw.setdefault("data_bits", prof.data_bits) != prof.data_bits:
+            raise ConfigError(f"data-bits {kw['data_bits']} contradicts profile {prof.name} "
+                              f"({prof.data_bits} data bits a packet); leave data-bits out")
     try:
         return replace(base, **kw) if kw else base
     except FramingError as e:

@@ -33,6 +33,7 @@ from typing import Any, Callable, TextIO
 
 from receiver.io.cameras.base import Camera, CameraUnavailable
 from receiver.io.sinks import Sink
+from receiver.messages.codec import MessageReceiver
 from receiver.service.capture_thread import CaptureThread, End, QueueItem, start_with_backoff
 from receiver.service.config import ConfigError, Settings, load_settings
 from receiver.service.outputs import Outputs
@@ -85,6 +86,7 @@ class Daemon:
         self.stats = Stats()
         self.restart_backoff = restart_backoff
         self.outputs = Outputs(settings, stdout=stdout, sinks=sinks)
+        self.messages = self._message_receiver(settings)
         self.warnings = WarningLimiter(log, settings.stats_interval)
         self.frame_times = FrameTimes()
         self._stop = threading.Event()
@@ -116,6 +118,11 @@ class Daemon:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 
+    @staticmethod
+    def _message_receiver(s: Settings) -> MessageReceiver | None:
+        """``--output messages``: the message layer between the decoder and the sinks."""
+        return MessageReceiver(s.profile) if s.output == "messages" else None
+
     @property
     def sinks(self) -> list[Sink]:
         return self.outputs.sinks
@@ -135,7 +142,12 @@ class Daemon:
             return
         t1 = time.perf_counter()
         for packet in result.packets:
-            self.outputs.publish(packet)
+            if self.messages is None:
+                self.outputs.publish(packet)
+                continue
+            for message in self.messages.push(packet):
+                self.outputs.publish(message)
+                self.stats.add("messages")
         t2 = time.perf_counter()
         self.stats.add("frames_decoded")
         self.stats.add("packets", len(result.packets))
@@ -317,6 +329,8 @@ class Daemon:
         log.info("reloaded settings from %s", path or "the command line (no config file)")
         logging.getLogger("occ-rx").setLevel(new.log_level.upper())
         self.outputs.reload(new, self.settings.flush_timeout)
+        if (new.output, new.profile) != (self.settings.output, self.settings.profile):
+            self.messages = self._message_receiver(new)
         self.warnings.interval = new.stats_interval or self.warnings.interval
         self.settings = new
 
@@ -350,10 +364,15 @@ class Daemon:
             + (f", {c['decoder_errors']} failed to decode" if c['decoder_errors'] else "")
             + (f", {c['frames_dropped']} dropped (decoder too slow)" if c['frames_dropped'] else "")
             + (f", {c['frames_unprocessed']} not decoded at stop" if c['frames_unprocessed'] else ""),
-            f"packets: {c['packets']} published; {c['candidates']} header candidates, "
+            f"packets: {c['packets']} {'decoded' if self.messages is not None else 'published'}; {c['candidates']} header candidates, "
             f"{c['rejected']} rejected",
             f"time per frame: {self.frame_times.describe()} ({format_stages(self.stats)})",
         ]
+        if self.messages is not None:
+            m = self.messages.stats
+            lines.append(f"messages ({self.messages.profile.name}): {m.messages} published, "
+                         f"{m.duplicate_messages} repeats suppressed, {m.blocks} blocks decoded, "
+                         f"{m.bad_packets} packets failed their CRC, {m.bad_records} records failed CRC-32")
         if c["camera_restarts"]:
             lines.append(f"camera restarts: {c['camera_restarts']}")
         if c["frames_recorded"] or c["record_errors"]:

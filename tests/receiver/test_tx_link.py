@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import serial
 
-from daemon_support import NullModem
+from daemon_support import NullModem, make_capture
 from receiver.io.sinks import SerialSink
 from receiver.messages.codec import MessageReceiver
 from receiver.messages.profile import get_profile
@@ -148,3 +148,50 @@ def test_load_waveform_errors(tmp_path):
     r = subprocess.run([sys.executable, "-m", "receiver.tools.simulate", str(tmp_path / "c"), "-q",
                         "--waveform", str(tmp_path / "missing.csv")], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2 and "cannot read waveform file" in r.stderr and "Traceback" not in r.stderr
+
+
+def _capture_from_tx(tmp_path: Path, profile: str, message: str, frames: int, seed: int = 3, snr: str = "20") -> Path:
+    out = tmp_path / f"tx-{profile}"
+    assert tx_main(["--target", "csv", "--profile", profile, "--message", message, "-o", str(out), "-q"]) == 0
+    cap = tmp_path / f"cap-{profile}"
+    r = subprocess.run([sys.executable, "-m", "receiver.tools.simulate", str(cap), "-n", str(frames), "-q",
+                        "--waveform", str(out / "occ_tx.csv"), "--snr-db", snr, "--source-rows", "0.05", "0.95",
+                        "--keep-columns", "48", "--seed", str(seed)],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    return cap
+
+
+def _replay(cap: Path, *args: str) -> tuple[list[dict], str]:
+    r = subprocess.run([sys.executable, "-m", "receiver.service.cli", "--replay", str(cap), *args],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    return [json.loads(line) for line in r.stdout.splitlines()], r.stderr
+
+
+@pytest.mark.slow
+def test_occ_rx_output_messages_and_wrong_framing(tmp_path):
+    """occ-rx --output messages publishes the message once (the beacon repeats it every 0.5 s);
+    --output packets still gives SPEC packet lines; a receiver set to another profile (wrong packet
+    length) decodes packets from the same light but publishes no message."""
+    cap = _capture_from_tx(tmp_path, "h90", "hello from occ-tx", frames=40)
+    lines, err = _replay(cap, "--output", "messages", "--profile", "h90")
+    assert [(d["class"], d["text"]) for d in lines] == [("message", "hello from occ-tx")]
+    assert "repeats suppressed" in err
+    packets, _ = _replay(cap, "--output", "packets", "--data-bits", "27")
+    assert len(packets) > 20 and all(len(d["data_bits"]) == 27 and "row" in d for d in packets)
+    # the wrong framing: 18-bit packets (profile h50) read out of 27-bit ones
+    wrong, _ = _replay(cap, "--output", "packets", "--data-bits", "18")
+    lines, err = _replay(cap, "--output", "messages", "--profile", "h50")
+    assert lines == [], lines
+    assert "0 published" in err
+    # the packet layer alone would have published whatever the 18-bit reading found
+    assert all(len(d["data_bits"]) == 18 for d in wrong)
+
+
+def test_occ_rx_refuses_data_bits_that_contradict_the_profile(tmp_path):
+    make_capture(tmp_path, n_frames=1)
+    r = subprocess.run([sys.executable, "-m", "receiver.service.cli", "--replay", str(tmp_path), "--output",
+                        "messages", "--profile", "h90", "--data-bits", "42"], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
+    assert r.returncode != 0 and "contradicts profile h90" in r.stderr and "Traceback" not in r.stderr

@@ -46,6 +46,14 @@ def raw_limit(link: LinkParams) -> float:
     return ROWS * FPS / 2 / link.rows_per_chip
 
 
+def whole_packet_ceiling(lit_rows: float, link: LinkParams | None = None) -> float:
+    """Data bits a second that whole packets can carry, over every SPEC packet length, with no
+    message overhead at all: max over D of (lit rows / rows a packet - 1) * D * fps."""
+    link = link or LinkParams()
+    return max(max(0.0, lit_rows / (Framing(data_bits=d).chips * link.rows_per_chip) - 1) * d * FPS
+               for d in range(3, 90, 3))
+
+
 def scene(height: float, snr: float, framing: Framing, link: LinkParams, seed: int) -> SimConfig:
     top = (1.0 - height) / 2
     return SimConfig(link=link, framing=framing, snr_db=snr, source_rows=(top, 1.0 - top), seed=seed,
@@ -129,7 +137,7 @@ def integrity_monte_carlo(patterns: list[str], wrong_rate: float, n_messages: in
     rx = MessageReceiver(prof)
     seen = model(prof, 0.9 * ROWS)["seen"]
     pkt_ns = int(prof.packet_us() * 1e3)
-    pats = [np.frombuffer(p.encode(), np.uint8) - 48 for p in patterns] or None
+    pats = [np.frombuffer(p.encode(), np.uint8) - 48 for p in patterns if len(p) == prof.data_bits] or None
     delivered = wrong = injected = 0
 
     class P:  # a decoded packet as the receiver sees it
@@ -216,7 +224,7 @@ def main() -> int:
     res["fast"] = fast
     # 4. integrity
     low = [g for g in grid if g["snr_db"] <= 10.0]
-    pats = [p for g in low for p in g["error_patterns"]]
+    pats = [p for g in low for p in g["error_patterns"] if len(p) == get_profile("h90").data_bits]
     dec = sum(g["decoded_packets"] for g in low)
     wrong = sum(g["wrong_packets"] for g in low)
     measured = wrong / dec if dec else 0.0
@@ -249,6 +257,9 @@ def plot(res: dict, path: Path) -> None:
     raw = res["grid"][0]["raw_limit_bps"]
     ax.axhline(raw, color="k", ls="--", lw=1, label=f"raw limit {raw:.0f} bit/s (rows x fps / 2 / rows a chip)")
     ax.axhline(0.4 * raw, color="gray", ls=":", lw=1, label="40 % of the raw limit")
+    ceiling = whole_packet_ceiling(0.9 * ROWS)
+    ax.axhline(ceiling, color="tab:green", ls="-.", lw=1,
+               label=f"whole packets, 90 %, no overhead: {ceiling:.0f} bit/s (computed)")
     ax.set_xlabel("camera-domain SNR (dB)")
     ax.set_ylabel("delivered message bits / s")
     ax.set_title("occ-tx -> occ-sim -> occ-rx, chip 94.5 us, 444 us exposure, 30 fps")

@@ -131,6 +131,18 @@ def model(profile: Profile, lit_rows: float, fps: float = 30.0, link: LinkParams
             "raw_limit_bps": raw}
 
 
+def min_lit_rows(profile: Profile, fps: float = 30.0, link: LinkParams | None = None, margin: float = 1.0) -> float:
+    """The fewest lit rows at which ``n * seen >= margin * k`` (by bisection on :func:`model`): how tall
+    the LED must appear in the frame for the profile to deliver blocks."""
+    lo, hi = 0.0, 100000.0
+    if model(profile, hi, fps, link)["expected_shards"] < margin * profile.k:
+        return math.inf
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if model(profile, mid, fps, link)["expected_shards"] < margin * profile.k else (lo, mid)
+    return hi
+
+
 FIT_LAYOUTS = ((18, 2), (27, 3), (36, 4), (45, 5))  # (data bits, CRC bits) with seq 2, index 6: payload 8/16/24/32
 
 

@@ -18,8 +18,7 @@ class PioError(RuntimeError):
 def run(program: list[int], wrap_target: int, wrap: int, words: list[int], n_cycles: int,
         shift_left: bool = True, autopull: bool = True, pull_thresh: int = 32, sideset_bits: int = 0) -> np.ndarray:
     """Pin 0's level at each of ``n_cycles`` state-machine cycles, the TX FIFO fed ``words`` cyclically."""
-    pins = 0
-    x = y = 0
+    reg = {0b000: 0, 0b001: 0, 0b010: 0}  # PINS (pin 0), X, Y by their destination codes
     osr = 0
     osr_count = 32  # empty: the first OUT pulls
     fifo_pos = 0
@@ -27,6 +26,11 @@ def run(program: list[int], wrap_target: int, wrap: int, words: list[int], n_cyc
     out = np.zeros(n_cycles, dtype=np.uint8)
     cycle = 0
     delay_bits = 5 - sideset_bits
+
+    def write(dest: int, val: int, what: str) -> None:
+        if dest not in reg:
+            raise PioError(f"{what} destination {dest} is not emulated")
+        reg[dest] = val & 1 if dest == 0b000 else val
 
     def pull() -> None:
         nonlocal osr, osr_count, fifo_pos
@@ -56,38 +60,21 @@ def run(program: list[int], wrap_target: int, wrap: int, words: list[int], n_cyc
                 val = osr & ((1 << n) - 1)
                 osr >>= n
             osr_count += n
-            if arg1 == 0b000:
-                pins = val & 1
-            elif arg1 == 0b001:
-                x = val
-            elif arg1 == 0b010:
-                y = val
-            elif arg1 != 0b011:
-                raise PioError(f"OUT destination {arg1} is not emulated")
+            if arg1 != 0b011:  # OUT NULL discards
+                write(arg1, val, "OUT")
         elif op == 0b100:  # PUSH / PULL
             if not ins & 0x80:
                 raise PioError("PUSH is not emulated")
             pull()
         elif op == 0b111:  # SET
-            if arg1 == 0b000:
-                pins = arg2 & 1
-            elif arg1 == 0b001:
-                x = arg2
-            elif arg1 == 0b010:
-                y = arg2
-            else:
-                raise PioError(f"SET destination {arg1} is not emulated")
+            write(arg1, arg2, "SET")
         elif op == 0b101:  # MOV (NOP is mov y, y)
-            src = {0b001: x, 0b010: y}.get(ins & 7, 0)
-            if arg1 == 0b001:
-                x = src
-            elif arg1 == 0b010:
-                y = src
+            write(arg1, {0b001: reg[1], 0b010: reg[2]}.get(ins & 7, 0), "MOV")
         else:
             raise PioError(f"instruction 0x{ins:04x} is not emulated")
         for _ in range(1 + delay):
             if cycle < n_cycles:
-                out[cycle] = pins
+                out[cycle] = reg[0b000]
             cycle += 1
         pc = next_pc
     return out

@@ -177,7 +177,7 @@ def test_occ_rx_output_messages_and_wrong_framing(tmp_path):
     cap = _capture_from_tx(tmp_path, "h90", "hello from occ-tx", frames=40)
     lines, err = _replay(cap, "--output", "messages", "--profile", "h90")
     assert [(d["class"], d["text"]) for d in lines] == [("message", "hello from occ-tx")]
-    assert "repeats suppressed" in err
+    assert "messages (h90): 1 published" in err  # the beacon repeated it for 1.3 s: once
     packets, _ = _replay(cap, "--output", "packets", "--data-bits", "27")
     assert len(packets) > 20 and all(len(d["data_bits"]) == 27 and "row" in d for d in packets)
     # the wrong framing: 18-bit packets (profile h50) read out of 27-bit ones

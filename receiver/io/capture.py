@@ -1,4 +1,4 @@
-"""Capture directories (SPEC section 2): the reader behind ``occ-rx --replay`` and the writer
+"""Capture directories (docs/spec.md section 2): the reader behind ``occ-rx --replay`` and the writer
 behind ``--record`` and ``occ-sim``.
 
 A capture directory holds ``capture.json`` (required), the frames (PNG 8/16-bit gray or colour,
@@ -47,6 +47,7 @@ import cv2
 import numpy as np
 
 from receiver.phy.framing import Framing, FramingError
+from receiver.phy.gamma import parse_gamma
 from receiver.phy.link import LinkError, LinkParams
 from receiver.phy.sensors import SensorError, lookup
 from receiver.types import Frame, SceneInfo
@@ -108,16 +109,10 @@ def _integer(d: dict, key: str, path: Path, default: int | None = None, *, minim
 
 
 def _gamma(d: dict, path: Path) -> str | float:
-    g = d.get("gamma", "srgb")
-    if isinstance(g, str):
-        if g.lower() == "srgb":
-            return "srgb"
-        if g.lower() == "linear":
-            return 1.0
-        raise CaptureError(path, f"unknown gamma {g!r} (expected \"srgb\", \"linear\" or a positive number)")
-    if isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g) or g <= 0:
-        raise CaptureError(path, f"gamma must be \"srgb\" or a positive number, got {g!r}")
-    return float(g)
+    try:
+        return parse_gamma(d.get("gamma", "srgb"), text_numbers=False)
+    except ValueError as e:
+        raise CaptureError(path, str(e)) from None
 
 
 def scene_from_dict(d: dict, path: str | os.PathLike = CAPTURE_JSON) -> SceneInfo:
@@ -210,7 +205,7 @@ def read_capture_json(path: str | os.PathLike) -> tuple[SceneInfo, dict]:
     if path.is_dir():
         path = path / CAPTURE_JSON
     if not path.exists():
-        raise CaptureError(path, "missing capture.json (every capture directory needs one, SPEC section 2)")
+        raise CaptureError(path, "missing capture.json (every capture directory needs one, docs/spec.md section 2)")
     raw = _load_json(path)
     return scene_from_dict(raw, path), raw
 
@@ -453,7 +448,7 @@ class CaptureWriter:
 
 # --------------------------------------------------------------------------- truth.json
 def write_truth(directory: str | os.PathLike, truth: dict) -> Path:
-    """Write ``truth.json`` (SPEC section 2) into ``directory``."""
+    """Write ``truth.json`` (docs/spec.md section 2) into ``directory``."""
     path = Path(directory) / TRUTH_JSON
     _write_json_atomic(path, truth)
     return path

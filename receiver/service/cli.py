@@ -5,7 +5,7 @@
     occ-rx --config /etc/occ-rx/occ-rx.toml        (what the systemd unit runs)
     occ-rx SUBCOMMAND ...                          tools, see SUBCOMMANDS below
 
-Packets go to standard output as JSON lines (SPEC section 3) unless a serial port is set;
+Packets go to standard output as JSON lines (docs/spec.md section 3) unless a serial port is set;
 the log goes to standard error (with ``<N>`` syslog priority prefixes and no timestamps
 under systemd, so journald keeps the levels).
 """
@@ -119,7 +119,11 @@ def main(argv: list[str] | None = None, *, daemon_kwargs: dict | None = None) ->
 
     from receiver.service.daemon import Daemon  # after argument parsing, so --help stays fast
 
-    daemon = Daemon(settings, cli_values=cli_values, config_path=config_path, **(daemon_kwargs or {}))
+    try:
+        daemon = Daemon(settings, cli_values=cli_values, config_path=config_path, **(daemon_kwargs or {}))
+    except ConfigError as e:  # a sink that cannot be built from these settings (a bad callsign, broker)
+        log.error("%s", e)
+        return 2
     previous = daemon.install_signal_handlers()
     try:
         code = daemon.run()

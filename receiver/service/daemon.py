@@ -43,7 +43,7 @@ from receiver.service.sdnotify import Notifier
 from receiver.service.stages import (CameraFactory, Decoder, DecoderFactory, adjust_scene, default_camera_factory,
                                      default_decoder_factory, live_scene)
 from receiver.service.stats import FrameTimes, Stats, format_stages, format_status
-from receiver.types import Frame, SceneInfo
+from receiver.types import Frame, SceneInfo, utc_time
 
 log = logging.getLogger("occ-rx")
 
@@ -141,12 +141,13 @@ class Daemon:
                                where=f"frame {frame.index} ({frame.source})", level=logging.ERROR)
             return
         t1 = time.perf_counter()
+        now = utc_time()  # one wall-clock time for the lines of a frame
         for packet in result.packets:
             if self.messages is None:
-                self.outputs.publish(packet)
+                self.outputs.publish(packet, now)
                 continue
             for message in self.messages.push(packet):
-                self.outputs.publish(message)
+                self.outputs.publish(message, now)
                 self.stats.add("messages")
         t2 = time.perf_counter()
         self.stats.add("frames_decoded")
@@ -179,6 +180,8 @@ class Daemon:
         if self.calibration:
             log.info("calibration: %s", self.calibration)
         self.notifier.status(status)
+        if self.settings.get("stats_lines"):
+            self.outputs.publish_stats(self.stats)
 
     # -- one session (until the end of the source, a stop, a reload or a hung camera) --
     def _notify_ready(self, status: str) -> None:
@@ -351,6 +354,8 @@ class Daemon:
             code = EXIT_CONFIG
         finally:
             self.notifier.stopping()
+            if self.settings.get("stats_lines"):
+                self.outputs.publish_stats(self.stats)  # the run's final counts
             self.outputs.close(self.settings.flush_timeout)
             self.notifier.close()
         return EXIT_OK if code in (None, _RESTART) else int(code)

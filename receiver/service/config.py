@@ -140,9 +140,9 @@ OPTIONS: tuple[Option, ...] = (
            range=(0.01, 3600)),
     Option("stdout", bool, None, "also write JSON lines to standard output (default: only when no "
            "serial port or MQTT broker is set)", OUTPUT),
-    Option("output", str, "packets", "packets: every verified packet (SPEC section 3 lines); messages: the "
-           "messages occ-tx sent, reassembled, checked and published once each (class message)", OUTPUT,
-           choices=("packets", "messages")),
+    Option("output", str, "packets", "packets: every verified packet (docs/spec.md section 3 lines); "
+           "messages: the messages occ-tx sent, reassembled, checked and published once each (class "
+           "message, section 6)", OUTPUT, choices=("packets", "messages")),
     Option("profile", str, DEFAULT_PROFILE, "message profile, the transmitter's (occ-tx --profile); sets the "
            "packets' data bits", OUTPUT, choices=tuple(PROFILES)),
     Option("record", str, None, "record the frames as a capture directory (replayable)", RECORD, metavar="DIR"),

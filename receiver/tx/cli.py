@@ -16,6 +16,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 from receiver.messages.codec import MessageError, encode_messages
 from receiver.messages.profile import DEFAULT_PROFILE, PROFILES, ProfileError, get_profile
@@ -26,7 +27,7 @@ from receiver.tx.waveform import WaveformError, chips_for
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, no usage block
+    def error(self, message: str) -> NoReturn:  # one line, no usage block
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 

@@ -15,8 +15,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 
-# receiver: phy at the bottom, then types, frontend, equalizers, decoder, pipeline; io beside the chain
-# (it may use phy and types only); tools and service on top, neither importing the other.
+# receiver: phy at the bottom, then types, frontend, equalizers, decoder, pipeline and the message layer;
+# io beside the chain (it may use phy and types only); the transmitter (tx) above them; tools and
+# service on top, neither importing the other.
 RECEIVER_LAYERS = {
     "receiver": 0,  # the package itself: its version
     "receiver.phy": 1,
@@ -26,8 +27,10 @@ RECEIVER_LAYERS = {
     "receiver.equalizers": 4,
     "receiver.decoder": 5,
     "receiver.pipeline": 6,
-    "receiver.tools": 7,
-    "receiver.service": 7,
+    "receiver.messages": 6,  # the message layer: after decoding, before the sinks (imports phy only)
+    "receiver.tx": 7,  # occ-tx: built on phy and messages; occ-sim (tools) reads its waveforms
+    "receiver.tools": 8,
+    "receiver.service": 8,
 }
 IO_MAY_IMPORT = {"receiver", "receiver.phy", "receiver.types", "receiver.io"}
 

@@ -59,7 +59,7 @@ def export_onnx(model: nn.Module, path: str | Path, metadata: dict[str, object])
         axes = {"input": {0: "batch", 2: "rows"}, "output": {0: "batch", 2: "rows"}}
     else:
         net = model
-        example = torch.zeros(2, 1, *nets.WINDOW)
+        example = torch.zeros(2, getattr(model, "input_planes", 1), *nets.WINDOW)
         axes = {"input": {0: "batch"}, "output": {0: "batch"}}
     tmp = path.with_suffix(".tmp.onnx")
     with warnings.catch_warnings():

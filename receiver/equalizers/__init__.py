@@ -12,9 +12,10 @@ from receiver.types import RoiSignal
 
 #: name -> (description, needs an ONNX model of this topology or None)
 EQUALIZERS: dict[str, tuple[str, str | None]] = {
-    # the default: the best CAE measured (docs/speed.md): more accurate than the paper's configuration
-    # on the reference scenes and about 10x cheaper per whole frame (23x in the equalize stage)
-    "cae": ("the default CAE: cae1d-lite-int8 (column-combining, one output column, int8)", "cae1d-lite-int8"),
+    # the scene-general CAE (issue 12): any exposure and row period its card validates, one model
+    # (receiver.equalizers.general; docs/training.md)
+    "cae": ("the scene-general CAE: ROI resampled to 5 rows per chip, conditioned on the ESR, one model for "
+            "every exposure and row period", "cae-general"),
     "cae2": ("the paper's two-stage CAE", "cae2"),
     "cae3": ("the paper's three-stage CAE", "cae3"),
     "cae1d": ("the column-combining CAE: 256x16 windows, first layer spans the columns, then 1-D", "cae1d"),
@@ -44,6 +45,10 @@ def make_equalizer(name: str, model=None, **options) -> Equalizer:
             from receiver.equalizers.mlp import MlpEqualizer
 
             return MlpEqualizer(model, **options)
+        if topology == "cae-general":
+            from receiver.equalizers.general import GeneralCaeEqualizer
+
+            return GeneralCaeEqualizer(model, **options)
         from receiver.equalizers.cae import CaeEqualizer
 
         return CaeEqualizer(model, **options)

@@ -45,15 +45,22 @@ class CaeEqualizer:
             self._layout_key = n
         return self._layout_cache
 
+    def _inputs(self, z: np.ndarray, roi: RoiSignal) -> np.ndarray:
+        """The model's input for z-scored windows (k, 256, 16): (k, 1, 256, 16)."""
+        return z[:, None]
+
     def equalize(self, roi: RoiSignal) -> Equalized:
-        n = roi.rows
         if roi.pixels.shape[1] != WINDOW_COLS:
             raise ValueError(f"the CAE takes {WINDOW_COLS} columns, the ROI has {roi.pixels.shape[1]}")
+        return self._equalize_rows(roi.pixels, roi.valid.copy(), roi)
+
+    def _equalize_rows(self, pixels: np.ndarray, valid: np.ndarray, roi: RoiSignal) -> Equalized:
+        """Windows over ``pixels`` (n, 16), the model, the cross-faded merge: one level per row of ``pixels``."""
+        n = pixels.shape[0]
         starts, weights = self._layout(n)
-        segs = win.split(roi.pixels, starts, WINDOW_ROWS)  # (k, 256, 16)
+        segs = win.split(pixels, starts, WINDOW_ROWS)  # (k, 256, 16)
         z, ok = win.zscore_windows(segs)
         warnings: list[str] = []
-        valid = roi.valid.copy()
         if not ok.any():
             return Equalized(
                 values=np.full(n, 0.5, np.float32),
@@ -61,7 +68,7 @@ class CaeEqualizer:
                 warnings=["every window is flat (no variance): nothing to equalize"],
             )
         every = bool(ok.all())
-        y = self.model.run((z if every else z[ok])[:, None])  # (k_ok, 1, 256, 16 or 1)
+        y = self.model.run(self._inputs(z if every else z[ok], roi))  # (k_ok, 1, 256, 16 or 1)
         # chip level per row: the mean over the output's columns (one column: itself)
         prof = y[:, 0, :, 0] if y.shape[3] == 1 else y[:, 0] @ np.full(y.shape[3], 1.0 / y.shape[3], y.dtype)
         if every:

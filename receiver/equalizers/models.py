@@ -27,6 +27,7 @@ from receiver.phy.link import LinkParams
 
 WINDOW = (256, 16)
 CAE_TOPOLOGIES = ("cae2", "cae3")
+GENERAL_PLANES = 2  # the scene-general CAE's input: the resampled window and a constant log10(ESR) plane
 REQUIRED_KEYS = ("exposure_us", "row_period_us", "symbol_us", "topology")
 
 
@@ -48,6 +49,9 @@ class ModelInfo:
     version: str
     card: dict = field(default_factory=dict, repr=False)
     snr_domain: str | None = None
+    # a scene-general model (receiver.equalizers.general): canonical rows per chip, conditioning, and the
+    # trained and validated ESR / rows-per-chip ranges; None for a model of one scene
+    general: dict | None = None
 
     @property
     def link(self) -> LinkParams:
@@ -56,7 +60,9 @@ class ModelInfo:
     @property
     def input_shape(self) -> tuple:
         """The input each call takes: (N, 1, 256, 16) for a CAE, (N, 1, L) for the MLP."""
-        return ("N", 1, "L") if self.topology == "mlp" else ("N", 1, *WINDOW)
+        if self.topology == "mlp":
+            return ("N", 1, "L")
+        return ("N", GENERAL_PLANES if self.general else 1, *WINDOW)
 
 
 def default_models_dir() -> Path:
@@ -101,6 +107,9 @@ def _info_from_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
     val = _json_or_str(meta.get("val_loss", "null"))
     params = _json_or_str(meta.get("params", "null"))
     card = _json_or_str(meta.get("card", "{}"))
+    general = _json_or_str(meta["general"]) if "general" in meta else None
+    if general is not None:
+        general = _checked_general(path, general)
     return ModelInfo(
         path=path,
         exposure_us=exp,
@@ -114,7 +123,62 @@ def _info_from_metadata(path: Path, meta: dict[str, str]) -> ModelInfo:
         version=str(meta.get("version", "")),
         card=card if isinstance(card, dict) else {},
         snr_domain=meta.get("snr_domain"),
+        general=general,
     )
+
+
+def _checked_general(path: Path, g) -> dict:
+    """The ``general`` metadata of a scene-general model, checked: a clear error naming what is wrong."""
+    try:
+        k = float(g["canonical_rows_per_chip"])
+        ranges = {}
+        for part in ("trained", "validated"):
+            ranges[part] = {key: (float(g[part][key][0]), float(g[part][key][1]))
+                            for key in ("esr", "rows_per_chip")}
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise ModelError(f"{path}: bad 'general' metadata ({type(e).__name__}: {e})") from None
+    if not (np.isfinite(k) and k > 0) or any(not (0 < lo < hi) for r in ranges.values() for lo, hi in r.values()):
+        raise ModelError(f"{path}: bad 'general' metadata (canonical rows per chip {k}, ranges {ranges})")
+    if g.get("conditioning", "log10_esr") != "log10_esr":
+        raise ModelError(f"{path}: unknown conditioning {g.get('conditioning')!r} (this receiver knows log10_esr)")
+    return {"canonical_rows_per_chip": k, "conditioning": "log10_esr", **ranges}
+
+
+# how far beyond its training ranges a scene-general model is still run (with a warning); beyond that a
+# scene is refused.  An ESR below the trained range has less ISI than any trained scene; fewer than two
+# rows per chip cannot resolve the Manchester chips at all; the declared ESR may be off by the 20 % the
+# model was trained to tolerate.
+SERVABLE_ESR = (0.05, 1.2)  # (absolute lower bound, factor on the trained upper bound)
+SERVABLE_ROWS_PER_CHIP = (2.0, 2.0)  # (absolute lower bound, factor on the trained upper bound)
+
+
+def check_general_scene(info: ModelInfo, link: LinkParams) -> str | None:
+    """For a scene-general model: None if the link lies in its validated range, a warning if it lies
+    outside it but within what the model can serve, and :class:`ModelError` (one line) if it cannot."""
+    g = info.general
+    esr, npps = link.esr, link.rows_per_chip
+    t_esr, t_npps = g["trained"]["esr"], g["trained"]["rows_per_chip"]
+    esr_ok = (SERVABLE_ESR[0], SERVABLE_ESR[1] * t_esr[1])
+    npps_ok = (SERVABLE_ROWS_PER_CHIP[0], SERVABLE_ROWS_PER_CHIP[1] * t_npps[1])
+    refuse = []
+    if not esr_ok[0] <= esr <= esr_ok[1]:
+        refuse.append(f"ESR {esr:.2f} ({link.exposure_us:g} us / {link.symbol_us:g} us) is outside "
+                      f"{esr_ok[0]:g}-{esr_ok[1]:.3g}")
+    if not npps_ok[0] <= npps <= npps_ok[1]:
+        refuse.append(f"{npps:.2f} rows per chip (row period {link.row_period_us:g} us) is outside "
+                      f"{npps_ok[0]:g}-{npps_ok[1]:.3g}")
+    if refuse:
+        raise ModelError(f"{info.path.name} cannot serve this scene: {'; '.join(refuse)}; use --equalizer mlse")
+    v_esr, v_npps = g["validated"]["esr"], g["validated"]["rows_per_chip"]
+    out = []
+    if not v_esr[0] <= esr <= v_esr[1]:
+        out.append(f"ESR {esr:.2f} ({link.exposure_us:g} us) is outside the validated {v_esr[0]:g}-{v_esr[1]:g}")
+    if not v_npps[0] <= npps <= v_npps[1]:
+        out.append(f"{npps:.2f} rows per chip (row period {link.row_period_us:g} us) is outside the validated "
+                   f"{v_npps[0]:g}-{v_npps[1]:g}")
+    if out:
+        return f"{info.path.name} runs outside its validated range: {'; '.join(out)}"
+    return None
 
 
 _INFO_CACHE: dict[tuple, ModelInfo] = {}
@@ -173,8 +237,9 @@ def _check_io(path: Path, sess, info: ModelInfo) -> None:
         ok = len(shape) == 3 and shape[1] == 1
         want = "(N, 1, L)"
     else:
-        ok = len(shape) == 4 and shape[1:] == [1, *WINDOW]
-        want = f"(N, 1, {WINDOW[0]}, {WINDOW[1]})"
+        planes = GENERAL_PLANES if info.general else 1
+        ok = len(shape) == 4 and shape[1:] == [planes, *WINDOW]
+        want = f"(N, {planes}, {WINDOW[0]}, {WINDOW[1]})"
     if not ok:
         raise ModelError(f"{path}: input shape {tuple(shape)} is not {want} as a {info.topology} model needs")
     if not (isinstance(shape[0], str) or shape[0] is None):
@@ -203,16 +268,18 @@ class OnnxModel:
         if self.info.topology == "mlp":
             if x.ndim != 3 or x.shape[1] != 1:
                 raise ValueError(f"{self.info.path.name}: MLP input must be (N, 1, L), got {x.shape}")
-        elif x.ndim != 4 or x.shape[1:] != (1, *WINDOW):
-            raise ValueError(f"{self.info.path.name}: input must be (N, 1, {WINDOW[0]}, {WINDOW[1]}), got {x.shape}")
+        elif x.ndim != 4 or x.shape[1:] != (self.info.input_shape[1], *WINDOW):
+            raise ValueError(f"{self.info.path.name}: input must be (N, {self.info.input_shape[1]}, {WINDOW[0]}, "
+                             f"{WINDOW[1]}), got {x.shape}")
         if x.shape[0] == 0:
             return np.zeros_like(x)
         if not np.isfinite(x).all():
             raise ValueError(f"{self.info.path.name}: input holds NaN or inf")
         if standardize:
-            x = zscore_windows(x)
+            x = x.copy()
+            x[:, :1] = zscore_windows(x[:, :1])  # a general model's conditioning plane is not a signal
         y = self._sess.run([self._out], {self._in: np.ascontiguousarray(x)})[0]
-        if self.info.topology != "mlp" and (y.shape[:3] != x.shape[:3] or y.shape[3] not in (1, WINDOW[1])):
+        if self.info.topology != "mlp" and (y.shape[:3] != (x.shape[0], 1, WINDOW[0]) or y.shape[3] not in (1, WINDOW[1])):
             raise ModelError(f"{self.info.path.name}: output shape {y.shape} is neither (N, 1, {WINDOW[0]}, "
                              f"{WINDOW[1]}) nor (N, 1, {WINDOW[0]}, 1)")
         return y
@@ -266,6 +333,10 @@ def choose_model(link: LinkParams, topology: str = "cae2",
     if not models:
         have = sorted({m.topology for m in available_models(models_dir)})
         raise ModelError(f"{d}: no {topology} model (topologies present: {', '.join(have) or 'none'})")
+    general = [m for m in models if m.general]
+    if general:  # scene-general: one model for every scene it can serve, checked against its ranges
+        best = general[0]
+        return best, check_general_scene(best, link)
     best = min(models, key=lambda m: (abs(m.esr - link.esr), abs(m.row_period_us - link.row_period_us)))
     problems = []
     if abs(link.esr - best.esr) > 0.1 * best.esr:

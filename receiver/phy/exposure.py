@@ -60,12 +60,14 @@ def integrate_rows(
         chip_period: length of a chip.
         row_starts: start time of each row's exposure window (n_rows,), or
             (..., n_rows) with one set of rows per waveform of a batch.
-        exposure: window length (> 0).
+        exposure: window length (> 0); or one per waveform of a batch, broadcastable to
+            ``row_starts`` (e.g. (batch, 1)).
 
     Returns:
         array (..., n_rows): the windowed mean; outside the chips the light is 0.
     """
-    if not exposure > 0:
+    exposure = np.asarray(exposure, dtype=np.float64) if np.ndim(exposure) else exposure
+    if not np.all(np.asarray(exposure) > 0):
         raise ValueError(f"exposure must be positive, got {exposure}")
     lv = np.asarray(levels, dtype=np.float64)
     edges = chip_edges(lv.shape[-1], chip_start, chip_period)

@@ -134,7 +134,8 @@ def _macs_for(model_path: Path | None, topology: str | None, windows: float | No
     try:
         if topology == "mlp":
             return count_macs(model_path, (1, 1, int(rows or 1))).total
-        per_window = count_macs(model_path, (1, 1, *WINDOW)).total
+        planes = 2 if topology == "cae-general" else 1  # the general CAE's second plane: log10(ESR)
+        per_window = count_macs(model_path, (1, planes, *WINDOW)).total
         return int(round(per_window * (windows or 0)))
     except Exception as e:  # a count is a nicety: never let it stop a benchmark
         print(f"occ-rx bench: cannot count MACs of {model_path}: {e}", file=sys.stderr)
@@ -167,6 +168,10 @@ class _Row:
         if r.lit:
             n = r.lit[1] - r.lit[0]
             self.rows.append(n)
+            if model_topology(self.equalizer) == "cae-general":  # windows over the resampled rows
+                from receiver.frontend.resample import CANONICAL_ROWS_PER_CHIP, canonical_length, ratio_for
+
+                n = canonical_length(n, ratio_for(self.dec.scene.link.rows_per_chip, CANONICAL_ROWS_PER_CHIP))
             self.windows.append(len(win.window_starts(n, WINDOW[0], count=self.count)))
         self.model_name = r.model or self.model_name
 
@@ -242,8 +247,6 @@ def available_equalizers(scene: SceneInfo, models_dir=None) -> tuple[list[str], 
     have = {m.topology for m in available_models(models_dir)}
     ok, notes = [], []
     for name, (_, topology) in EQUALIZERS.items():
-        if name == "cae":
-            continue  # an alias (of the default CAE, EQUALIZERS['cae'])
         if topology is None or topology in have:
             ok.append(name)
         else:

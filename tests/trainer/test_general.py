@@ -1,0 +1,128 @@
+"""The scene-general CAE's torch side: network, generator, training with resume, export, search."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from receiver.equalizers import models
+from receiver.frontend import resample
+from trainer import general, general_data as gdata, general_nets as gnets
+
+
+def test_network_shapes_and_cost():
+    cfg = gnets.GeneralConfig()
+    net = gnets.GeneralCAE(cfg).eval()
+    x = torch.randn(3, 2, 256, 16)
+    with torch.no_grad():
+        y = net(x)
+    assert y.shape == (3, 1, 256, 1)
+    assert float(y.min()) >= 0 and float(y.max()) <= 1
+    # cheap enough for the default path: about the cae1d-lite's 2.6 M MACs per window, far below cae2's 46.8 M
+    assert gnets.macs_per_window(cfg) < 4_000_000
+    with pytest.raises(ValueError, match="poolings"):
+        gnets.GeneralConfig(filters=(8,) * 9, kernels=(3,) * 9)
+
+
+def test_film_starts_neutral_and_then_reads_the_esr_plane():
+    torch.manual_seed(0)
+    net = gnets.GeneralCAE().eval()
+    x = torch.randn(2, 2, 256, 16)
+    a, b = x.clone(), x.clone()
+    a[:, 1], b[:, 1] = 0.0, 1.0
+    with torch.no_grad():
+        assert torch.allclose(net(a), net(b))  # zero-initialised FiLM: no effect before training
+        torch.nn.init.normal_(net.film[2].weight, std=0.5)
+        assert (net(a) - net(b)).abs().mean() > 1e-3
+    blind = gnets.GeneralCAE(gnets.GeneralConfig(conditioned=False)).eval()
+    with torch.no_grad():
+        assert torch.equal(blind(a), blind(b))
+
+
+def test_generator_windows_follow_the_physics():
+    r = gdata.SceneRanges(edge_fraction=0.0)
+    x, y, m, meta = gdata.generate(r, 600, seed=4, return_meta=True)
+    assert x.shape == (600, 2, 256, 16) and y.shape == (600, 1, 256, 1) and m.shape == y.shape
+    assert np.isfinite(x).all() and set(np.unique(y)) <= {0.0, 1.0}
+    assert (m == 1).all()
+    np.testing.assert_allclose(x[:, 0].mean(axis=(1, 2)), 0, atol=1e-4)  # z-scored
+    np.testing.assert_allclose(x[:, 1, 0, 0], np.log10(meta["esr_declared"]), rtol=1e-5)
+    ratio = meta["esr_declared"] / meta["esr"]
+    assert (np.abs(ratio - 1) <= 0.2 + 1e-9).all() and (ratio != 1).mean() > 0.3
+    assert meta["esr"].min() >= 0.3 and meta["esr"].max() <= 11.0
+    assert meta["rows_per_chip"].min() >= 2.5 and meta["rows_per_chip"].max() <= 9.0
+    # at short exposure and high SNR the resampled window is the chip sequence itself (the target, up to
+    # the half-exposure delay)
+    easy = (meta["esr"] < 0.5) & (meta["snr_db"] > 25)
+    assert easy.sum() >= 10
+    c = [np.corrcoef(x[i, 0].mean(axis=1), y[i, 0, :, 0])[0, 1] for i in np.nonzero(easy)[0]]
+    assert np.mean(c) > 0.7
+    # long exposures smear: the same correlation is much weaker
+    hard = (meta["esr"] > 6) & (meta["snr_db"] > 25)
+    c_hard = [np.corrcoef(x[i, 0].mean(axis=1), y[i, 0, :, 0])[0, 1] for i in np.nonzero(hard)[0]]
+    assert np.mean(np.abs(c_hard)) < np.mean(c) - 0.3
+
+
+def test_edge_windows_are_masked():
+    x, y, m = gdata.generate(gdata.SceneRanges(edge_fraction=1.0), 50, seed=5)
+    dark = (m[:, 0, :, 0] == 0).sum(axis=1)
+    assert (dark >= 1).all() and (dark <= 60).all()
+
+
+def test_generator_uses_the_receivers_resampling(monkeypatch):
+    calls = []
+    real = resample.taps
+
+    def spy(*a, **k):
+        calls.append(a[0])
+        return real(*a, **k)
+
+    monkeypatch.setattr(resample, "taps", spy)
+    gdata.generate(gdata.SceneRanges(), 8, seed=0)
+    assert calls, "the generator must resample with receiver.frontend.resample"
+
+
+def _tiny_cfg(**kw) -> general.GeneralTrainConfig:
+    arch = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4).to_dict()
+    return general.GeneralTrainConfig(arch=arch, epoch_windows=256, val_windows=128, batch_size=32, **kw)
+
+
+def test_training_learns_checkpoints_resumes_and_exports(tmp_path):
+    ckpt = tmp_path / "g.pt"
+    res = general.train(_tiny_cfg(max_epochs=3), ckpt, log=lambda s: None)
+    assert len(res.history) == 3 and res.history[-1]["val_loss"] < res.history[0]["val_loss"] + 0.05
+    first_val = [h["val_loss"] for h in res.history]
+    res2 = general.train(_tiny_cfg(max_epochs=5), ckpt, resume=True, log=lambda s: None)
+    assert [h["epoch"] for h in res2.history] == [0, 1, 2, 3, 4]
+    assert [h["val_loss"] for h in res2.history[:3]] == first_val  # resumed, not restarted
+    out = tmp_path / "cae-general.onnx"
+    card = general.export(res2, out, "python -m trainer.general train ...",
+                          validated={"esr": [0.9, 8.5], "rows_per_chip": [3.2, 7.1]})
+    saved = json.loads(out.with_suffix(".json").read_text())
+    assert saved["general"]["validated"]["esr"] == [0.9, 8.5]
+    assert len(saved["training"]["validation_curve"]) == 5 and saved["reproduce"]
+    m = models.load_onnx(out)
+    assert m.info.general["trained"]["esr"] == tuple(card["general"]["trained"]["esr"])
+    x, _, _ = gdata.generate(gdata.SceneRanges(), 4, seed=9)
+    with torch.no_grad():
+        want = res2.model(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(m.run(x), want, atol=1e-5)
+
+
+def test_training_stops_when_the_validation_curve_is_flat(tmp_path):
+    # lr halves after every epoch without improvement; with min_lr above lr / 2 the first plateau ends it
+    res = general.train(_tiny_cfg(max_epochs=50, plateau=1, lr=1e-3, min_lr=6e-4), tmp_path / "c.pt",
+                        log=lambda s: None)
+    assert res.stopped.startswith("converged") and len(res.history) < 50
+
+
+def test_search_is_resumable_in_sqlite(tmp_path):
+    optuna = pytest.importorskip("optuna")
+    url = f"sqlite:///{tmp_path / 'hpo.db'}"
+    general.run_search(2, url, "t", max_epochs=2, epoch_windows=64, val_windows=64, log=lambda s: None)
+    st = general.run_search(1, url, "t", max_epochs=2, epoch_windows=64, val_windows=64, log=lambda s: None)
+    assert len(st.trials) == 3
+    assert all(t.state in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED) for t in st.trials)

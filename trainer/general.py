@@ -1,0 +1,483 @@
+"""Training, search and export of the scene-general CAE (``cae-general``, issue 12).
+
+Data are generated afresh for every epoch (``trainer.general_data``: every window its own ESR,
+rows per chip, SNR, background, fall-off, column gains; edge windows with the loss masked),
+so the network never sees a window twice; the validation set is one fixed draw over the same
+ranges.  Adam with a plateau schedule: the learning rate halves after ``plateau`` epochs without
+a better validation MSE, and training stops once it has fallen below ``min_lr`` (the
+validation curve is flat), or at ``max_minutes`` / ``max_epochs``.  A checkpoint is written
+after every epoch (atomic) and ``--resume`` continues from it exactly (the data of epoch ``e``
+depend only on the seed and ``e``).
+
+    python -m trainer.general train --checkpoint build/general/cae-general.pt --resume \
+        --max-minutes 60 --out models/cae-general.onnx
+    python -m trainer.general hpo --storage sqlite:///build/hpo/general.db --trials 30
+    python -m trainer.general export build/general/cae-general.pt models/cae-general.onnx
+
+The architecture search is Optuna's Hyperband over the column-combining layout (3 or 4
+stages, filters and row kernels per stage, head kernel, learning rate); the resource is the
+epoch (``hpo_epoch_windows`` fresh windows), the objective the validation MSE; layouts above
+``max_macs`` multiply-accumulates per window are pruned at once (the default path must stay
+>= 10x cheaper per frame than the paper's configuration).  The study lives in SQLite, so it
+resumes and several machines can share it (same ``--storage`` URL, e.g. a shared
+PostgreSQL/MySQL database, and ``--study``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import general_data as gdata
+from . import general_nets as gnets
+
+DEFAULT_CKPT = "build/general/cae-general.pt"
+DEFAULT_OUT = "models/cae-general.onnx"
+DEFAULT_STORAGE = "sqlite:///build/hpo/general.db"
+
+
+@dataclass
+class GeneralTrainConfig:
+    arch: dict = field(default_factory=lambda: gnets.GeneralConfig().to_dict())
+    ranges: dict = field(default_factory=lambda: gdata.SceneRanges().to_dict())
+    epoch_windows: int = 16384
+    val_windows: int = 4096
+    batch_size: int = 64
+    lr: float = 2e-3
+    plateau: int = 3
+    min_lr: float = 6e-5
+    l2: float = 1e-7
+    max_epochs: int = 2000
+    max_minutes: float | None = None
+    threads: int = 1
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class GeneralResult:
+    model: gnets.GeneralCAE
+    config: GeneralTrainConfig
+    history: list
+    best_val: float
+    best_epoch: int
+    seconds: float
+    stopped: str
+
+
+def _epoch_seed(seed: int, epoch: int, chunk: int) -> int:
+    return (seed * 1_000_003 + epoch) * 1009 + chunk
+
+
+def validation_set(cfg: GeneralTrainConfig, ranges: gdata.SceneRanges | None = None):
+    ranges = ranges or gdata.SceneRanges.from_dict(cfg.ranges)
+    return gdata.generate(ranges, cfg.val_windows, seed=999_000_000 + cfg.seed)
+
+
+@torch.no_grad()
+def evaluate(model: torch.nn.Module, x: np.ndarray, y: np.ndarray, mask: np.ndarray,
+             batch: int = 512) -> tuple[float, float]:
+    """(masked MSE, masked row hard-decision error rate) of ``model`` on a set."""
+    model.eval()
+    se = err = 0.0
+    for i in range(0, len(x), batch):
+        out = model(torch.from_numpy(x[i : i + batch])).numpy()
+        m = mask[i : i + batch]
+        t = y[i : i + batch]
+        se += float((((out - t) ** 2) * m).sum())
+        err += float((((out > 0.5) != (t > 0.5)) * m).sum())
+    tot = float(mask.sum())
+    return se / tot, err / tot
+
+
+def _save(path: Path, state: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def train(cfg: GeneralTrainConfig, checkpoint: str | Path | None = None, resume: bool = False,
+          log=print, on_epoch=None, val=None) -> GeneralResult:
+    """Train (or resume) a general CAE; ``on_epoch(epoch, val_mse)`` may raise to stop (Optuna pruning)."""
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    torch.manual_seed(cfg.seed)
+    ranges = gdata.SceneRanges.from_dict(cfg.ranges)
+    arch = gnets.GeneralConfig.from_dict(cfg.arch)
+    model = gnets.GeneralCAE(arch)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    ckpt = Path(checkpoint) if checkpoint else None
+    history: list[dict] = []
+    best_val, best_epoch, best_state, bad, lr = float("inf"), -1, None, 0, cfg.lr
+    start_epoch, seconds = 0, 0.0
+    if resume and ckpt is not None and ckpt.is_file():
+        st = torch.load(ckpt, map_location="cpu", weights_only=False)
+        if st.get("arch") != arch.to_dict():
+            raise SystemExit(f"{ckpt}: checkpoint is of another architecture ({st.get('arch')}); not resuming")
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        history, best_val, best_epoch = st["history"], st["best_val"], st["best_epoch"]
+        best_state, bad, lr = st["best_state"], st["bad_epochs"], st["lr"]
+        start_epoch, seconds = st["epoch"] + 1, st["seconds"]
+        if st.get("finished"):
+            log(f"[general] {ckpt}: already finished ({st.get('stopped')}); exporting its best weights")
+            model.load_state_dict(best_state)
+            return GeneralResult(model, cfg, history, best_val, best_epoch, seconds, st.get("stopped", ""))
+        log(f"[general] resumed {ckpt} at epoch {start_epoch} (best val mse {best_val:.5f}, lr {lr:.2e})")
+    xv, yv, mv = val if val is not None else validation_set(cfg, ranges)
+    params = gnets.count_params(model)
+    log(f"[general] {arch.name} {arch.to_dict()}: {params} parameters, {gnets.macs_per_window(arch)} MACs/window; "
+        f"{cfg.epoch_windows} fresh windows per epoch, {len(xv)} validation windows")
+    stopped = "max epochs"
+    t_start = time.time() - seconds
+    chunk = 2048
+    for epoch in range(start_epoch, cfg.max_epochs):
+        t0 = time.time()
+        for g in opt.param_groups:
+            g["lr"] = lr
+        model.train()
+        run, seen = 0.0, 0
+        for c in range(0, cfg.epoch_windows, chunk):
+            n = min(chunk, cfg.epoch_windows - c)
+            x, y, m = gdata.generate(ranges, n, seed=_epoch_seed(cfg.seed, epoch, c // chunk))
+            order = np.random.default_rng(_epoch_seed(cfg.seed, epoch, c // chunk) + 7).permutation(n)
+            for i in range(0, n, cfg.batch_size):
+                idx = order[i : i + cfg.batch_size]
+                xb, yb, mb = (torch.from_numpy(a[idx]) for a in (x, y, m))
+                out = model(xb)
+                mse = (((out - yb) ** 2) * mb).sum() / mb.sum()
+                loss = mse
+                if cfg.l2:
+                    loss = loss + cfg.l2 * sum((p * p).sum() for p in model.parameters() if p.ndim > 1)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                run += float(mse.detach()) * len(idx)
+                seen += len(idx)
+        vmse, verr = evaluate(model, xv, yv, mv)
+        if not np.isfinite(vmse):
+            raise SystemExit(f"[general] validation MSE is {vmse} at epoch {epoch}: training diverged")
+        improved = vmse < best_val - 1e-6
+        if improved:
+            best_val, best_epoch, bad = vmse, epoch, 0
+            best_state = copy.deepcopy(model.state_dict())
+        else:
+            bad += 1
+        seconds = time.time() - t_start
+        history.append({"epoch": epoch, "train_loss": run / max(seen, 1), "val_loss": vmse, "val_row_error": verr,
+                        "lr": lr, "seconds": round(seconds, 1)})
+        log(f"[general] epoch {epoch:4d}  train mse {run / max(seen, 1):.5f}  val mse {vmse:.5f}  "
+            f"val row errors {verr:.4f}  lr {lr:.2e}  {time.time() - t0:.1f} s{'  *best' if improved else ''}")
+        if bad >= cfg.plateau:
+            lr, bad = lr * 0.5, 0
+        finished = lr < cfg.min_lr
+        over = cfg.max_minutes is not None and seconds > 60 * cfg.max_minutes
+        if finished:
+            stopped = f"converged: the learning rate fell below {cfg.min_lr:g} (no better validation MSE for " \
+                      f"{cfg.plateau} epochs at each of its halvings)"
+        elif over:
+            stopped = f"time budget ({cfg.max_minutes:g} minutes)"
+        if ckpt is not None:
+            _save(ckpt, {"format": "occ-general-checkpoint/1", "config": cfg.to_dict(), "arch": arch.to_dict(),
+                         "epoch": epoch, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                         "history": history, "best_val": best_val, "best_epoch": best_epoch,
+                         "best_state": best_state, "bad_epochs": bad, "lr": lr, "seconds": seconds,
+                         "finished": finished, "stopped": stopped if (finished or over) else ""})
+        if on_epoch is not None:
+            on_epoch(epoch, vmse)
+        if finished or over:
+            break
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    model.eval()
+    return GeneralResult(model, cfg, history, best_val, best_epoch, seconds, stopped)
+
+
+def load_checkpoint(path: str | Path) -> GeneralResult:
+    st = torch.load(path, map_location="cpu", weights_only=False)
+    cfg = GeneralTrainConfig(**st["config"])
+    model = gnets.GeneralCAE(gnets.GeneralConfig.from_dict(st["arch"]))
+    model.load_state_dict(st["best_state"] or st["model"])
+    model.eval()
+    return GeneralResult(model, cfg, st["history"], st["best_val"], st["best_epoch"], st["seconds"],
+                         st.get("stopped") or "interrupted (exported from the last checkpoint)")
+
+
+# -- chip check ------------------------------------------------------------------
+CHECK_SNR_DB = 30.0
+CHECK_WINDOWS = 1500
+CHECK_BAR = 0.999
+
+
+def chip_check(run, esr: tuple[float, float], rows_per_chip: tuple[float, float], snr_db: float = CHECK_SNR_DB,
+               windows: int = CHECK_WINDOWS, seed: int = 123) -> dict:
+    """Hard chip decisions of ``run`` ((N, 2, 256, 16) -> (N, 1, 256, 1)) on fresh windows at ``snr_db``
+    (camera domain) over the given ranges: each chip decided from the mean output over the rows whose
+    exposure starts in its central half, chips wholly inside the window, no edge windows, true ESR
+    declared."""
+    r = gdata.SceneRanges(esr=tuple(esr), rows_per_chip=tuple(rows_per_chip), snr_db=(snr_db, snr_db),
+                          jitter_share=0.0, edge_fraction=0.0)
+    x, y, _, meta = gdata.generate(r, windows, seed=seed, return_meta=True)
+    out = np.concatenate([run(x[i : i + 256]) for i in range(0, len(x), 256)])[:, 0, :, 0].astype(np.float64)
+    t = meta["chip_time"]
+    k = np.floor(t).astype(np.int64)
+    k -= k[:, :1]
+    frac = t - np.floor(t)
+    central = (frac >= 0.25) & (frac < 0.75)
+    n_k = int(k.max()) + 1
+    b = np.broadcast_to(np.arange(len(x))[:, None], k.shape)
+    sums = np.zeros((len(x), n_k))
+    cnt = np.zeros((len(x), n_k))
+    truth = np.zeros((len(x), n_k))
+    np.add.at(sums, (b[central], k[central]), out[central])
+    np.add.at(cnt, (b[central], k[central]), 1.0)
+    truth[b, k] = y[:, 0, :, 0]
+    inside = np.zeros((len(x), n_k), bool)
+    inside[:, 1:-1] = True  # the first and last chip may be cut by the window's ends
+    keep = inside & (cnt > 0)
+    wrong = ((sums[keep] / cnt[keep]) > 0.5) != (truth[keep] > 0.5)
+    chips = int(keep.sum())
+    errors = int(wrong.sum())
+    acc = 1.0 - errors / max(chips, 1)
+    return {"snr_db": snr_db, "esr": list(esr), "rows_per_chip": list(rows_per_chip), "windows": windows,
+            "chips": chips, "errors": errors, "accuracy": round(acc, 6), "bar": CHECK_BAR,
+            "passed": bool(acc >= CHECK_BAR)}
+
+
+# -- export ------------------------------------------------------------------
+NOMINAL_EXPOSURE_US = 444.0  # the metadata's nominal scene (the paper's); the model serves the ranges below
+SYMBOL_US = 94.5
+
+
+def general_section(cfg: GeneralTrainConfig, validated: dict | None = None) -> dict:
+    """What the receiver reads to resample and condition (and to warn or refuse)."""
+    r = gdata.SceneRanges.from_dict(cfg.ranges)
+    val = validated or {"esr": list(r.esr), "rows_per_chip": list(r.rows_per_chip)}
+    return {
+        "canonical_rows_per_chip": r.canonical,
+        "conditioning": "log10_esr",
+        "trained": {"esr": list(r.esr), "rows_per_chip": list(r.rows_per_chip)},
+        "validated": val,
+    }
+
+
+def make_card(res: GeneralResult, reproduce: str, validated: dict | None = None, extra: dict | None = None) -> dict:
+    import datetime as _dt
+
+    from . import train as _train
+
+    cfg, model = res.config, res.model
+    r = gdata.SceneRanges.from_dict(cfg.ranges)
+    hist = res.history
+    card = {
+        "format": "occ-rx-model/1",
+        "name": "cae-general",
+        "topology": "cae-general",
+        "architecture": model.cfg.to_dict() | {"layout": gnets.LAYOUT},
+        "params": gnets.count_params(model),
+        "macs_per_window": gnets.macs_per_window(model.cfg),
+        "version": _dt.date.today().isoformat(),
+        "scene": {"exposure_us": NOMINAL_EXPOSURE_US, "row_period_us": round(SYMBOL_US / r.canonical, 4),
+                  "symbol_us": SYMBOL_US, "esr": round(NOMINAL_EXPOSURE_US / SYMBOL_US, 4),
+                  "window": list(gnets.WINDOW), "note": "nominal only: the model serves the ranges in 'general'"},
+        "general": general_section(cfg, validated),
+        "input": ("(N,2,256,16) float32: plane 0 the ROI resampled to "
+                  f"{r.canonical:g} rows per chip (receiver.frontend.resample), z-scored per window; "
+                  "plane 1 constant log10(ESR) of the declared exposure"),
+        "output": "(N,1,256,1): sigmoid chip level at the start of each canonical row's exposure",
+        "data": {"generator": "trainer.general_data (receiver.phy exposure integral at the true row grid, "
+                              "receiver.frontend.resample to the canonical grid)",
+                 "ranges": cfg.ranges, "windows_per_epoch": cfg.epoch_windows, "fresh_each_epoch": True,
+                 "windows_seen": cfg.epoch_windows * len(hist), "validation_windows": cfg.val_windows,
+                 "snr_db": list(r.snr_db), "snr_domain": "camera", "seed": cfg.seed},
+        "training": {"optimizer": "Adam", "lr": cfg.lr, "schedule": f"halve after {cfg.plateau} epochs without a "
+                     f"better validation MSE; stop below {cfg.min_lr:g}", "batch_size": cfg.batch_size,
+                     "loss": "MSE on the lit rows (edge windows masked) + L2 weight penalty", "l2": cfg.l2,
+                     "epochs_run": len(hist), "best_epoch": res.best_epoch + 1, "stopped": res.stopped,
+                     "seconds": round(res.seconds, 1), "machine": _train.machine_description(),
+                     "threads": cfg.threads,
+                     "validation_curve": [[h["epoch"] + 1, round(h["val_loss"], 6)] for h in hist],
+                     "history": hist},
+        "train_loss": hist[-1]["train_loss"] if hist else None,
+        "val_loss": res.best_val,
+        "reproduce": reproduce,
+    }
+    if extra:
+        card.update(extra)
+    return card
+
+
+def export(res: GeneralResult, out: str | Path, reproduce: str, validated: dict | None = None,
+           extra: dict | None = None) -> dict:
+    from . import export as _export
+
+    out = Path(out)
+    card = make_card(res, reproduce, validated, extra)
+    meta = {
+        "format": card["format"], "exposure_us": card["scene"]["exposure_us"],
+        "row_period_us": card["scene"]["row_period_us"], "symbol_us": card["scene"]["symbol_us"],
+        "esr": card["scene"]["esr"], "topology": card["topology"], "train_snr_db": card["data"]["snr_db"],
+        "snr_domain": "camera", "val_loss": card["val_loss"], "params": card["params"],
+        "version": card["version"], "input": card["input"], "general": json.dumps(card["general"]),
+        "card": json.dumps(card, sort_keys=True),
+    }
+    _export.export_onnx(res.model, out, meta)
+    from receiver.equalizers.models import load_onnx
+
+    onnx_model = load_onnx(out)
+    g = card["general"]["validated"]
+    card["chip_check"] = chip_check(onnx_model.run, g["esr"], g["rows_per_chip"])
+    meta["card"] = json.dumps(card, sort_keys=True)
+    _export.export_onnx(res.model, out, meta)  # the embedded card carries the check too
+    _export.write_card(card, out.with_suffix(".json"))
+    return card
+
+
+# -- architecture search -------------------------------------------------------
+def suggest(trial) -> tuple[gnets.GeneralConfig, float]:
+    n = trial.suggest_int("stages", 3, 4)
+    filters = tuple(trial.suggest_categorical(f"filters_{i}", [8, 16, 24, 32, 48]) for i in range(n))
+    kernels = tuple(trial.suggest_categorical(f"kernel_{i}", [3, 5, 7, 9, 11]) for i in range(n))
+    out_k = trial.suggest_categorical("out_kernel", [3, 5, 7])
+    lr = trial.suggest_categorical("lr", [1e-3, 2e-3, 4e-3])
+    return gnets.GeneralConfig(filters, kernels, out_k), lr
+
+
+def run_search(trials: int, storage: str | None = DEFAULT_STORAGE, study: str = "cae-general",
+               max_epochs: int = 9, epoch_windows: int = 4096, val_windows: int = 2048, seed: int = 0,
+               max_macs: int = 4_000_000, timeout_s: float | None = None, log=print):
+    import optuna
+
+    if storage and storage.startswith("sqlite:///"):
+        Path(storage[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
+    base = GeneralTrainConfig(epoch_windows=epoch_windows, val_windows=val_windows, seed=seed,
+                              max_epochs=max_epochs, plateau=max_epochs, min_lr=0.0)
+    val = validation_set(base)
+
+    def objective(trial):
+        arch, lr = suggest(trial)
+        macs = gnets.macs_per_window(arch)
+        trial.set_user_attr("macs_per_window", macs)
+        trial.set_user_attr("params", gnets.count_params(gnets.GeneralCAE(arch)))
+        if macs > max_macs:
+            raise optuna.TrialPruned(f"{macs} MACs per window > {max_macs}")
+        cfg = GeneralTrainConfig(**(base.to_dict() | {"arch": arch.to_dict(), "lr": lr}))
+
+        def report(epoch, v):
+            trial.report(v, epoch + 1)
+            if trial.should_prune():
+                raise optuna.TrialPruned(f"pruned at epoch {epoch + 1} (val mse {v:.5f})")
+
+        res = train(cfg, log=lambda s: None, on_epoch=report, val=val)
+        log(f"[hpo] trial {trial.number}: {arch.to_dict()} lr {lr}: val mse {res.best_val:.5f}, {macs} MACs")
+        return res.best_val
+
+    pruner = optuna.pruners.HyperbandPruner(min_resource=1, max_resource=max_epochs, reduction_factor=3)
+    st = optuna.create_study(study_name=study, storage=storage, direction="minimize", pruner=pruner,
+                             sampler=optuna.samplers.TPESampler(seed=seed), load_if_exists=True)
+    st.optimize(objective, n_trials=trials, timeout=timeout_s)
+    return st
+
+
+# -- command line ----------------------------------------------------------------
+def _logger(path: str | None):
+    fh = open(path, "a", buffering=1) if path else None
+
+    def log(msg: str) -> None:
+        line = f"{time.strftime('%H:%M:%S')} {msg}"
+        print(line, flush=True)
+        if fh:
+            fh.write(line + "\n")
+
+    return log
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m trainer.general", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train", help="train (or resume) the general CAE, then export it")
+    d = GeneralTrainConfig()
+    t.add_argument("--checkpoint", default=DEFAULT_CKPT)
+    t.add_argument("--resume", action="store_true")
+    t.add_argument("--out", default=DEFAULT_OUT, help="ONNX file to export to ('' to skip)")
+    t.add_argument("--arch", default=None, help="JSON architecture (general_nets.GeneralConfig fields)")
+    t.add_argument("--epoch-windows", type=int, default=d.epoch_windows)
+    t.add_argument("--val-windows", type=int, default=d.val_windows)
+    t.add_argument("--batch-size", type=int, default=d.batch_size)
+    t.add_argument("--lr", type=float, default=d.lr)
+    t.add_argument("--plateau", type=int, default=d.plateau)
+    t.add_argument("--min-lr", type=float, default=d.min_lr)
+    t.add_argument("--max-epochs", type=int, default=d.max_epochs)
+    t.add_argument("--max-minutes", type=float, default=None)
+    t.add_argument("--threads", type=int, default=1)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--blind", action="store_true", help="no ESR conditioning (for comparison)")
+    t.add_argument("--log", default=None, help="append the log to this file too")
+    t.add_argument("--validated", default=None,
+                   help="JSON {\"esr\": [lo, hi], \"rows_per_chip\": [lo, hi]}: the measured range for the card")
+    h = sub.add_parser("hpo", help="Optuna Hyperband architecture search (resumable SQLite study)")
+    h.add_argument("--storage", default=DEFAULT_STORAGE)
+    h.add_argument("--study", default="cae-general")
+    h.add_argument("--trials", type=int, default=30)
+    h.add_argument("--max-epochs", type=int, default=9)
+    h.add_argument("--epoch-windows", type=int, default=4096)
+    h.add_argument("--timeout-s", type=float, default=None)
+    h.add_argument("--threads", type=int, default=1)
+    h.add_argument("--log", default=None)
+    e = sub.add_parser("export", help="export a checkpoint's best weights")
+    e.add_argument("checkpoint")
+    e.add_argument("out")
+    e.add_argument("--validated", default=None, help="JSON {\"esr\": [lo, hi], \"rows_per_chip\": [lo, hi]}")
+    e.add_argument("--reproduce", default=None, help="the command recorded in the card")
+    a = p.parse_args(argv)
+    if a.cmd == "train":
+        log = _logger(a.log)
+        arch = gnets.GeneralConfig.from_dict(json.loads(a.arch)) if a.arch else gnets.GeneralConfig()
+        if a.blind:
+            arch = gnets.GeneralConfig(arch.filters, arch.kernels, arch.out_kernel, arch.film_hidden, False,
+                                       "cae-general-blind")
+        cfg = GeneralTrainConfig(arch=arch.to_dict(), epoch_windows=a.epoch_windows, val_windows=a.val_windows,
+                                 batch_size=a.batch_size, lr=a.lr, plateau=a.plateau, min_lr=a.min_lr,
+                                 max_epochs=a.max_epochs, max_minutes=a.max_minutes, threads=a.threads, seed=a.seed)
+        res = train(cfg, a.checkpoint, a.resume, log=log)
+        if a.out:
+            cmd = "python -m trainer.general " + " ".join(argv if argv is not None else sys.argv[1:])
+            card = export(res, a.out, cmd, json.loads(a.validated) if a.validated else None)
+            log(f"[general] wrote {a.out} (best val mse {card['val_loss']:.5f}, {res.stopped})")
+        return 0
+    if a.cmd == "hpo":
+        import optuna
+
+        torch.set_num_threads(a.threads)
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        log = _logger(a.log)
+        st = run_search(a.trials, a.storage or None, a.study, a.max_epochs, a.epoch_windows, timeout_s=a.timeout_s,
+                        log=log)
+        done = [x for x in st.trials if x.state.name == "COMPLETE"]
+        log(f"[hpo] {len(st.trials)} trials ({len(done)} complete, "
+            f"{sum(x.state.name == 'PRUNED' for x in st.trials)} pruned)")
+        if done:
+            b = st.best_trial
+            log(f"[hpo] best val mse {b.value:.5f} (trial {b.number}): {b.params} {b.user_attrs}")
+        return 0
+    res = load_checkpoint(a.checkpoint)
+    card = export(res, a.out, a.reproduce or f"python -m trainer.general export {a.checkpoint} {a.out}",
+                  json.loads(a.validated) if a.validated else None)
+    print(f"wrote {a.out} (best val mse {card['val_loss']:.5f})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

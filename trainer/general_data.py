@@ -85,7 +85,8 @@ def generate(ranges: SceneRanges, n: int, seed: int = 0, return_meta: bool = Fal
     # the scene: background, residual fall-off over the window, column gains
     dc = rng.uniform(*ranges.dc, size=(n, 1))
     u = np.linspace(-1.0, 1.0, n_src)[None, :]
-    fall = 1.0 + rng.uniform(-1, 1, (n, 1)) * ranges.falloff * u + rng.uniform(-1, 1, (n, 1)) * ranges.falloff * (u * u - 1 / 3)
+    lin, quad = rng.uniform(-1, 1, (2, n, 1)) * ranges.falloff
+    fall = 1.0 + lin * u + quad * (u * u - 1 / 3)
     s = (raw + dc) * fall  # (n, n_src)
     gains = 1.0 + ranges.column_gain_sd * rng.standard_normal((n, 1, COLS))
     snr = rng.uniform(*ranges.snr_db, size=n)

@@ -279,7 +279,8 @@ class OnnxModel:
             x = x.copy()
             x[:, :1] = zscore_windows(x[:, :1])  # a general model's conditioning plane is not a signal
         y = self._sess.run([self._out], {self._in: np.ascontiguousarray(x)})[0]
-        if self.info.topology != "mlp" and (y.shape[:3] != (x.shape[0], 1, WINDOW[0]) or y.shape[3] not in (1, WINDOW[1])):
+        if self.info.topology != "mlp" and (y.shape[:3] != (x.shape[0], 1, WINDOW[0])
+                                            or y.shape[3] not in (1, WINDOW[1])):
             raise ModelError(f"{self.info.path.name}: output shape {y.shape} is neither (N, 1, {WINDOW[0]}, "
                              f"{WINDOW[1]}) nor (N, 1, {WINDOW[0]}, 1)")
         return y

@@ -189,7 +189,8 @@ def test_cae_output_needs_the_header_alone_only_at_the_source_top():
     """A CAE restores the trailer before each header: sync on the header alone only near the top edge
     (its default) finds every packet that the search everywhere finds, on 24 frames of two scenes."""
     for exposure_us, snr_db in ((444.0, 10.0), (633.0, 15.0)):
-        cfg, rois = equalized_rois("cae", n=24, snr_db=snr_db, exposure_us=exposure_us)
+        # TRANSITIONAL: the former default while the general `cae` trains (branch cae)
+        cfg, rois = equalized_rois("cae1d-lite-int8", n=24, snr_db=snr_db, exposure_us=exposure_us)
         edge_only = D.PacketDecoder(cfg.link, cfg.framing)
         everywhere = D.PacketDecoder(cfg.link, cfg.framing, D.DecodeConfig(header_only_everywhere=True))
         found = 0

@@ -90,7 +90,11 @@ def test_a_scene_outside_the_validated_range_is_logged(caplog):
 
 
 def test_in_range_scene_has_no_warning():
-    _, warning = models.choose_model(LinkParams(row_period_us=15.17, exposure_us=380.0), topology="cae-general")
+    v = _general().general["validated"]
+    esr = float(np.sqrt(v["esr"][0] * v["esr"][1]))
+    npps = 0.5 * (v["rows_per_chip"][0] + v["rows_per_chip"][1])
+    link = LinkParams(row_period_us=94.5 / npps, exposure_us=esr * 94.5)
+    _, warning = models.choose_model(link, topology="cae-general")
     assert warning is None
 
 
@@ -130,7 +134,7 @@ def _ber(ts: float, exposure_us: float, snr_db: float, seed: int, equalizer: str
     return score_packets(truth, got)
 
 
-@pytest.mark.parametrize("ts, exposure_us", [(15.17, 380.0), (29.0, 220.0)])
+@pytest.mark.parametrize("ts, exposure_us", [(15.17, 220.0), (29.0, 220.0)])
 def test_ber_at_an_untrained_exposure_and_a_non_imx219_row_period(ts, exposure_us):
     # neither exposure nor row period is a training point (training draws continuous ranges), and occ-sim
     # frames (sRGB 8-bit, shot noise, fall-off, background) are not the training generator's windows

@@ -43,7 +43,8 @@ def scene_444():
 
 
 @pytest.mark.skipif(not _has_model("cae2", 444.0), reason="the shipped 444 us cae2 model is missing")
-@pytest.mark.parametrize("equalizer", ["cae", "cae2"])  # the default (cae1d-lite-int8) and the paper's two-stage CAE
+# TRANSITIONAL: the former default while the general `cae` trains (branch cae)
+@pytest.mark.parametrize("equalizer", ["cae1d-lite-int8", "cae2"])
 def test_cae_444us_20db_ber_below_1e4_and_plain_clearly_worse(scene_444, equalizer):
     cfg, frames = scene_444
     results = {}
@@ -77,7 +78,8 @@ def test_plain_equalizer_decodes_short_exposures(exposure):
 @pytest.mark.skipif(not _has_model("cae2", 444.0), reason="the shipped 444 us cae2 model is missing")
 def test_packets_carry_spec_fields_and_rows_match_truth(scene_444):
     cfg, frames = scene_444
-    dec = FrameDecoder(cfg.scene(), equalizer="cae")
+    # TRANSITIONAL: the former default while the general `cae` trains (branch cae)
+    dec = FrameDecoder(cfg.scene(), equalizer="cae1d-lite-int8")
     seen = 0
     for frame, truth in frames[:60]:
         res = dec.decode(frame)

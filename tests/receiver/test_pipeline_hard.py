@@ -19,7 +19,8 @@ from receiver.types import Frame, SceneInfo
 from receiver.tools.scoring import score_packets
 
 HAVE_CAE = any(m.topology == "cae2" for m in available_models())
-EQUALIZERS = ["none", "mlse"] + (["cae"] if HAVE_CAE else [])
+# TRANSITIONAL: the former default while the general `cae` trains (branch cae)
+EQUALIZERS = ["none", "mlse"] + (["cae1d-lite-int8"] if HAVE_CAE else [])
 
 
 def exposure_for(equalizer: str) -> float:
@@ -144,10 +145,12 @@ def test_snr_at_or_below_0db_is_stable(equalizer, snr):
 @pytest.mark.skipif(not HAVE_CAE, reason="no shipped CAE")
 @pytest.mark.parametrize("exposure", [700.0, 950.0])
 def test_esr_beyond_the_shipped_models_warns_and_stays_stable(exposure):
+    # the per-exposure models (here the former default, cae1d-lite-int8); the scene-general `cae` serves
+    # these exposures (tests/receiver/test_general_cae.py)
     cfg = SimConfig(link=LinkParams(exposure_us=exposure), snr_db=30, source_rows=(0.03, 0.97), seed=9).keep_columns(64)
-    dec = FrameDecoder(cfg.scene(), equalizer="cae")
+    dec = FrameDecoder(cfg.scene(), equalizer="cae1d-lite-int8")
     assert dec.model_warning and "available" in dec.model_warning
-    score, _ = _decode_all(cfg, 20, "cae")
+    score, _ = _decode_all(cfg, 20, "cae1d-lite-int8")
     assert score.false_packets == 0 and 0.0 <= score.ber <= 0.5
 
 
@@ -157,7 +160,8 @@ def test_declared_exposure_off_by_10_to_20_percent_is_calibrated_away(error):
     """With self-calibration the true exposure is found and packets decode as if declared right."""
     cfg = SimConfig(link=LinkParams(exposure_us=444.0), declared_exposure_us=444.0 * (1 + error), snr_db=25,
                     source_rows=(0.03, 0.97), seed=10).keep_columns(64)
-    dec = FrameDecoder(cfg.scene(), equalizer="cae", calibrate_every=10)
+    # TRANSITIONAL: the former default while the general `cae` trains (branch cae)
+    dec = FrameDecoder(cfg.scene(), equalizer="cae1d-lite-int8", calibrate_every=10)
     truth, got = [], []
     for frame, tr in simulate_frames(cfg, 40):
         _, res = stages_finite(dec, frame)

@@ -17,7 +17,9 @@ from trainer import make_models, nets
 
 MODELS = Path(__file__).resolve().parents[2] / "models"
 REQUIRED = [f"{t}_{e:g}us" for t in ("cae2", "cae3") for e in make_models.EXPOSURES_US]
-SHIPPED = sorted(p.stem for p in MODELS.glob("*.onnx"))
+# models of one scene (<topology>_<exposure>us); the scene-general model is checked below
+SHIPPED = sorted(p.stem for p in MODELS.glob("*_*us.onnx"))
+GENERAL = sorted(p.stem for p in MODELS.glob("*.onnx") if "_" not in p.stem)
 
 
 @pytest.mark.parametrize("name", REQUIRED)
@@ -48,3 +50,30 @@ def test_shipped_model_decides_chips_at_high_snr(name):
     acc = make_models.measure_chip_accuracy(MODELS / f"{name}.onnx", n_chips=20_000, snr_db=30.0, seed=777)
     assert acc["chips"] >= 20_000
     assert acc["accuracy"] >= 0.999, f"{name}: {acc['errors']} chip errors in {acc['chips']} chips"
+
+
+def test_the_scene_general_model_is_shipped_with_its_card():
+    assert GENERAL == ["cae-general"]
+    m = models.load_onnx(MODELS / "cae-general.onnx")
+    card = json.loads((MODELS / "cae-general.json").read_text())
+    assert m.info.topology == card["topology"] == "cae-general"
+    assert m.info.general["validated"]["esr"] == tuple(card["general"]["validated"]["esr"])
+    assert m.info.params == card["params"] and m.info.val_loss == pytest.approx(card["val_loss"])
+    for key in ("data", "training", "reproduce", "chip_check"):
+        assert key in card, f"card of cae-general lacks {key}"
+    t = card["training"]
+    assert t["machine"] and t["seconds"] > 0 and t["stopped"]
+    assert len(t["validation_curve"]) == t["epochs_run"] >= 1
+    assert card["reproduce"].startswith("python -m trainer.general")
+
+
+@pytest.mark.slow
+def test_the_general_models_chip_check_is_what_its_card_says():
+    from trainer import general
+
+    card = json.loads((MODELS / "cae-general.json").read_text())
+    m = models.load_onnx(MODELS / "cae-general.onnx")
+    c = card["chip_check"]
+    acc = general.chip_check(m.run, c["esr"], c["rows_per_chip"], c["snr_db"], c["windows"])
+    assert acc["chips"] >= 20_000
+    assert acc == c  # same windows (fixed seed), same model: the card's figure is reproducible

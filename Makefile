@@ -35,6 +35,7 @@ FAST_CARDS := models/cae1d_444us.json $(filter-out models/cae1d_444us.json,$(wil
 models: $(STAMP)
 	$(BIN)/python -m trainer.make_models
 	$(BIN)/python -m trainer.reproduce $(FAST_CARDS)
+	$(BIN)/python -m trainer.reproduce models/cae-general.json
 
 bench: $(STAMP)
 	$(BIN)/python -m trainer.evaluate --grid reduced --out build/bench

@@ -67,8 +67,11 @@ OPTIONS: tuple[Option, ...] = (
     Option("data-bits", int, None, "data bits per packet (default 42)", LINK, metavar="N"),
     Option("stuff-every", int, None, "a stuffed bit after every N data bits (default 3)", LINK, metavar="N"),
     Option("trailer", str, None, "packet trailer bits (default 0)", LINK, metavar="BITS"),
-    Option("equalizer", str, "cae", "equalizer: cae (the convolutional autoencoder), none (plain "
-           "threshold) or any other the receiver offers", DECODE, metavar="NAME"),
+    # TRANSITIONAL (branch cae): the former default CAE stays the default until the scene-general `cae`
+    # model has converged (it is not yet good at ESR >= 4.7, docs/training.md)
+    Option("equalizer", str, "cae1d-lite-int8", "equalizer: cae (the scene-general convolutional autoencoder), "
+           "cae1d-lite-int8 (the per-exposure CAE), none (plain threshold) or any other the receiver offers",
+           DECODE, metavar="NAME"),
     Option("model", str, None, "ONNX model file (default: the shipped model nearest the scene's ESR)",
            DECODE, metavar="PATH"),
     Option("threads", int, 1, "onnxruntime threads", DECODE, metavar="N"),

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from . import general_data as gdata
-from . import general_nets as gnets
+from .nets import general as gnets
 
 DEFAULT_CKPT = "build/general/cae-general.pt"
 DEFAULT_OUT = "models/cae-general.onnx"
@@ -276,7 +276,7 @@ def general_section(cfg: GeneralTrainConfig, validated: dict | None = None) -> d
 def make_card(res: GeneralResult, reproduce: str, validated: dict | None = None, extra: dict | None = None) -> dict:
     import datetime as _dt
 
-    from . import train as _train
+    from . import config as _train
 
     cfg, model = res.config, res.model
     r = gdata.SceneRanges.from_dict(cfg.ranges)

@@ -10,6 +10,11 @@ from receiver.equalizers.base import Equalized, Equalizer
 
 from receiver.types import RoiSignal
 
+#: the per-exposure CAE that occ-rx uses by default (TRANSITIONAL, branch cae: until the scene-general
+#: ``cae`` model has converged): the best per-exposure CAE measured (docs/speed.md), more accurate than
+#: the paper's configuration on the reference scenes and about 10x cheaper per whole frame
+DEFAULT_CAE = "cae1d-lite-int8"
+
 #: name -> (description, needs an ONNX model of this topology or None)
 EQUALIZERS: dict[str, tuple[str, str | None]] = {
     # the scene-general CAE (issue 12): any exposure and row period its card validates, one model
@@ -22,7 +27,6 @@ EQUALIZERS: dict[str, tuple[str, str | None]] = {
     "cae1d-int8": ("cae1d with static int8 (QDQ, per-channel) quantisation", "cae1d-int8"),
     "cae1d-lite": ("a lighter cae1d: 16/32/32 filters, one output column (2.6 M MACs per window)", "cae1d-lite"),
     "cae1d-lite-int8": ("cae1d-lite with static int8 (QDQ, per-channel) quantisation", "cae1d-lite-int8"),
-    "cae2-int8": ("cae2 with static int8 (QDQ, per-channel) quantisation", "cae2-int8"),
     "mlp": ("the 1-D MLP baseline of Younus et al.", "mlp"),
     "none": ("no equalization: standardise and threshold", None),
     "mlse": ("Viterbi sequence detection over the known exposure filter", None),
@@ -63,4 +67,4 @@ def make_equalizer(name: str, model=None, **options) -> Equalizer:
     raise AssertionError(name)
 
 
-__all__ = ["EQUALIZERS", "Equalized", "Equalizer", "RoiSignal", "make_equalizer", "model_topology"]
+__all__ = ["DEFAULT_CAE", "EQUALIZERS", "Equalized", "Equalizer", "RoiSignal", "make_equalizer", "model_topology"]

@@ -25,7 +25,7 @@ from receiver.service.sdnotify import under_systemd
 # Subcommands: ``occ-rx NAME ARGS...`` calls ``module:function(ARGS)``, which returns an exit
 # code.  Add a tool by adding a line here; the module is imported only when it is run.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "bench": ("receiver.tools.bench:main", "measure decode speed on this machine (issue 6)"),
+    "bench": ("receiver.tools.bench:main", "measure decode speed on this machine"),
 }
 
 EXAMPLES = f"""\
@@ -119,7 +119,11 @@ def main(argv: list[str] | None = None, *, daemon_kwargs: dict | None = None) ->
 
     from receiver.service.daemon import Daemon  # after argument parsing, so --help stays fast
 
-    daemon = Daemon(settings, cli_values=cli_values, config_path=config_path, **(daemon_kwargs or {}))
+    try:
+        daemon = Daemon(settings, cli_values=cli_values, config_path=config_path, **(daemon_kwargs or {}))
+    except ConfigError as e:  # a sink that cannot be built from these settings (a bad callsign, broker)
+        log.error("%s", e)
+        return 2
     previous = daemon.install_signal_handlers()
     try:
         code = daemon.run()

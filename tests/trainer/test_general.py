@@ -10,7 +10,8 @@ import torch
 
 from receiver.equalizers import models
 from receiver.frontend import resample
-from trainer import general, general_data as gdata, general_nets as gnets
+from trainer import general, general_data as gdata
+from trainer.nets import general as gnets
 
 
 def test_network_shapes_and_cost():

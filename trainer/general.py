@@ -58,6 +58,7 @@ class GeneralTrainConfig:
     l2: float = 1e-7
     max_epochs: int = 2000
     max_minutes: float | None = None
+    anneal_minutes: float = 0.0  # the last minutes of max_minutes: the learning rate halves after every epoch
     threads: int = 1
     seed: int = 0
 
@@ -180,7 +181,9 @@ def train(cfg: GeneralTrainConfig, checkpoint: str | Path | None = None, resume:
                         "lr": lr, "seconds": round(seconds, 1)})
         log(f"[general] epoch {epoch:4d}  train mse {run / max(seen, 1):.5f}  val mse {vmse:.5f}  "
             f"val row errors {verr:.4f}  lr {lr:.2e}  {time.time() - t0:.1f} s{'  *best' if improved else ''}")
-        if bad >= cfg.plateau:
+        annealing = bool(cfg.max_minutes and cfg.anneal_minutes
+                         and seconds > 60 * (cfg.max_minutes - cfg.anneal_minutes))
+        if bad >= cfg.plateau or (annealing and lr * 0.5 >= cfg.min_lr):
             lr, bad = lr * 0.5, 0
         finished = lr < cfg.min_lr
         over = cfg.max_minutes is not None and seconds > 60 * cfg.max_minutes
@@ -303,7 +306,9 @@ def make_card(res: GeneralResult, reproduce: str, validated: dict | None = None,
                  "windows_seen": cfg.epoch_windows * len(hist), "validation_windows": cfg.val_windows,
                  "snr_db": list(r.snr_db), "snr_domain": "camera", "seed": cfg.seed},
         "training": {"optimizer": "Adam", "lr": cfg.lr, "schedule": f"halve after {cfg.plateau} epochs without a "
-                     f"better validation MSE; stop below {cfg.min_lr:g}", "batch_size": cfg.batch_size,
+                     f"better validation MSE; stop below {cfg.min_lr:g}" + (
+                         f"; in the last {cfg.anneal_minutes:g} of {cfg.max_minutes:g} minutes halve after every "
+                         "epoch" if cfg.anneal_minutes else ""), "batch_size": cfg.batch_size,
                      "loss": "MSE on the lit rows (edge windows masked) + L2 weight penalty", "l2": cfg.l2,
                      "epochs_run": len(hist), "best_epoch": res.best_epoch + 1, "stopped": res.stopped,
                      "seconds": round(res.seconds, 1), "machine": _train.machine_description(),
@@ -342,6 +347,38 @@ def export(res: GeneralResult, out: str | Path, reproduce: str, validated: dict 
     meta["card"] = json.dumps(card, sort_keys=True)
     _export.export_onnx(res.model, out, meta)  # the embedded card carries the check too
     _export.write_card(card, out.with_suffix(".json"))
+    return card
+
+
+# -- int8 ------------------------------------------------------------------------
+def quantize(src: str | Path, dst: str | Path, n_calib: int = 512, seed: int = 2024) -> dict:
+    """Static int8 (QDQ, per-channel weights; ``trainer.quantize``) of a general model, calibrated on windows
+    of its own generator over the training ranges (edge windows included); the card records the chip
+    check of both models on the same windows."""
+    from receiver.equalizers.models import load_onnx
+
+    from . import export as _export
+    from . import quantize as _q
+
+    src, dst = Path(src), Path(dst)
+    float_card = json.loads(src.with_suffix(".json").read_text())
+    cfg_ranges = gdata.SceneRanges.from_dict(float_card["data"]["ranges"])
+    windows = gdata.generate(cfg_ranges, n_calib, seed=seed)[0]
+    t0 = time.time()
+    _q.quantize_file(src, dst, windows=windows)
+    g = float_card["general"]["validated"]
+    fm, qm = load_onnx(src), load_onnx(dst)
+    card = dict(float_card)
+    card["name"] = card["topology"] = "cae-general-int8"
+    card["quantization"] = {"format": "QDQ", "weights": "int8 per channel", "activations": "int8 per tensor",
+                            "calibration": "MinMax", "calibration_windows": n_calib, "calibration_seed": seed,
+                            "calibration_data": "trainer.general_data over the training ranges (edge windows "
+                                                "included)", "float_model": src.name,
+                            "seconds": round(time.time() - t0, 1),
+                            "float_chip_check": chip_check(fm.run, g["esr"], g["rows_per_chip"])}
+    card["chip_check"] = chip_check(qm.run, g["esr"], g["rows_per_chip"])
+    card["reproduce"] = f"python -m trainer.general quantize {src} {dst}"
+    _export.write_card(card, dst.with_suffix(".json"))
     return card
 
 
@@ -421,6 +458,8 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--min-lr", type=float, default=d.min_lr)
     t.add_argument("--max-epochs", type=int, default=d.max_epochs)
     t.add_argument("--max-minutes", type=float, default=None)
+    t.add_argument("--anneal-minutes", type=float, default=0.0,
+                   help="in the last this many minutes of --max-minutes, halve the learning rate after every epoch")
     t.add_argument("--threads", type=int, default=1)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--blind", action="store_true", help="no ESR conditioning (for comparison)")
@@ -436,6 +475,9 @@ def main(argv: list[str] | None = None) -> int:
     h.add_argument("--timeout-s", type=float, default=None)
     h.add_argument("--threads", type=int, default=1)
     h.add_argument("--log", default=None)
+    q = sub.add_parser("quantize", help="static int8 version of an exported general model")
+    q.add_argument("src")
+    q.add_argument("dst")
     e = sub.add_parser("export", help="export a checkpoint's best weights")
     e.add_argument("checkpoint")
     e.add_argument("out")
@@ -450,7 +492,8 @@ def main(argv: list[str] | None = None) -> int:
                                        "cae-general-blind")
         cfg = GeneralTrainConfig(arch=arch.to_dict(), epoch_windows=a.epoch_windows, val_windows=a.val_windows,
                                  batch_size=a.batch_size, lr=a.lr, plateau=a.plateau, min_lr=a.min_lr,
-                                 max_epochs=a.max_epochs, max_minutes=a.max_minutes, threads=a.threads, seed=a.seed)
+                                 max_epochs=a.max_epochs, max_minutes=a.max_minutes, anneal_minutes=a.anneal_minutes,
+                                 threads=a.threads, seed=a.seed)
         res = train(cfg, a.checkpoint, a.resume, log=log)
         if a.out:
             cmd = "python -m trainer.general " + " ".join(argv if argv is not None else sys.argv[1:])
@@ -471,6 +514,11 @@ def main(argv: list[str] | None = None) -> int:
         if done:
             b = st.best_trial
             log(f"[hpo] best val mse {b.value:.5f} (trial {b.number}): {b.params} {b.user_attrs}")
+        return 0
+    if a.cmd == "quantize":
+        card = quantize(a.src, a.dst)
+        print(f"wrote {a.dst}: chip check {card['chip_check']['accuracy']} (float "
+              f"{card['quantization']['float_chip_check']['accuracy']})")
         return 0
     res = load_checkpoint(a.checkpoint)
     card = export(res, a.out, a.reproduce or f"python -m trainer.general export {a.checkpoint} {a.out}",

@@ -75,14 +75,20 @@ class _Reader(CalibrationDataReader):
 
 
 def quantize_file(src: str | Path, dst: str | Path, n_calib: int = 512, seed: int = 2024,
-                  per_channel: bool = True) -> Path:
-    """Quantise ``src`` (a float occ-rx CAE) to ``dst``; metadata copied, topology renamed ``<topology>-int8``."""
+                  per_channel: bool = True, windows: np.ndarray | None = None) -> Path:
+    """Quantise ``src`` (a float occ-rx CAE) to ``dst``; metadata copied, topology renamed ``<topology>-int8``.
+
+    ``windows``: the calibration inputs, for a model whose input is not one exposure's windows (the
+    scene-general CAE, ``trainer.general``); default: :func:`calibration_windows` of its exposure.
+    """
     src, dst = Path(src), Path(dst)
     info = read_info(src)
     if info.topology == "mlp" or info.topology.endswith("-int8"):
         raise ValueError(f"{src}: only float CAE models are quantised here (topology {info.topology})")
-    windows = calibration_windows(info.exposure_us, n_calib, info.train_snr_db or (0.0, 40.0), seed,
-                                  info.row_period_us, info.symbol_us)
+    if windows is None:
+        windows = calibration_windows(info.exposure_us, n_calib, info.train_snr_db or (0.0, 40.0), seed,
+                                      info.row_period_us, info.symbol_us)
+    n_calib = len(windows)
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)

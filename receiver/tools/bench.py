@@ -134,7 +134,7 @@ def _macs_for(model_path: Path | None, topology: str | None, windows: float | No
     try:
         if topology == "mlp":
             return count_macs(model_path, (1, 1, int(rows or 1))).total
-        planes = 2 if topology == "cae-general" else 1  # the general CAE's second plane: log10(ESR)
+        planes = 2 if topology.startswith("cae-general") else 1  # the general CAE's second plane: log10(ESR)
         per_window = count_macs(model_path, (1, planes, *WINDOW)).total
         return int(round(per_window * (windows or 0)))
     except Exception as e:  # a count is a nicety: never let it stop a benchmark
@@ -168,7 +168,7 @@ class _Row:
         if r.lit:
             n = r.lit[1] - r.lit[0]
             self.rows.append(n)
-            if model_topology(self.equalizer) == "cae-general":  # windows over the resampled rows
+            if (model_topology(self.equalizer) or "").startswith("cae-general"):  # windows over resampled rows
                 from receiver.frontend.resample import CANONICAL_ROWS_PER_CHIP, canonical_length, ratio_for
 
                 n = canonical_length(n, ratio_for(self.dec.scene.link.rows_per_chip, CANONICAL_ROWS_PER_CHIP))

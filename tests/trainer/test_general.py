@@ -120,6 +120,12 @@ def test_training_stops_when_the_validation_curve_is_flat(tmp_path):
     assert res.stopped.startswith("converged") and len(res.history) < 50
 
 
+def test_annealing_halves_the_rate_every_epoch_at_the_end_of_the_budget(tmp_path):
+    res = general.train(_tiny_cfg(max_epochs=3, max_minutes=10.0, anneal_minutes=10.0, plateau=100, min_lr=1e-5),
+                        tmp_path / "a.pt", log=lambda s: None)
+    assert [h["lr"] for h in res.history] == [2e-3, 1e-3, 5e-4]
+
+
 def test_search_is_resumable_in_sqlite(tmp_path):
     optuna = pytest.importorskip("optuna")
     url = f"sqlite:///{tmp_path / 'hpo.db'}"

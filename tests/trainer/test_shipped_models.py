@@ -53,11 +53,12 @@ def test_shipped_model_decides_chips_at_high_snr(name):
     assert acc["accuracy"] >= 0.999, f"{name}: {acc['errors']} chip errors in {acc['chips']} chips"
 
 
-def test_the_scene_general_model_is_shipped_with_its_card():
-    assert GENERAL == ["cae-general"]
-    m = models.load_onnx(MODELS / "cae-general.onnx")
-    card = json.loads((MODELS / "cae-general.json").read_text())
-    assert m.info.topology == card["topology"] == "cae-general"
+@pytest.mark.parametrize("name", GENERAL)
+def test_the_scene_general_model_is_shipped_with_its_card(name):
+    assert "cae-general" in GENERAL and set(GENERAL) <= {"cae-general", "cae-general-int8"}
+    m = models.load_onnx(MODELS / f"{name}.onnx")
+    card = json.loads((MODELS / f"{name}.json").read_text())
+    assert m.info.topology == card["topology"] == name
     assert m.info.general["validated"]["esr"] == tuple(card["general"]["validated"]["esr"])
     assert m.info.params == card["params"] and m.info.val_loss == pytest.approx(card["val_loss"])
     for key in ("data", "training", "reproduce", "chip_check"):
@@ -69,11 +70,12 @@ def test_the_scene_general_model_is_shipped_with_its_card():
 
 
 @pytest.mark.slow
-def test_the_general_models_chip_check_is_what_its_card_says():
+@pytest.mark.parametrize("name", GENERAL)
+def test_the_general_models_chip_check_is_what_its_card_says(name):
     from trainer import general
 
-    card = json.loads((MODELS / "cae-general.json").read_text())
-    m = models.load_onnx(MODELS / "cae-general.onnx")
+    card = json.loads((MODELS / f"{name}.json").read_text())
+    m = models.load_onnx(MODELS / f"{name}.onnx")
     c = card["chip_check"]
     acc = general.chip_check(m.run, c["esr"], c["rows_per_chip"], c["snr_db"], c["windows"])
     assert acc["chips"] >= 20_000

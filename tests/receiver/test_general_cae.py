@@ -134,7 +134,7 @@ def _ber(ts: float, exposure_us: float, snr_db: float, seed: int, equalizer: str
     return score_packets(truth, got)
 
 
-@pytest.mark.parametrize("ts, exposure_us", [(15.17, 220.0), (29.0, 220.0)])
+@pytest.mark.parametrize("ts, exposure_us", [(15.17, 280.0), (29.0, 200.0)])
 def test_ber_at_an_untrained_exposure_and_a_non_imx219_row_period(ts, exposure_us):
     # neither exposure nor row period is a training point (training draws continuous ranges), and occ-sim
     # frames (sRGB 8-bit, shot noise, fall-off, background) are not the training generator's windows

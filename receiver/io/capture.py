@@ -35,6 +35,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import stat
+import struct
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -54,6 +56,12 @@ FRAME_SUFFIXES = (".png", ".npy")
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"IEND\xaeB`\x82"
 REQUIRED_KEYS = ("width", "height", "row_period_us", "exposure_us", "symbol_us")
+MAX_JSON_BYTES = 64 << 20  # capture.json: 100,000 frames' names and timestamps are about 4 MB
+MAX_SIDE = 16384  # pixels: the largest frame width or height a capture may declare
+MAX_FPS = 10_000.0
+MIN_FPS = 0.01
+MAX_DATA_BITS = 1024  # a packet longer than any sensor's rows can hold is a mistake
+FRAME_OVERHEAD = 1 << 16  # bytes a frame file may hold beyond its pixels (PNG chunks, npy header)
 
 
 class CaptureError(Exception):
@@ -128,6 +136,9 @@ def scene_from_dict(d: dict, path: str | os.PathLike = CAPTURE_JSON) -> SceneInf
             raise CaptureError(path, f"missing required key {key!r}")
     width = _integer(d, "width", path, minimum=1)
     height = _integer(d, "height", path, minimum=1)
+    for key, v in (("width", width), ("height", height)):
+        if v > MAX_SIDE:
+            raise CaptureError(path, f"{key!r} must be at most {MAX_SIDE} pixels, got {v}")
     ts = _number(d, "row_period_us", path, positive=True)
     exp = _number(d, "exposure_us", path, positive=True)
     sym = _number(d, "symbol_us", path, positive=True)
@@ -136,6 +147,8 @@ def scene_from_dict(d: dict, path: str | os.PathLike = CAPTURE_JSON) -> SceneInf
     except LinkError as e:
         raise CaptureError(path, f"invalid link parameters: {e}") from None
     fps = _number(d, "fps", path, 30.0, positive=True)
+    if not MIN_FPS <= fps <= MAX_FPS:
+        raise CaptureError(path, f"'fps' must be from {MIN_FPS:g} to {MAX_FPS:g}, got {fps!r}")
     black = _number(d, "black_level", path, 0.0, nonneg=True)
     bit_depth = _integer(d, "bit_depth", path, 8, minimum=1)
     if bit_depth > 16:
@@ -143,14 +156,23 @@ def scene_from_dict(d: dict, path: str | os.PathLike = CAPTURE_JSON) -> SceneInf
     channel = d.get("channel", "green")
     if channel not in CHANNELS:
         raise CaptureError(path, f"unknown channel {channel!r} (expected one of {', '.join(CHANNELS)})")
+    if black >= 2 ** bit_depth:
+        raise CaptureError(path, f"'black_level' {black:g} is not below the full scale 2**bit_depth = {2 ** bit_depth}")
     crop_x = _integer(d, "crop_x", path, 0)
     crop_y = _integer(d, "crop_y", path, 0)
+    for key, v in (("crop_x", crop_x), ("crop_y", crop_y)):
+        if v > 4 * MAX_SIDE:
+            raise CaptureError(path, f"{key!r} must be at most {4 * MAX_SIDE}, got {v}")
     framing = Framing()
     if "framing" in d:
         try:
             framing = Framing.from_dict(d["framing"])
-        except (FramingError, TypeError) as e:
+        except (FramingError, TypeError, ValueError) as e:
             raise CaptureError(path, f"invalid 'framing': {e}") from None
+        if framing.data_bits > MAX_DATA_BITS or len(framing.header) > 64 or len(framing.trailer) > 64:
+            raise CaptureError(path, f"invalid 'framing': at most {MAX_DATA_BITS} data bits and 64 header or "
+                                     f"trailer bits, got {framing.data_bits}, {len(framing.header)} and "
+                                     f"{len(framing.trailer)}")
     return SceneInfo(link=link, width=width, height=height, fps=fps, gamma=_gamma(d, path),
                      black_level=black, bit_depth=bit_depth, channel=channel, crop_x=crop_x,
                      crop_y=crop_y, framing=framing)
@@ -174,17 +196,49 @@ def scene_to_dict(scene: SceneInfo) -> dict:
     }
 
 
-def _load_json(path: Path) -> Any:
+def regular_file(path: Path, max_bytes: int, inside: Path | None = None) -> int:
+    """Check that ``path`` is a regular file (symlinks resolved) of at most ``max_bytes`` bytes and,
+    with ``inside``, that it resolves to a place inside that directory; returns its size.
+
+    Checked before the file is opened, so a FIFO never blocks and /dev/zero is never read.
+    """
+    try:
+        real = path.resolve(strict=True)
+    except FileNotFoundError:
+        raise CaptureError(path, "file not found") from None
+    except (OSError, RuntimeError) as e:  # a symlink loop
+        raise CaptureError(path, f"cannot resolve the path: {e}") from None
+    if inside is not None:
+        root = inside.resolve()
+        if real != root and root not in real.parents:
+            raise CaptureError(path, f"resolves to {real}, outside the capture directory {root}")
+    try:
+        st = os.stat(real)
+    except OSError as e:
+        raise CaptureError(path, f"cannot read: {e.strerror or e}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise CaptureError(path, "not a regular file (a FIFO, device or directory is never read)")
+    if st.st_size > max_bytes:
+        raise CaptureError(path, f"{st.st_size} bytes, more than the {max_bytes} a file of this capture may hold")
+    return st.st_size
+
+
+def _load_json(path: Path, inside: Path | None = None) -> Any:
+    regular_file(path, MAX_JSON_BYTES, inside)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise CaptureError(path, "file not found") from None
     except (OSError, UnicodeDecodeError) as e:
         raise CaptureError(path, f"cannot read: {e}") from None
+    except MemoryError:
+        raise CaptureError(path, "out of memory reading the file") from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
         raise CaptureError(path, f"invalid JSON: {e}") from None
+    except RecursionError:
+        raise CaptureError(path, "invalid JSON: nested too deeply") from None
 
 
 def read_capture_json(path: str | os.PathLike) -> tuple[SceneInfo, dict]:
@@ -192,20 +246,42 @@ def read_capture_json(path: str | os.PathLike) -> tuple[SceneInfo, dict]:
     path = Path(path)
     if path.is_dir():
         path = path / CAPTURE_JSON
-    if not path.exists():
+    if not path.exists() and not path.is_symlink():
         raise CaptureError(path, "missing capture.json (every capture directory needs one, SPEC section 2)")
-    raw = _load_json(path)
+    raw = _load_json(path, inside=path.parent)
     return scene_from_dict(raw, path), raw
 
 
 # --------------------------------------------------------------------------- frame files
-def _read_png(path: Path) -> np.ndarray:
+FRAME_DTYPES = (np.uint8, np.uint16, np.float32)
+
+
+def _frame_byte_cap(expect: SceneInfo | None) -> int:
+    """The most bytes a frame file may hold: its pixels at the widest type (float32 RGB) and some."""
+    w, h = (expect.width, expect.height) if expect is not None else (MAX_SIDE, MAX_SIDE)
+    return int(w * h * 3 * 4 * 1.1) + FRAME_OVERHEAD
+
+
+def _check_declared_size(path: Path, w: int, h: int, expect: SceneInfo | None) -> None:
+    """A frame's size from its header, before any pixel is decoded (no decompression bomb)."""
+    if expect is not None and (w, h) != (expect.width, expect.height):
+        raise CaptureError(path, f"wrong size {w}x{h}: capture.json says width={expect.width}, "
+                                 f"height={expect.height}")
+    if not (1 <= w <= MAX_SIDE and 1 <= h <= MAX_SIDE):
+        raise CaptureError(path, f"declares {w}x{h} pixels; at most {MAX_SIDE} per side are read")
+
+
+def _read_png(path: Path, expect: SceneInfo | None = None) -> np.ndarray:
     try:
         data = path.read_bytes()
     except OSError as e:
         raise CaptureError(path, f"cannot read frame: {e}") from None
     if not data.startswith(_PNG_SIGNATURE):
         raise CaptureError(path, "not a PNG file (bad signature)")
+    if len(data) < 33 or data[12:16] != b"IHDR":
+        raise CaptureError(path, "not a PNG file (no IHDR chunk first)")
+    w, h = struct.unpack(">II", data[16:24])
+    _check_declared_size(path, w, h, expect)
     if _PNG_IEND not in data[-32:]:
         raise CaptureError(path, "truncated PNG (no IEND chunk at the end)")
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
@@ -223,7 +299,31 @@ def _read_png(path: Path) -> np.ndarray:
     return img
 
 
-def _read_npy(path: Path) -> np.ndarray:
+def _npy_header(path: Path, size: int, expect: SceneInfo | None) -> None:
+    """Check an NPY file's header (shape, dtype, and that the file holds exactly that many bytes)."""
+    fmt = np.lib.format
+    try:
+        with open(path, "rb") as f:
+            version = fmt.read_magic(f)
+            if version == (1, 0):
+                shape, _, dtype = fmt.read_array_header_1_0(f)
+            else:
+                shape, _, dtype = fmt.read_array_header_2_0(f)
+            offset = f.tell()
+    except (ValueError, OSError, EOFError, SyntaxError) as e:
+        raise CaptureError(path, f"unreadable or truncated NPY: {e}") from None
+    if dtype.hasobject or dtype not in FRAME_DTYPES:
+        raise CaptureError(path, f"wrong dtype {dtype}: frames must be uint8, uint16 or float32")
+    if not (len(shape) == 2 or (len(shape) == 3 and shape[2] in (1, 3))):
+        raise CaptureError(path, f"wrong frame shape {shape}: expected H x W or H x W x 3 (RGB)")
+    _check_declared_size(path, int(shape[1]), int(shape[0]), expect)
+    need = offset + int(np.prod(shape)) * dtype.itemsize
+    if size != need:
+        raise CaptureError(path, f"unreadable or truncated NPY: {size} bytes, the header ({shape}, {dtype}) needs {need}")
+
+
+def _read_npy(path: Path, size: int, expect: SceneInfo | None = None) -> np.ndarray:
+    _npy_header(path, size, expect)
     try:
         img = np.load(path, allow_pickle=False)
     except FileNotFoundError:
@@ -235,27 +335,31 @@ def _read_npy(path: Path) -> np.ndarray:
     return img
 
 
-def load_frame_file(path: str | os.PathLike) -> np.ndarray:
+def load_frame_file(path: str | os.PathLike[str], expect: SceneInfo | None = None,
+                    inside: str | os.PathLike[str] | None = None) -> np.ndarray:
     """Load one frame file: PNG (8/16-bit, gray or colour in RGB order) or NPY, validated.
 
-    Returns ``H x W`` or ``H x W x 3`` (RGB) in uint8, uint16 or float32; float frames never
-    hold NaN or inf.
+    ``expect``: the scene the frame must match; its width and height are checked from the file's
+    header before any pixel is decoded.  ``inside``: the directory the file must resolve into.
+    Only regular files of a plausible size are opened.  Returns ``H x W`` or ``H x W x 3`` (RGB)
+    in uint8, uint16 or float32; float frames never hold NaN or inf.
     """
     path = Path(path)
-    if not path.exists():
-        raise CaptureError(path, "frame file not found")
     suffix = path.suffix.lower()
-    if suffix == ".png":
-        img = _read_png(path)
-    elif suffix == ".npy":
-        img = _read_npy(path)
-    else:
+    if suffix not in FRAME_SUFFIXES:
         raise CaptureError(path, f"unsupported frame file type {suffix!r} (expected .png or .npy)")
+    if not path.exists() and not path.is_symlink():
+        raise CaptureError(path, "frame file not found")
+    size = regular_file(path, _frame_byte_cap(expect), None if inside is None else Path(inside))
+    try:
+        img = _read_png(path, expect) if suffix == ".png" else _read_npy(path, size, expect)
+    except MemoryError:
+        raise CaptureError(path, "out of memory decoding the frame; skipped") from None
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
     if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
         raise CaptureError(path, f"wrong frame shape {img.shape}: expected H x W or H x W x 3 (RGB)")
-    if img.dtype not in (np.uint8, np.uint16, np.float32):
+    if img.dtype not in FRAME_DTYPES:
         raise CaptureError(path, f"wrong dtype {img.dtype}: frames must be uint8, uint16 or float32")
     if img.dtype == np.float32 and not np.isfinite(img).all():
         bad = int(np.size(img) - np.count_nonzero(np.isfinite(img)))
@@ -291,9 +395,9 @@ class Capture:
         self.timestamps_ns: list[int] | None = self._timestamps(json_path)
 
     def _frame_names(self, json_path: Path) -> list[str]:
-        if "frames" not in self.raw:
+        if "frames" not in self.raw:  # every frame-named entry: what is not a regular file is reported per frame
             return sorted(p.name for p in self.directory.iterdir()
-                          if p.is_file() and p.suffix.lower() in FRAME_SUFFIXES)
+                          if p.suffix.lower() in FRAME_SUFFIXES and (p.is_symlink() or not p.is_dir()))
         names = self.raw["frames"]
         if not isinstance(names, list):
             raise CaptureError(json_path, f"'frames' must be a list of file names, got {type(names).__name__}")
@@ -310,8 +414,9 @@ class Capture:
         if "timestamps_ns" not in self.raw or self.raw["timestamps_ns"] is None:
             return None
         ts = self.raw["timestamps_ns"]
-        if not isinstance(ts, list) or any(isinstance(t, bool) or not isinstance(t, int) for t in ts):
-            raise CaptureError(json_path, "'timestamps_ns' must be a list of integers")
+        if not isinstance(ts, list) or any(isinstance(t, bool) or not isinstance(t, int) or not 0 <= t < 2 ** 63
+                                           for t in ts):
+            raise CaptureError(json_path, "'timestamps_ns' must be a list of integers from 0 to 2**63 - 1")
         if len(ts) != len(self.frame_names):
             raise CaptureError(json_path, f"wrong number of timestamps: {len(ts)} 'timestamps_ns' for "
                                           f"{len(self.frame_names)} frames")
@@ -329,9 +434,9 @@ class Capture:
         """Frame ``i``; raises :class:`CaptureError` naming the file for a bad one."""
         name = self.frame_names[i]
         path = self.directory / name
-        if not path.exists():
+        if not path.exists() and not path.is_symlink():
             raise CaptureError(path, "frame listed in capture.json but missing")
-        img = load_frame_file(path)
+        img = load_frame_file(path, expect=self.scene, inside=self.directory)
         check_frame(img, self.scene, path)
         return Frame(image=img, index=i, timestamp_ns=self.timestamp_ns(i),
                      exposure_us=self.scene.link.exposure_us, source=str(path))
@@ -354,9 +459,32 @@ def open_capture(directory: str | os.PathLike) -> Capture:
 
 # --------------------------------------------------------------------------- writer
 def _write_json_atomic(path: Path, obj: Any) -> None:
+    """Write, fsync, then rename over ``path``: after a crash or power loss the old or the new
+    file is there, whole, never a half-written one."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n", encoding="utf-8")
+    data = (json.dumps(obj, indent=1) + "\n").encode("utf-8")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+    except BaseException:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
     os.replace(tmp, path)
+    try:
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dir_fd)  # the rename itself
+    except OSError:
+        pass
+    finally:
+        os.close(dir_fd)
 
 
 class CaptureWriter:

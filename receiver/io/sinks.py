@@ -4,18 +4,26 @@ Every sink has ``publish(packet)`` (never blocks the decoder for long), ``close(
 and ``info()``.  :class:`SerialSink` writes from its own thread: packets wait in a
 bounded queue while the port is missing, the port is reopened with back-off, nothing
 is lost within the queue's capacity, and every packet dropped beyond it is counted.
+
+The serial writer counts the bytes the port really took (non-blocking writes, their return
+values), so a packet is sent once: pyserial's own write timeout fires even after the last byte
+went out, and a packet re-sent after it would arrive twice.  A packet cut short by a failed
+write is sent again whole, after a marker that makes the consumer drop the partial one: a
+newline for JSON lines, ``FESC`` before the next ``FEND`` for KISS (an invalid escape).
 """
 
 from __future__ import annotations
 
 import logging
+import select
 import sys
 import threading
 import time
 from collections import deque
-from typing import Callable, Protocol, TextIO
+from typing import Any, Callable, Protocol, TextIO
 
 from receiver.io import kiss
+from receiver.types import Packet
 
 log = logging.getLogger("occ-rx.sinks")
 
@@ -26,12 +34,25 @@ class SinkError(RuntimeError):
     pass
 
 
-def packet_line(packet) -> str:
+#: what ends a partial packet on the wire, per format, so the consumer drops it
+RESYNC = {"jsonl": b"\n", "kiss": bytes((kiss.FESC,))}
+
+
+class WriteFailed(Exception):
+    """A write to the port failed after ``written`` bytes of the packet went out."""
+
+    def __init__(self, written: int, error: BaseException | str) -> None:
+        super().__init__(str(error))
+        self.written = written
+        self.error = error
+
+
+def packet_line(packet: Packet) -> str:
     """The SPEC section 3 JSON line of a packet (``\\n``-terminated)."""
     return packet.to_json_line()
 
 
-def encode_packet(packet, fmt: str) -> bytes:
+def encode_packet(packet: Packet, fmt: str) -> bytes:
     """The bytes a packet becomes on a serial port.
 
     ``jsonl``: the JSON line, UTF-8.  ``kiss``: one KISS data frame (port 0) whose payload
@@ -47,7 +68,7 @@ def encode_packet(packet, fmt: str) -> bytes:
 class Sink(Protocol):
     name: str
 
-    def publish(self, packet) -> None: ...
+    def publish(self, packet: Packet) -> None: ...
 
     def close(self, timeout: float = 5.0) -> None: ...
 
@@ -64,7 +85,7 @@ class StdoutSink:
         self.written = 0
         self.broken = False
 
-    def publish(self, packet) -> None:
+    def publish(self, packet: Packet) -> None:
         if self.broken:
             return
         try:
@@ -86,10 +107,51 @@ class StdoutSink:
         return f"stdout {self.written}"
 
 
-def _default_opener(port: str, baudrate: int, write_timeout: float):
+def _default_opener(port: str, baudrate: int) -> Any:
     import serial  # pyserial
 
-    return serial.serial_for_url(port, baudrate=baudrate, write_timeout=write_timeout, timeout=0)
+    # write_timeout=0: non-blocking writes that return the bytes taken; the sink waits and times out itself
+    return serial.serial_for_url(port, baudrate=baudrate, write_timeout=0, timeout=0)
+
+
+def write_counted(port: Any, data: bytes, timeout: float, give_up: Callable[[], bool] = lambda: False) -> None:
+    """Write all of ``data`` to ``port``, counting the bytes each write really took.
+
+    Waits for the port to take more (``select`` on its file descriptor where it has one) and
+    raises :class:`WriteFailed` with the bytes written so far when no byte goes out for
+    ``timeout`` seconds, when the port fails, or when ``give_up()`` says so.
+    """
+    fileno = getattr(port, "fileno", None)
+    try:
+        fd = fileno() if callable(fileno) else None
+    except Exception:  # pyserial URL handlers without a descriptor raise here
+        fd = None
+    done, n = 0, len(data)
+    stalled_since = time.monotonic()
+    while done < n:
+        if give_up():
+            raise WriteFailed(done, "stopping: flush time is up")
+        if fd is not None:
+            try:
+                ready = select.select([], [fd], [], 0.05)[1]
+            except (OSError, ValueError) as e:
+                raise WriteFailed(done, e) from None
+            if not ready:
+                if time.monotonic() - stalled_since > timeout:
+                    raise WriteFailed(done, f"write timeout: no byte taken for {timeout:g} s")
+                continue
+        try:
+            k = port.write(data[done:])
+        except Exception as e:  # SerialException, OSError
+            raise WriteFailed(done, e) from None
+        k = n - done if k is None else int(k)
+        if k > 0:
+            done += k
+            stalled_since = time.monotonic()
+        elif time.monotonic() - stalled_since > timeout:
+            raise WriteFailed(done, f"write timeout: no byte taken for {timeout:g} s")
+        elif fd is None:
+            time.sleep(0.01)
 
 
 class SerialSink:
@@ -101,16 +163,17 @@ class SerialSink:
         fmt: ``"jsonl"`` or ``"kiss"`` (see :func:`encode_packet`).
         capacity: packets that may wait (the one being written included); beyond it the
             oldest waiting packet is dropped and counted in :attr:`dropped`.
-        write_timeout: seconds a write may take before the port counts as failed.
+        write_timeout: seconds the port may take no byte before it counts as failed.
         backoff_initial, backoff_max: reopen delays, doubling from the first to the second.
-        opener: ``opener() -> serial-like`` with ``write``/``close`` (default: pyserial).
+        opener: ``opener() -> serial-like`` with ``write`` (returning the bytes taken) and ``close``,
+            optionally ``fileno`` (default: pyserial, non-blocking).
     """
 
     name = "serial"
 
     def __init__(self, port: str, baudrate: int = 115200, fmt: str = "jsonl", capacity: int = 1024,
                  write_timeout: float = 2.0, backoff_initial: float = 0.5, backoff_max: float = 10.0,
-                 opener: Callable[[], object] | None = None) -> None:
+                 opener: Callable[[], Any] | None = None) -> None:
         if fmt not in SERIAL_FORMATS:
             raise SinkError(f"unknown serial format {fmt!r} (choose from {', '.join(SERIAL_FORMATS)})")
         if capacity < 1:
@@ -120,15 +183,17 @@ class SerialSink:
         self.capacity = int(capacity)
         self.backoff_initial = float(backoff_initial)
         self.backoff_max = float(backoff_max)
-        self._opener = opener or (lambda: _default_opener(port, baudrate, write_timeout))
+        self.write_timeout = float(write_timeout)
+        self._opener = opener or (lambda: _default_opener(port, baudrate))
         self._queue: deque[bytes] = deque()
         self._inflight: bytes | None = None
         self._cond = threading.Condition()
         self._closing = False
         self._deadline = float("inf")
-        self._port = None
-        self._need_separator = False
+        self._port: Any = None
+        self._resync = False  # the last failed write left part of a packet on the wire
         self.sent = 0
+        self.partial_writes = 0  # packets cut short by a failed write (and sent again whole)
         self.dropped = 0
         self.lost_at_exit = 0
         self.reconnects = 0
@@ -144,7 +209,7 @@ class SerialSink:
         with self._cond:
             return len(self._queue) + (self._inflight is not None)
 
-    def publish(self, packet) -> None:
+    def publish(self, packet: Packet) -> None:
         self.publish_bytes(encode_packet(packet, self.fmt))
 
     def publish_bytes(self, data: bytes) -> None:
@@ -186,7 +251,7 @@ class SerialSink:
         self._port = None
         self.connected = False
 
-    def _went_down(self, what: str, err: Exception) -> None:
+    def _went_down(self, what: str, err: BaseException | str) -> None:
         self.failures += 1
         if self._down_since is None:
             self._down_since = time.monotonic()
@@ -220,16 +285,18 @@ class SerialSink:
                     self._sleep(backoff)
                     backoff = min(backoff * 2, self.backoff_max)
                     continue
+            give_up = lambda: self._closing and time.monotonic() >= self._deadline  # noqa: E731
             try:
-                if self._need_separator:
-                    # a failed write may have left half a line on the wire: end it first
-                    self._port.write(b"\n")
-                    self._need_separator = False
-                self._port.write(data)
-            except Exception as e:  # SerialException, SerialTimeoutException, OSError
+                if self._resync:
+                    write_counted(self._port, RESYNC[self.fmt], self.write_timeout, give_up)
+                    self._resync = False
+                write_counted(self._port, data, self.write_timeout, give_up)
+            except WriteFailed as e:
+                if e.written:  # part of this packet is on the wire: the consumer must be told to drop it
+                    self._resync = True
+                    self.partial_writes += 1
                 self._close_port()
-                self._need_separator = self.fmt == "jsonl"
-                self._went_down("write", e)
+                self._went_down("write", e.error)
                 self._sleep(backoff)
                 backoff = min(backoff * 2, self.backoff_max)
                 continue
@@ -259,4 +326,5 @@ class SerialSink:
     def info(self) -> str:
         state = "up" if self.connected else "down"
         return (f"serial {state} sent {self.sent} queued {self.pending} dropped {self.dropped}"
+                + (f" lost at exit {self.lost_at_exit}" if self.lost_at_exit else "")
                 + (f" reconnects {self.reconnects}" if self.reconnects else ""))

@@ -131,7 +131,8 @@ OPTIONS: tuple[Option, ...] = (
            "frames carrying the packet's data bytes", OUTPUT, choices=("jsonl", "kiss")),
     Option("serial-queue", int, 1024, "packets that may wait while the port is gone; beyond, the oldest "
            "are dropped and counted", OUTPUT, metavar="N", range=(1, 1000000)),
-    Option("serial-write-timeout", float, 2.0, "seconds a serial write may take", OUTPUT, metavar="S",
+    Option("serial-write-timeout", float, 2.0, "seconds the port may take no byte before it counts as failed "
+           "(then it is reopened)", OUTPUT, metavar="S",
            range=(0.01, 3600)),
     Option("stdout", bool, None, "also write JSON lines to standard output (default: only when no "
            "serial port is set)", OUTPUT),

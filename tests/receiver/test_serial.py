@@ -106,8 +106,8 @@ def test_port_vanishes_and_comes_back(modem, consumer):
         time.sleep(0.3)  # several reopen attempts fail meanwhile
         assert sink.dropped == 0 and sink.pending == capacity
         modem.replug()
-        # after a failed write a newline ends any half-written line before the queue is sent
-        want = b"\n" + b"".join(lines[3:3 + capacity])
+        # the failed write took no byte (the port was gone): no separator, each packet exactly once
+        want = b"".join(lines[3:3 + capacity])
         assert read_exactly(consumer, len(want)) == want
         _wait(lambda: sink.pending == 0)
         assert sink.reconnects == 1
@@ -123,7 +123,7 @@ def test_port_vanishes_and_comes_back(modem, consumer):
         assert sink.dropped == extra
         modem.replug()
         kept = [first] + list(range(first + extra + 1, first + capacity + extra))  # in flight + newest
-        want = b"\n" + b"".join(lines[i] for i in kept)
+        want = b"".join(lines[i] for i in kept)
         assert read_exactly(consumer, len(want)) == want
         _wait(lambda: sink.pending == 0)
         assert sink.sent == 3 + capacity + capacity and sink.dropped == extra
@@ -132,3 +132,110 @@ def test_port_vanishes_and_comes_back(modem, consumer):
     assert sink.lost_at_exit == 0
     time.sleep(0.1)
     assert consumer.read(4096) == b""
+
+
+class StalledReader:
+    """A real pty whose reader stops reading for a while (a consumer that hangs), then drains it."""
+
+    def __init__(self) -> None:
+        import os
+
+        self.master, self.slave = os.openpty()  # the slave stays open here too, like a null modem's
+        self.port = os.ttyname(self.slave)
+
+    def drain(self, quiet: float = 1.0, timeout: float = 30.0) -> bytes:
+        import os
+        import select
+
+        buf = bytearray()
+        end = time.monotonic() + timeout
+        last = time.monotonic()
+        while time.monotonic() < end and time.monotonic() - last < quiet:
+            if select.select([self.master], [], [], 0.05)[0]:
+                buf += os.read(self.master, 65536)
+                last = time.monotonic()
+        return bytes(buf)
+
+    def close(self) -> None:
+        import os
+
+        os.close(self.master)
+        os.close(self.slave)
+
+
+@pytest.mark.parametrize("fmt", ["jsonl", "kiss"])
+def test_stalled_reader_gets_every_packet_once(fmt):
+    """The consumer stops reading for 3 s while 600 packets (more than the pty's buffer) are queued:
+    writes time out, some in the middle of a packet.  Every packet arrives exactly once, whole; each
+    partial one is marked so the consumer drops it (newline / FESC before FEND)."""
+    n = 600 if fmt == "jsonl" else 20000  # about 90 kB and 120 kB: more than the pty holds
+    reader = StalledReader()
+    sink = SerialSink(reader.port, fmt=fmt, capacity=n, write_timeout=0.3, backoff_initial=0.05,
+                      backoff_max=0.2)
+    try:
+        for i in range(n):
+            sink.publish(_packet(i % 4096))
+        time.sleep(3.0)  # stalled: the pty's buffer fills, writes time out, the port is reopened
+        assert sink.failures >= 1 and sink.sent < n
+        data = reader.drain()
+        _wait(lambda: sink.pending == 0)
+        data += reader.drain(quiet=0.5)
+    finally:
+        sink.close(1.0)
+        reader.close()
+    assert sink.sent == n and sink.dropped == 0 and sink.lost_at_exit == 0
+    if fmt == "jsonl":
+        got, broken = [], 0
+        for line in data.split(b"\n")[:-1]:
+            try:
+                got.append(json.loads(line)["frame"])
+            except ValueError:
+                broken += 1  # a partial line, ended by the marker
+        assert data.endswith(b"\n")
+    else:
+        dec = kiss.KissDecoder()
+        frames = dec.feed(data)
+        got = [int.from_bytes(payload, "big") >> 4 for _, _, payload in frames]
+        broken = dec.errors
+    assert got == [i % 4096 for i in range(n)]  # in order, none twice, none lost
+    assert broken == sink.partial_writes
+    print(f"{fmt}: {sink.failures} write timeouts, {sink.partial_writes} in the middle of a packet")
+
+
+@pytest.mark.parametrize("fmt", ["jsonl", "kiss"])
+def test_a_packet_cut_short_is_marked_and_sent_again_whole(fmt):
+    """A 200 kB packet cannot fit a stalled pty: the timed-out write leaves part of it on the wire.
+    The consumer drops the partial copy (the marker) and receives the packet once, whole, then the next."""
+    reader = StalledReader()
+    sink = SerialSink(reader.port, fmt=fmt, capacity=4, write_timeout=0.3, backoff_initial=0.05, backoff_max=0.1)
+    big_payload = bytes(range(256)) * 800  # 204,800 bytes, FEND and FESC among them
+    if fmt == "jsonl":
+        big = b'{"blob": "' + b"a" * 200_000 + b'"}\n'
+        small = _packet(7).to_json_line().encode()
+    else:
+        big = kiss.encode(big_payload)
+        small = kiss.encode(b"\x07")
+    try:
+        sink.publish_bytes(big)
+        sink.publish_bytes(small)
+        _wait(lambda: sink.partial_writes >= 1)  # the first write timed out in the middle of the packet
+        time.sleep(1.0)  # more attempts time out meanwhile, taking no byte (the pty is full)
+        assert sink.failures >= 2 and sink.sent == 0
+        data = reader.drain(quiet=1.0)
+        _wait(lambda: sink.pending == 0)
+        data += reader.drain(quiet=0.5)
+    finally:
+        sink.close(1.0)
+        reader.close()
+    assert sink.sent == 2 and sink.dropped == 0
+    if fmt == "jsonl":
+        lines = data.split(b"\n")
+        assert lines[-1] == b""
+        whole = [l + b"\n" for l in lines[:-1] if l.endswith(b'"}') or l == small[:-1]]
+        assert whole == [big, small]
+        assert len(lines) - 1 == 2 + sink.partial_writes  # each partial copy ended by its own newline
+    else:
+        dec = kiss.KissDecoder()
+        frames = dec.feed(data)
+        assert [payload for _, _, payload in frames] == [big_payload, b"\x07"]
+        assert dec.errors == sink.partial_writes  # each partial frame fails its escape check: dropped

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Callable
 
-from receiver.io.capture import CaptureError, open_capture
+from receiver.io.capture import Capture, CaptureError, open_capture
 from receiver.types import Frame, SceneInfo
 from receiver.io.cameras.base import BadFrame, Camera, CameraUnavailable, EndOfStream
 
@@ -23,8 +24,11 @@ class ReplayCamera(Camera):
     """
 
     name = "replay"
+    #: the longest wait between two paced frames, in frame periods (1 to 10 s): a gap in the
+    #: timestamps (a recording paused for hours) is logged and skipped, not slept through
+    MAX_GAP_FRAMES = 5.0
 
-    def __init__(self, directory, pace: bool = False,
+    def __init__(self, directory: str | os.PathLike[str], pace: bool = False,
                  adjust: Callable[[SceneInfo], SceneInfo] | None = None) -> None:
         super().__init__()
         self.directory = directory
@@ -32,10 +36,12 @@ class ReplayCamera(Camera):
         self.live = self.pace
         self.adjust = adjust
         self._exposure_override: float | None = None
-        self._capture = None
+        self._capture: Capture | None = None
         self._scene: SceneInfo | None = None
+        self._first = 0  # where start() begins (skip_to)
         self._next = 0
         self._t0: float | None = None
+        self.gaps = 0  # timestamp gaps not slept through
 
     @property
     def scene(self) -> SceneInfo:
@@ -53,10 +59,16 @@ class ReplayCamera(Camera):
         self._scene = scene
         ex = scene.link.exposure_us
         self._exposure_override = ex if ex != declared.link.exposure_us else None
-        self._next = 0
+        self._next = min(self._first, len(self._capture))
         self._t0 = None
         if len(self._capture) == 0:
             self.warn(f"{self.directory}: the capture holds no frames")
+
+    def skip_to(self, index: int) -> None:
+        """Begin at frame ``index`` (SIGHUP during a replay resumes there: no packet twice)."""
+        self._first = max(0, int(index))
+        if self._capture is not None:
+            self._next = min(self._first, len(self._capture))
 
     def __len__(self) -> int:
         return len(self._capture) if self._capture is not None else 0
@@ -70,10 +82,17 @@ class ReplayCamera(Camera):
             raise EndOfStream()
         self._next += 1
         if self.pace:
-            t_frame = (cap.timestamp_ns(i) - cap.timestamp_ns(0)) / 1e9
+            t_frame = (cap.timestamp_ns(i) - cap.timestamp_ns(self._first)) / 1e9
             if self._t0 is None:
                 self._t0 = time.monotonic() - t_frame
             delay = self._t0 + t_frame - time.monotonic()
+            longest = min(10.0, max(1.0, self.MAX_GAP_FRAMES / self.scene.fps))
+            if delay > longest:
+                self.gaps += 1
+                self.warn(f"{self.directory}: a {delay:.1f} s gap in the timestamps before frame {i}; "
+                          f"waiting {longest:.1f} s instead")
+                self._t0 -= delay - longest  # later frames keep their spacing after the gap
+                delay = longest
             if delay > 0:
                 time.sleep(delay)
         try:

@@ -58,6 +58,8 @@ class PreprocessResult:
     roi: RoiSignal | None
     col0: int | None = None
     lit: tuple[int, int] | None = None  # frame rows [start, stop)
+    # what went wrong, without the frame's number (whoever logs it says which frame: the daemon
+    # rolls warnings up by kind, so a text must not change from frame to frame for the same kind)
     warnings: list[str] = field(default_factory=list)
     modulated: bool = False
 
@@ -223,21 +225,34 @@ def row_means(pixels: np.ndarray) -> np.ndarray:
     return pixels @ np.full(pixels.shape[1], 1.0 / pixels.shape[1], dtype=pixels.dtype)
 
 
-def repair_outlier_rows(pixels: np.ndarray, k: float = 8.0, level: np.ndarray | None = None) -> np.ndarray:
+def running_median3(x: np.ndarray) -> np.ndarray:
+    """Median of each 3-sample neighbourhood (the ends repeat the edge samples), exact."""
+    p = np.pad(x, 1, mode="edge")
+    a, b, c = p[:-2], p[1:-1], p[2:]
+    return np.maximum(np.minimum(a, b), np.minimum(np.maximum(a, b), c))
+
+
+def repair_outlier_rows(pixels: np.ndarray, k: float = 8.0, level: np.ndarray | None = None,
+                        rows_per_chip: float = 5.0) -> np.ndarray:
     """Indices of rows that jump far out of their neighbourhood (hot or dead rows); repaired in place.
 
     ``level``: the rows' means, if already known (their repaired rows are updated too).
+    ``rows_per_chip``: the link's; the shortest run of rows that real signal can make is one chip.
 
-    A 5-row running median keeps the chip steps of the signal (a chip spans about
-    5 rows or more) but not a single-row spike; a row whose mean departs from it by
-    more than ``k`` robust standard deviations is replaced by its neighbours' mean.
+    A running median keeps runs of rows at least half its length plus one and removes shorter
+    spikes: 5 rows wide when a chip spans 3 rows or more, 3 rows wide for chips of 2 to 3 rows
+    (a 2-row chip or gap survives it).  With chips shorter than 2 rows a single row can be real
+    signal, so nothing is repaired.  A row whose mean departs from the median by more than ``k``
+    robust standard deviations is replaced by its neighbours' mean.
     """
+    if rows_per_chip < 2:
+        return np.zeros(0, dtype=int)
     if level is None:
         level = row_means(pixels)
     n = level.size
     if n < 7:
         return np.zeros(0, dtype=int)
-    med = running_median5(level)
+    med = running_median5(level) if rows_per_chip >= 3 else running_median3(level)
     dev = level - med
     # the 90th percentile of |dev|: robust to a few spikes, and not zero where the
     # running median equals most rows (monotone stretches of a smooth signal)
@@ -245,6 +260,18 @@ def repair_outlier_rows(pixels: np.ndarray, k: float = 8.0, level: np.ndarray | 
     bad = np.flatnonzero(np.abs(dev) > k * scale + 0.05 * np.abs(med))
     if bad.size > max(3, n // 50):  # many "outliers": that is the signal, not defects
         return np.zeros(0, dtype=int)
+    if rows_per_chip < 3 and bad.size > 1:
+        # a 3-row median beside a spike can flag the spike's real neighbour (at a chip edge): of
+        # adjacent flagged rows keep the one that departs most
+        mag = np.abs(dev[bad])
+        keep = np.ones(bad.size, dtype=bool)
+        for j in range(1, bad.size):
+            if bad[j] == bad[j - 1] + 1:
+                if mag[j] > mag[j - 1]:
+                    keep[j - 1] = False
+                else:
+                    keep[j] = False
+        bad = bad[keep]
     for r in bad:
         lo, hi = max(0, r - 1), min(n - 1, r + 1)
         neighbours = [i for i in (lo, hi) if i != r and i not in bad]
@@ -392,7 +419,7 @@ class Preprocessor:
         m = cfg.columns
         warnings: list[str] = []
         if w < m or h < 2:
-            return PreprocessResult(None, warnings=[f"frame {frame.index}: {w}x{h} is too small for a {m}-column ROI"])
+            return PreprocessResult(None, warnings=[f"{w}x{h} is too small for a {m}-column ROI"])
 
         # search again every ``redetect_every`` frames; sooner (every 5) while no source is established
         # (a modulated one, or the same columns found twice running), since a source may appear, but
@@ -414,12 +441,12 @@ class Preprocessor:
             finite = np.isfinite(pixels)
             bad_rows = ~finite.all(axis=1)
         if bad_rows.any():
-            warnings.append(f"frame {frame.index}: {int(bad_rows.sum())} rows hold NaN or inf; they are ignored")
+            warnings.append(f"{int(bad_rows.sum())} rows hold NaN or inf; they are ignored")
             pixels = np.where(finite, pixels, 0.0).astype(np.float32)
         level = row_means(pixels)
-        hot = repair_outlier_rows(pixels, level=level)
+        hot = repair_outlier_rows(pixels, level=level, rows_per_chip=link.rows_per_chip)
         if hot.size:
-            warnings.append(f"frame {frame.index}: {hot.size} outlying row(s) repaired (hot or dead rows): {hot[:5].tolist()}")
+            warnings.append(f"{hot.size} outlying row(s) repaired (hot or dead rows): {hot[:5].tolist()}")
         if bad_rows.any():
             avg, n_avg = self._average_level(np.where(bad_rows, np.nan, level), col0)
         else:
@@ -440,7 +467,7 @@ class Preprocessor:
                 lit = None  # the source went dark in this frame
             self._geometry = None
         if lit is None:
-            warnings.append(f"frame {frame.index}: no lit source found in columns {col0}..{col0 + m - 1}")
+            warnings.append(f"no lit source found in columns {col0}..{col0 + m - 1}")
             self._modulated = False
             self._same_found = 0
             return PreprocessResult(None, col0=col0, warnings=warnings)
@@ -452,7 +479,7 @@ class Preprocessor:
         valid = ~bad_rows[a:b]
         sat = np.count_nonzero(roi_pixels >= cfg.saturation_level) / max(roi_pixels.size, 1)
         if sat > 0.01:
-            warnings.append(f"frame {frame.index}: {100 * sat:.0f} % of the source's pixels are saturated")
+            warnings.append(f"{100 * sat:.0f} % of the source's pixels are saturated")
         if not reuse:
             lvl = avg[a:b].astype(np.float64) if n_avg >= 4 else level[a:b].astype(np.float64)
             known = np.isfinite(lvl) & valid

@@ -69,7 +69,7 @@ def start_with_backoff(camera: Camera, stop: threading.Event, stats: Stats, back
                 waiting.set()
             if first:
                 log.warning("camera %s does not start (%s: %s); waiting for it, retrying with back-off up to "
-                            "%.0f s", camera.name, type(e).__name__, e, backoff[1])
+                            "%g s", camera.name, type(e).__name__, e, backoff[1])
                 first = False
             else:
                 limiter.warn(f"camera {camera.name} still does not start ({type(e).__name__}: {e}); "

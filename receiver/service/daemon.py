@@ -283,8 +283,8 @@ class Daemon:
                 camera.stop()
             if recorder is not None:
                 recorder.close()
-        if exit_code is None and s.replay and next_index is not None:
-            self._resume = (s.replay, next_index)
+        if exit_code in (None, _RESTART) and s.replay and next_index is not None:
+            self._resume = (s.replay, next_index)  # the next session goes on there: no packet twice
         return exit_code
 
     def _unstick(self, capture: CaptureThread) -> int:
@@ -336,6 +336,9 @@ class Daemon:
             log.error("%s", e)
             code = EXIT_CONFIG
         finally:
+            rolled = self.warnings.roll_up()
+            if rolled:
+                log.warning("%s", rolled)
             self.notifier.stopping()
             self.outputs.close(self.settings.flush_timeout)
             self.notifier.close()

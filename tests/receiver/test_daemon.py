@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import serial
 
-from daemon_support import NullModem, make_capture, read_exactly
+from daemon_support import NullModem, SlowDecoder, make_capture, read_exactly, tiny_capture
 from receiver.io.cameras.v4l2 import V4l2Camera
 from receiver.io.capture import CaptureWriter
 from receiver.service.cli import main
@@ -24,29 +24,6 @@ from receiver.service.config import resolve
 from receiver.service.daemon import Daemon, default_camera_factory
 from receiver.pipeline import FrameResult
 from receiver.types import Frame, Packet, SceneInfo
-
-
-class SlowDecoder:
-    """A decoder STAND-IN for plumbing tests: takes ``delay`` seconds, one packet per frame."""
-
-    def __init__(self, delay: float = 0.0, on_frame=None):
-        self.delay, self.on_frame, self.seen = delay, on_frame, []
-
-    def decode(self, frame: Frame) -> FrameResult:
-        time.sleep(self.delay)
-        self.seen.append(frame.index)
-        if self.on_frame:
-            self.on_frame(frame)
-        p = Packet(frame=frame.index, row=0, data_bits="1" * 8, data_hex="ff", timestamp_ns=frame.timestamp_ns)
-        return FrameResult(packets=[p], candidates=2, rejected=1, timings_ms={"fake": 1.0})
-
-
-def tiny_capture(directory: Path, n: int, fps: float) -> Path:
-    scene = SceneInfo(width=8, height=6, channel="gray", fps=fps)
-    with CaptureWriter(directory, scene, fmt="npy") as w:
-        for i in range(n):
-            w.write(Frame(image=np.full((6, 8), i, np.uint8), index=i, timestamp_ns=int(i * 1e9 / fps)))
-    return directory
 
 
 def test_frames_the_decoder_cannot_keep_up_with_are_counted(tmp_path):

@@ -104,4 +104,7 @@ class ReplayCamera(Camera):
         return frame
 
     def stop(self) -> None:
+        """Stop; a later start() goes on from the next frame (a camera restart replays nothing twice)."""
+        if self._capture is not None:
+            self._first = self._next
         self._capture = None

@@ -458,6 +458,23 @@ def open_capture(directory: str | os.PathLike) -> Capture:
 
 
 # --------------------------------------------------------------------------- writer
+def _remove_quietly(path: Path) -> None:
+    try:
+        path.unlink()
+    except OSError:
+        pass
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    """Write a whole file, or none: a partial file (full disk) is removed before the error goes up."""
+    try:
+        with open(path, "wb") as f:
+            f.write(data)
+    except OSError:
+        _remove_quietly(path)
+        raise
+
+
 def _write_json_atomic(path: Path, obj: Any) -> None:
     """Write, fsync, then rename over ``path``: after a crash or power loss the old or the new
     file is there, whole, never a half-written one."""
@@ -469,10 +486,7 @@ def _write_json_atomic(path: Path, obj: Any) -> None:
             f.flush()
             os.fsync(f.fileno())
     except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
+        _remove_quietly(tmp)
         raise
     os.replace(tmp, path)
     try:
@@ -526,12 +540,18 @@ class CaptureWriter:
             out = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img
             # fast deflate level + RLE: noisy frames barely compress, and this is 2x faster than level 1
             params = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
-            if not cv2.imwrite(str(path), out, params):
-                raise CaptureError(path, "cv2 failed to write the PNG")
+            ok, png = cv2.imencode(".png", out, params)
+            if not ok:
+                raise CaptureError(path, "cv2 failed to encode the PNG")
+            _write_file(path, png.tobytes())  # an OSError (full disk) says why, unlike cv2.imwrite
         else:
             if img.dtype not in (np.uint8, np.uint16, np.float32):
                 raise CaptureError(path, f"NPY frames must be uint8, uint16 or float32, got {img.dtype}")
-            np.save(path, np.ascontiguousarray(img), allow_pickle=False)
+            try:
+                np.save(path, np.ascontiguousarray(img), allow_pickle=False)
+            except OSError:
+                _remove_quietly(path)
+                raise
         self.frame_names.append(name)
         self.timestamps_ns.append(None if ts is None else int(ts))
         if len(self.frame_names) % self.flush_every == 0:

@@ -219,3 +219,25 @@ class LogLines(logging.Handler):
     def __exit__(self, *exc) -> None:
         self._logger.removeHandler(self)
         self._logger.setLevel(self._old_level)
+
+
+class StalledReader:
+    """A real pty whose reader stops reading for a while (a consumer that hangs), then drains it."""
+
+    def __init__(self) -> None:
+        self.master, self.slave = os.openpty()  # the slave stays open here too, like a null modem's
+        self.port = os.ttyname(self.slave)
+
+    def drain(self, quiet: float = 1.0, timeout: float = 30.0) -> bytes:
+        buf = bytearray()
+        end = time.monotonic() + timeout
+        last = time.monotonic()
+        while time.monotonic() < end and time.monotonic() - last < quiet:
+            if select.select([self.master], [], [], 0.05)[0]:
+                buf += os.read(self.master, 65536)
+                last = time.monotonic()
+        return bytes(buf)
+
+    def close(self) -> None:
+        os.close(self.master)
+        os.close(self.slave)

@@ -13,7 +13,7 @@ import time
 import pytest
 import serial
 
-from daemon_support import NullModem, make_capture, read_exactly, truth_bits
+from daemon_support import NullModem, StalledReader, make_capture, read_exactly, truth_bits
 from receiver.io import kiss
 from receiver.service.cli import main
 from receiver.io.sinks import SerialSink
@@ -132,35 +132,6 @@ def test_port_vanishes_and_comes_back(modem, consumer):
     assert sink.lost_at_exit == 0
     time.sleep(0.1)
     assert consumer.read(4096) == b""
-
-
-class StalledReader:
-    """A real pty whose reader stops reading for a while (a consumer that hangs), then drains it."""
-
-    def __init__(self) -> None:
-        import os
-
-        self.master, self.slave = os.openpty()  # the slave stays open here too, like a null modem's
-        self.port = os.ttyname(self.slave)
-
-    def drain(self, quiet: float = 1.0, timeout: float = 30.0) -> bytes:
-        import os
-        import select
-
-        buf = bytearray()
-        end = time.monotonic() + timeout
-        last = time.monotonic()
-        while time.monotonic() < end and time.monotonic() - last < quiet:
-            if select.select([self.master], [], [], 0.05)[0]:
-                buf += os.read(self.master, 65536)
-                last = time.monotonic()
-        return bytes(buf)
-
-    def close(self) -> None:
-        import os
-
-        os.close(self.master)
-        os.close(self.slave)
 
 
 @pytest.mark.parametrize("fmt", ["jsonl", "kiss"])

@@ -16,10 +16,13 @@ import time
 
 import pytest
 
-from daemon_support import FaultyReplay, LogLines, SlowDecoder, tiny_capture
+from daemon_support import FaultyReplay, LogLines, SlowDecoder, StalledReader, tiny_capture
 from receiver.io.cameras.base import CameraError
+from receiver.io.sinks import SerialSink
 from receiver.service.config import resolve
 from receiver.service.daemon import EXIT_FAILURE, EXIT_OK, Daemon
+from receiver.service.stages import default_decoder_factory
+from receiver.types import SceneInfo
 from receiver.service.ratelimit import WarningLimiter, warning_kind
 from receiver.service.sdnotify import Notifier
 
@@ -251,3 +254,26 @@ def test_waiting_for_a_camera_ends_on_a_stop(cap):
     t0 = time.monotonic()
     assert d.run() == EXIT_OK
     assert time.monotonic() - t0 < 3 and faults["starts"] > 5
+
+
+def test_packets_lost_at_exit_are_in_the_summary(cap):
+    """The serial reader hangs for good: at exit the flush limit passes, every packet still queued is
+    counted lost, and the summary (what the log says at exit) says so (it said 'dropped 0' before)."""
+    reader = StalledReader()
+    sink = SerialSink(reader.port, capacity=1000, write_timeout=60.0)
+    try:
+        sink.publish_bytes(b"x" * 300_000 + b"\n")  # fills the pty; the writer waits on it
+        dec = SlowDecoder()
+        d = Daemon(resolve({"replay": str(cap), "stats_interval": 0.0, "stdout": False, "flush_timeout": 0.3}),
+                   decoder_factory=lambda scene, st: dec, sinks=[sink])
+        assert d.run() == EXIT_OK
+    finally:
+        reader.close()
+    assert sink.sent == 0 and sink.dropped == 0 and sink.lost_at_exit == N + 1
+    assert f"lost at exit {N + 1}" in d.summary()
+
+
+def test_sync_threshold_zero_is_honoured():
+    s = resolve({"sync_threshold": 0.0, "equalizer": "none"})
+    decoder = default_decoder_factory(SceneInfo(), s)
+    assert decoder.decode_config.sync_threshold == 0.0  # was silently 0.5 (an `or`)

@@ -114,3 +114,16 @@ def test_notify_is_a_noop_outside_systemd():
 
 def test_watchdog_for_another_pid_is_ignored():
     assert Notifier({"NOTIFY_SOCKET": "/x", "WATCHDOG_USEC": "1000", "WATCHDOG_PID": "1"}).watchdog_usec == 0
+
+
+def test_restart_policy_matches_the_exit_statuses():
+    """Exit 2 (bad settings) is never restarted, exit 1 (failure) and a missed watchdog always are,
+    and the unit never gives up (a camera plugged in late must not find the unit failed)."""
+    from receiver.service.daemon import EXIT_CONFIG, EXIT_FAILURE
+
+    text = UNIT.read_text()
+    assert f"RestartPreventExitStatus={EXIT_CONFIG}\n" in text and EXIT_FAILURE != EXIT_CONFIG
+    assert "StartLimitIntervalSec=0\n" in text and "StartLimitBurst" not in text
+    docs = (UNIT.parents[1] / "docs" / "daemon.md").read_text()
+    for code in ("| 0 |", "| 1 |", "| 2 |"):
+        assert code in docs, code

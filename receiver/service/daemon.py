@@ -85,7 +85,8 @@ class Daemon:
         self.stats = Stats()
         self.restart_backoff = restart_backoff
         self.outputs = Outputs(settings, stdout=stdout, sinks=sinks)
-        self.warnings = WarningLimiter(log, settings.stats_interval)
+        # the periods of the warning limiter are the statistics intervals (it rolls by itself when those are off)
+        self.warnings = WarningLimiter(log, settings.stats_interval, auto_roll=not settings.stats_interval)
         self.frame_times = FrameTimes()
         self._stop = threading.Event()
         self._reload = threading.Event()
@@ -318,6 +319,7 @@ class Daemon:
         logging.getLogger("occ-rx").setLevel(new.log_level.upper())
         self.outputs.reload(new, self.settings.flush_timeout)
         self.warnings.interval = new.stats_interval or self.warnings.interval
+        self.warnings.auto_roll = not new.stats_interval
         self.settings = new
 
     def run(self) -> int:

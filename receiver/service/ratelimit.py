@@ -34,11 +34,14 @@ class WarningLimiter:
         max_kinds: kinds tracked per period; further kinds are counted together as
             :data:`OTHER`, so a stream of ever new texts cannot grow memory.
         clock: seconds, monotonic (injectable for tests).
+        auto_roll: start a new period by itself once ``interval`` has passed; off when the
+            owner calls :meth:`roll_up` on its own schedule (the daemon's statistics line).
     """
 
     def __init__(self, logger: logging.Logger, interval: float = 30.0, max_kinds: int = 64,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, auto_roll: bool = True) -> None:
         self.logger = logger
+        self.auto_roll = auto_roll
         self.interval = float(interval) if interval and interval > 0 else 30.0
         self.max_kinds = int(max_kinds)
         self.clock = clock
@@ -61,7 +64,7 @@ class WarningLimiter:
         return True
 
     def _maybe_roll(self) -> None:
-        if self.clock() - self._period_start >= self.interval:
+        if self.auto_roll and self.clock() - self._period_start >= self.interval:
             line = self.roll_up()
             if line:
                 self.logger.warning("%s", line)

@@ -20,6 +20,7 @@ from typing import Any, Callable
 
 from receiver.phy.framing import Framing, FramingError
 from receiver.phy.link import LinkError, LinkParams
+from receiver.phy.sensors import SensorError, SensorMode, lookup
 from receiver.service.sdnotify import under_systemd
 
 DEFAULT_CONFIG_PATH = Path("/etc/occ-rx/occ-rx.toml")
@@ -154,7 +155,25 @@ OPTIONS: tuple[Option, ...] = (
            choices=("debug", "info", "warning", "error")),
 )
 
+# The camera table (receiver/phy/sensors.py, issue 12): a named sensor mode gives the row period
+# and, for a live camera, the exposure step the sensor applies.  --row-period-us still wins.
+OPTIONS += (
+    Option("camera-model", str, None, "camera table entry giving the row period (and, live, the exposure "
+           "step), e.g. imx219-1080p, imx477-2028x1080, imx708-1080p, ov5647-1080p, uvc-1080p30; "
+           "--row-period-us overrides its row period (docs/cameras.md)", LINK, metavar="NAME"),
+)
+
 BY_KEY = {o.key: o for o in OPTIONS}
+
+
+def camera_mode(s: "Settings") -> SensorMode | None:
+    """The camera table entry ``--camera-model`` names, or None; a wrong name is a ConfigError."""
+    if not s.get("camera_model"):
+        return None
+    try:
+        return lookup(s["camera_model"])
+    except SensorError as e:
+        raise ConfigError(f"camera-model: {e}") from None
 
 
 class Settings(dict):
@@ -269,6 +288,7 @@ def resolve(cli: Mapping[str, Any], file_values: Mapping[str, Any] | None = None
                 s[k] = check_value(BY_KEY[k], v, where)
     if s.stdout is None:
         s["stdout"] = s.serial is None
+    camera_mode(s)  # a wrong camera model name fails here, with the known names
     return s
 
 
@@ -299,12 +319,18 @@ def scene_overrides(s: Settings) -> dict[str, Any]:
         out["channel"] = s.channel
     if s.black_level is not None:
         out["black_level"] = float(s.black_level)
+    mode = camera_mode(s)
+    if mode is not None:
+        out["camera_model"] = mode.name
     return out
 
 
 def link_from(s: Settings, base: LinkParams) -> LinkParams:
     """``base`` LinkParams with the given overrides applied (validated)."""
     kw = {k: s[k] for k in ("exposure_us", "row_period_us", "symbol_us") if s[k] is not None}
+    mode = camera_mode(s)
+    if mode is not None and s.row_period_us is None:
+        kw["row_period_us"] = mode.row_period_us
     try:
         return replace(base, **kw) if kw else base
     except LinkError as e:

@@ -5,14 +5,17 @@ The daemon takes both as factories (tests inject stand-ins); these are the real 
 
 from __future__ import annotations
 
+import logging
 from dataclasses import replace
 from typing import Callable, Protocol
 
 from receiver.io.cameras.base import Camera
 from receiver.phy.link import LinkParams
 from receiver.pipeline import FrameResult
-from receiver.service.config import ConfigError, Settings, framing_from, link_from, scene_overrides
+from receiver.service.config import ConfigError, Settings, camera_mode, framing_from, link_from, scene_overrides
 from receiver.types import Frame, SceneInfo
+
+log = logging.getLogger("occ-rx")
 
 
 class Decoder(Protocol):
@@ -27,8 +30,15 @@ CameraFactory = Callable[[Settings], Camera]
 
 def live_scene(s: Settings) -> SceneInfo:
     base = SceneInfo(width=s.width, height=s.height, fps=s.fps)
-    return replace(base, link=link_from(s, LinkParams()), framing=framing_from(s, base.framing),
-                   **scene_overrides(s))
+    scene = replace(base, link=link_from(s, LinkParams()), framing=framing_from(s, base.framing),
+                    **scene_overrides(s))
+    mode = camera_mode(s)
+    if mode is not None:  # the sensor applies whole exposure steps: expect what it will apply
+        applied = mode.quantize_exposure(scene.link.exposure_us)
+        log.info("camera %s: row period %.4f us, exposure %g us requested, %g us applied (steps of %.3f us)",
+                 mode.name, scene.link.row_period_us, scene.link.exposure_us, applied, mode.exposure_step_us)
+        scene = replace(scene, link=scene.link.with_exposure(applied))
+    return scene
 
 
 def adjust_scene(s: Settings) -> Callable[[SceneInfo], SceneInfo]:

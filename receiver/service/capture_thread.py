@@ -46,13 +46,17 @@ QueueItem = Frame | End
 
 
 def start_with_backoff(camera: Camera, stop: threading.Event, stats: Stats, backoff: tuple[float, float],
-                       limiter: WarningLimiter, waiting: threading.Event | None = None) -> bool:
+                       limiter: WarningLimiter, waiting: threading.Event | None = None,
+                       wait_first: bool = False) -> bool:
     """Start ``camera``, retrying any fault but :class:`CameraUnavailable` with doubling delays.
 
     Returns True once it streams, False if ``stop`` was set first.  ``waiting`` is set while
-    the camera is missing (the daemon shows it in systemd's STATUS=).
+    the camera is missing (the daemon shows it in systemd's STATUS=).  ``wait_first``: wait
+    the first delay before the first try too (after a fault, a camera gets a moment to settle).
     """
     delay = backoff[0]
+    if wait_first and stop.wait(delay):
+        return False
     first = True
     while not stop.is_set():
         try:
@@ -160,7 +164,7 @@ class CaptureThread:
                 self.limiter.warn(f"camera {camera.name} failed ({type(e).__name__}: {e}); restarting it")
                 _stop_quietly(camera)
                 if not start_with_backoff(camera, self.stop, self.stats, self.backoff, self.limiter,
-                                          self.waiting):
+                                          self.waiting, wait_first=True):
                     return
                 log.info("camera %s restarted", camera.name)
                 continue

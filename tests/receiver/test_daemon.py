@@ -9,7 +9,6 @@ import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -18,12 +17,9 @@ import serial
 
 from daemon_support import NullModem, SlowDecoder, make_capture, read_exactly, tiny_capture
 from receiver.io.cameras.v4l2 import V4l2Camera
-from receiver.io.capture import CaptureWriter
 from receiver.service.cli import main
 from receiver.service.config import resolve
 from receiver.service.daemon import Daemon, default_camera_factory
-from receiver.pipeline import FrameResult
-from receiver.types import Frame, Packet, SceneInfo
 
 
 def test_frames_the_decoder_cannot_keep_up_with_are_counted(tmp_path):
@@ -62,7 +58,7 @@ def test_camera_failures_restart_it_with_backoff(tmp_path):
         return cv2.VideoCapture(str(tmp_path / "missing.avi") if len(opens) <= 2 else str(video))
 
     s = resolve({"camera": "v4l2", "width": 32, "height": 24, "fps": 10.0, "stats_interval": 0.0,
-                 "stdout": False})
+                 "stdout": False, "frame_queue": 16})  # room for whole passes: no drop on a loaded machine
     holder = {}
 
     def on_frame(frame):

@@ -228,7 +228,7 @@ class SerialSink:
                 self._queue.append(data)
                 n = 0
             self._cond.notify_all()
-        if n and (n <= 10 or n % 100 == 0):
+        if n and (n <= 3 or n in (10, 100, 1000) or n % 10_000 == 0):  # every drop is counted; a few logged
             log.warning("serial %s: queue full (%d packets), dropped the oldest; %d dropped so far",
                         self.port_name, self.capacity, n)
 

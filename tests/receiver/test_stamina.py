@@ -277,3 +277,13 @@ def test_sync_threshold_zero_is_honoured():
     s = resolve({"sync_threshold": 0.0, "equalizer": "none"})
     decoder = default_decoder_factory(SceneInfo(), s)
     assert decoder.decode_config.sync_threshold == 0.0  # was silently 0.5 (an `or`)
+
+
+def test_a_camera_logs_each_warning_text_once(cap):
+    camera = FaultyReplay(str(cap), {})
+    with LogLines() as log:
+        for _ in range(100):  # e.g. the same setting refused at each of 100 restarts
+            camera.warn("cam: the camera did not take fps=30.0")
+        camera.warn("cam: the camera did not take width=1920")
+    assert log.count("did not take fps", "WARNING") == 1 and log.count("did not take width") == 1
+    assert len(camera.warnings) == camera.MAX_WARNINGS  # the latest ones, bounded

@@ -57,10 +57,19 @@ class Camera(abc.ABC):
     def __init__(self) -> None:
         self.log = logging.getLogger(f"occ-rx.camera.{self.name}")
         self.warnings: list[str] = []  # the latest MAX_WARNINGS warnings (bounded: a daemon runs for months)
+        self._logged: set[str] = set()
 
     def warn(self, message: str) -> None:
+        """Keep and log a warning; the same text again (a camera restarted every 30 s for days) goes
+        to the debug log only, so the log stays bounded."""
         self.warnings.append(message)
         del self.warnings[:-self.MAX_WARNINGS]
+        if message in self._logged:
+            self.log.debug("%s (again)", message)
+            return
+        if len(self._logged) >= 8 * self.MAX_WARNINGS:
+            self._logged.clear()
+        self._logged.add(message)
         self.log.warning("%s", message)
 
     @property

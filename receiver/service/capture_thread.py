@@ -45,9 +45,26 @@ class End:
 QueueItem = Frame | End
 
 
+class Busy:
+    """When the camera's current call (``read()`` or ``start()``) began; None between calls.
+
+    The daemon's stall detector reads it: a call that has not returned for ``stall-timeout``
+    seconds is a hung camera, whether it hangs in ``read()`` or in a restart's ``start()``.
+    """
+
+    def __init__(self) -> None:
+        self.since: float | None = None
+
+    def stalled(self, timeout: float) -> float:
+        """Seconds the current call has taken, if more than ``timeout``; else 0."""
+        since = self.since
+        took = 0.0 if since is None else time.monotonic() - since
+        return took if took > timeout else 0.0
+
+
 def start_with_backoff(camera: Camera, stop: threading.Event, stats: Stats, backoff: tuple[float, float],
                        limiter: WarningLimiter, waiting: threading.Event | None = None,
-                       wait_first: bool = False) -> bool:
+                       wait_first: bool = False, busy: Busy | None = None) -> bool:
     """Start ``camera``, retrying any fault but :class:`CameraUnavailable` with doubling delays.
 
     Returns True once it streams, False if ``stop`` was set first.  ``waiting`` is set while
@@ -58,9 +75,14 @@ def start_with_backoff(camera: Camera, stop: threading.Event, stats: Stats, back
     if wait_first and stop.wait(delay):
         return False
     first = True
+    busy = busy or Busy()
     while not stop.is_set():
         try:
-            camera.start()
+            busy.since = time.monotonic()
+            try:
+                camera.start()
+            finally:
+                busy.since = None
             if waiting is not None and waiting.is_set():
                 waiting.clear()
                 log.info("camera %s is back", camera.name)
@@ -111,8 +133,7 @@ class CaptureThread:
         self.backoff = backoff
         self.waiting = waiting
         self.stop = threading.Event()
-        self.last_frame = time.monotonic()  # when read() last returned (the stall detector reads it)
-        self.in_read = False
+        self.busy = Busy()  # the camera call in progress (the daemon's stall detector reads it)
         self._thread = threading.Thread(target=self._run, name="capture", daemon=True)
 
     def start(self) -> None:
@@ -135,12 +156,11 @@ class CaptureThread:
             self._end(End(f"capture thread died: {type(e).__name__}: {e}", fatal=True))
 
     def _read(self) -> Frame:
-        self.in_read = True
+        self.busy.since = time.monotonic()
         try:
             return self.camera.read()
         finally:
-            self.in_read = False
-            self.last_frame = time.monotonic()
+            self.busy.since = None
 
     def _loop(self) -> None:
         camera = self.camera
@@ -164,7 +184,7 @@ class CaptureThread:
                 self.limiter.warn(f"camera {camera.name} failed ({type(e).__name__}: {e}); restarting it")
                 _stop_quietly(camera)
                 if not start_with_backoff(camera, self.stop, self.stats, self.backoff, self.limiter,
-                                          self.waiting, wait_first=True):
+                                          self.waiting, wait_first=True, busy=self.busy):
                     return
                 log.info("camera %s restarted", camera.name)
                 continue

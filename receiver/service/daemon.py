@@ -33,7 +33,7 @@ from typing import Any, Callable, TextIO
 
 from receiver.io.cameras.base import Camera, CameraUnavailable
 from receiver.io.sinks import Sink
-from receiver.service.capture_thread import CaptureThread, End, QueueItem, start_with_backoff
+from receiver.service.capture_thread import Busy, CaptureThread, End, QueueItem, start_with_backoff
 from receiver.service.config import ConfigError, Settings, load_settings
 from receiver.service.outputs import Outputs
 from receiver.service.ratelimit import WarningLimiter
@@ -181,11 +181,12 @@ class Daemon:
         """Start the camera, waiting for a missing one (watchdog pings go on); False if interrupted."""
         stop = threading.Event()
         done: dict[str, BaseException | bool] = {}
+        busy = Busy()
 
         def starter() -> None:
             try:
                 done["ok"] = start_with_backoff(camera, stop, self.stats, self.restart_backoff, self.warnings,
-                                                self._camera_missing)
+                                                self._camera_missing, busy=busy)
             except BaseException as e:  # noqa: BLE001 - CameraUnavailable, or whatever the backend raised
                 done["error"] = e
 
@@ -195,9 +196,11 @@ class Daemon:
             t.join(0.5)
             if self._camera_missing.is_set():
                 # the service is up and waits for its camera: READY=1 now, or systemd's start timeout
-                # would kill it and count a failed start
+                # would kill it and count a failed start.  The watchdog is fed only while no start()
+                # hangs: a hung start() is systemd's to end
                 self._notify_ready(f"waiting for camera {camera.name}")
-                self.notifier.watchdog()
+                if not busy.stalled(self.settings.stall_timeout):
+                    self.notifier.watchdog()
             if self._wake.is_set():
                 stop.set()
         error = done.get("error")
@@ -261,7 +264,7 @@ class Daemon:
                                  scene.link.esr)
                     self._handle(decoder, item, recorder, camera.scene)
                     next_index = item.index + 1
-                elif capture.in_read and time.monotonic() - capture.last_frame > s.stall_timeout:
+                elif capture.busy.stalled(s.stall_timeout):
                     exit_code = self._unstick(capture)
                     break
                 if self._ready_sent:
@@ -271,6 +274,8 @@ class Daemon:
                     self._report()
         finally:
             capture.stop.set()
+            # join first, so that no frame is queued after the count below (a thread known stuck gets no 5 s more)
+            joined = capture.join(0.5 if exit_code == EXIT_FAILURE else 5.0)
             left = 0
             while True:
                 try:
@@ -280,7 +285,7 @@ class Daemon:
                     break
             if left:
                 self.stats.add("frames_unprocessed", left)
-            if capture.join(5.0):
+            if joined:
                 camera.stop()
             if recorder is not None:
                 recorder.close()
@@ -292,8 +297,8 @@ class Daemon:
         """The camera's read() hangs: stop the camera from here; restart, or exit 1 if its thread stays stuck."""
         camera = capture.camera
         self.stats.add("camera_restarts")
-        log.error("camera %s: no frame for %.0f s (read() hangs); stopping and reopening it",
-                  camera.name, time.monotonic() - capture.last_frame)
+        log.error("camera %s: no frame for %.0f s (read() or start() hangs); stopping and reopening it",
+                  camera.name, capture.busy.stalled(0.0))
         capture.stop.set()
         try:
             camera.stop()
@@ -301,8 +306,8 @@ class Daemon:
             log.debug("camera stop failed: %s", e)
         if capture.join(5.0):
             return _RESTART
-        log.error("camera %s: read() still hangs after stop(); exiting with status 1 for systemd to restart "
-                  "the service", camera.name)
+        log.error("camera %s: read() or start() still hangs after stop(); exiting with status 1 for systemd "
+                  "to restart the service", camera.name)
         return EXIT_FAILURE
 
     def _reload_settings(self) -> None:

@@ -147,6 +147,7 @@ class FaultyReplay(ReplayCamera):
       * ``read_errors``: {read number: exception} raised instead of that read (nothing consumed);
       * ``unplug``: {read number: k}: that read raises ``OSError`` and the next k starts fail too;
       * ``hang_at``: the read number that blocks until stop() (``hang_forever``: even then);
+      * ``hang_start``: the start number (1 = the first) that blocks until stop(), then fails;
       * ``reads``: reads so far (counted here).
     """
 
@@ -160,10 +161,13 @@ class FaultyReplay(ReplayCamera):
 
     def start(self) -> None:
         self.faults["starts"] += 1
+        self._unblock.clear()
+        if self.faults.get("hang_start") == self.faults["starts"]:
+            self._unblock.wait()
+            raise CameraError("start aborted by stop()")
         if self.faults.get("start_errors", 0) > 0:
             self.faults["start_errors"] -= 1
             raise OSError(19, "No such device")
-        self._unblock.clear()
         super().start()
 
     def read(self, timeout: float = 2.0) -> Frame:

@@ -113,7 +113,20 @@ def test_a_hanging_read_is_detected_and_the_camera_reopened(cap):
     assert time.monotonic() - t0 < 10
     c = _counts(d)
     assert dec.seen == list(range(N))  # the new session resumed at the first frame not decoded
-    assert c["camera_restarts"] == 1 and log.count("read() hangs") == 1
+    assert c["camera_restarts"] == 1 and log.count("read() or start() hangs") == 1
+
+
+def test_a_restart_that_hangs_is_detected_too(cap):
+    """read 5 fails; the restart's start() then blocks until the camera is stopped: detected after
+    the stall timeout, the camera is opened anew and the replay goes on where it was."""
+    faults = {"read_errors": {5: OSError(5, "I/O error")}, "hang_start": 2}
+    dec = SlowDecoder()
+    d = _daemon(cap, faults, dec, stall_timeout=1.0)
+    with LogLines() as log:
+        assert d.run() == EXIT_OK
+    c = _counts(d)
+    assert dec.seen == list(range(N)) and faults["starts"] == 3
+    assert log.count("read() or start() hangs") == 1 and c["camera_restarts"] == 1 + 1 + 1  # fault, hang, failed start
 
 
 def test_a_read_that_never_returns_ends_with_status_1(cap):

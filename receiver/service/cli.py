@@ -16,7 +16,10 @@ import argparse
 import importlib
 import logging
 import os
+import signal
 import sys
+import threading
+from typing import Any
 
 from receiver import __version__
 from receiver.service.config import DEFAULT_CONFIG_PATH, ConfigError, add_options, load_settings
@@ -99,10 +102,34 @@ def run_subcommand(name: str, argv: list[str]) -> int:
     return int(getattr(mod, func_name)(argv) or 0)
 
 
-def main(argv: list[str] | None = None, *, daemon_kwargs: dict | None = None) -> int:
+class _StoppedEarly(BaseException):
+    """SIGTERM/SIGINT came before the daemon was running: nothing to finish, exit 0."""
+
+
+def _stop_early(signum: int, frame: object) -> None:
+    raise _StoppedEarly(signal.Signals(signum).name)
+
+
+def main(argv: list[str] | None = None, *, daemon_kwargs: dict[str, Any] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in SUBCOMMANDS:
         return run_subcommand(argv[0], argv[1:])
+    # a stop signal while settings are read and the decoder is built ends the process with 0 at once
+    # (the daemon's own handlers take over once it runs); the caller's handlers come back at the end
+    early = {}
+    if threading.current_thread() is threading.main_thread():
+        early = {sig: signal.signal(sig, _stop_early) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        return _main(argv, daemon_kwargs)
+    except _StoppedEarly as e:
+        logging.getLogger("occ-rx").info("stopped by %s while starting", e)
+        return 0
+    finally:
+        for sig, handler in early.items():
+            signal.signal(sig, handler)
+
+
+def _main(argv: list[str], daemon_kwargs: dict[str, Any] | None) -> int:
     parser = build_parser()
     ns = parser.parse_args(argv)
     cli_values = {k: v for k, v in vars(ns).items() if k != "config"}
@@ -120,7 +147,7 @@ def main(argv: list[str] | None = None, *, daemon_kwargs: dict | None = None) ->
     from receiver.service.daemon import Daemon  # after argument parsing, so --help stays fast
 
     daemon = Daemon(settings, cli_values=cli_values, config_path=config_path, **(daemon_kwargs or {}))
-    previous = daemon.install_signal_handlers()
+    previous = daemon.install_signal_handlers()  # from here a stop signal finishes the frame in hand
     try:
         code = daemon.run()
     except Exception as e:  # the decoder or a backend could not be built: say what, no traceback

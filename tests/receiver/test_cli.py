@@ -199,3 +199,23 @@ def test_bad_model_exits_2_and_signal_handlers_are_restored(capture, tmp_path, c
     err = capsys.readouterr().err
     assert "cannot build the decoder" in err and "model.onnx" in err
     assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_a_stop_signal_while_starting_exits_0(monkeypatch, capsys, tmp_path):
+    """SIGTERM before the daemon runs (while the settings are read): exit 0 at once, no traceback,
+    and the caller's signal handlers are back afterwards."""
+    import os
+    import signal
+
+    before = signal.getsignal(signal.SIGTERM)
+    real = cli.load_settings
+
+    def load_then_signal(*a, **kw):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(cli, "load_settings", load_then_signal)
+    assert main(["--replay", str(tmp_path / "never-read")]) == 0
+    err = capsys.readouterr().err
+    assert "stopped by SIGTERM while starting" in err and "Traceback" not in err
+    assert signal.getsignal(signal.SIGTERM) is before

@@ -141,8 +141,17 @@ def test_occ_rx_on_a_hostile_directory_ends_and_answers_sigterm(hostile, tmp_pat
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert f"{len(REASONS)} bad frames skipped" in r.stderr and "Traceback" not in r.stderr
+    meta = json.loads((hostile / "capture.json").read_text())
+    meta["fps"], meta["timestamps_ns"] = 2.0, [i * 500_000_000 for i in range(N)]  # paced: 6 s long
+    (hostile / "capture.json").write_text(json.dumps(meta))
     p = subprocess.Popen(cmd + ["--pace"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(3.0)
+    seen = []
+    for line in p.stderr:  # wait until it replays (the start can take seconds on a loaded machine)
+        seen.append(line)
+        if "receiving from replay" in line:
+            break
+    time.sleep(0.5)
     p.send_signal(signal.SIGTERM)
     out, err = p.communicate(timeout=20)
-    assert p.returncode == 0, err
+    assert p.returncode == 0, "".join(seen) + err
+    assert "frames:" in err  # the summary: it finished properly

@@ -51,6 +51,7 @@ def test_version_and_help():
     for word in ("--replay DIR", "--camera", "--serial PORT", "--serial-format", "--record DIR",
                  "--config PATH", "examples:", "subcommands:", "docs/daemon.md"):
         assert word in r.stdout, word
+    assert "(issue" not in r.stdout  # no project-internal references in the user's help
 
 
 def test_replay_prints_spec_lines_and_a_summary(capture, reference, capsys):

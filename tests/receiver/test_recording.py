@@ -87,3 +87,13 @@ def test_record_force_writes_a_recording_that_replays(noisy, tmp_path):
     meta = json.loads((rec / "capture.json").read_text())
     assert len(meta["frames"]) == N and meta["width"] == 16
     assert open_capture(rec).read_frame(N - 1).image.shape == (1080, 16)
+
+
+def test_the_narrowest_recording_is_the_preprocessing_roi():
+    from receiver.frontend.preprocess import PreprocessConfig
+    from receiver.service.config import ROI_COLUMNS
+
+    assert ROI_COLUMNS == PreprocessConfig().columns == 16
+    with pytest.raises(ConfigError, match="record-columns must be 0 .whole frames. or 16 to 65535"):
+        resolve({"record_columns": 15})
+    assert resolve({"record_columns": 16}).record_columns == 16 and resolve({"record_columns": 0}).record_columns == 0

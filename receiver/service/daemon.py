@@ -177,8 +177,9 @@ class Daemon:
             self._ready_sent = True
             self.notifier.ready(status)
 
-    def _start_camera(self, camera: Camera) -> bool:
-        """Start the camera, waiting for a missing one (watchdog pings go on); False if interrupted."""
+    def _start_camera(self, camera: Camera) -> bool | None:
+        """Start the camera, waiting for a missing one (watchdog pings go on); False if a stop or reload
+        came first, None if it came while start() hung (the camera is then left alone)."""
         stop = threading.Event()
         done: dict[str, BaseException | bool] = {}
         busy = Busy()
@@ -192,8 +193,12 @@ class Daemon:
 
         t = threading.Thread(target=starter, name="camera-start", daemon=True)
         t.start()
+        woken: float | None = None
         while t.is_alive():
             t.join(0.5)
+            if woken is not None and time.monotonic() - woken > 5.0:
+                log.error("camera %s: start() does not return; leaving it", camera.name)
+                return None  # a stop must work even while start() hangs (the thread is a daemon thread)
             if self._camera_missing.is_set():
                 # the service is up and waits for its camera: READY=1 now, or systemd's start timeout
                 # would kill it and count a failed start.  The watchdog is fed only while no start()
@@ -201,7 +206,8 @@ class Daemon:
                 self._notify_ready(f"waiting for camera {camera.name}")
                 if not busy.stalled(self.settings.stall_timeout):
                     self.notifier.watchdog()
-            if self._wake.is_set():
+            if self._wake.is_set() and woken is None:
+                woken = time.monotonic()
                 stop.set()
         error = done.get("error")
         if isinstance(error, BaseException):
@@ -216,8 +222,10 @@ class Daemon:
         if self._resume is not None and s.replay and self._resume[0] == s.replay:
             camera.skip_to(self._resume[1])
         self._resume = None
-        if not self._start_camera(camera):
-            camera.stop()
+        started = self._start_camera(camera)
+        if not started:
+            if started is False:
+                camera.stop()
             return None if self._reload.is_set() else EXIT_OK
         scene = camera.scene
         try:

@@ -300,3 +300,14 @@ def test_a_camera_logs_each_warning_text_once(cap):
         camera.warn("cam: the camera did not take width=1920")
     assert log.count("did not take fps", "WARNING") == 1 and log.count("did not take width") == 1
     assert len(camera.warnings) == camera.MAX_WARNINGS  # the latest ones, bounded
+
+
+def test_a_stop_works_while_the_first_start_hangs(cap):
+    faults = {"hang_start": 1}  # blocks until stop(), which nobody calls on a camera still starting
+    d = _daemon(cap, faults, SlowDecoder())
+    threading.Timer(0.5, d.request_stop).start()
+    t0 = time.monotonic()
+    with LogLines() as log:
+        assert d.run() == EXIT_OK
+    assert time.monotonic() - t0 < 8  # 5 s grace for start(), then the daemon leaves it
+    assert log.count("start() does not return; leaving it", "ERROR") == 1

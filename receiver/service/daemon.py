@@ -121,7 +121,11 @@ class Daemon:
     @staticmethod
     def _message_receiver(s: Settings) -> MessageReceiver | None:
         """``--output messages``: the message layer between the decoder and the sinks."""
-        return MessageReceiver(s.profile) if s.output == "messages" else None
+        if s.output != "messages":
+            return None
+        rx = MessageReceiver(s.profile)
+        log.info("publishing messages: %s", rx.profile.describe())  # the receiver's side of the contract
+        return rx
 
     @property
     def sinks(self) -> list[Sink]:

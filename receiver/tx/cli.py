@@ -70,6 +70,8 @@ def _plan(a) -> targets.Plan:
 def make(a) -> tuple[targets.Plan, list[Path], str]:
     """Everything but printing: returns the plan, the files written and the profile line."""
     plan = _plan(a)
+    if a.target == "rp2040" and not 0 <= a.pin <= 29:
+        raise targets.TxError(f"--pin must be an RP2040 GPIO, 0-29, got {a.pin}")
     if a.packet:
         framing = Framing(data_bits=a.data_bits if a.data_bits is not None else len(a.packet[0]))
         packets = a.packet

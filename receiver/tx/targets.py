@@ -49,9 +49,12 @@ class Plan:
                 f"(the clock source's own tolerance comes on top)")
 
 
-def _check_chip(chip_us: float) -> None:
+def _check_chip(chip_us: float, clock_hz: float | None = None, clock: str = "clock") -> None:
     if not (isinstance(chip_us, (int, float)) and math.isfinite(chip_us) and chip_us > 0):
         raise TxError(f"the chip time must be a positive number of microseconds, got {chip_us!r}")
+    if clock_hz is not None and not (isinstance(clock_hz, (int, float)) and math.isfinite(clock_hz)
+                                     and 1e6 <= clock_hz <= 2e9):
+        raise TxError(f"the {clock} must be 1-2000 MHz, got {clock_hz / 1e6 if math.isfinite(clock_hz) else clock_hz!r} MHz")
 
 
 # --------------------------------------------------------------------------- RP2040 PIO
@@ -60,7 +63,7 @@ PIO_MAX_DELAY = 31
 
 
 def plan_rp2040(chip_us: float, sys_hz: float = RP2040_SYS_HZ) -> Plan:
-    _check_chip(chip_us)
+    _check_chip(chip_us, sys_hz, "RP2040 system clock")
     cycles = sys_hz * chip_us * 1e-6  # system cycles a chip
     best = None
     for n in range(1, PIO_MAX_DELAY + 2):
@@ -163,7 +166,7 @@ AVR_ISR_JITTER_CYCLES = 4  # the longest instruction the interrupt may wait for 
 
 
 def plan_avr(chip_us: float, f_cpu: float = AVR_F_CPU) -> Plan:
-    _check_chip(chip_us)
+    _check_chip(chip_us, f_cpu, "AVR clock")
     best = None
     for pre, bits in AVR_PRESCALERS.items():
         top = round(f_cpu * chip_us * 1e-6 / pre)
@@ -238,7 +241,7 @@ SPI_MAX_BITS_PER_CHIP = 64
 
 
 def plan_spi(chip_us: float, core_hz: float = PI_CORE_HZ) -> Plan:
-    _check_chip(chip_us)
+    _check_chip(chip_us, core_hz, "Pi core clock")
     best = None
     for b in range(1, SPI_MAX_BITS_PER_CHIP + 1):
         cdiv = 2 * round(core_hz * chip_us * 1e-6 / b / 2)

@@ -166,6 +166,9 @@ def _run_cli(*args: str) -> subprocess.CompletedProcess:
     (["--target", "laser", "--message", "x"], "invalid choice: 'laser'"),
     (["--target", "csv", "--message", "x", "--profile", "h99"], "unknown profile 'h99'"),
     (["--target", "csv", "--packet", "0102"], "must be 4 characters of 0 and 1"),
+    (["--target", "csv", "--message", "x", "--chip-us", "nan"], "positive number of microseconds"),
+    (["--target", "spi", "--message", "x", "--core-mhz", "nan"], "Pi core clock must be 1-2000 MHz"),
+    (["--target", "rp2040", "--message", "x", "--pin", "40"], "RP2040 GPIO, 0-29"),
 ])
 def test_cli_bad_input_is_one_line(tmp_path, args, what):
     r = _run_cli(*args, "-o", str(tmp_path / "o"))

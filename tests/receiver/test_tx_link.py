@@ -195,3 +195,40 @@ def test_occ_rx_refuses_data_bits_that_contradict_the_profile(tmp_path):
                         "messages", "--profile", "h90", "--data-bits", "42"], capture_output=True, text=True,
                        timeout=120, cwd=ROOT)
     assert r.returncode != 0 and "contradicts profile h90" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_pio_emulated_waveform_decodes_to_the_message():
+    """The RP2040 program as assembled, run in the PIO interpreter, timed by its fractional clock
+    divider: the light it drives, through occ-sim and occ-rx, gives back the message."""
+    pioasm = pytest.importorskip("adafruit_pioasm")
+    import pio_emulator
+
+    from receiver.messages.codec import encode_messages
+    from receiver.tx.waveform import chips_for
+
+    prof = get_profile("h90")
+    packets = encode_messages([b"from the PIO"], prof)
+    chips, starts = chips_for(packets, prof.framing)
+    plan = targets.plan_rp2040(94.5)
+    prog = pioasm.Program(targets.pio_source(plan))
+    words, _ = targets.chip_words(chips)
+    n = plan.params["cycles_per_chip"]
+    levels = pio_emulator.run(list(prog.assembled), prog.pio_kwargs["wrap_target"], prog.pio_kwargs["wrap"],
+                              words, n_cycles=chips.size * n)
+    t = targets.rp2040_sm_times(plan, levels.size)
+    change = np.concatenate([[0], np.flatnonzero(np.diff(levels.astype(int))) + 1])
+    chip = plan.actual_chip_us
+    wave = Waveform(np.concatenate([t[change], t[-1:]]), levels[change].astype(float),
+                    tuple((s * chip, b) for s, b in starts), prof.framing.chips * chip)
+    cfg = scene_for(prof, 0.9, 20.0, seed=8)
+    sim = WaveformSimulator(cfg, wave)
+    decoder = FrameDecoder(replace(cfg.scene(), framing=prof.framing))
+    rx = MessageReceiver(prof)
+    got, decoded, truth = [], 0, 0
+    for k in range(45):  # the 64-packet block lasts 0.51 s: 15 frames; a few blocks' worth
+        truth += len(sim.truth_packets(k))
+        for p in decoder.decode(sim.render(k)).packets:
+            decoded += 1
+            got += rx.push(p)
+    assert truth > 30 and decoded >= truth
+    assert [m.data for m in got] == [b"from the PIO"]

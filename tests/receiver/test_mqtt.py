@@ -293,3 +293,34 @@ def test_user_name_and_password(tmp_path, capture):
             sub.close()
     finally:
         b.stop()
+
+
+def test_a_reload_with_new_mqtt_settings_rebuilds_the_sink(broker):
+    """Outputs.reload (what SIGHUP does) with another mqtt-id: the old sink marks its receiver
+    offline and closes, the new one publishes under the new id; unchanged settings keep the sink."""
+    from receiver.service.outputs import Outputs
+    from receiver.types import Packet
+
+    sub = Subscriber(broker.port, "occ-rx/#", client_id="reload-sub")
+    a = resolve({"mqtt": broker.address, "mqtt_id": "rx-a"})
+    out = Outputs(a)
+    try:
+        first = out.sinks[0]
+        out.publish(Packet(frame=0, row=1, data_bits="1", data_hex="80"))
+        assert _wait(lambda: first.sent == 1)
+        out.reload(resolve({"mqtt": broker.address, "mqtt_id": "rx-a", "stats_lines": True}), 5.0)
+        assert out.sinks[0] is first  # stats-lines is no sink setting
+        out.reload(resolve({"mqtt": broker.address, "mqtt_id": "rx-b"}), 5.0)
+        second = out.sinks[0]
+        assert second is not first and second.receiver_id == "rx-b" and not first._thread.is_alive()
+        out.publish(Packet(frame=1, row=1, data_bits="1", data_hex="80"))
+        assert _wait(lambda: second.sent == 1)
+    finally:
+        out.close(5.0)
+    assert sub.wait_for(lambda m: ("occ-rx/rx-b/status", b"offline", False) in m)
+    got = [(t, p) for t, p, _ in sub.received()]
+    sub.close()
+    assert [t for t, _ in got if t.endswith("/packet")] == ["occ-rx/rx-a/packet", "occ-rx/rx-b/packet"]
+    assert [(t, p) for t, p in got if t.endswith("/status")] == [
+        ("occ-rx/rx-a/status", b"online"), ("occ-rx/rx-a/status", b"offline"),
+        ("occ-rx/rx-b/status", b"online"), ("occ-rx/rx-b/status", b"offline")]

@@ -32,6 +32,8 @@ class FrameResult:
     exposure_us: float | None = None  # exposure the frame was decoded with
     model: str | None = None  # model file used, if any
     calibration: dict | None = None  # the self-calibration's current estimate, when enabled
+    equalizer: str | None = None  # the equalizer that ran (for auto: its choice)
+    snr_db: float | None = None  # the scene's SNR as measured from the frames (auto, or a validation check)
 
 
 class FrameDecoder:
@@ -60,10 +62,12 @@ class FrameDecoder:
         preprocess_config: PreprocessConfig | None = None,
         equalizer_options: dict | None = None,
         calibrate_every: int = 0,
+        validation=None,
     ):
         self.scene = scene
         self.equalizer_name = equalizer
         self.topology = model_topology(equalizer)
+        self._auto = _AutoState(self, validation, models_dir)
         self.model_path = Path(model) if model else None
         self.threads = int(threads)
         self.models_dir = models_dir
@@ -77,38 +81,40 @@ class FrameDecoder:
         self.model_warning: str | None = None
         self.calibrate_every = max(0, int(calibrate_every))
         self._calibrator = None
-        self._equalizer_for(scene.link)  # load and check the model now, not at the first frame
+        if equalizer != "auto":
+            self._equalizer_for(scene.link)  # load and check the model now, not at the first frame
 
     # -- stage construction, cached per exposure -----------------------------
-    def _equalizer_for(self, link: LinkParams):
-        if self.topology is None:
-            key = self.equalizer_name
-            if key not in self._equalizers:
-                self._equalizers[key] = make_equalizer(self.equalizer_name, **self.equalizer_options)
-            return self._equalizers[key], None
+    def _equalizer_for(self, link: LinkParams, name: str | None = None):
+        name = name or self.equalizer_name
+        topology = model_topology(name)
+        if topology is None:
+            if name not in self._equalizers:
+                self._equalizers[name] = make_equalizer(name, **self.equalizer_options)
+            return self._equalizers[name], None
         from receiver.equalizers import models
 
         if self.model_path is not None:
             path = self.model_path
-        elif link in self._chosen:
-            path = self._chosen[link]
+        elif (link, topology) in self._chosen:
+            path = self._chosen[(link, topology)]
         else:
-            info, warning = models.choose_model(link, topology=self.topology, models_dir=self.models_dir)
+            info, warning = models.choose_model(link, topology=topology, models_dir=self.models_dir)
             path = Path(info.path)
             if len(self._chosen) >= self.MAX_CACHED:
                 self._chosen.clear()
-            self._chosen[link] = path
-            if warning and warning not in self._warned:
+            self._chosen[(link, topology)] = path
+            if warning and warning not in self._warned and self.equalizer_name != "auto":
                 self._warned.add(warning)
                 self.model_warning = warning
                 log.warning("%s", warning)
-        if path not in self._equalizers:
+        if (name, path) not in self._equalizers:
             if len(self._equalizers) >= self.MAX_CACHED:
                 self._equalizers.clear()
             model = models.load_onnx(path, threads=self.threads)
-            self._equalizers[path] = make_equalizer(self.equalizer_name, model=model, **self.equalizer_options)
-            log.info("equalizer %s with model %s", self.equalizer_name, path.name)
-        return self._equalizers[path], path
+            self._equalizers[(name, path)] = make_equalizer(name, model=model, **self.equalizer_options)
+            log.info("equalizer %s with model %s", name, path.name)
+        return self._equalizers[(name, path)], path
 
     def _decoder_for(self, link: LinkParams) -> PacketDecoder:
         dec = self._decoders.get(link)
@@ -155,8 +161,10 @@ class FrameDecoder:
             link, result.calibration = self._calibrated(pre.roi, link)
             pre.roi.link = link
             result.exposure_us = link.exposure_us
-        equalizer, path = self._equalizer_for(link)
+        name, result.snr_db = self._auto.equalizer(pre.roi, link)
+        equalizer, path = self._equalizer_for(link, name)
         result.model = path.name if path else None
+        result.equalizer = name
         eq = equalizer.equalize(pre.roi)
         t2 = time.perf_counter()
         result.warnings += eq.warnings
@@ -171,3 +179,64 @@ class FrameDecoder:
             "decode": 1e3 * (t3 - t2),
         }
         return result
+
+
+class _AutoState:
+    """``auto``'s per-scene choice (and, for a named equalizer, the check that it is used where it was
+    validated): the SNR measured on every frame (smoothed), the choice re-made when the link or the
+    SNR moves, logged when it changes; a named equalizer outside its validated range is a warning."""
+
+    def __init__(self, owner: "FrameDecoder", validation, models_dir):
+        from receiver.equalizers.auto import ValidationError, ValidationTable
+
+        self.owner = owner
+        self.table = None
+        if isinstance(validation, ValidationTable):
+            self.table = validation
+        elif validation is not None:
+            self.table = ValidationTable.load(validation)
+        else:
+            try:
+                self.table = ValidationTable.shipped(models_dir)
+            except ValidationError as e:
+                if owner.equalizer_name == "auto":
+                    raise
+                log.debug("%s", e)
+        self.snr: float | None = None
+        self.current: str | None = None
+        self._key = None
+        self._warned: set = set()
+
+    def _measure(self, roi) -> float | None:
+        from receiver.frontend.snr import estimate_snr_db
+
+        s = estimate_snr_db(roi)
+        if s is not None:
+            self.snr = s if self.snr is None else 0.8 * self.snr + 0.2 * s
+        return self.snr
+
+    def equalizer(self, roi, link: LinkParams) -> tuple[str, float | None]:
+        name = self.owner.equalizer_name
+        if self.table is None or (name != "auto" and name not in self.table.points):
+            return name, None
+        snr = self._measure(roi)
+        key = (link, None if snr is None else round(snr * 2) / 2)
+        if key == self._key and self.current is not None:
+            return self.current, snr
+        self._key = key
+        if name == "auto":
+            choice = self.table.choose(link, snr, current=self.current)
+            if choice.name != self.current:
+                (log.info if choice.validated else log.warning)(
+                    "auto: %s%s", f"{self.current} -> " if self.current else "", choice.reason)
+                self.current = choice.name
+            return self.current, snr
+        ok, why = self.table.covers(name, link, snr)
+        state = (link, ok)
+        if not ok and state not in self._warned:
+            self._warned.add(state)
+            log.warning("equalizer %s at ESR %.2f, %.2f rows per chip, SNR %s: outside its validated range "
+                        "(%s; %s)", name, link.esr, link.rows_per_chip,
+                        "unknown" if snr is None else f"{snr:.1f} dB", why, self.table.source)
+        self.current = name
+        return name, snr

@@ -25,6 +25,9 @@ EQUALIZERS: dict[str, tuple[str, str | None]] = {
     "mlp": ("the 1-D MLP baseline of Younus et al.", "mlp"),
     "none": ("no equalization: standardise and threshold", None),
     "mlse": ("Viterbi sequence detection over the known exposure filter", None),
+    # not an equalizer itself: per scene the cheapest of the above that models/validation.json shows
+    # holding at the scene's ESR, rows per chip and measured SNR (receiver/equalizers/auto.py)
+    "auto": ("per scene, the cheapest equalizer validated there (models/validation.json), else mlse", None),
 }
 
 
@@ -51,6 +54,8 @@ def make_equalizer(name: str, model=None, **options) -> Equalizer:
         from receiver.equalizers.plain import PlainEqualizer
 
         return PlainEqualizer()
+    if name == "auto":
+        raise ValueError("'auto' chooses an equalizer per scene: the pipeline (FrameDecoder) runs it")
     if name == "mlse":
         from receiver.equalizers.mlse import MlseEqualizer
 

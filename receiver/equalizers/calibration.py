@@ -324,6 +324,10 @@ class ExposureCalibrator:
         if isinstance(signal, RoiSignal):
             pixels = np.asarray(signal.pixels, dtype=np.float64)
             v = np.asarray(signal.valid, dtype=bool)
+            if signal.lit is not None:  # the dark margins around the source are no exposure of chips
+                lit = np.zeros(v.size, dtype=bool)
+                lit[max(0, signal.lit[0]) : max(0, signal.lit[1])] = True
+                v = v & lit
             weights, row0 = signal.column_weights, signal.row0
         else:
             pixels = np.asarray(signal, dtype=np.float64)

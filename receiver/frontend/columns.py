@@ -39,9 +39,12 @@ def combine_columns(pixels: np.ndarray, valid: np.ndarray | None = None,
     xv = x[v]
     mu = xv.mean(axis=0)
     xc = xv - mu
-    # leading right singular vector of the centred columns = the common waveform's per-column gain
-    _, sv, vt = np.linalg.svd(xc, full_matrices=False)
-    a = vt[0]
+    # leading right singular vector of the centred columns = the common waveform's per-column gain:
+    # the top eigenvector of their M x M Gram matrix (an SVD of the rows x M matrix gives the same
+    # vector at 10x the cost single-threaded, and far more where BLAS threads compete for cores)
+    ev, vecs = np.linalg.eigh(xc.T @ xc)
+    a = vecs[:, -1]
+    sv = np.sqrt(np.maximum(ev[::-1], 0.0))
     if a.sum() < 0:
         a = -a
     z = xc @ a

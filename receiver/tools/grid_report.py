@@ -1,0 +1,134 @@
+"""The report of ``occ-rx validate``: OUT/README.md and OUT/ber_vs_exposure.png from the cells."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from receiver.tools.grid import FEC_LIMIT, fec_crossing
+
+REFERENCE_ESR = (1.7, 3.3, 4.7, 6.7)
+
+
+def _ber(c: dict | None) -> str:
+    if c is None or not c["bits"]:
+        return "-"
+    mark = f" ({c['false_packets']} wrong)" if c["false_packets"] else ""
+    if c["errors"] == 0:
+        return f"0 / {c['bits']:,}{mark}"
+    return f"{c['ber']:.1e}{mark}"
+
+
+def _plot(out: Path, cells: list[dict], cameras: list[str], methods: list[str]) -> str | None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    fig, axes = plt.subplots(1, len(cameras), figsize=(5.2 * len(cameras), 4.2), sharey=True, squeeze=False)
+    for ax, cam in zip(axes[0], cameras):
+        for m in methods:
+            pts = sorted((c["exposure_us"], c) for c in cells
+                         if c["camera"] == cam and c["method"] == m and c["snr_db"] == 20.0 and c["bits"])
+            if not pts:
+                continue
+            xs = [x for x, _ in pts]
+            ys = [max(c["ber"], 0.3 / c["bits"]) for _, c in pts]  # zero errors drawn below 1/bits
+            line, = ax.semilogy(xs, ys, marker="o", ms=3, label=m)
+            bad = [(x, y) for (x, c), y in zip(pts, ys) if c["false_packets"]]
+            if bad:
+                ax.scatter(*zip(*bad), marker="x", s=40, color=line.get_color())
+        ax.axhline(FEC_LIMIT, color="k", lw=0.8, ls="--")
+        ax.axhline(1e-3, color="k", lw=0.6, ls=":")
+        ts = next((c["row_period_us"] for c in cells if c["camera"] == cam), 0)
+        ax.set_title(f"{cam} (Ts {ts:.3f} us), 20 dB")
+        ax.set_xlabel("exposure (us)")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("BER (0 errors drawn at 0.3 / bits; x: wrong packets)")
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "ber_vs_exposure.png", dpi=110)
+    plt.close(fig)
+    return "ber_vs_exposure.png"
+
+
+def write_report(out: Path, cells: list[dict], table: dict) -> Path:
+    cameras = sorted({c["camera"] for c in cells}, key=lambda n: -next(c["row_period_us"] for c in cells
+                                                                        if c["camera"] == n))
+    order = ["none", "cae", "mlse", "auto"]
+    methods = sorted({c["method"] for c in cells}, key=lambda m: (order.index(m) if m in order else 9, m))
+    by = {(c["camera"], c["exposure_us"], c["snr_db"], c["method"]): c for c in cells}
+    card = table["card"]
+    L = ["# occ-rx validate: BER over exposure x row period x SNR\n",
+         f"{card['how']}\n",
+         f"- command: `{card['command']}`; commit {card['commit']}; {card['date']}",
+         f"- machine: {card['machine']}",
+         f"- cells: {card['cells']}, at least {card['min_bits_per_cell']:,} data bits each "
+         f"(target {card['bits_per_cell_target']:,})\n"]
+    pic = _plot(out, cells, cameras, methods)
+    if pic:
+        L.append(f"![BER against exposure at 20 dB]({pic})\n")
+
+    L.append("## SNR at the FEC limit (3.8e-3) and ms per frame\n")
+    L.append("SNR (camera domain, dB) at which each method's BER reaches the FEC limit, at the grid exposure "
+             "nearest each reference ESR; `>30`: not reached by 30 dB; ms: mean decode time of a 1080 x 48 "
+             "frame at that point (this machine).\n")
+    head = "| camera | ESR (exposure) | " + " | ".join(methods) + " |"
+    L += [head, "|" + "---|" * (len(methods) + 2)]
+    for cam in cameras:
+        exps = sorted({c["exposure_us"] for c in cells if c["camera"] == cam})
+        for esr in REFERENCE_ESR:
+            if not exps:
+                continue
+            exp = min(exps, key=lambda e: abs(e / 94.5 - esr))
+            row = [cam, f"{exp / 94.5:.2f} ({exp:g} us)"]
+            for m in methods:
+                cs = [c for (k_cam, k_exp, _, k_m), c in by.items() if k_cam == cam and k_exp == exp and k_m == m]
+                if not cs:
+                    row.append("-")
+                    continue
+                x = fec_crossing(cs)
+                ms = sum(c["ms_per_frame"] for c in cs) / len(cs)
+                row.append(f"{x:.1f} dB, {ms:.1f} ms" if x is not None else f">30 dB, {ms:.1f} ms")
+            L.append("| " + " | ".join(row) + " |")
+    L.append("")
+
+    L.append("## Where each method holds at 20 dB (BER <= 1e-3, no wrong packet)\n")
+    L.append("| method | " + " | ".join(cameras) + " | all |")
+    L.append("|" + "---|" * (len(cameras) + 2))
+    for m in methods:
+        row, tot, ok_all = [m], 0, 0
+        for cam in cameras:
+            cs = [c for (k_cam, _, s, k_m), c in by.items() if k_cam == cam and k_m == m and s == 20.0]
+            ok = sum(c["bits"] > 0 and c["ber"] <= 1e-3 and c["false_packets"] == 0 for c in cs)
+            row.append(f"{ok} / {len(cs)}")
+            tot += len(cs)
+            ok_all += ok
+        row.append(f"{ok_all} / {tot}")
+        L.append("| " + " | ".join(row) + " |")
+    chosen = [c for c in cells if c["method"] == "auto" and c["snr_db"] == 20.0]
+    if chosen:
+        counts: dict[str, int] = {}
+        for c in chosen:
+            for name in c.get("chosen") or ["?"]:
+                counts[name] = counts.get(name, 0) + 1
+        L.append("")
+        L.append("`auto` at 20 dB chose: " + ", ".join(f"{k} at {v} of {len(chosen)} points"
+                                                      for k, v in sorted(counts.items())))
+    L.append("")
+
+    L.append("## BER at 20 dB, every point\n")
+    for cam in cameras:
+        exps = sorted({c["exposure_us"] for c in cells if c["camera"] == cam})
+        ts = next(c["row_period_us"] for c in cells if c["camera"] == cam)
+        L.append(f"**{cam}** (Ts {ts:.4f} us, {94.5 / ts:.2f} rows per chip)\n")
+        L.append("| exposure (us) | ESR | " + " | ".join(methods) + " |")
+        L.append("|" + "---|" * (len(methods) + 2))
+        for exp in exps:
+            L.append(f"| {exp:g} | {exp / 94.5:.2f} | " + " | ".join(_ber(by.get((cam, exp, 20.0, m)))
+                                                                   for m in methods) + " |")
+        L.append("")
+    path = out / "README.md"
+    path.write_text("\n".join(L) + "\n")
+    return path

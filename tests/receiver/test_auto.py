@@ -1,0 +1,120 @@
+"""--equalizer auto: the choice rule on a small synthetic table, on the shipped table's boundaries, and
+through the pipeline (occ-sim scenes, bit counts stated)."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import pytest
+
+from receiver.equalizers.auto import MARGIN_DB, STAY_DB, ValidationError, ValidationTable
+from receiver.phy.link import LinkParams
+
+SYM = 94.5
+
+
+def link(esr: float, rpc: float = 5.0) -> LinkParams:
+    return LinkParams(SYM / rpc, esr * SYM, SYM)
+
+
+def synthetic() -> ValidationTable:
+    """none holds from 10 dB up to ESR 2.0; cae from 15 dB at ESR 4.5-5.0 only; mlse from 8 dB everywhere."""
+    esrs = [1.0 + 0.25 * k for k in range(25)]  # 1.0 .. 7.0
+
+    def pts(rule):
+        return [{"esr": e, "rows_per_chip": 5.0, "snr_hold_db": rule(e)} for e in esrs]
+
+    data = {"format": "occ-validation/1", "card": {"how": "synthetic"}, "methods": {
+        "none": {"ms_per_frame": 1.0, "points": pts(lambda e: 10.0 if e <= 2.0 else None)},
+        "cae": {"ms_per_frame": 3.0, "points": pts(lambda e: 15.0 if 4.5 <= e <= 5.0 else None)},
+        "mlse": {"ms_per_frame": 20.0, "points": pts(lambda e: 8.0)},
+    }}
+    return ValidationTable(data, "synthetic")
+
+
+def test_cheapest_validated_on_both_sides_of_each_boundary():
+    t = synthetic()
+    need_none, need_cae, need_mlse = 10 + MARGIN_DB, 15 + MARGIN_DB, 8 + MARGIN_DB
+    # the SNR boundary of none at ESR 1.5
+    assert t.choose(link(1.5), need_none + 0.05).name == "none"
+    c = t.choose(link(1.5), need_none - 0.05)
+    assert c.name == "mlse" and c.validated and "none" in c.reason and "needs 11" in c.reason
+    # the ESR boundary of none: 2.0 holds, 2.25 does not, so 2.1 (bracketed by both) is not validated
+    assert t.choose(link(2.0), 25).name == "none"
+    assert t.choose(link(2.1), 25).name == "mlse"
+    # cae: ESR 4.5-5.0 from 16 dB
+    assert t.choose(link(4.7), need_cae + 0.05).name == "cae"
+    assert t.choose(link(4.7), need_cae - 0.05).name == "mlse"
+    assert t.choose(link(4.4), 30).name == "mlse" and t.choose(link(5.1), 30).name == "mlse"
+    # mlse's own SNR boundary: below it nothing is validated, mlse is used and says so
+    assert t.choose(link(4.0), need_mlse + 0.05).validated
+    c = t.choose(link(4.0), need_mlse - 0.05)
+    assert c.name == "mlse" and not c.validated and "outside every validated range" in c.reason
+    # outside the measured ESR or rows per chip: never validated
+    assert not t.choose(link(7.5), 30).validated
+    c = t.choose(link(1.5, rpc=6.0), 30)
+    assert not c.validated and "rows per chip" in c.reason
+
+
+def test_hysteresis_keeps_the_current_choice_just_below_the_margin():
+    t = synthetic()
+    snr = 15 + MARGIN_DB - STAY_DB / 2
+    assert t.choose(link(4.7), snr).name == "mlse"  # would not switch to cae here
+    assert t.choose(link(4.7), snr, current="cae").name == "cae"  # but keeps it
+    assert t.choose(link(4.7), 15 + MARGIN_DB - STAY_DB - 0.05, current="cae").name == "mlse"
+
+
+def test_unknown_snr_is_never_validated():
+    c = synthetic().choose(link(1.5), None)
+    assert c.name == "mlse" and not c.validated and "SNR not measured" in c.reason
+
+
+@pytest.mark.parametrize("text, message", [
+    ("{", "cannot read the validation table"),
+    ('{"format": "other"}', "not an occ-validation/1 table"),
+    ('{"format": "occ-validation/1", "methods": {"none": {"points": [{"esr": 1}]}}}', "malformed validation table"),
+])
+def test_bad_tables_are_one_line_errors(tmp_path, text, message):
+    p = tmp_path / "validation.json"
+    p.write_text(text)
+    with pytest.raises(ValidationError) as e:
+        ValidationTable.load(p)
+    assert message in str(e.value) and str(p) in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(ValidationError, match="not found"):
+        ValidationTable.load(tmp_path / "none.json")
+
+
+# -- the shipped table ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def shipped():
+    return ValidationTable.shipped()
+
+
+def test_shipped_table_has_its_card_and_every_method(shipped):
+    for m in ("none", "cae", "mlse"):
+        assert m in shipped.points and len(shipped.points[m]) >= 29, m
+    card = shipped.card
+    assert card["min_bits_per_cell"] >= 1600 and "machine" in card and "occ-rx validate" in card["command"]
+    assert shipped.methods[0] == "none" and shipped.methods[-1] == "mlse"  # cheapest first, by ms per frame
+
+
+def _boundaries(table: ValidationTable, method: str):
+    """Neighbouring measured points (same rows per chip) where ``method`` holds at one and not the other."""
+    pts = sorted(table.points[method], key=lambda p: (p.rpc, p.esr))
+    for a, b in zip(pts, pts[1:]):
+        if a.rpc == b.rpc and (a.hold is None) != (b.hold is None):
+            yield (a, b) if a.hold is not None else (b, a)
+
+
+@pytest.mark.parametrize("method", ["none", "cae"])
+def test_shipped_choice_on_both_sides_of_a_measured_boundary(shipped, method):
+    pairs = list(_boundaries(shipped, method))
+    assert pairs, f"no boundary of {method} in the shipped table"
+    for good, bad in pairs:
+        snr = max(good.hold, 0.0) + MARGIN_DB + 0.5
+        on = shipped.choose(LinkParams(SYM / good.rpc, good.esr * SYM, SYM), snr)
+        off = shipped.choose(LinkParams(SYM / bad.rpc, bad.esr * SYM, SYM), snr)
+        # where the method holds, auto takes it or something cheaper that also holds there
+        assert shipped.cost[on.name] <= shipped.cost[method], (good, on)
+        assert off.name != method, (bad, off)

@@ -50,6 +50,7 @@ class FrameDecoder:
     """
 
     MAX_CACHED = 8  # equalizers / decoders kept for different link timings
+    CAL_WARMUP = 3  # the self-calibration measures the first frames, then every calibrate_every-th
 
     def __init__(
         self,
@@ -135,7 +136,7 @@ class FrameDecoder:
 
         cal = self._calibrator
         if cal is None or abs(cal.declared.exposure_us - link.exposure_us) > 0.01 * link.exposure_us:
-            cal = self._calibrator = ExposureCalibrator(link, every=self.calibrate_every)
+            cal = self._calibrator = ExposureCalibrator(link, every=self.calibrate_every, warmup=self.CAL_WARMUP)
         est = cal.update(roi)
         for w in est.warnings:
             log.debug("%s", w)

@@ -45,6 +45,7 @@ from receiver.phy.link import LinkParams
 __all__ = ["CalibrationEstimate", "TimingFit", "ExposureCalibrator", "fit_timing", "measure_timing"]
 
 _TINY = 1e-12
+SCAN_STEP = 0.05  # relative exposure step of the first frame's scan
 
 
 @dataclass(frozen=True)
@@ -177,7 +178,7 @@ def measure_timing(y: np.ndarray, valid: np.ndarray | None, exposure_rows: float
     """Measure one frame's exposure, chip period and phase (rows) from its combined row signal.
 
     ``search`` > 0 first scans exposures over ``(1 +- search) * exposure_rows``
-    (steps of 2.5 %) by the Viterbi path metric.
+    (steps of ``SCAN_STEP``, 5 %) by the Viterbi path metric.
     """
     y = np.asarray(y, dtype=np.float64)
     v = np.ones(y.size, dtype=bool) if valid is None else np.asarray(valid, dtype=bool) & np.isfinite(y)
@@ -207,7 +208,9 @@ def measure_timing(y: np.ndarray, valid: np.ndarray | None, exposure_rows: float
 def _scan_exposure(det: MlseEqualizer, y, v, e, p, search) -> float:
     m = min(y.size, max(det.config.search_rows, int(40 * p + 2 * e)))
     ys, vs = y[:m], v[:m]
-    grid = e * (1.0 + np.arange(-search, search + 1e-9, 0.025))
+    # 5 % steps: the Gauss-Newton fit that follows converges from 10-20 % off, so the best grid point
+    # (at most 2.5 % off) is a safe start; 2.5 % steps cost twice the Viterbi passes for nothing
+    grid = e * (1.0 + np.arange(-search, search + 1e-9, SCAN_STEP))
     best, best_e = float("inf"), e
     for ek in grid:
         try:
@@ -266,6 +269,8 @@ class ExposureCalibrator:
         every: measure every ``every``-th update only (the others return the
             current estimate at no cost).
         min_rows: frames with fewer valid ROI rows are not measured.
+        warmup: the first ``warmup`` updates are all measured (then every ``every``-th), so that a
+            sparse schedule still converges within a few frames.
 
     Use: ``est = cal.update(roi)`` per frame, then ``cal.apply(roi)`` (or
     ``est.link``) gives the ROI with the calibrated timing for any equalizer;
@@ -273,8 +278,9 @@ class ExposureCalibrator:
     """
 
     def __init__(self, link: LinkParams, search: float = 0.25, fit_period: bool = True, every: int = 1,
-                 min_rows: int = 64, q_exposure: float = 1e-3, q_period: float = 1e-4):
+                 min_rows: int = 64, q_exposure: float = 1e-3, q_period: float = 1e-4, warmup: int = 0):
         self.declared = link
+        self.warmup = max(int(warmup), 0)
         self.search = float(search)
         self.fit_period = fit_period
         self.every = max(int(every), 1)
@@ -312,7 +318,7 @@ class ExposureCalibrator:
 
     def reset(self) -> None:
         self.__init__(self.declared, self.search, self.fit_period, self.every, self.min_rows,
-                      self._e.q_rel, self._p.q_rel)
+                      self._e.q_rel, self._p.q_rel, self.warmup)
 
     def apply(self, roi: RoiSignal) -> RoiSignal:
         return replace(roi, link=self.link)
@@ -324,10 +330,6 @@ class ExposureCalibrator:
         if isinstance(signal, RoiSignal):
             pixels = np.asarray(signal.pixels, dtype=np.float64)
             v = np.asarray(signal.valid, dtype=bool)
-            if signal.lit is not None:  # the dark margins around the source are no exposure of chips
-                lit = np.zeros(v.size, dtype=bool)
-                lit[max(0, signal.lit[0]) : max(0, signal.lit[1])] = True
-                v = v & lit
             weights, row0 = signal.column_weights, signal.row0
         else:
             pixels = np.asarray(signal, dtype=np.float64)
@@ -337,7 +339,7 @@ class ExposureCalibrator:
                 raise ValueError(f"calibration input must be a RoiSignal, (rows,) or (rows, columns); got {pixels.shape}")
             v = np.ones(pixels.shape[0], dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
             weights = None
-        if (self._n_updates - 1) % self.every:
+        if self._n_updates > self.warmup and (self._n_updates - 1) % self.every:
             return self.estimate
         v = v & np.all(np.isfinite(pixels), axis=1)
         if v.sum() < self.min_rows:

@@ -26,6 +26,8 @@ from receiver.service.sdnotify import under_systemd
 # code.  Add a tool by adding a line here; the module is imported only when it is run.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("receiver.tools.bench:main", "measure decode speed on this machine"),
+    "validate": ("receiver.tools.grid:main", "measure the equalizers over exposure x row period x SNR "
+                 "(the table --equalizer auto reads)"),
 }
 
 EXAMPLES = f"""\

@@ -110,8 +110,9 @@ OPTIONS: tuple[Option, ...] = (
     Option("stuff-every", int, None, "a stuffed bit after every N data bits (default 3)", LINK, metavar="N",
            range=(0, 1024)),
     Option("trailer", str, None, "packet trailer bits (default 0)", LINK, metavar="BITS", check=_bits_text),
-    Option("equalizer", str, "cae", "equalizer: cae (the convolutional autoencoder), none (plain "
-           "threshold) or any other the receiver offers", DECODE, metavar="NAME"),
+    Option("equalizer", str, "auto", "equalizer: auto (per scene the cheapest one measured to hold at its "
+           "ESR, rows per chip and SNR: models/validation.json), cae (the convolutional autoencoder), none "
+           "(plain threshold), mlse or any other the receiver offers", DECODE, metavar="NAME"),
     Option("model", str, None, "ONNX model file (default: the shipped model nearest the scene's ESR)",
            DECODE, metavar="PATH"),
     Option("threads", int, 1, "onnxruntime threads", DECODE, metavar="N", range=(1, 64)),
@@ -122,8 +123,9 @@ OPTIONS: tuple[Option, ...] = (
            DECODE, metavar="M", range=(0, 1)),
     Option("max-violations", int, 0, "header, stuffed-bit and trailer checks a published packet may fail",
            DECODE, metavar="N", range=(0, 64)),
-    Option("calibrate-every", int, 0, "measure the true exposure and chip time from every N-th frame and "
-           "decode with the tracked estimate (0: off, trust the declared figures)", DECODE, metavar="N",
+    Option("calibrate-every", int, 30, "measure the true exposure and chip time from the first 3 frames, "
+           "then every N-th, and decode with the tracked estimate (0: off, trust the declared figures)",
+           DECODE, metavar="N",
            range=(0, 100000)),
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",
            OUTPUT, metavar="PORT"),

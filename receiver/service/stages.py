@@ -95,8 +95,16 @@ def default_decoder_factory(scene: SceneInfo, s: Settings) -> Decoder:
     from receiver.decoder import DecodeConfig
     from receiver.pipeline import FrameDecoder
 
-    check_model_fits(s.equalizer, s.model)
+    equalizer = s.equalizer
+    if equalizer == "auto" and s.model:  # a model given: the equalizer that runs it (auto chooses none)
+        from receiver.equalizers.models import ModelError, read_info
+
+        try:
+            equalizer = "mlp" if read_info(s.model).topology == "mlp" else "cae"
+        except (ModelError, OSError, ValueError) as e:
+            raise ConfigError(f"cannot build the decoder: --model {s.model}: {e}") from None
+    check_model_fits(equalizer, s.model)
     decode = DecodeConfig(sync_threshold=s.sync_threshold, min_bit_margin=s.min_bit_margin,
                           max_violations=s.max_violations)
-    return FrameDecoder(scene, equalizer=s.equalizer, model=s.model, threads=s.threads, decode_config=decode,
+    return FrameDecoder(scene, equalizer=equalizer, model=s.model, threads=s.threads, decode_config=decode,
                         calibrate_every=s.calibrate_every)

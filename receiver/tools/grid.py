@@ -358,11 +358,12 @@ def main(argv: list[str] | None = None) -> int:
 
     write_report(out, cells, table)
     if a.install:
-        from receiver.equalizers.models import MODELS_DIR
+        from receiver.equalizers.models import default_models_dir
 
-        (Path(MODELS_DIR) / "validation.json").write_text((out / "validation.json").read_text())
+        dest = default_models_dir() / "validation.json"
+        dest.write_text((out / "validation.json").read_text())
         if progress:
-            progress(f"installed {Path(MODELS_DIR) / 'validation.json'}")
+            progress(f"installed {dest}")
     return 0
 
 

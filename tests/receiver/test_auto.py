@@ -118,3 +118,82 @@ def test_shipped_choice_on_both_sides_of_a_measured_boundary(shipped, method):
         # where the method holds, auto takes it or something cheaper that also holds there
         assert shipped.cost[on.name] <= shipped.cost[method], (good, on)
         assert off.name != method, (bad, off)
+
+
+# -- through the pipeline -----------------------------------------------------------------------------
+def _table_file(tmp_path) -> str:
+    """none holds up to ESR 1.8 from 10 dB, cae nowhere, mlse from 5 dB: ESR 1.0-7.0 at 5 rows per chip."""
+    esrs = [1.0 + 0.2 * k for k in range(31)]
+    data = {"format": "occ-validation/1", "card": {"how": "test table"}, "methods": {
+        "none": {"ms_per_frame": 1.0, "points": [{"esr": e, "rows_per_chip": 5.0,
+                                                   "snr_hold_db": 10.0 if e <= 1.8 else None} for e in esrs]},
+        "cae": {"ms_per_frame": 3.0, "points": [{"esr": e, "rows_per_chip": 5.0, "snr_hold_db": None}
+                                                 for e in esrs]},
+        "mlse": {"ms_per_frame": 20.0, "points": [{"esr": e, "rows_per_chip": 5.0, "snr_hold_db": 5.0}
+                                                   for e in esrs]},
+    }}
+    p = tmp_path / "validation.json"
+    p.write_text(json.dumps(data))
+    return str(p)
+
+
+def _scene(exposure_us, snr_db, seed=2):
+    from receiver.phy.framing import Framing
+    from receiver.tools.simulate import SimConfig
+
+    return SimConfig(link=LinkParams(18.9, exposure_us, SYM), framing=Framing(data_bits=18), snr_db=snr_db,
+                     source_rows=(0.05, 0.95), seed=seed).keep_columns(32)
+
+
+def _decode(dec, cfg, n):
+    from receiver.tools.scoring import score_packets
+    from receiver.tools.simulate import simulate_frames
+
+    truth, got, used = [], [], []
+    for frame, tr in simulate_frames(cfg, n):
+        res = dec.decode(frame)
+        truth += tr
+        got += [p.to_dict() for p in res.packets]
+        used.append(res.equalizer)
+    return score_packets(truth, got), used
+
+
+def test_auto_in_the_pipeline_follows_the_scene_and_logs_why(tmp_path, caplog):
+    from receiver.pipeline import FrameDecoder
+
+    table = _table_file(tmp_path)
+    caplog.set_level(logging.INFO, logger="occ-rx")
+    # ESR 1.27 at 25 dB: the threshold is enough (18-bit packets, 12 frames)
+    cfg = _scene(120.0, 25.0)
+    dec = FrameDecoder(cfg.scene(), equalizer="auto", validation=table)
+    score, used = _decode(dec, cfg, 12)
+    assert set(used) == {"none"} and score.bits >= 400 and score.errors == 0 and score.false_packets == 0
+    assert any("auto:" in r.message and "none holds from 10 dB" in r.message for r in caplog.records)
+    # the same link, the SNR falls to 6 dB: the smoothed SNR crosses 11 dB and auto moves to mlse, saying so
+    caplog.clear()
+    score, used = _decode(dec, _scene(120.0, 6.0, seed=3), 20)
+    assert used[0] == "none" and used[-1] == "mlse"
+    assert any("auto: none -> " in r.message and "mlse" in r.message for r in caplog.records)
+    # ESR 4.0 at 20 dB: only mlse is validated (no wrong packet either way)
+    caplog.clear()
+    cfg = _scene(380.0, 20.0)
+    score, used = _decode(FrameDecoder(cfg.scene(), equalizer="auto", validation=table), cfg, 12)
+    assert set(used) == {"mlse"} and score.bits >= 400 and score.errors == 0 and score.false_packets == 0, score.describe()
+
+
+def test_a_named_equalizer_outside_its_validated_range_warns(tmp_path, caplog):
+    from receiver.pipeline import FrameDecoder
+
+    caplog.set_level(logging.INFO, logger="occ-rx")
+    cfg = _scene(380.0, 20.0)
+    dec = FrameDecoder(cfg.scene(), equalizer="none", validation=_table_file(tmp_path))
+    _decode(dec, cfg, 3)
+    warn = [r.message for r in caplog.records if r.levelno == logging.WARNING and "outside its validated range" in r.message]
+    assert len(warn) == 1 and "equalizer none at ESR 4.02" in warn[0]  # once, not every frame
+
+
+def test_auto_without_a_table_is_a_clear_error(tmp_path):
+    from receiver.pipeline import FrameDecoder
+
+    with pytest.raises(ValidationError, match="validation table not found"):
+        FrameDecoder(_scene(120.0, 20.0).scene(), equalizer="auto", validation=tmp_path / "missing.json")

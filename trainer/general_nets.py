@@ -5,7 +5,7 @@ canonical 5 rows per chip (``receiver.frontend.resample``) and z-scored; plane 1
 ``log10(ESR)`` of the declared exposure (``ESR = t_exp / t_sym``).  Output (N, 1, 256, 1): the
 sigmoid chip level at the start of each canonical row's exposure.
 
-The body is the column-combining layout of ``trainer.nets1d`` (first convolution spans the 16
+The body is the column-combining layout of ``trainer.nets.column`` (first convolution spans the 16
 columns, then row-only Conv/ReLU/MaxPool 2x1 stages, mirrored Conv/ReLU/Upsample 2x1 decoder,
 a sigmoid head with one output column).  The ESR conditions every hidden layer by FiLM: a
 two-layer perceptron maps the constant plane's mean to a per-channel scale ``1 + g`` and shift
@@ -21,7 +21,13 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from .nets1d import _rows_conv
+from .nets.base import conv_same
+
+
+def _rows_conv(cin: int, cout: int, k: int, cols: int = 1, transposed: bool = False) -> nn.Sequential:
+    """'same' along the rows, 'valid' across ``cols`` columns (was trainer.nets1d._rows_conv before main's
+    trainer/nets/ registry; the same modules, so the shipped state dict loads unchanged)."""
+    return conv_same(cin, cout, (k, cols), transposed, valid_columns=True)
 
 WINDOW = (256, 16)
 PLANES = 2  # z-scored window, constant log10(ESR)

@@ -58,6 +58,8 @@ class ValidationTable:
             self.points: dict[str, list[_Pt]] = {}
             self.cost: dict[str, float] = {}
             for name, entry in data["methods"].items():
+                if name == "auto":
+                    continue  # auto cannot choose itself
                 pts = []
                 for p in entry["points"]:
                     hold = p.get("snr_hold_db")

@@ -38,7 +38,7 @@ FEC_LIMIT = 3.8e-3  # hard-decision FEC limit (7 % overhead), as the paper and d
 HOLD_BER = 1e-3  # "holds": BER at or below this and no wrong packet published
 EXPOSURES = tuple(float(e) for e in range(85, 801, 25))
 ROW_PERIODS = {"imx219-1080p": None, "imx477-2028x1080": None, "imx708-2304x1296": None}  # filled from the table
-METHODS = ("none", "cae", "mlse")
+METHODS = ("none", "cae1d-lite-int8", "cae", "mlse")
 SNR_RANGE = (0.0, 30.0)
 FORMAT = "occ-validation/1"
 
@@ -246,6 +246,8 @@ def summarize(cells: list[dict]) -> dict:
         by.setdefault((c["method"], c["camera"], c["exposure_us"]), []).append(c)
     methods: dict[str, dict] = {}
     for (m, cam, exp), cs in sorted(by.items()):
+        if m == "auto":  # auto's own cells check the table; they are not a candidate of it
+            continue
         at20 = next((c for c in cs if c["snr_db"] == 20.0), None)
         entry = methods.setdefault(m, {"points": [], "ms_per_frame": []})
         entry["points"].append({
@@ -321,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
                     "table that --equalizer auto reads, and a report. Resumable: cells already in OUT/cells.jsonl "
                     "are not measured again.")
     p.add_argument("--out", default="build/grid", help="output folder (default build/grid)")
-    p.add_argument("--methods", nargs="+", default=list(METHODS), help="equalizers (default: none cae mlse)")
+    p.add_argument("--methods", nargs="+", default=list(METHODS), help="equalizers (default: none cae1d-lite-int8 cae mlse)")
     p.add_argument("--cameras", nargs="+", default=list(ROW_PERIODS),
                    help="camera table entries whose row periods are measured (default: imx219-1080p "
                         "imx477-2028x1080 imx708-2304x1296)")

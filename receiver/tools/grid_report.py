@@ -90,6 +90,11 @@ def write_report(out: Path, cells: list[dict], table: dict) -> Path:
                     continue
                 x = fec_crossing(cs)
                 ms = sum(c["ms_per_frame"] for c in cs) / len(cs)
+                if len(cs) == 1:  # one SNR measured: no crossing, only whether it passed there
+                    s0 = cs[0]["snr_db"]
+                    row.append(f"<= {s0:g} dB (only {s0:g} measured), {ms:.1f} ms" if x is not None
+                               else f"> {s0:g} dB (only {s0:g} measured), {ms:.1f} ms")
+                    continue
                 row.append(f"{x:.1f} dB, {ms:.1f} ms" if x is not None else f">30 dB, {ms:.1f} ms")
             L.append("| " + " | ".join(row) + " |")
     L.append("")

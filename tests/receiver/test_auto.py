@@ -65,6 +65,15 @@ def test_hysteresis_keeps_the_current_choice_just_below_the_margin():
     assert t.choose(link(4.7), 15 + MARGIN_DB - STAY_DB - 0.05, current="cae").name == "mlse"
 
 
+def test_auto_is_never_its_own_candidate():
+    t = synthetic()
+    data = {"format": "occ-validation/1", "methods": {
+        "auto": {"ms_per_frame": 0.1, "points": [{"esr": 1.5, "rows_per_chip": 5.0, "snr_hold_db": 0.0}]},
+        "mlse": {"ms_per_frame": 20.0, "points": [{"esr": 1.5, "rows_per_chip": 5.0, "snr_hold_db": 0.0}]}}}
+    t = ValidationTable(data)
+    assert t.methods == ["mlse"] and t.choose(link(1.5), 20).name == "mlse"
+
+
 def test_unknown_snr_is_never_validated():
     c = synthetic().choose(link(1.5), None)
     assert c.name == "mlse" and not c.validated and "SNR not measured" in c.reason

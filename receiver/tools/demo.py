@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=30, help="frames to simulate (default: %(default)s)")
     p.add_argument("--snr-db", type=float, default=20.0, help="camera-domain SNR (default: %(default)s)")
     p.add_argument("--exposure-us", type=float, default=444.0, help="exposure (default: %(default)s, ESR 4.7)")
-    p.add_argument("--equalizer", default="cae", help="equalizer to decode with (default: %(default)s)")
+    p.add_argument("--equalizer", default="auto", help="equalizer to decode with (default: %(default)s, as occ-rx)")
     a = p.parse_args(argv)
 
     out = Path(a.out)

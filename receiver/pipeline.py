@@ -12,7 +12,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from receiver.decoder import DecodeConfig, PacketDecoder
-from receiver.equalizers import make_equalizer, model_topology
+from receiver.equalizers import Equalizer, make_equalizer, model_topology, models
+from receiver.equalizers.calibration import ExposureCalibrator
 from receiver.phy.link import LinkParams
 from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
 from receiver.types import Frame, Packet, SceneInfo
@@ -41,7 +42,9 @@ class FrameDecoder:
 
     Args:
         scene: how the camera made the frames (link timing, gamma, ...).
-        equalizer: ``cae`` (default), ``cae2``, ``cae3``, ``mlp``, ``none`` or ``mlse``.
+        equalizer: a name of ``receiver.equalizers.EQUALIZERS`` (``cae``, the default, ``cae2``, ``mlse``,
+            ...), or an equalizer instance, used for every frame as it is (``model`` and
+            ``equalizer_options`` then do not apply).
         model: path of an ONNX model; overrides the automatic choice.
         threads: onnxruntime intra-op threads.
         models_dir: where to look for shipped models (default: the package's ``models/``).
@@ -55,7 +58,7 @@ class FrameDecoder:
     def __init__(
         self,
         scene: SceneInfo,
-        equalizer: str = "cae",
+        equalizer: str | Equalizer = "cae",
         model: str | Path | None = None,
         threads: int = 1,
         models_dir: str | Path | None = None,
@@ -66,35 +69,40 @@ class FrameDecoder:
         validation=None,
     ):
         self.scene = scene
-        self.equalizer_name = equalizer
-        self.topology = model_topology(equalizer)
-        self._auto = _AutoState(self, validation, models_dir)
+        #: the equalizer instance given, if one was (else None: built by name, per model and link)
+        self.equalizer: Equalizer | None = None if isinstance(equalizer, str) else equalizer
+        self.equalizer_name = equalizer if isinstance(equalizer, str) else equalizer.name
+        self.topology = model_topology(equalizer) if isinstance(equalizer, str) else None
         self.model_path = Path(model) if model else None
         self.threads = int(threads)
         self.models_dir = models_dir
         self.decode_config = decode_config or DecodeConfig()
         self.preprocessor = Preprocessor(scene, preprocess_config)
         self.equalizer_options = equalizer_options or {}
-        self._equalizers: dict[object, object] = {}
+        self._equalizers: dict[object, Equalizer] = {}
         self._chosen: dict[LinkParams, Path] = {}  # the model chosen for each link timing seen
         self._decoders: dict[LinkParams, PacketDecoder] = {}
         self._warned: set[str] = set()
         self.model_warning: str | None = None
         self.calibrate_every = max(0, int(calibrate_every))
-        self._calibrator = None
-        if equalizer != "auto":
-            self._equalizer_for(scene.link)  # load and check the model now, not at the first frame
+        self._calibrator: ExposureCalibrator | None = None
+        # auto's choice (or, for a named equalizer, the check that it runs where it was validated)
+        self._auto = _AutoState(self, validation, models_dir) if self.equalizer is None else None
+        if self.equalizer_name != "auto":
+            self.equalizer_for(scene.link)  # load and check the model now, not at the first frame
 
     # -- stage construction, cached per exposure -----------------------------
-    def _equalizer_for(self, link: LinkParams, name: str | None = None):
+    def equalizer_for(self, link: LinkParams, name: str | None = None) -> tuple[Equalizer, Path | None]:
+        """The equalizer this decoder uses for frames of ``link`` (built and cached on first use) and the
+        model file it runs, if any; ``name``: another equalizer than the decoder's own (auto's choice)."""
+        if self.equalizer is not None:
+            return self.equalizer, None
         name = name or self.equalizer_name
         topology = model_topology(name)
         if topology is None:
             if name not in self._equalizers:
                 self._equalizers[name] = make_equalizer(name, **self.equalizer_options)
             return self._equalizers[name], None
-        from receiver.equalizers import models
-
         if self.model_path is not None:
             path = self.model_path
         elif (link, topology) in self._chosen:
@@ -132,8 +140,6 @@ class FrameDecoder:
 
     def _calibrated(self, roi, link: LinkParams) -> tuple[LinkParams, dict | None]:
         """Update the self-calibration (every N-th frame) and the link to decode with."""
-        from receiver.equalizers.calibration import ExposureCalibrator
-
         cal = self._calibrator
         if cal is None or abs(cal.declared.exposure_us - link.exposure_us) > 0.01 * link.exposure_us:
             cal = self._calibrator = ExposureCalibrator(link, every=self.calibrate_every, warmup=self.CAL_WARMUP)
@@ -162,8 +168,11 @@ class FrameDecoder:
             link, result.calibration = self._calibrated(pre.roi, link)
             pre.roi.link = link
             result.exposure_us = link.exposure_us
-        name, result.snr_db = self._auto.equalizer(pre.roi, link)
-        equalizer, path = self._equalizer_for(link, name)
+        if self._auto is not None:
+            name, result.snr_db = self._auto.equalizer(pre.roi, link)
+        else:
+            name = self.equalizer_name
+        equalizer, path = self.equalizer_for(link, name)
         result.model = path.name if path else None
         result.equalizer = name
         eq = equalizer.equalize(pre.roi)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from receiver.phy import exposure
+from receiver.phy import exposure, manchester
 from receiver.phy.link import LinkParams
 
 SNR_DOMAINS = ("normalised", "camera")
@@ -51,12 +51,14 @@ class GeneratorConfig:
         return ts, sym, exp
 
 
-def _waveforms(cfg: GeneratorConfig, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
+def waveforms(cfg: GeneratorConfig, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
+    """The draws behind ``n`` windows: (chips (n, 2 * bits) as float, each row's start in ticks (n, rows),
+    ticks per chip).  ``generate`` and ``trainer.data.generate_with_truth`` draw through it, in this order."""
     ts, sym, exp = cfg.ticks
     span = cfg.rows * ts + exp + sym
     n_bits = -(-span // (2 * sym)) + 1
     bits = rng.integers(0, 2, size=(n, n_bits), dtype=np.uint8)
-    chips = np.stack([1 - bits, bits], axis=-1).reshape(n, 2 * n_bits)  # Manchester, per row of the batch
+    chips = manchester.encode(bits).reshape(n, 2 * n_bits)  # each row of the batch its own chips
     offset = rng.integers(0, sym, size=(n, 1))
     row_starts = offset + ts * np.arange(cfg.rows)[None, :]
     return chips.astype(np.float64), row_starts.astype(np.float64), sym
@@ -66,7 +68,7 @@ def generate(cfg: GeneratorConfig, n: int, seed: int = 0) -> tuple[np.ndarray, n
     """Make ``n`` (input, target) pairs, each (n, 1, rows, cols) float32."""
     rng = np.random.default_rng(seed)
     ts, sym, exp = cfg.ticks
-    chips, row_starts, _ = _waveforms(cfg, n, rng)
+    chips, row_starts, _ = waveforms(cfg, n, rng)
     raw = exposure.integrate_rows(chips, 0.0, sym, row_starts, exp)  # (n, rows), linear light 0..1
     target = exposure.integrate_rows(chips, 0.0, sym, row_starts, 1.0)
 
@@ -78,7 +80,7 @@ def generate(cfg: GeneratorConfig, n: int, seed: int = 0) -> tuple[np.ndarray, n
     snr = rng.uniform(cfg.snr_db[0], cfg.snr_db[1], size=(n, 1))
     if cfg.snr_domain == "normalised":
         sigma = np.sqrt(np.mean(x**2, axis=1, keepdims=True) / 10 ** (snr / 10))
-    else:  # camera domain (SPEC section 1): noise relative to the raw linear signal, DC included
+    else:  # camera domain (docs/spec.md section 1): noise relative to the raw linear signal, DC included
         sigma_cam = np.sqrt(np.mean(raw**2, axis=1, keepdims=True) / 10 ** (snr / 10))
         sigma = sigma_cam * cfg.compression / span
     img = rng.standard_normal((n, cfg.rows, cfg.cols), dtype=np.float32)

@@ -10,19 +10,23 @@ from receiver.equalizers.base import Equalized, Equalizer
 
 from receiver.types import RoiSignal
 
+#: the topology of the equalizer ``cae``: the scene-general CAE (issue 12; before it, cae1d-lite-int8,
+#: the best per-exposure CAE measured, docs/speed.md).  The default equalizer is ``auto``, which runs
+#: whichever of these models/validation.json shows holding at the scene.
+DEFAULT_CAE = "cae-general"
+
 #: name -> (description, needs an ONNX model of this topology or None)
 EQUALIZERS: dict[str, tuple[str, str | None]] = {
     # the scene-general CAE (issue 12): any exposure and row period its card validates, one model
     # (receiver.equalizers.general; docs/training.md)
     "cae": ("the scene-general CAE: ROI resampled to 5 rows per chip, conditioned on the ESR, one model for "
-            "every exposure and row period", "cae-general"),
+            "every exposure and row period", DEFAULT_CAE),
     "cae2": ("the paper's two-stage CAE", "cae2"),
     "cae3": ("the paper's three-stage CAE", "cae3"),
     "cae1d": ("the column-combining CAE: 256x16 windows, first layer spans the columns, then 1-D", "cae1d"),
     "cae1d-int8": ("cae1d with static int8 (QDQ, per-channel) quantisation", "cae1d-int8"),
     "cae1d-lite": ("a lighter cae1d: 16/32/32 filters, one output column (2.6 M MACs per window)", "cae1d-lite"),
     "cae1d-lite-int8": ("cae1d-lite with static int8 (QDQ, per-channel) quantisation", "cae1d-lite-int8"),
-    "cae2-int8": ("cae2 with static int8 (QDQ, per-channel) quantisation", "cae2-int8"),
     "mlp": ("the 1-D MLP baseline of Younus et al.", "mlp"),
     "none": ("no equalization: standardise and threshold", None),
     "mlse": ("Viterbi sequence detection over the known exposure filter", None),
@@ -68,4 +72,4 @@ def make_equalizer(name: str, model=None, **options) -> Equalizer:
     raise AssertionError(name)
 
 
-__all__ = ["EQUALIZERS", "Equalized", "Equalizer", "RoiSignal", "make_equalizer", "model_topology"]
+__all__ = ["DEFAULT_CAE", "EQUALIZERS", "Equalized", "Equalizer", "RoiSignal", "make_equalizer", "model_topology"]

@@ -58,7 +58,11 @@ CASES: tuple[Case, ...] = (
     # one per equalizer, each at a scene it is meant for
     Case("eq_none", "no equalization at a short exposure", _sim(161.0, 20.0, 11), args=("--equalizer", "none")),
     Case("eq_mlse", "the Viterbi detector at the paper's exposure", _sim(444.0, 15.0, 12), args=("--equalizer", "mlse")),
-    Case("eq_cae_default", "the default CAE (the receiver's choice of model), on RGB frames",
+    Case("eq_cae_general", "the scene-general CAE (--equalizer cae) at an ESR it is validated for",
+         _sim(161.0, 15.0, 28), args=("--equalizer", "cae")),
+    Case("eq_cae1d_lite_int8", "the per-exposure column CAE that was the default before auto",
+         _sim(444.0, 15.0, 29), args=("--equalizer", "cae1d-lite-int8")),
+    Case("eq_cae_default", "the default equalizer (auto: the cheapest validated at the scene), on RGB frames",
          _sim(444.0, 15.0, 13, channel="green"), frames=3),
     Case("eq_cae2", "the paper's two-stage CAE", _sim(444.0, 15.0, 14), args=("--equalizer", "cae2")),
     Case("eq_cae3", "the paper's three-stage CAE", _sim(444.0, 15.0, 15), args=("--equalizer", "cae3")),
@@ -68,7 +72,7 @@ CASES: tuple[Case, ...] = (
          args=("--equalizer", "cae1d-lite")),
     Case("eq_mlp", "Younus et al.'s MLP baseline", _sim(444.0, 25.0, 19), args=("--equalizer", "mlp")),
     # hard cases
-    Case("hard_long_exposure", "ESR 6.7 (633 us) at 12 dB, default CAE", _sim(633.0, 12.0, 21)),
+    Case("hard_long_exposure", "ESR 6.7 (633 us) at 12 dB, the default equalizer", _sim(633.0, 12.0, 21)),
     Case("hard_low_snr", "3 dB camera-domain SNR, MLSE", _sim(444.0, 3.0, 22), frames=6,
          args=("--equalizer", "mlse")),
     Case("hard_16bit_linear", "16-bit linear (gamma 1) frames", _sim(161.0, 20.0, 23, gamma=1.0, bit_depth=16),

@@ -48,7 +48,7 @@ def test_every_equalizer_has_a_case():
     used = set()
     for case in CASES:
         args = list(case.args)
-        used.add(args[args.index("--equalizer") + 1] if "--equalizer" in args else "cae")
+        used.add(args[args.index("--equalizer") + 1] if "--equalizer" in args else "auto")  # the default
     if "cae" in used:
         used.add(DEFAULT_CAE)  # the default equalizer runs the default CAE's model
     assert set(EQUALIZERS) <= used, f"no golden case for {sorted(set(EQUALIZERS) - used)}: add one to CASES"

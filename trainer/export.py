@@ -37,7 +37,12 @@ def export_onnx(model: nn.Module, path: str | Path, metadata: dict[str, object])
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.cpu().eval()
-    net, example, axes = nets.family_of(model).export_graph(model)
+    try:
+        net, example, axes = nets.family_of(model).export_graph(model)
+    except ValueError:  # the scene-general CAE (trainer/general_nets.py) is no trainer.nets family
+        net = model
+        example = torch.zeros(2, getattr(model, "input_planes", 1), *nets.WINDOW)
+        axes = {"input": {0: "batch"}, "output": {0: "batch"}}
     tmp = path.with_suffix(".tmp.onnx")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

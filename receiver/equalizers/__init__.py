@@ -10,14 +10,17 @@ from receiver.equalizers.base import Equalized, Equalizer
 
 from receiver.types import RoiSignal
 
-#: the topology of the default equalizer ``cae``: the best CAE measured (docs/speed.md): more accurate
-#: than the paper's configuration on the reference scenes and about 10x cheaper per whole frame (23x
-#: in the equalize stage)
-DEFAULT_CAE = "cae1d-lite-int8"
+#: the topology of the equalizer ``cae``: the scene-general CAE (issue 12; before it, cae1d-lite-int8,
+#: the best per-exposure CAE measured, docs/speed.md).  The default equalizer is ``auto``, which runs
+#: whichever of these models/validation.json shows holding at the scene.
+DEFAULT_CAE = "cae-general"
 
 #: name -> (description, needs an ONNX model of this topology or None)
 EQUALIZERS: dict[str, tuple[str, str | None]] = {
-    "cae": (f"the default CAE: {DEFAULT_CAE} (column-combining, one output column, int8)", DEFAULT_CAE),
+    # the scene-general CAE (issue 12): any exposure and row period its card validates, one model
+    # (receiver.equalizers.general; docs/training.md)
+    "cae": ("the scene-general CAE: ROI resampled to 5 rows per chip, conditioned on the ESR, one model for "
+            "every exposure and row period", DEFAULT_CAE),
     "cae2": ("the paper's two-stage CAE", "cae2"),
     "cae3": ("the paper's three-stage CAE", "cae3"),
     "cae1d": ("the column-combining CAE: 256x16 windows, first layer spans the columns, then 1-D", "cae1d"),
@@ -27,6 +30,9 @@ EQUALIZERS: dict[str, tuple[str, str | None]] = {
     "mlp": ("the 1-D MLP baseline of Younus et al.", "mlp"),
     "none": ("no equalization: standardise and threshold", None),
     "mlse": ("Viterbi sequence detection over the known exposure filter", None),
+    # not an equalizer itself: per scene the cheapest of the above that models/validation.json shows
+    # holding at the scene's ESR, rows per chip and measured SNR (receiver/equalizers/auto.py)
+    "auto": ("per scene, the cheapest equalizer validated there (models/validation.json), else mlse", None),
 }
 
 
@@ -46,6 +52,10 @@ def make_equalizer(name: str, model=None, **options) -> Equalizer:
             from receiver.equalizers.mlp import MlpEqualizer
 
             return MlpEqualizer(model, **options)
+        if topology == "cae-general":
+            from receiver.equalizers.general import GeneralCaeEqualizer
+
+            return GeneralCaeEqualizer(model, **options)
         from receiver.equalizers.cae import CaeEqualizer
 
         return CaeEqualizer(model, **options)
@@ -53,6 +63,8 @@ def make_equalizer(name: str, model=None, **options) -> Equalizer:
         from receiver.equalizers.plain import PlainEqualizer
 
         return PlainEqualizer()
+    if name == "auto":
+        raise ValueError("'auto' chooses an equalizer per scene: the pipeline (FrameDecoder) runs it")
     if name == "mlse":
         from receiver.equalizers.mlse import MlseEqualizer
 

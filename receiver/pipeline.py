@@ -80,7 +80,7 @@ class FrameDecoder:
         self.preprocessor = Preprocessor(scene, preprocess_config)
         self.equalizer_options = equalizer_options or {}
         self._equalizers: dict[object, Equalizer] = {}
-        self._chosen: dict[LinkParams, Path] = {}  # the model chosen for each link timing seen
+        self._chosen: dict[tuple[LinkParams, str], Path] = {}  # the model chosen for each link timing seen
         self._decoders: dict[LinkParams, PacketDecoder] = {}
         self._warned: set[str] = set()
         self.model_warning: str | None = None
@@ -214,7 +214,7 @@ class _AutoState:
                 log.debug("%s", e)
         self.snr: float | None = None
         self.current: str | None = None
-        self._key = None
+        self._key: tuple[LinkParams, float | None] | None = None
         self._warned: set = set()
 
     def _measure(self, roi) -> float | None:

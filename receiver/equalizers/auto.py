@@ -149,7 +149,7 @@ class ValidationTable:
                candidates: tuple[str, ...] | None = None) -> Choice:
         scene = f"ESR {link.esr:.2f}, {link.rows_per_chip:.2f} rows per chip, SNR " + (
             f"{snr_db:.1f} dB" if snr_db is not None else "unknown")
-        skipped = []
+        skipped: list[str] = []
         for m in self.methods:
             if candidates is not None and m not in candidates:
                 continue

@@ -164,6 +164,8 @@ def check_general_scene(info: ModelInfo, link: LinkParams) -> str | None:
     """For a scene-general model: None if the link lies in its validated range, a warning if it lies
     outside it but within what the model can serve, and :class:`ModelError` (one line) if it cannot."""
     g = info.general
+    if g is None:
+        raise ModelError(f"{info.path.name} is not a scene-general model")
     esr, npps = link.esr, link.rows_per_chip
     t_esr, t_npps = g["trained"]["esr"], g["trained"]["rows_per_chip"]
     esr_ok = (SERVABLE_ESR[0], SERVABLE_ESR[1] * t_esr[1])

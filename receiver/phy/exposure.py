@@ -66,15 +66,15 @@ def integrate_rows(
     Returns:
         array (..., n_rows): the windowed mean; outside the chips the light is 0.
     """
-    exposure = np.asarray(exposure, dtype=np.float64) if np.ndim(exposure) else exposure
-    if not np.all(np.asarray(exposure) > 0):
+    exp = np.asarray(exposure, dtype=np.float64) if np.ndim(exposure) else float(exposure)
+    if not np.all(np.asarray(exp) > 0):
         raise ValueError(f"exposure must be positive, got {exposure}")
     lv = np.asarray(levels, dtype=np.float64)
     edges = chip_edges(lv.shape[-1], chip_start, chip_period)
     rs = np.asarray(row_starts, dtype=np.float64)
-    hi = running_integral(lv, edges, rs + exposure)
+    hi = running_integral(lv, edges, rs + exp)
     lo = running_integral(lv, edges, rs)
-    return (hi - lo) / exposure
+    return (hi - lo) / exp
 
 
 def sample_levels(levels: np.ndarray, chip_start: float, chip_period: float, times: np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@ RVENV ?= .venv-receiver
 RBIN := $(RVENV)/bin
 RSTAMP := $(RVENV)/.installed
 
-.PHONY: help venv venv-receiver demo test typecheck test-receiver test-trainer golden models bench report clean
+.PHONY: help venv venv-receiver demo test typecheck test-receiver test-trainer golden models bench report soak clean
 
 help:
 	@echo "make demo    simulate a capture and decode it end to end, printing the packets"
@@ -18,21 +18,22 @@ help:
 	@echo "make models  retrain and export every shipped model into models/"
 	@echo "make bench   reduced evaluation grid and speed table (a few minutes)"
 	@echo "make report  full evaluation grid into docs/report/"
+	@echo "make soak    100,000 frames through the daemon, dark scene and data: RSS and log volume (docs/daemon.md)"
 
 $(STAMP): pyproject.toml setup.py
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[train,test]'
+	$(BIN)/pip install -q -e '.[train,test,tx-test]'
 	touch $(STAMP)
 
 venv: $(STAMP)
 
-# No torch, no trainer extra: the receiver's dependencies, its test tools and matplotlib for occ-eval's plots.
+# No torch, no trainer extra: the receiver's dependencies, its test tools (occ-tx's PIO assembler among them) and matplotlib for occ-eval's plots.
 $(RSTAMP): pyproject.toml setup.py
 	$(PY) -m venv $(RVENV)
 	$(RBIN)/pip install -q --upgrade pip 'setuptools>=70'
-	$(RBIN)/pip install -q -e '.[test,plots]'
+	$(RBIN)/pip install -q -e '.[test,plots,tx-test]'
 	touch $(RSTAMP)
 
 venv-receiver: $(RSTAMP)
@@ -70,6 +71,9 @@ bench: $(STAMP)
 
 report: $(STAMP)
 	$(BIN)/occ-eval --grid full --out docs/report
+
+soak: $(RSTAMP)
+	nice -n 10 $(RBIN)/python benchmarks/soak.py --frames 100000
 
 clean:
 	rm -rf build .pytest_cache

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""A small consumer of occ-rx's JSON lines (SPEC section 3): packets and messages, nothing else.
+"""A small consumer of occ-rx's JSON lines (docs/spec.md section 3): packets and messages, nothing else.
 
     python3 occ_consumer.py /dev/ttyUSB0              # the receiver's serial port (needs pyserial)
     python3 occ_consumer.py /dev/ttyUSB0 --baud 115200
@@ -8,7 +8,7 @@
 
 Every line is one JSON object with a ``class``: ``packet`` (or no class: a receiver older than
 the classes), ``message`` or ``stats``.  This consumer prints packets and messages, prints stats
-lines only with ``--stats``, and skips any other class, counting it, as SPEC section 3 asks of a
+lines only with ``--stats``, and skips any other class, counting it, as docs/spec.md section 3 asks of a
 reader.  A line that is not JSON (half a line after the receiver's serial port came back) is
 skipped and counted.  A serial port that vanishes is reopened every second.  Ctrl-C (SIGINT) or
 SIGTERM prints what was seen to standard error and exits 0.
@@ -102,6 +102,7 @@ def main(argv=None) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)  # also where it was started with SIGINT ignored (a background job)
     try:
         if args.port == "-":
             consume(sys.stdin, counts, args.stats)

@@ -18,8 +18,7 @@ from pathlib import Path
 from collections.abc import Mapping
 from typing import Any, Callable
 
-from receiver.equalizers import DEFAULT_CAE
-
+from receiver.messages.profile import DEFAULT_PROFILE, PROFILES, get_profile
 from receiver.phy.framing import Framing, FramingError
 from receiver.phy.link import LinkError, LinkParams
 from receiver.phy.sensors import SensorError, SensorMode, lookup
@@ -39,13 +38,11 @@ MAX_CONFIG_BYTES = 1 << 20  # a config file is a few hundred bytes; anything lar
 
 
 def _gamma_text(v: str) -> str | None:
-    if v in ("srgb", "linear"):
-        return None
     try:
-        g = float(v)
+        g = parse_gamma(v)  # the one reading of a gamma (receiver.phy.gamma)
     except ValueError:
         return "must be srgb, linear or a positive number"
-    return None if math.isfinite(g) and 0.1 <= g <= 10 else "must be srgb, linear or a number from 0.1 to 10"
+    return None if isinstance(g, str) or 0.1 <= g <= 10 else "must be srgb, linear or a number from 0.1 to 10"
 
 
 def _bits_text(v: str) -> str | None:
@@ -71,7 +68,7 @@ class Option:
     default: Any
     help: str
     group: str
-    choices: tuple[str, ...] | None = None
+    choices: tuple[Any, ...] | None = None
     metavar: str | None = None
     range: tuple[float, float] | None = None  # inclusive bounds of a number
     check: Callable[[Any], str | None] | None = None  # returns what is wrong, or None
@@ -114,11 +111,9 @@ OPTIONS: tuple[Option, ...] = (
     Option("stuff-every", int, None, "a stuffed bit after every N data bits (default 3)", LINK, metavar="N",
            range=(0, 1024)),
     Option("trailer", str, None, "packet trailer bits (default 0)", LINK, metavar="BITS", check=_bits_text),
-    # TRANSITIONAL (branch cae): the former default CAE stays the default until the scene-general `cae`
-    # model has converged (it is not yet good at ESR >= 4.7, docs/training.md)
-    Option("equalizer", str, DEFAULT_CAE, "equalizer: cae (the scene-general convolutional autoencoder), "
-           f"{DEFAULT_CAE} (the per-exposure CAE), none (plain threshold) or any other the receiver offers",
-           DECODE, metavar="NAME"),
+    Option("equalizer", str, "auto", "equalizer: auto (per scene the cheapest one measured to hold at its "
+           "ESR, rows per chip and SNR: models/validation.json), cae (the convolutional autoencoder), none "
+           "(plain threshold), mlse or any other the receiver offers", DECODE, metavar="NAME"),
     Option("model", str, None, "ONNX model file (default: the shipped model nearest the scene's ESR)",
            DECODE, metavar="PATH"),
     Option("threads", int, 1, "onnxruntime threads", DECODE, metavar="N", range=(1, 64)),
@@ -129,8 +124,9 @@ OPTIONS: tuple[Option, ...] = (
            DECODE, metavar="M", range=(0, 1)),
     Option("max-violations", int, 0, "header, stuffed-bit and trailer checks a published packet may fail",
            DECODE, metavar="N", range=(0, 64)),
-    Option("calibrate-every", int, 0, "measure the true exposure and chip time from every N-th frame and "
-           "decode with the tracked estimate (0: off, trust the declared figures)", DECODE, metavar="N",
+    Option("calibrate-every", int, 30, "measure the true exposure and chip time from the first 3 frames, "
+           "then every N-th, and decode with the tracked estimate (0: off, trust the declared figures)",
+           DECODE, metavar="N",
            range=(0, 100000)),
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",
            OUTPUT, metavar="PORT"),
@@ -140,10 +136,16 @@ OPTIONS: tuple[Option, ...] = (
            "(for direwolf's kissutil, kissattach, APRS clients)", OUTPUT, choices=("jsonl", "kiss", "ax25")),
     Option("serial-queue", int, 1024, "packets that may wait while the port is gone; beyond, the oldest "
            "are dropped and counted", OUTPUT, metavar="N", range=(1, 1000000)),
-    Option("serial-write-timeout", float, 2.0, "seconds a serial write may take", OUTPUT, metavar="S",
+    Option("serial-write-timeout", float, 2.0, "seconds the port may take no byte before it counts as failed "
+           "(then it is reopened)", OUTPUT, metavar="S",
            range=(0.01, 3600)),
     Option("stdout", bool, None, "also write JSON lines to standard output (default: only when no "
            "serial port or MQTT broker is set)", OUTPUT),
+    Option("output", str, "packets", "packets: every verified packet (docs/spec.md section 3 lines); "
+           "messages: the messages occ-tx sent, reassembled, checked and published once each (class "
+           "message, section 6)", OUTPUT, choices=("packets", "messages")),
+    Option("profile", str, DEFAULT_PROFILE, "message profile, the transmitter's (occ-tx --profile); sets the "
+           "packets' data bits", OUTPUT, choices=tuple(PROFILES)),
     Option("record", str, None, "record the frames as a capture directory (replayable)", RECORD, metavar="DIR"),
     Option("record-columns", int, 64, "columns kept around the source when recording (0 = whole frame)",
            RECORD, metavar="N", check=_record_columns),
@@ -190,6 +192,10 @@ CONSUMER_OPTIONS: tuple[Option, ...] = (
     Option("mqtt-username", str, None, "MQTT user name", MQTT, metavar="NAME"),
     Option("mqtt-password", str, None, "MQTT password (better in the config file than on the command line)",
            MQTT, metavar="PASSWORD"),
+    Option("mqtt-tls", bool, False, "connect with TLS (default port 8883), verifying the broker's certificate "
+           "against the system's CAs or mqtt-ca", MQTT),
+    Option("mqtt-ca", str, None, "CA certificate file (PEM) that signed the broker's certificate; implies "
+           "mqtt-tls", MQTT, metavar="FILE"),
 )
 OPTIONS += CONSUMER_OPTIONS
 
@@ -211,7 +217,7 @@ def check_consumers(s: "Settings") -> None:
         from receiver.io.sinks import SinkError
 
         try:
-            parse_broker(s.mqtt)
+            parse_broker(s.mqtt, bool(s.mqtt_tls or s.mqtt_ca))
             check_topic(s.mqtt_topic, s.mqtt_id if s.mqtt_id is not None else "receiver")
         except SinkError as e:
             raise ConfigError(str(e)) from None
@@ -343,6 +349,7 @@ def resolve(cli: Mapping[str, Any], file_values: Mapping[str, Any] | None = None
         s["stdout"] = s.serial is None and s.mqtt is None
     check_consumers(s)
     camera_mode(s)  # a wrong camera model name fails here, with the known names
+    framing_from(s, Framing())  # so does a data-bits that contradicts the message profile
     return s
 
 
@@ -386,8 +393,14 @@ def link_from(s: Settings, base: LinkParams) -> LinkParams:
 
 
 def framing_from(s: Settings, base: Framing) -> Framing:
-    """``base`` Framing with the given overrides applied (validated)."""
+    """``base`` Framing with the given overrides applied (validated); with ``--output messages``
+    the data bits are the profile's."""
     kw = {k: s[k] for k in ("header", "data_bits", "stuff_every", "trailer") if s[k] is not None}
+    if s.get("output") == "messages":
+        prof = get_profile(s.get("profile") or DEFAULT_PROFILE)
+        if kw.setdefault("data_bits", prof.data_bits) != prof.data_bits:
+            raise ConfigError(f"data-bits {kw['data_bits']} contradicts profile {prof.name} "
+                              f"({prof.data_bits} data bits a packet); leave data-bits out")
     try:
         return replace(base, **kw) if kw else base
     except FramingError as e:

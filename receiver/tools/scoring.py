@@ -1,4 +1,4 @@
-"""BER scoring of decoded packets against ``truth.json`` (SPEC section 1).
+"""BER scoring of decoded packets against ``truth.json`` (docs/spec.md section 1).
 
 BER counts the data bits of the packets that should have been decoded (those
 in the truth).  A truth packet with no decoded packet near its row counts every
@@ -135,7 +135,7 @@ def clopper_pearson(errors: float, bits: int, confidence: float = 0.95) -> tuple
 
 
 def packet_lines(text: str, where: str = "<stream>") -> list[dict]:
-    """The packet lines of a JSON-lines stream (SPEC section 3): blank lines are skipped, and so is
+    """The packet lines of a JSON-lines stream (docs/spec.md section 3): blank lines are skipped, and so is
     every line whose ``class`` is not "packet" (a message, a stats line)."""
     import json
 
@@ -152,7 +152,7 @@ def packet_lines(text: str, where: str = "<stream>") -> list[dict]:
 
 
 def read_jsonl(path) -> list[dict]:
-    """Decoded packets from a JSON-lines file (SPEC section 3), other classes of line skipped."""
+    """Decoded packets from a JSON-lines file (docs/spec.md section 3), other classes of line skipped."""
     from pathlib import Path
 
     return packet_lines(Path(path).read_text(), str(path))

@@ -14,7 +14,7 @@ The scene
     none) and quantises to 8/10/12/16 bits (or keeps float32).  The signal sits in one colour
     plane (or a gray plane); the other planes hold scaled copies with their own noise.
 
-SNR (SPEC section 1, camera domain)
+SNR (docs/spec.md section 1, camera domain)
     ``s`` = noiseless linear pixel values in the decoding columns (the 16 columns at the source's
     centre over its lit rows, DC included); the noise variance averaged over those pixels is
     ``mean(s^2) / 10^(snr/10)``, split into read noise (constant variance) and shot noise
@@ -23,7 +23,7 @@ SNR (SPEC section 1, camera domain)
     capture has the same noise as a transmitting one.  Gamma quantisation and clipping at 0 and
     full scale add to this (negligible at 16 bits and at the default levels).
 
-Truth (SPEC section 2)
+Truth (docs/spec.md section 2)
     ``row`` = (start of the header's first chip - start of stored row 0's exposure) / Ts.  A
     packet is listed when all its chips fall inside the frame's lit rows (continuous row
     coordinates ``[lit_top, lit_bottom)``, clipped to the stored frame).
@@ -76,7 +76,7 @@ class SimError(ValueError):
 # --------------------------------------------------------------------------- configuration
 @dataclass(frozen=True)
 class SimConfig:
-    """Everything that makes a simulated capture.  Defaults: the paper's link (SPEC Table)."""
+    """Everything that makes a simulated capture.  Defaults: the paper's link (docs/spec.md section 1)."""
 
     link: LinkParams = field(default_factory=LinkParams)  # the TRUE timing
     framing: Framing = field(default_factory=Framing)
@@ -407,7 +407,7 @@ class Simulator:
 
     # -- truth -------------------------------------------------------------
     def truth_packets(self, k: int) -> list[dict]:
-        """Packets wholly inside frame ``k``'s lit rows (SPEC section 2 truth entries)."""
+        """Packets wholly inside frame ``k``'s lit rows (docs/spec.md section 2 truth entries)."""
         if self.cfg.transmit != "data":
             return []
         a, b = self.lit_rows
@@ -513,10 +513,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="occ-sim",
         description="Simulate a rolling-shutter OCC capture: writes OUT_DIR/capture.json, the frames\n"
-                    "and truth.json (SPEC section 2). Defaults are the paper's link: Ts 18.904 us,\n"
+                    "and truth.json (docs/spec.md section 2). Defaults are the paper's link: Ts 18.904 us,\n"
                     "exposure 444 us, chip 94.5 us (ESR 4.70), 1920x1080 at 30 fps; packets 11111 +\n"
                     "42 stuffed data bits + 0, cycled back to back; the SNR is camera-domain\n"
-                    "(SPEC section 1), measured on the 16 columns at the source's centre.",
+                    "(docs/spec.md section 1), measured on the 16 columns at the source's centre.",
         epilog="examples:\n"
                "  occ-sim captured/                       10 full frames, 20 dB, 8-bit sRGB PNG\n"
                "  occ-sim small/ -n 4 --keep-columns 64   small fast test capture\n"
@@ -553,6 +553,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--stuff-every", type=int, default=d.framing.stuff_every,
                    help="one stuffed bit after every N data bits (default %(default)s)")
     g.add_argument("--trailer", default=d.framing.trailer, help="trailer bits (default %(default)s)")
+    g.add_argument("--waveform", metavar="FILE", default=None,
+                   help="transmit this waveform instead (occ-tx's CSV of time_us,level, or its WAV), "
+                        "cycled; with --ppm and --jitter-us")
+    g.add_argument("--jitter-us", type=float, default=0.0,
+                   help="RMS jitter of every --waveform edge in microseconds (default 0)")
     g = p.add_argument_group("scene")
     g.add_argument("--width", type=int, default=None, help=f"sensor width (default {d.width}, or the camera model's)")
     g.add_argument("--height", type=int, default=None,
@@ -574,7 +579,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="LED off level relative to on (default %(default)s)")
     g = p.add_argument_group("camera")
     g.add_argument("--snr-db", type=_snr_arg, default=d.snr_db,
-                   help="camera-domain SNR in dB (SPEC section 1), or 'none' (default %(default)s)")
+                   help="camera-domain SNR in dB (docs/spec.md section 1), or 'none' (default %(default)s)")
     g.add_argument("--shot-fraction", type=float, default=d.shot_fraction,
                    help="share of the noise variance that is shot noise (default %(default)s)")
     g.add_argument("--gamma", type=_gamma_arg, default=d.gamma, help="'srgb', 'linear' or a power g (default srgb)")
@@ -656,8 +661,11 @@ def main(argv: list[str] | None = None) -> int:
         p.unlink()
     t0 = time.monotonic()
     try:
-        write_capture(cfg, a.frames, out, fmt=a.format, progress=not a.quiet)
-    except SimError as e:
+        if a.waveform is not None:
+            _write_from_waveform(a, cfg, out)
+        else:
+            write_capture(cfg, a.frames, out, fmt=a.format, progress=not a.quiet)
+    except (SimError, ValueError) as e:  # WaveformError is a ValueError
         parser.error(str(e))
     dt = time.monotonic() - t0
     if not a.quiet:
@@ -671,6 +679,154 @@ def main(argv: list[str] | None = None) -> int:
               f"{cfg.declared_exposure:g}), ESR {cfg.link.esr:.2f}, {snr}, transmit={cfg.transmit}, "
               f"{n_pk} truth packets, {dt:.1f} s", file=sys.stderr)
     return 0
+
+
+
+# --------------------------------------------------------------------------- any transmitted waveform
+class WaveformSimulator(Simulator):
+    """The same scene and camera, lit by an arbitrary transmitted waveform
+    (:class:`receiver.tx.waveform.Waveform`: occ-tx's output, or a file of levels against time)
+    instead of the configured packet cycle.
+
+    The waveform's cycle repeats from ``t0_us``; the transmitter's clock runs ``cfg.tx_ppm`` fast
+    (every time of the waveform divided by ``1 + ppm``), and every edge of every cycle moves by
+    Gaussian ``jitter_us`` RMS.  Rows integrate it through :func:`receiver.phy.exposure.running_integral`
+    (the one exposure model): ``(I(t + t_exp) - I(t)) / t_exp``.
+    """
+
+    def __init__(self, cfg: SimConfig, wave, jitter_us: float = 0.0):
+        self.wave = wave
+        self.jitter_us = float(jitter_us)
+        if not (math.isfinite(self.jitter_us) and self.jitter_us >= 0):
+            raise SimError(f"jitter_us must be a non-negative number, got {jitter_us}")
+        if cfg.transmit != "data":
+            raise SimError("a waveform is a transmission: transmit must be 'data'")
+        self._scale = 1.0 / (1.0 + cfg.tx_ppm * 1e-6)
+        self.period_us = wave.period_us * self._scale
+        rng = np.random.default_rng([cfg.seed, 5])
+        self.w_t0_us = -(rng.uniform(0.0, self.period_us) if cfg.tx_phase_us is None else float(cfg.tx_phase_us))
+        super().__init__(cfg)  # the scene, the camera and its noise (calibrated on this waveform's frame 0)
+
+    def _edges(self, c0: int, c1: int) -> tuple[np.ndarray, np.ndarray]:
+        """Edges (us, scene time) and levels of cycles c0 .. c1-1, jittered per cycle."""
+        from receiver.tx.waveform import jittered_edges
+
+        base = (self.wave.edges_us - self.wave.edges_us[0]) * self._scale
+        es, ls = [], []
+        for c in range(c0, c1):
+            e = base
+            if self.jitter_us > 0:
+                e = jittered_edges(base, self.jitter_us, np.random.default_rng([self.cfg.seed, 6, c % (1 << 62)]))
+            es.append(self.w_t0_us + c * self.period_us + e[:-1])
+            ls.append(self.wave.levels)
+        es.append(np.array([self.w_t0_us + c1 * self.period_us]))
+        return np.concatenate(es), np.concatenate(ls)
+
+    def row_light(self, k: int, transmit: str | None = None) -> np.ndarray:
+        mode = "data" if transmit is None else transmit
+        if mode != "data":
+            return super().row_light(k, mode)
+        h = self.cfg.out_height
+        tau0 = self.row0_start_us(k)
+        exp = self.cfg.link.exposure_us
+        starts = tau0 + np.arange(h) * self.ts
+        c0 = math.floor((starts[0] - self.w_t0_us) / self.period_us)
+        c1 = math.floor((starts[-1] + exp - self.w_t0_us) / self.period_us) + 1
+        edges, levels = self._edges(c0, c1)
+        lv = (exposure.running_integral(levels, edges, starts + exp) -
+              exposure.running_integral(levels, edges, starts)) / exp
+        ext = self.cfg.extinction
+        return ext + (1.0 - ext) * lv
+
+    def truth_packets(self, k: int) -> list[dict]:
+        wave = self.wave
+        if not wave.packets or not wave.packet_us:
+            return []
+        a, b = self.lit_rows
+        tau0 = self.row0_start_us(k)
+        pkt_rows = wave.packet_us * self._scale / self.ts
+        lo_t, hi_t = tau0 + a * self.ts, tau0 + b * self.ts
+        c0 = math.floor((lo_t - self.w_t0_us) / self.period_us) - 1
+        c1 = math.floor((hi_t - self.w_t0_us) / self.period_us) + 1
+        out = []
+        base0 = self.wave.edges_us[0]
+        for c in range(c0, c1 + 1):
+            for i, (start, bits) in enumerate(wave.packets):
+                t = self.w_t0_us + c * self.period_us + (start - base0) * self._scale
+                row = (t - tau0) / self.ts
+                if row >= a - 1e-9 and row + pkt_rows <= b + 1e-9:
+                    out.append({"frame": k, "row": round(row, 4), "data_bits": bits,
+                                "data_hex": bits_to_hex(np.frombuffer(bits.encode(), np.uint8) - ord("0")),
+                                "packet": i})
+        out.sort(key=lambda d: d["row"])
+        return out
+
+    def truth(self, n_frames: int, packets: list[dict] | None = None) -> dict:
+        t = super().truth(n_frames, packets)
+        t["payloads"] = [bits for _, bits in self.wave.packets]
+        t["waveform"] = {"period_us": self.wave.period_us, "edges": int(self.wave.edges_us.size),
+                         "tx_ppm": self.cfg.tx_ppm, "jitter_us": self.jitter_us}
+        return t
+
+
+def load_waveform(path: str | Path):
+    """A waveform file for ``occ-sim --waveform``: occ-tx's CSV (``time_us,level``) or WAV.  When an
+    ``occ_tx.json`` lies beside it, its packets become the truth."""
+    import json
+
+    from receiver.tx.waveform import Waveform
+
+    p = Path(path)
+    if p.suffix.lower() == ".wav":
+        from receiver.tx.targets import read_wav
+
+        wave = read_wav(p)
+    else:
+        wave = Waveform.read_csv(p)
+    meta = p.with_name("occ_tx.json")
+    if meta.is_file():
+        m = json.loads(meta.read_text())
+        chip = float(m["plan"]["actual_chip_us"])
+        fr = Framing.from_dict(m["framing"])
+        wave = Waveform(wave.edges_us, wave.levels,
+                        tuple((wave.edges_us[0] + s * chip, b) for s, b in zip(m["packet_starts_chip"], m["packets"])),
+                        fr.chips * chip)
+    return wave
+
+
+def simulate_waveform_frames(cfg: SimConfig, wave, n_frames: int, jitter_us: float = 0.0
+                             ) -> Iterator[tuple[Frame, list[dict]]]:
+    """Frames ``0 .. n_frames-1`` of a scene lit by ``wave``, each with its truth packet dicts."""
+    sim = WaveformSimulator(cfg, wave, jitter_us)
+    for k in range(n_frames):
+        yield sim.render(k), sim.truth_packets(k)
+
+
+def write_waveform_capture(cfg: SimConfig, wave, n_frames: int, out_dir: str | Path, jitter_us: float = 0.0,
+                           fmt: str | None = None) -> Path:
+    """:func:`write_capture` for a scene lit by ``wave``."""
+    out = Path(out_dir)
+    fmt = fmt or ("npy" if cfg.float_frames else "png")
+    sim = WaveformSimulator(cfg, wave, jitter_us)
+    extra = {"simulated": True, "generator": "occ-sim --waveform", "true_exposure_us": cfg.link.exposure_us}
+    packets: list[dict] = []
+    with CaptureWriter(out, cfg.scene(), fmt=fmt, extra=extra) as writer:
+        for k in range(n_frames):
+            writer.write(sim.render(k))
+            packets.extend(sim.truth_packets(k))
+    write_truth(out, sim.truth(n_frames, packets))
+    return out
+
+
+def _write_from_waveform(a: argparse.Namespace, cfg: SimConfig, out: Path) -> None:
+    """``occ-sim --waveform FILE``: the scene lit by a waveform file; framing from occ_tx.json beside it."""
+    import json
+
+    wave = load_waveform(a.waveform)
+    meta = Path(a.waveform).with_name("occ_tx.json")
+    if meta.is_file():
+        cfg = replace(cfg, framing=Framing.from_dict(json.loads(meta.read_text())["framing"]))
+    write_waveform_capture(cfg, wave, a.frames, out, jitter_us=a.jitter_us, fmt=a.format)
 
 
 if __name__ == "__main__":

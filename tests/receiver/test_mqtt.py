@@ -193,7 +193,7 @@ def test_the_example_config_names_known_keys(tmp_path):
 
     text = (Path(__file__).resolve().parents[2] / "systemd" / "occ-rx.toml").read_text()
     on = re.sub(r"(?m)^# ((?:mqtt|ax25|stats-lines)[\w-]* = )", r"\1", text)
-    assert on.count("\nmqtt") == 7 and on.count("\nax25") == 2
+    assert on.count("\nmqtt") == 8 and on.count("\nax25") == 2
     (tmp_path / "c.toml").write_text(on.replace('serial-format = "jsonl"', 'serial-format = "ax25"'))
     values = read_config_file(tmp_path / "c.toml")
     s = resolve(values)
@@ -231,3 +231,96 @@ def test_every_class_has_its_topic(broker):
     assert got == [(f"fleet/site-a/{c}", line.to_json_line().rstrip("\n").encode())
                    for c, line in zip(("packet", "message", "stats", "weather"), lines)]
     assert all(json.loads(p)["time"] == now for _, p in got)
+
+
+def test_tls_with_the_brokers_ca(tmp_path, capture):
+    """A TLS listener with a certificate from a CA made here (openssl): with --mqtt-ca the replay's
+    lines arrive; with another CA the sink never connects (the certificate is verified) and says
+    what it lost at exit."""
+    from mqtt_support import make_certs
+
+    need_program("openssl", "openssl")
+    need_program("mosquitto", "mosquitto")
+    certs = make_certs(tmp_path / "pki")
+    other = make_certs(tmp_path / "other", name="other")
+    b = Broker(tmp_path / "tls-broker", certs=certs)
+    try:
+        sub = Subscriber(b.port, "occ-rx/rx-tls/#", client_id="tls-sub", ca=certs["ca"])
+        try:
+            code, out, err = _run_cli(["--replay", str(capture), "--mqtt", b.address, "--mqtt-id", "rx-tls",
+                                       "--mqtt-ca", str(certs["ca"]), "--stdout", "--log-level", "warning"])
+            assert code == 0, err
+            packets = out.splitlines()
+            assert sub.wait_for(lambda m: len(_by_topic(m, "occ-rx/rx-tls/packet")) == len(packets) >= 12)
+            assert [p.decode() for p in _by_topic(sub.received(), "occ-rx/rx-tls/packet")] == packets
+            code, out, err = _run_cli(["--replay", str(capture), "--mqtt", b.address, "--mqtt-id", "rx-bad",
+                                       "--mqtt-ca", str(other["ca"]), "--flush-timeout", "2", "--stdout"])
+            assert code == 0
+            assert "mqtt down sent 0 queued 0 dropped 0" in err and "could not be delivered" in err
+            assert "cannot connect (TLS: does mqtt-ca hold the CA" in err
+            assert not any(t.startswith("occ-rx/rx-bad/") for t, _, _ in sub.received())
+        finally:
+            sub.close()
+    finally:
+        b.stop()
+    code, _, err = _run_cli(["--replay", str(capture), "--mqtt", "localhost", "--mqtt-ca", str(tmp_path / "none.pem")])
+    assert code == 2 and "cannot use it for TLS" in err and "Traceback" not in err
+
+
+def test_user_name_and_password(tmp_path, capture):
+    """A broker that wants a password (mosquitto_passwd): the right one from the config file
+    delivers every line; a wrong one is refused, said once in the log, and nothing arrives."""
+    need_program("mosquitto", "mosquitto")
+    b = Broker(tmp_path / "auth-broker", users={"occ": "s3cret", "reader": "r"})
+    try:
+        sub = Subscriber(b.port, "occ-rx/#", client_id="auth-sub", user=("reader", "r"))
+        try:
+            conf = tmp_path / "occ-rx.toml"
+            conf.write_text(f'mqtt = "{b.address}"\nmqtt-id = "rx-auth"\nmqtt-username = "occ"\n'
+                            'mqtt-password = "s3cret"\n')
+            code, out, err = _run_cli(["--config", str(conf), "--replay", str(capture), "--stdout",
+                                       "--log-level", "warning"])
+            assert code == 0, err
+            packets = out.splitlines()
+            assert sub.wait_for(lambda m: len(_by_topic(m, "occ-rx/rx-auth/packet")) == len(packets) >= 12)
+            code, out, err = _run_cli(["--replay", str(capture), "--mqtt", b.address, "--mqtt-id", "rx-wrong",
+                                       "--mqtt-username", "occ", "--mqtt-password", "wrong", "--flush-timeout", "3",
+                                       "--stdout", "--log-level", "warning"])
+            assert code == 0
+            assert err.count("refused the connection") == 1 and "s3cret" not in err and "wrong" not in err
+            assert not any(t.startswith("occ-rx/rx-wrong/") for t, _, _ in sub.received())
+        finally:
+            sub.close()
+    finally:
+        b.stop()
+
+
+def test_a_reload_with_new_mqtt_settings_rebuilds_the_sink(broker):
+    """Outputs.reload (what SIGHUP does) with another mqtt-id: the old sink marks its receiver
+    offline and closes, the new one publishes under the new id; unchanged settings keep the sink."""
+    from receiver.service.outputs import Outputs
+    from receiver.types import Packet
+
+    sub = Subscriber(broker.port, "occ-rx/#", client_id="reload-sub")
+    a = resolve({"mqtt": broker.address, "mqtt_id": "rx-a"})
+    out = Outputs(a)
+    try:
+        first = out.sinks[0]
+        out.publish(Packet(frame=0, row=1, data_bits="1", data_hex="80"))
+        assert _wait(lambda: first.sent == 1)
+        out.reload(resolve({"mqtt": broker.address, "mqtt_id": "rx-a", "stats_lines": True}), 5.0)
+        assert out.sinks[0] is first  # stats-lines is no sink setting
+        out.reload(resolve({"mqtt": broker.address, "mqtt_id": "rx-b"}), 5.0)
+        second = out.sinks[0]
+        assert second is not first and second.receiver_id == "rx-b" and not first._thread.is_alive()
+        out.publish(Packet(frame=1, row=1, data_bits="1", data_hex="80"))
+        assert _wait(lambda: second.sent == 1)
+    finally:
+        out.close(5.0)
+    assert sub.wait_for(lambda m: ("occ-rx/rx-b/status", b"offline", False) in m)
+    got = [(t, p) for t, p, _ in sub.received()]
+    sub.close()
+    assert [t for t, _ in got if t.endswith("/packet")] == ["occ-rx/rx-a/packet", "occ-rx/rx-b/packet"]
+    assert [(t, p) for t, p in got if t.endswith("/status")] == [
+        ("occ-rx/rx-a/status", b"online"), ("occ-rx/rx-a/status", b"offline"),
+        ("occ-rx/rx-b/status", b"online"), ("occ-rx/rx-b/status", b"offline")]

@@ -5,7 +5,7 @@ canonical 5 rows per chip (``receiver.frontend.resample``) and z-scored; plane 1
 ``log10(ESR)`` of the declared exposure (``ESR = t_exp / t_sym``).  Output (N, 1, 256, 1): the
 sigmoid chip level at the start of each canonical row's exposure.
 
-The body is the column-combining layout of ``trainer.nets1d`` (first convolution spans the 16
+The body is the column-combining layout of ``trainer.nets.column`` (first convolution spans the 16
 columns, then row-only Conv/ReLU/MaxPool 2x1 stages, mirrored Conv/ReLU/Upsample 2x1 decoder,
 a sigmoid head with one output column).  The ESR conditions every hidden layer by FiLM: a
 two-layer perceptron maps the constant plane's mean to a per-channel scale ``1 + g`` and shift

@@ -97,35 +97,24 @@ class GeneralCAE(nn.Module):
                 b = p[:, o + ch : o + 2 * ch, None, None]
                 mods.append((g, b))
                 o += 2 * ch
-        i = 0
-        for conv in self.enc:
+        convs = list(self.enc) + list(self.dec)
+        for i, conv in enumerate(convs):
             h = conv(h)
             if mods:
                 g, b = mods[i]
                 h = h * (1.0 + g) + b
-            h = self.pool(torch.relu(h))
-            i += 1
-        for conv in self.dec:
-            h = conv(h)
-            if mods:
-                g, b = mods[i]
-                h = h * (1.0 + g) + b
-            h = self.up(torch.relu(h))
-            i += 1
+            h = torch.relu(h)
+            h = self.pool(h) if i < len(self.enc) else self.up(h)  # encoder: 2x1 pooling; decoder: 2x1 upsampling
         return torch.sigmoid(self.head(h))
 
 
 def macs_per_window(cfg: GeneralConfig) -> int:
-    """Multiply-accumulates of one window through the convolutions and the FiLM perceptron."""
-    macs, cin, r, width = 0, 1, WINDOW[0], WINDOW[1]
-    for f, k in zip(cfg.filters, cfg.kernels):
-        macs += r * f * cin * k * width
-        cin, width, r = f, 1, r // 2
-    for f, k in zip(reversed(cfg.filters), reversed(cfg.kernels)):
-        macs += r * f * cin * k
-        cin, r = f, r * 2
+    """Multiply-accumulates of one window through the convolutions (the column family's layout, counted by
+    ``column.macs_per_window``) and the FiLM perceptron."""
+    from .column import macs_per_window as column_macs
+
     film = cfg.film_hidden * (1 + 4 * sum(cfg.filters)) if cfg.conditioned else 0
-    return macs + r * cin * cfg.out_kernel + film
+    return column_macs(cfg) + film  # type: ignore[arg-type]  # same filters / kernels / out_kernel fields
 
 
 LAYOUT = ("input plane 0: Conv (k x 16, valid across columns), then row-only Conv/ReLU/MaxPool 2x1 encoder, "

@@ -111,7 +111,7 @@ ROWS = [
     ("exposure -5", lambda t, c: ["--replay", str(c), "--exposure-us", "-5"],
      "command line: exposure-us must be from 1 to 1e+06, got -5.0"),
     ("gamma nan", lambda t, c: ["--replay", str(c), "--gamma", "nan"],
-     "command line: gamma must be srgb, linear or a number from 0.1 to 10, got 'nan'"),
+     "command line: gamma must be srgb, linear or a positive number, got 'nan'"),
     ("header 11a1", lambda t, c: ["--replay", str(c), "--header", "11a1"],
      "command line: header must be 1 to 64 characters 0 and 1, got '11a1'"),
     ("mlp model, cae equalizer", lambda t, c: ["--replay", str(c), "--model", str(MODELS / "mlp_444us.onnx")],

@@ -58,7 +58,7 @@ class FrameDecoder:
     def __init__(
         self,
         scene: SceneInfo,
-        equalizer: str | Equalizer = "cae",
+        equalizer: str | Equalizer = "auto",
         model: str | Path | None = None,
         threads: int = 1,
         models_dir: str | Path | None = None,

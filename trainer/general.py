@@ -276,7 +276,7 @@ def general_section(cfg: GeneralTrainConfig, validated: dict | None = None) -> d
 def make_card(res: GeneralResult, reproduce: str, validated: dict | None = None, extra: dict | None = None) -> dict:
     import datetime as _dt
 
-    from .config import machine_description  # trainer.train re-exported it before main's trainer stack
+    from . import config as _config  # machine_description lives there since main's trainer stack
 
     cfg, model = res.config, res.model
     r = gdata.SceneRanges.from_dict(cfg.ranges)
@@ -306,7 +306,7 @@ def make_card(res: GeneralResult, reproduce: str, validated: dict | None = None,
                      f"better validation MSE; stop below {cfg.min_lr:g}", "batch_size": cfg.batch_size,
                      "loss": "MSE on the lit rows (edge windows masked) + L2 weight penalty", "l2": cfg.l2,
                      "epochs_run": len(hist), "best_epoch": res.best_epoch + 1, "stopped": res.stopped,
-                     "seconds": round(res.seconds, 1), "machine": machine_description(),
+                     "seconds": round(res.seconds, 1), "machine": _config.machine_description(),
                      "threads": cfg.threads,
                      "validation_curve": [[h["epoch"] + 1, round(h["val_loss"], 6)] for h in hist],
                      "history": hist},

@@ -34,8 +34,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-FEC_LIMIT = 3.8e-3  # hard-decision FEC limit (7 % overhead), as the paper and docs/evaluation.md use
-HOLD_BER = 1e-3  # "holds": BER at or below this and no wrong packet published
+from receiver.tools.grid_report import FEC_LIMIT, HOLD_BER, fec_crossing, holds, passes, threshold, write_report
 EXPOSURES = tuple(float(e) for e in range(85, 801, 25))
 ROW_PERIODS = {"imx219-1080p": None, "imx477-2028x1080": None, "imx708-2304x1296": None}  # filled from the table
 METHODS = ("none", "cae1d-lite-int8", "cae", "mlse")
@@ -128,44 +127,6 @@ def measure(store: FrameStore, snr_db: float, method: str, models_dir=None, tabl
         "ms_median": round(1e3 * times[len(times) // 2], 3) if times else None,
         "models": sorted(models), "chosen": sorted(choices),
     }
-
-
-def passes(cell: dict, limit: float = FEC_LIMIT) -> bool:
-    return bool(cell["bits"]) and cell["ber"] is not None and cell["ber"] <= limit and (
-        limit > HOLD_BER or cell["false_packets"] == 0)
-
-
-def holds(cell: dict) -> bool:
-    return passes(cell, HOLD_BER) and cell["false_packets"] == 0
-
-
-def threshold(cells: list[dict], ok) -> float | None:
-    """Lowest measured SNR from which every measured SNR up passes ``ok``; None if the top fails."""
-    pts = sorted(cells, key=lambda c: c["snr_db"])
-    best = None
-    for c in reversed(pts):
-        if not ok(c):
-            break
-        best = c["snr_db"]
-    return best
-
-
-def fec_crossing(cells: list[dict]) -> float | None:
-    """SNR at the FEC limit, log-interpolated between the last failing and first passing SNR."""
-    pts = sorted(cells, key=lambda c: c["snr_db"])
-    t = threshold(pts, passes)
-    if t is None:
-        return None
-    below = [c for c in pts if c["snr_db"] < t]
-    if not below:
-        return t
-    lo = below[-1]
-    hi = next(c for c in pts if c["snr_db"] == t)
-    b0, b1 = math.log10(max(lo["ber"] or 0.5, 1e-6)), math.log10(max(hi["ber"] or 0.0, 1e-6))
-    lf = math.log10(FEC_LIMIT)
-    if b0 <= b1:
-        return t
-    return round(lo["snr_db"] + (t - lo["snr_db"]) * (b0 - lf) / (b0 - b1), 2)
 
 
 class Cache:
@@ -356,8 +317,6 @@ def main(argv: list[str] | None = None) -> int:
                     search(pt, m, store, cache, fixed=a.snr, progress=progress)
     cells = list(cache.cells.values())
     table = write_table(out, cells, argv, a.min_bits)
-    from receiver.tools.grid_report import write_report
-
     write_report(out, cells, table)
     if a.install:
         from receiver.equalizers.models import default_models_dir

@@ -2,9 +2,51 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
-from receiver.tools.grid import FEC_LIMIT, fec_crossing
+FEC_LIMIT = 3.8e-3  # hard-decision FEC limit (7 % overhead), as the paper and docs/evaluation.md use
+HOLD_BER = 1e-3  # "holds": BER at or below this and no wrong packet published
+
+
+def passes(cell: dict, limit: float = FEC_LIMIT) -> bool:
+    return bool(cell["bits"]) and cell["ber"] is not None and cell["ber"] <= limit and (
+        limit > HOLD_BER or cell["false_packets"] == 0)
+
+
+def holds(cell: dict) -> bool:
+    return passes(cell, HOLD_BER) and cell["false_packets"] == 0
+
+
+def threshold(cells: list[dict], ok) -> float | None:
+    """Lowest measured SNR from which every measured SNR up passes ``ok``; None if the top fails."""
+    pts = sorted(cells, key=lambda c: c["snr_db"])
+    best = None
+    for c in reversed(pts):
+        if not ok(c):
+            break
+        best = c["snr_db"]
+    return best
+
+
+def fec_crossing(cells: list[dict]) -> float | None:
+    """SNR at the FEC limit, log-interpolated between the last failing and first passing SNR."""
+    pts = sorted(cells, key=lambda c: c["snr_db"])
+    t = threshold(pts, passes)
+    if t is None:
+        return None
+    below = [c for c in pts if c["snr_db"] < t]
+    if not below:
+        return t
+    lo = below[-1]
+    hi = next(c for c in pts if c["snr_db"] == t)
+    b0, b1 = math.log10(max(lo["ber"] or 0.5, 1e-6)), math.log10(max(hi["ber"] or 0.0, 1e-6))
+    lf = math.log10(FEC_LIMIT)
+    if b0 <= b1:
+        return t
+    return round(lo["snr_db"] + (t - lo["snr_db"]) * (b0 - lf) / (b0 - b1), 2)
+
+
 
 REFERENCE_ESR = (1.7, 3.3, 4.7, 6.7)
 

@@ -46,6 +46,11 @@ TRAINER_LAYERS = {
     "trainer.check": 5,
     "trainer.export": 6,
     "trainer.train": 7,
+    # the scene-general CAE (issue 12, the cae branch): its data beside the nets, its nets above them,
+    # its training and export beside trainer.train
+    "trainer.general_data": 3,
+    "trainer.general_nets": 4,
+    "trainer.general": 7,
     "trainer.make_models": 8,
     "trainer.quantize": 8,
     "trainer.reproduce": 8,

@@ -53,7 +53,7 @@ def test_installed_wheel_finds_its_models_by_importlib_resources(wheel, tmp_path
     d, n, chosen = r.stdout.split()
     assert Path(d) == target / "receiver" / "models"
     assert int(n) == len(list((ROOT / "models").glob("*.onnx")))
-    assert chosen.startswith(DEFAULT_CAE + "_")  # the default equalizer's topology (no cae2 default)
+    assert chosen.startswith(DEFAULT_CAE)  # the cae equalizer's topology (no cae2 default)
 
 
 def test_models_dir_environment_variable_wins(tmp_path, monkeypatch):

@@ -197,7 +197,7 @@ def test_declared_exposure_off_without_calibration_stays_stable(error):
     for transmit in ("data", "on"):
         cfg = SimConfig(link=LinkParams(exposure_us=444.0), declared_exposure_us=444.0 * (1 + error), snr_db=25,
                         transmit=transmit, source_rows=(0.03, 0.97), seed=10).keep_columns(64)
-        score, _ = _decode_all(cfg, 30, "cae")
+        score, _ = _decode_all(cfg, 30, "cae1d-lite-int8")  # what main's "cae" was when this was measured
         if transmit == "on":  # nothing sent: nothing may appear
             assert score.packets == 0 and score.false_packets == 0 and score.extra_packets == 0
         else:

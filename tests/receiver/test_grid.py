@@ -1,0 +1,37 @@
+"""occ-rx validate (receiver/tools/grid.py): cells, the table auto reads, the report, resuming."""
+
+from __future__ import annotations
+
+import json
+
+from receiver.equalizers.auto import ValidationTable
+from receiver.service.cli import main as occ_rx
+from receiver.tools.grid_report import fec_crossing, threshold, holds
+
+
+def test_validate_writes_cells_table_and_report_and_resumes(tmp_path):
+    out = tmp_path / "grid"
+    args = ["validate", "--out", str(out), "--cameras", "imx219-1080p", "--exposures", "161", "--methods",
+            "none", "mlse", "--snr", "20", "--min-bits", "200", "-q"]
+    assert occ_rx(args) == 0
+    cells = [json.loads(l) for l in (out / "cells.jsonl").read_text().splitlines()]
+    assert {(c["method"], c["snr_db"]) for c in cells} == {("none", 20.0), ("mlse", 20.0)}
+    assert all(c["bits"] >= 200 and c["esr"] > 1.7 and abs(c["rows_per_chip"] - 5.0) < 0.01 for c in cells)
+    table = ValidationTable.load(out / "validation.json")  # the format auto reads
+    assert set(table.points) == {"none", "mlse"} and "occ-rx validate" in table.card["command"]
+    assert "BER at 20 dB" in (out / "README.md").read_text()
+    assert occ_rx(args) == 0  # resumed: nothing measured again
+    assert len((out / "cells.jsonl").read_text().splitlines()) == len(cells)
+
+
+def _cell(snr, ber, false=0):
+    return {"snr_db": snr, "ber": ber, "bits": 2000, "false_packets": false}
+
+
+def test_thresholds_and_the_fec_crossing():
+    cells = [_cell(5, 0.2), _cell(10, 1e-2), _cell(11, 2e-3), _cell(15, 0.0), _cell(20, 0.0)]
+    assert threshold(cells, holds) == 15  # 2e-3 at 11 dB passes the FEC limit, not the 1e-3 criterion
+    x = fec_crossing(cells)
+    assert 10 < x < 11  # log-interpolated between 10 dB (1e-2) and 11 dB (2e-3)
+    assert threshold([_cell(20, 0.0, false=1)], holds) is None  # a wrong packet never holds
+    assert fec_crossing([_cell(20, 0.3), _cell(25, 0.1)]) is None

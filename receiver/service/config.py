@@ -42,7 +42,7 @@ def _gamma_text(v: str) -> str | None:
         g = parse_gamma(v)  # the one reading of a gamma (receiver.phy.gamma)
     except ValueError:
         return "must be srgb, linear or a positive number"
-    return None if g == "srgb" or 0.1 <= g <= 10 else "must be srgb, linear or a number from 0.1 to 10"
+    return None if isinstance(g, str) or 0.1 <= g <= 10 else "must be srgb, linear or a number from 0.1 to 10"
 
 
 def _bits_text(v: str) -> str | None:
@@ -68,7 +68,7 @@ class Option:
     default: Any
     help: str
     group: str
-    choices: tuple[str, ...] | None = None
+    choices: tuple[Any, ...] | None = None
     metavar: str | None = None
     range: tuple[float, float] | None = None  # inclusive bounds of a number
     check: Callable[[Any], str | None] | None = None  # returns what is wrong, or None
@@ -136,7 +136,8 @@ OPTIONS: tuple[Option, ...] = (
            "(for direwolf's kissutil, kissattach, APRS clients)", OUTPUT, choices=("jsonl", "kiss", "ax25")),
     Option("serial-queue", int, 1024, "packets that may wait while the port is gone; beyond, the oldest "
            "are dropped and counted", OUTPUT, metavar="N", range=(1, 1000000)),
-    Option("serial-write-timeout", float, 2.0, "seconds a serial write may take", OUTPUT, metavar="S",
+    Option("serial-write-timeout", float, 2.0, "seconds the port may take no byte before it counts as failed "
+           "(then it is reopened)", OUTPUT, metavar="S",
            range=(0.01, 3600)),
     Option("stdout", bool, None, "also write JSON lines to standard output (default: only when no "
            "serial port or MQTT broker is set)", OUTPUT),

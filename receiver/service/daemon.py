@@ -34,7 +34,7 @@ from typing import Any, Callable, TextIO
 from receiver.io.cameras.base import Camera, CameraUnavailable
 from receiver.io.sinks import Sink
 from receiver.messages.codec import MessageReceiver
-from receiver.service.capture_thread import CaptureThread, End, QueueItem, start_with_backoff
+from receiver.service.capture_thread import Busy, CaptureThread, End, QueueItem, start_with_backoff
 from receiver.service.config import ConfigError, Settings, load_settings
 from receiver.service.outputs import Outputs
 from receiver.service.ratelimit import WarningLimiter
@@ -87,7 +87,8 @@ class Daemon:
         self.restart_backoff = restart_backoff
         self.outputs = Outputs(settings, stdout=stdout, sinks=sinks)
         self.messages = self._message_receiver(settings)
-        self.warnings = WarningLimiter(log, settings.stats_interval)
+        # the periods of the warning limiter are the statistics intervals (it rolls by itself when those are off)
+        self.warnings = WarningLimiter(log, settings.stats_interval, auto_roll=not settings.stats_interval)
         self.frame_times = FrameTimes()
         self._stop = threading.Event()
         self._reload = threading.Event()
@@ -121,7 +122,11 @@ class Daemon:
     @staticmethod
     def _message_receiver(s: Settings) -> MessageReceiver | None:
         """``--output messages``: the message layer between the decoder and the sinks."""
-        return MessageReceiver(s.profile) if s.output == "messages" else None
+        if s.output != "messages":
+            return None
+        rx = MessageReceiver(s.profile)
+        log.info("publishing messages: %s", rx.profile.describe())  # the receiver's side of the contract
+        return rx
 
     @property
     def sinks(self) -> list[Sink]:
@@ -191,28 +196,37 @@ class Daemon:
             self._ready_sent = True
             self.notifier.ready(status)
 
-    def _start_camera(self, camera: Camera) -> bool:
-        """Start the camera, waiting for a missing one (watchdog pings go on); False if interrupted."""
+    def _start_camera(self, camera: Camera) -> bool | None:
+        """Start the camera, waiting for a missing one (watchdog pings go on); False if a stop or reload
+        came first, None if it came while start() hung (the camera is then left alone)."""
         stop = threading.Event()
         done: dict[str, BaseException | bool] = {}
+        busy = Busy()
 
         def starter() -> None:
             try:
                 done["ok"] = start_with_backoff(camera, stop, self.stats, self.restart_backoff, self.warnings,
-                                                self._camera_missing)
+                                                self._camera_missing, busy=busy)
             except BaseException as e:  # noqa: BLE001 - CameraUnavailable, or whatever the backend raised
                 done["error"] = e
 
         t = threading.Thread(target=starter, name="camera-start", daemon=True)
         t.start()
+        woken: float | None = None
         while t.is_alive():
             t.join(0.5)
+            if woken is not None and time.monotonic() - woken > 5.0:
+                log.error("camera %s: start() does not return; leaving it", camera.name)
+                return None  # a stop must work even while start() hangs (the thread is a daemon thread)
             if self._camera_missing.is_set():
                 # the service is up and waits for its camera: READY=1 now, or systemd's start timeout
-                # would kill it and count a failed start
+                # would kill it and count a failed start.  The watchdog is fed only while no start()
+                # hangs: a hung start() is systemd's to end
                 self._notify_ready(f"waiting for camera {camera.name}")
-                self.notifier.watchdog()
-            if self._wake.is_set():
+                if not busy.stalled(self.settings.stall_timeout):
+                    self.notifier.watchdog()
+            if self._wake.is_set() and woken is None:
+                woken = time.monotonic()
                 stop.set()
         error = done.get("error")
         if isinstance(error, BaseException):
@@ -227,8 +241,10 @@ class Daemon:
         if self._resume is not None and s.replay and self._resume[0] == s.replay:
             camera.skip_to(self._resume[1])
         self._resume = None
-        if not self._start_camera(camera):
-            camera.stop()
+        started = self._start_camera(camera)
+        if not started:
+            if started is False:
+                camera.stop()
             return None if self._reload.is_set() else EXIT_OK
         scene = camera.scene
         try:
@@ -275,7 +291,7 @@ class Daemon:
                                  scene.link.esr)
                     self._handle(decoder, item, recorder, camera.scene)
                     next_index = item.index + 1
-                elif capture.in_read and time.monotonic() - capture.last_frame > s.stall_timeout:
+                elif capture.busy.stalled(s.stall_timeout):
                     exit_code = self._unstick(capture)
                     break
                 if self._ready_sent:
@@ -285,6 +301,8 @@ class Daemon:
                     self._report()
         finally:
             capture.stop.set()
+            # join first, so that no frame is queued after the count below (a thread known stuck gets no 5 s more)
+            joined = capture.join(0.5 if exit_code == EXIT_FAILURE else 5.0)
             left = 0
             while True:
                 try:
@@ -294,20 +312,20 @@ class Daemon:
                     break
             if left:
                 self.stats.add("frames_unprocessed", left)
-            if capture.join(5.0):
+            if joined:
                 camera.stop()
             if recorder is not None:
                 recorder.close()
-        if exit_code is None and s.replay and next_index is not None:
-            self._resume = (s.replay, next_index)
+        if exit_code in (None, _RESTART) and s.replay and next_index is not None:
+            self._resume = (s.replay, next_index)  # the next session goes on there: no packet twice
         return exit_code
 
     def _unstick(self, capture: CaptureThread) -> int:
         """The camera's read() hangs: stop the camera from here; restart, or exit 1 if its thread stays stuck."""
         camera = capture.camera
         self.stats.add("camera_restarts")
-        log.error("camera %s: no frame for %.0f s (read() hangs); stopping and reopening it",
-                  camera.name, time.monotonic() - capture.last_frame)
+        log.error("camera %s: no frame for %.0f s (read() or start() hangs); stopping and reopening it",
+                  camera.name, capture.busy.stalled(0.0))
         capture.stop.set()
         try:
             camera.stop()
@@ -315,8 +333,8 @@ class Daemon:
             log.debug("camera stop failed: %s", e)
         if capture.join(5.0):
             return _RESTART
-        log.error("camera %s: read() still hangs after stop(); exiting with status 1 for systemd to restart "
-                  "the service", camera.name)
+        log.error("camera %s: read() or start() still hangs after stop(); exiting with status 1 for systemd "
+                  "to restart the service", camera.name)
         return EXIT_FAILURE
 
     def _reload_settings(self) -> None:
@@ -335,6 +353,7 @@ class Daemon:
         if (new.output, new.profile) != (self.settings.output, self.settings.profile):
             self.messages = self._message_receiver(new)
         self.warnings.interval = new.stats_interval or self.warnings.interval
+        self.warnings.auto_roll = not new.stats_interval
         self.settings = new
 
     def run(self) -> int:
@@ -353,6 +372,9 @@ class Daemon:
             log.error("%s", e)
             code = EXIT_CONFIG
         finally:
+            rolled = self.warnings.roll_up()
+            if rolled:
+                log.warning("%s", rolled)
             self.notifier.stopping()
             if self.settings.get("stats_lines"):
                 self.outputs.publish_stats(self.stats)  # the run's final counts

@@ -5,7 +5,7 @@
 1. goodput: delivered message bits per second against SNR (0-30 dB) and source height (50, 75,
    90 %), each height with the profile fitted to it, beside the raw limit rows x fps / 2 / rows a chip;
 2. packet lengths: the fitted profile against its neighbours at 90 % / 20 dB (computed, then measured);
-3. faster chips: 5 down to 1.5 rows a chip at 20 dB (exposure 444 us), profiles re-fitted, cae and mlse;
+3. faster chips: 5 down to 1.5 rows a chip at 20 dB (exposure 444 us), profiles re-fitted, cae1d-lite-int8 and mlse;
 4. integrity: wrong packets measured at 0-10 dB, then >= 10,000 messages through the receiver
    with those error patterns injected, wrong messages counted;
 5. the raw-packet baseline (no message layer, duplicates counted), 18- and 42-bit packets.
@@ -38,6 +38,7 @@ from receiver.tx import targets
 from receiver.tx.waveform import chips_for
 
 MESSAGE_BYTES = 48
+EQUALIZER = "cae1d-lite-int8"  # the CAE trained for the paper's scene (444 us, 5 rows a chip)
 ROWS = 1080
 FPS = 30.0
 
@@ -61,7 +62,7 @@ def scene(height: float, snr: float, framing: Framing, link: LinkParams, seed: i
 
 
 def run_point(profile: Profile, height: float, snr: float, link: LinkParams, n_frames: int, seed: int,
-              equalizer: str = "cae") -> dict:
+              equalizer: str = EQUALIZER) -> dict:
     rnd = random.Random(seed)
     pkt_us = profile.packet_us(link)
     n_blocks = math.ceil(n_frames / FPS * 1e6 / profile.block_us(link)) + 2
@@ -117,7 +118,7 @@ def run_raw(data_bits: int, height: float, snr: float, n_frames: int, seed: int)
     """Today's raw packets: 8 random payloads cycled, every decoded packet counted (duplicates too)."""
     cfg = scene(height, snr, Framing(data_bits=data_bits), LinkParams(), seed)
     sim = Simulator(cfg)
-    dec = FrameDecoder(cfg.scene())
+    dec = FrameDecoder(cfg.scene(), equalizer=EQUALIZER)
     n = sum(len(dec.decode(sim.render(k)).packets) for k in range(n_frames))
     return {"data_bits": data_bits, "height": height, "snr_db": snr, "frames": n_frames, "decoded": n,
             "bps": n * data_bits / (n_frames / FPS), "raw_limit_bps": raw_limit(LinkParams())}
@@ -217,8 +218,8 @@ def main() -> int:
     for rpc in (5, 4, 3, 2, 1.5):
         link = LinkParams(symbol_us=round(base.row_period_us * rpc, 3))
         prof, _ = fit_profile(0.9 * ROWS, FPS, link)
-        for eq in ("cae", "mlse"):
-            n = nf if eq == "cae" else min(nf, 150)  # MLSE costs 0.15-0.35 s a frame here
+        for eq in (EQUALIZER, "mlse"):
+            n = nf if eq == EQUALIZER else min(nf, 150)  # MLSE costs 0.15-0.35 s a frame here
             fast.append(cache.get(f"fast {prof.name} rpc{rpc} {eq} f{n}",
                                   lambda: run_point(prof, 0.9, 20.0, link, n, seed=13, equalizer=eq)))
     res["fast"] = fast

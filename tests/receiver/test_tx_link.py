@@ -26,6 +26,7 @@ from receiver.tx.cli import main as tx_main
 from receiver.tx.waveform import Waveform
 
 ROOT = Path(__file__).resolve().parents[2]
+EQUALIZER = "cae1d-lite-int8"  # the CAE trained for this scene (444 us, 5 rows a chip), as docs/link.md measured
 
 
 def spi_waveform(out: Path) -> Waveform:
@@ -61,7 +62,7 @@ def test_messages_1_byte_to_1_kib_arrive_once_and_intact_over_a_pty(tmp_path):
     wave = spi_waveform(out)
     cfg = scene_for(prof, 0.9, 20.0, seed=5, tx_ppm=20.0)
     sim = WaveformSimulator(cfg, wave, jitter_us=0.05)
-    decoder = FrameDecoder(replace(cfg.scene(), framing=prof.framing))
+    decoder = FrameDecoder(replace(cfg.scene(), framing=prof.framing), equalizer=EQUALIZER)
     rx = MessageReceiver(prof)
     modem = NullModem(tmp_path)
     sink = SerialSink(modem.port_a, fmt="jsonl")
@@ -109,7 +110,7 @@ def test_occ_sim_waveform_file_decodes_to_its_truth(tmp_path):
     truth = json.loads((cap / "truth.json").read_text())
     assert truth["framing"]["data_bits"] == 27 and truth["waveform"]["tx_ppm"] == 150
     assert len(truth["packets"]) >= 12
-    r = subprocess.run([sys.executable, "-m", "receiver.service.cli", "--replay", str(cap)],
+    r = subprocess.run([sys.executable, "-m", "receiver.service.cli", "--replay", str(cap), "--equalizer", EQUALIZER],
                        capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     got = {(d["frame"], d["data_bits"]) for d in map(json.loads, r.stdout.splitlines()) if d.get("class", "packet") == "packet"}
@@ -163,7 +164,7 @@ def _capture_from_tx(tmp_path: Path, profile: str, message: str, frames: int, se
 
 
 def _replay(cap: Path, *args: str) -> tuple[list[dict], str]:
-    r = subprocess.run([sys.executable, "-m", "receiver.service.cli", "--replay", str(cap), *args],
+    r = subprocess.run([sys.executable, "-m", "receiver.service.cli", "--replay", str(cap), "--equalizer", EQUALIZER, *args],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     return [json.loads(line) for line in r.stdout.splitlines()], r.stderr
@@ -222,7 +223,7 @@ def test_pio_emulated_waveform_decodes_to_the_message():
                     tuple((s * chip, b) for s, b in starts), prof.framing.chips * chip)
     cfg = scene_for(prof, 0.9, 20.0, seed=8)
     sim = WaveformSimulator(cfg, wave)
-    decoder = FrameDecoder(replace(cfg.scene(), framing=prof.framing))
+    decoder = FrameDecoder(replace(cfg.scene(), framing=prof.framing), equalizer=EQUALIZER)
     rx = MessageReceiver(prof)
     got, decoded, truth = [], 0, 0
     for k in range(45):  # the 64-packet block lasts 0.51 s: 15 frames; a few blocks' worth

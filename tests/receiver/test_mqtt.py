@@ -324,3 +324,28 @@ def test_a_reload_with_new_mqtt_settings_rebuilds_the_sink(broker):
     assert [(t, p) for t, p in got if t.endswith("/status")] == [
         ("occ-rx/rx-a/status", b"online"), ("occ-rx/rx-a/status", b"offline"),
         ("occ-rx/rx-b/status", b"online"), ("occ-rx/rx-b/status", b"offline")]
+
+
+@pytest.mark.slow
+def test_a_message_end_to_end_to_the_broker(broker, tmp_path):
+    """message -> occ-tx (CSV waveform) -> occ-sim -> occ-rx --output messages --mqtt: the message
+    arrives once under occ-rx/ID/message, with its text and the wall-clock time; the same line as
+    standard output's."""
+    from test_tx_link import _capture_from_tx
+
+    cap = _capture_from_tx(tmp_path, "h90", "hello over mqtt", frames=40)
+    sub = Subscriber(broker.port, "occ-rx/rx-msg/#", client_id="msg-sub")
+    try:
+        code, out, err = _run_cli(["--replay", str(cap), "--output", "messages", "--profile", "h90",
+                                   "--mqtt", broker.address, "--mqtt-id", "rx-msg", "--stdout",
+                                   "--log-level", "warning"])
+        assert code == 0, err
+        (line,) = out.splitlines()
+        assert sub.wait_for(lambda m: len(_by_topic(m, "occ-rx/rx-msg/status")) == 2)
+        got = sub.received()
+    finally:
+        sub.close()
+    assert _by_topic(got, "occ-rx/rx-msg/message") == [line.encode()]
+    d = json.loads(line)
+    assert list(d)[:2] == ["class", "time"] and d["class"] == "message" and d["text"] == "hello over mqtt"
+    assert not _by_topic(got, "occ-rx/rx-msg/packet")

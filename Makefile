@@ -9,7 +9,7 @@ RVENV ?= .venv-receiver
 RBIN := $(RVENV)/bin
 RSTAMP := $(RVENV)/.installed
 
-.PHONY: help venv venv-receiver demo test typecheck test-receiver test-trainer golden models bench report clean
+.PHONY: help venv venv-receiver demo test typecheck test-receiver test-trainer golden models bench report soak clean
 
 help:
 	@echo "make demo    simulate a capture and decode it end to end, printing the packets"
@@ -18,6 +18,7 @@ help:
 	@echo "make models  retrain and export every shipped model into models/"
 	@echo "make bench   reduced evaluation grid and speed table (a few minutes)"
 	@echo "make report  full evaluation grid into docs/report/"
+	@echo "make soak    100,000 frames through the daemon, dark scene and data: RSS and log volume (docs/daemon.md)"
 
 $(STAMP): pyproject.toml setup.py
 	$(PY) -m venv $(VENV)
@@ -63,12 +64,16 @@ FAST_CARDS := models/cae1d_444us.json $(filter-out models/cae1d_444us.json,$(wil
 models: $(STAMP)
 	$(BIN)/python -m trainer.make_models
 	$(BIN)/python -m trainer.reproduce $(FAST_CARDS)
+	$(BIN)/python -m trainer.reproduce models/cae-general.json
 
 bench: $(STAMP)
 	$(BIN)/occ-eval --grid reduced --out build/bench
 
 report: $(STAMP)
 	$(BIN)/occ-eval --grid full --out docs/report
+
+soak: $(RSTAMP)
+	nice -n 10 $(RBIN)/python benchmarks/soak.py --frames 100000
 
 clean:
 	rm -rf build .pytest_cache

@@ -33,6 +33,8 @@ class FrameResult:
     exposure_us: float | None = None  # exposure the frame was decoded with
     model: str | None = None  # model file used, if any
     calibration: dict | None = None  # the self-calibration's current estimate, when enabled
+    equalizer: str | None = None  # the equalizer that ran (for auto: its choice)
+    snr_db: float | None = None  # the scene's SNR as measured from the frames (auto, or a validation check)
 
 
 class FrameDecoder:
@@ -51,11 +53,12 @@ class FrameDecoder:
     """
 
     MAX_CACHED = 8  # equalizers / decoders kept for different link timings
+    CAL_WARMUP = 3  # the self-calibration measures the first frames, then every calibrate_every-th
 
     def __init__(
         self,
         scene: SceneInfo,
-        equalizer: str | Equalizer = "cae",
+        equalizer: str | Equalizer = "auto",
         model: str | Path | None = None,
         threads: int = 1,
         models_dir: str | Path | None = None,
@@ -63,6 +66,7 @@ class FrameDecoder:
         preprocess_config: PreprocessConfig | None = None,
         equalizer_options: dict | None = None,
         calibrate_every: int = 0,
+        validation=None,
     ):
         self.scene = scene
         #: the equalizer instance given, if one was (else None: built by name, per model and link)
@@ -76,46 +80,50 @@ class FrameDecoder:
         self.preprocessor = Preprocessor(scene, preprocess_config)
         self.equalizer_options = equalizer_options or {}
         self._equalizers: dict[object, Equalizer] = {}
-        self._chosen: dict[LinkParams, Path] = {}  # the model chosen for each link timing seen
+        self._chosen: dict[tuple[LinkParams, str], Path] = {}  # the model chosen for each link timing seen
         self._decoders: dict[LinkParams, PacketDecoder] = {}
         self._warned: set[str] = set()
         self.model_warning: str | None = None
         self.calibrate_every = max(0, int(calibrate_every))
         self._calibrator: ExposureCalibrator | None = None
-        self.equalizer_for(scene.link)  # load and check the model now, not at the first frame
+        # auto's choice (or, for a named equalizer, the check that it runs where it was validated)
+        self._auto = _AutoState(self, validation, models_dir) if self.equalizer is None else None
+        if self.equalizer_name != "auto":
+            self.equalizer_for(scene.link)  # load and check the model now, not at the first frame
 
     # -- stage construction, cached per exposure -----------------------------
-    def equalizer_for(self, link: LinkParams) -> tuple[Equalizer, Path | None]:
+    def equalizer_for(self, link: LinkParams, name: str | None = None) -> tuple[Equalizer, Path | None]:
         """The equalizer this decoder uses for frames of ``link`` (built and cached on first use) and the
-        model file it runs, if any."""
+        model file it runs, if any; ``name``: another equalizer than the decoder's own (auto's choice)."""
         if self.equalizer is not None:
             return self.equalizer, None
-        if self.topology is None:
-            key = self.equalizer_name
-            if key not in self._equalizers:
-                self._equalizers[key] = make_equalizer(self.equalizer_name, **self.equalizer_options)
-            return self._equalizers[key], None
+        name = name or self.equalizer_name
+        topology = model_topology(name)
+        if topology is None:
+            if name not in self._equalizers:
+                self._equalizers[name] = make_equalizer(name, **self.equalizer_options)
+            return self._equalizers[name], None
         if self.model_path is not None:
             path = self.model_path
-        elif link in self._chosen:
-            path = self._chosen[link]
+        elif (link, topology) in self._chosen:
+            path = self._chosen[(link, topology)]
         else:
-            info, warning = models.choose_model(link, topology=self.topology, models_dir=self.models_dir)
+            info, warning = models.choose_model(link, topology=topology, models_dir=self.models_dir)
             path = Path(info.path)
             if len(self._chosen) >= self.MAX_CACHED:
                 self._chosen.clear()
-            self._chosen[link] = path
-            if warning and warning not in self._warned:
+            self._chosen[(link, topology)] = path
+            if warning and warning not in self._warned and self.equalizer_name != "auto":
                 self._warned.add(warning)
                 self.model_warning = warning
                 log.warning("%s", warning)
-        if path not in self._equalizers:
+        if (name, path) not in self._equalizers:
             if len(self._equalizers) >= self.MAX_CACHED:
                 self._equalizers.clear()
             model = models.load_onnx(path, threads=self.threads)
-            self._equalizers[path] = make_equalizer(self.equalizer_name, model=model, **self.equalizer_options)
-            log.info("equalizer %s with model %s", self.equalizer_name, path.name)
-        return self._equalizers[path], path
+            self._equalizers[(name, path)] = make_equalizer(name, model=model, **self.equalizer_options)
+            log.info("equalizer %s with model %s", name, path.name)
+        return self._equalizers[(name, path)], path
 
     def _decoder_for(self, link: LinkParams) -> PacketDecoder:
         dec = self._decoders.get(link)
@@ -134,7 +142,7 @@ class FrameDecoder:
         """Update the self-calibration (every N-th frame) and the link to decode with."""
         cal = self._calibrator
         if cal is None or abs(cal.declared.exposure_us - link.exposure_us) > 0.01 * link.exposure_us:
-            cal = self._calibrator = ExposureCalibrator(link, every=self.calibrate_every)
+            cal = self._calibrator = ExposureCalibrator(link, every=self.calibrate_every, warmup=self.CAL_WARMUP)
         est = cal.update(roi)
         for w in est.warnings:
             log.debug("%s", w)
@@ -160,8 +168,13 @@ class FrameDecoder:
             link, result.calibration = self._calibrated(pre.roi, link)
             pre.roi.link = link
             result.exposure_us = link.exposure_us
-        equalizer, path = self.equalizer_for(link)
+        if self._auto is not None:
+            name, result.snr_db = self._auto.equalizer(pre.roi, link)
+        else:
+            name = self.equalizer_name
+        equalizer, path = self.equalizer_for(link, name)
         result.model = path.name if path else None
+        result.equalizer = name
         eq = equalizer.equalize(pre.roi)
         t2 = time.perf_counter()
         result.warnings += eq.warnings
@@ -176,3 +189,64 @@ class FrameDecoder:
             "decode": 1e3 * (t3 - t2),
         }
         return result
+
+
+class _AutoState:
+    """``auto``'s per-scene choice (and, for a named equalizer, the check that it is used where it was
+    validated): the SNR measured on every frame (smoothed), the choice re-made when the link or the
+    SNR moves, logged when it changes; a named equalizer outside its validated range is a warning."""
+
+    def __init__(self, owner: "FrameDecoder", validation, models_dir):
+        from receiver.equalizers.auto import ValidationError, ValidationTable
+
+        self.owner = owner
+        self.table = None
+        if isinstance(validation, ValidationTable):
+            self.table = validation
+        elif validation is not None:
+            self.table = ValidationTable.load(validation)
+        else:
+            try:
+                self.table = ValidationTable.shipped(models_dir)
+            except ValidationError as e:
+                if owner.equalizer_name == "auto":
+                    raise
+                log.debug("%s", e)
+        self.snr: float | None = None
+        self.current: str | None = None
+        self._key: tuple[LinkParams, float | None] | None = None
+        self._warned: set = set()
+
+    def _measure(self, roi) -> float | None:
+        from receiver.frontend.snr import estimate_snr_db
+
+        s = estimate_snr_db(roi)
+        if s is not None:
+            self.snr = s if self.snr is None else 0.8 * self.snr + 0.2 * s
+        return self.snr
+
+    def equalizer(self, roi, link: LinkParams) -> tuple[str, float | None]:
+        name = self.owner.equalizer_name
+        if self.table is None or (name != "auto" and name not in self.table.points):
+            return name, None
+        snr = self._measure(roi)
+        key = (link, None if snr is None else round(snr * 2) / 2)
+        if key == self._key and self.current is not None:
+            return self.current, snr
+        self._key = key
+        if name == "auto":
+            choice = self.table.choose(link, snr, current=self.current)
+            if choice.name != self.current:
+                (log.info if choice.validated else log.warning)(
+                    "auto: %s%s", f"{self.current} -> " if self.current else "", choice.reason)
+                self.current = choice.name
+            return self.current, snr
+        ok, why = self.table.covers(name, link, snr)
+        state = (link, ok)
+        if not ok and state not in self._warned:
+            self._warned.add(state)
+            log.warning("equalizer %s at ESR %.2f, %.2f rows per chip, SNR %s: outside its validated range "
+                        "(%s; %s)", name, link.esr, link.rows_per_chip,
+                        "unknown" if snr is None else f"{snr:.1f} dB", why, self.table.source)
+        self.current = name
+        return name, snr

@@ -42,7 +42,7 @@ def _gamma_text(v: str) -> str | None:
         g = parse_gamma(v)  # the one reading of a gamma (receiver.phy.gamma)
     except ValueError:
         return "must be srgb, linear or a positive number"
-    return None if g == "srgb" or 0.1 <= g <= 10 else "must be srgb, linear or a number from 0.1 to 10"
+    return None if isinstance(g, str) or 0.1 <= g <= 10 else "must be srgb, linear or a number from 0.1 to 10"
 
 
 def _bits_text(v: str) -> str | None:
@@ -68,7 +68,7 @@ class Option:
     default: Any
     help: str
     group: str
-    choices: tuple[str, ...] | None = None
+    choices: tuple[Any, ...] | None = None
     metavar: str | None = None
     range: tuple[float, float] | None = None  # inclusive bounds of a number
     check: Callable[[Any], str | None] | None = None  # returns what is wrong, or None
@@ -111,8 +111,9 @@ OPTIONS: tuple[Option, ...] = (
     Option("stuff-every", int, None, "a stuffed bit after every N data bits (default 3)", LINK, metavar="N",
            range=(0, 1024)),
     Option("trailer", str, None, "packet trailer bits (default 0)", LINK, metavar="BITS", check=_bits_text),
-    Option("equalizer", str, "cae", "equalizer: cae (the convolutional autoencoder), none (plain "
-           "threshold) or any other the receiver offers", DECODE, metavar="NAME"),
+    Option("equalizer", str, "auto", "equalizer: auto (per scene the cheapest one measured to hold at its "
+           "ESR, rows per chip and SNR: models/validation.json), cae (the convolutional autoencoder), none "
+           "(plain threshold), mlse or any other the receiver offers", DECODE, metavar="NAME"),
     Option("model", str, None, "ONNX model file (default: the shipped model nearest the scene's ESR)",
            DECODE, metavar="PATH"),
     Option("threads", int, 1, "onnxruntime threads", DECODE, metavar="N", range=(1, 64)),
@@ -123,8 +124,9 @@ OPTIONS: tuple[Option, ...] = (
            DECODE, metavar="M", range=(0, 1)),
     Option("max-violations", int, 0, "header, stuffed-bit and trailer checks a published packet may fail",
            DECODE, metavar="N", range=(0, 64)),
-    Option("calibrate-every", int, 0, "measure the true exposure and chip time from every N-th frame and "
-           "decode with the tracked estimate (0: off, trust the declared figures)", DECODE, metavar="N",
+    Option("calibrate-every", int, 30, "measure the true exposure and chip time from the first 3 frames, "
+           "then every N-th, and decode with the tracked estimate (0: off, trust the declared figures)",
+           DECODE, metavar="N",
            range=(0, 100000)),
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",
            OUTPUT, metavar="PORT"),
@@ -134,7 +136,8 @@ OPTIONS: tuple[Option, ...] = (
            "(for direwolf's kissutil, kissattach, APRS clients)", OUTPUT, choices=("jsonl", "kiss", "ax25")),
     Option("serial-queue", int, 1024, "packets that may wait while the port is gone; beyond, the oldest "
            "are dropped and counted", OUTPUT, metavar="N", range=(1, 1000000)),
-    Option("serial-write-timeout", float, 2.0, "seconds a serial write may take", OUTPUT, metavar="S",
+    Option("serial-write-timeout", float, 2.0, "seconds the port may take no byte before it counts as failed "
+           "(then it is reopened)", OUTPUT, metavar="S",
            range=(0.01, 3600)),
     Option("stdout", bool, None, "also write JSON lines to standard output (default: only when no "
            "serial port or MQTT broker is set)", OUTPUT),

@@ -293,3 +293,59 @@ def test_user_name_and_password(tmp_path, capture):
             sub.close()
     finally:
         b.stop()
+
+
+def test_a_reload_with_new_mqtt_settings_rebuilds_the_sink(broker):
+    """Outputs.reload (what SIGHUP does) with another mqtt-id: the old sink marks its receiver
+    offline and closes, the new one publishes under the new id; unchanged settings keep the sink."""
+    from receiver.service.outputs import Outputs
+    from receiver.types import Packet
+
+    sub = Subscriber(broker.port, "occ-rx/#", client_id="reload-sub")
+    a = resolve({"mqtt": broker.address, "mqtt_id": "rx-a"})
+    out = Outputs(a)
+    try:
+        first = out.sinks[0]
+        out.publish(Packet(frame=0, row=1, data_bits="1", data_hex="80"))
+        assert _wait(lambda: first.sent == 1)
+        out.reload(resolve({"mqtt": broker.address, "mqtt_id": "rx-a", "stats_lines": True}), 5.0)
+        assert out.sinks[0] is first  # stats-lines is no sink setting
+        out.reload(resolve({"mqtt": broker.address, "mqtt_id": "rx-b"}), 5.0)
+        second = out.sinks[0]
+        assert second is not first and second.receiver_id == "rx-b" and not first._thread.is_alive()
+        out.publish(Packet(frame=1, row=1, data_bits="1", data_hex="80"))
+        assert _wait(lambda: second.sent == 1)
+    finally:
+        out.close(5.0)
+    assert sub.wait_for(lambda m: ("occ-rx/rx-b/status", b"offline", False) in m)
+    got = [(t, p) for t, p, _ in sub.received()]
+    sub.close()
+    assert [t for t, _ in got if t.endswith("/packet")] == ["occ-rx/rx-a/packet", "occ-rx/rx-b/packet"]
+    assert [(t, p) for t, p in got if t.endswith("/status")] == [
+        ("occ-rx/rx-a/status", b"online"), ("occ-rx/rx-a/status", b"offline"),
+        ("occ-rx/rx-b/status", b"online"), ("occ-rx/rx-b/status", b"offline")]
+
+
+@pytest.mark.slow
+def test_a_message_end_to_end_to_the_broker(broker, tmp_path):
+    """message -> occ-tx (CSV waveform) -> occ-sim -> occ-rx --output messages --mqtt: the message
+    arrives once under occ-rx/ID/message, with its text and the wall-clock time; the same line as
+    standard output's."""
+    from test_tx_link import _capture_from_tx
+
+    cap = _capture_from_tx(tmp_path, "h90", "hello over mqtt", frames=40)
+    sub = Subscriber(broker.port, "occ-rx/rx-msg/#", client_id="msg-sub")
+    try:
+        code, out, err = _run_cli(["--replay", str(cap), "--output", "messages", "--profile", "h90",
+                                   "--mqtt", broker.address, "--mqtt-id", "rx-msg", "--stdout",
+                                   "--log-level", "warning"])
+        assert code == 0, err
+        (line,) = out.splitlines()
+        assert sub.wait_for(lambda m: len(_by_topic(m, "occ-rx/rx-msg/status")) == 2)
+        got = sub.received()
+    finally:
+        sub.close()
+    assert _by_topic(got, "occ-rx/rx-msg/message") == [line.encode()]
+    d = json.loads(line)
+    assert list(d)[:2] == ["class", "time"] and d["class"] == "message" and d["text"] == "hello over mqtt"
+    assert not _by_topic(got, "occ-rx/rx-msg/packet")

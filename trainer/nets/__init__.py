@@ -36,11 +36,11 @@ from typing import Any
 
 from torch import nn
 
-from . import cae, column, mlp
+from . import cae, column, general, mlp
 from .base import WINDOW, Family, conv_same, count_params, same_padding
 
 __all__ = ["WINDOW", "Family", "Topology", "TOPOLOGIES", "FAMILIES", "build", "from_config", "family_of",
-           "topology_of", "conv_same", "count_params", "same_padding", "cae", "column", "mlp"]
+           "topology_of", "conv_same", "count_params", "same_padding", "cae", "column", "general", "mlp"]
 
 
 @dataclass(frozen=True)
@@ -52,7 +52,7 @@ class Topology:
     params: int | None = None  # the parameter count the network must have (the paper's, for its CAEs)
 
 
-FAMILIES: tuple[Family, ...] = (cae.FAMILY, column.FAMILY, mlp.FAMILY)
+FAMILIES: tuple[Family, ...] = (cae.FAMILY, column.FAMILY, general.FAMILY, mlp.FAMILY)
 
 TOPOLOGIES: dict[str, Topology] = {t.name: t for t in (
     Topology("cae2", cae.FAMILY, cae.CAE2, params=79_185),
@@ -60,6 +60,8 @@ TOPOLOGIES: dict[str, Topology] = {t.name: t for t in (
     Topology("cae1d", column.FAMILY, column.CAE1D, edge_fraction=0.3),
     Topology("cae1d-lite", column.FAMILY, column.CAE1D_LITE, edge_fraction=0.3),
     Topology("mlp", mlp.FAMILY, mlp.MLPConfig()),
+    # the scene-general CAE (issue 12): trained by python -m trainer.general, not occ-train
+    Topology("cae-general", general.FAMILY, general.GeneralConfig()),
 )}
 
 

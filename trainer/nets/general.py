@@ -1,0 +1,154 @@
+"""The scene-general CAE ("cae-general"): one network for any exposure and any row period.
+
+Input (N, 2, 256, 16) float32: plane 0 is a 256x16 window of the ROI resampled to the
+canonical 5 rows per chip (``receiver.frontend.resample``) and z-scored; plane 1 is constant,
+``log10(ESR)`` of the declared exposure (``ESR = t_exp / t_sym``).  Output (N, 1, 256, 1): the
+sigmoid chip level at the start of each canonical row's exposure.
+
+The body is the column-combining layout of ``trainer.nets.column`` (first convolution spans the 16
+columns, then row-only Conv/ReLU/MaxPool 2x1 stages, mirrored Conv/ReLU/Upsample 2x1 decoder,
+a sigmoid head with one output column).  The ESR conditions every hidden layer by FiLM: a
+two-layer perceptron maps the constant plane's mean to a per-channel scale ``1 + g`` and shift
+``b`` applied after each convolution (its last layer starts at zero, so an untrained network
+ignores the ESR).  With ``conditioned=False`` the network ignores plane 1 (a blind network,
+kept for the comparison in docs/training.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from .base import WINDOW, Family, conv_same, count_params
+
+PLANES = 2  # z-scored window, constant log10(ESR)
+
+
+def _rows_conv(cin: int, cout: int, k: int, cols: int = 1, transposed: bool = False) -> nn.Sequential:
+    """'same' along the rows, 'valid' across ``cols`` columns (the column family's convolution)."""
+    return conv_same(cin, cout, (k, cols), transposed=transposed, valid_columns=True)
+
+
+@dataclass(frozen=True)
+class GeneralConfig:
+    filters: tuple[int, ...] = (16, 32, 32, 32)
+    kernels: tuple[int, ...] = (9, 7, 5, 5)
+    out_kernel: int = 5
+    film_hidden: int = 16
+    conditioned: bool = True
+    name: str = "cae-general"
+
+    def __post_init__(self) -> None:
+        if len(self.filters) != len(self.kernels) or not self.filters:
+            raise ValueError("filters and kernels need one entry per stage")
+        if WINDOW[0] % (2 ** len(self.filters)):
+            raise ValueError(f"{len(self.filters)} 2x1 poolings do not divide {WINDOW[0]} rows")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["filters"], d["kernels"] = list(self.filters), list(self.kernels)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> "GeneralConfig":
+        return GeneralConfig(tuple(int(f) for f in d["filters"]), tuple(int(k) for k in d["kernels"]),
+                             int(d["out_kernel"]), int(d.get("film_hidden", 16)), bool(d.get("conditioned", True)),
+                             d.get("name", "cae-general"))
+
+
+class GeneralCAE(nn.Module):
+    input_planes = PLANES  # what trainer.export feeds the graph
+
+    def __init__(self, cfg: GeneralConfig = GeneralConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.enc = nn.ModuleList()
+        cin, width = 1, WINDOW[1]
+        for f, k in zip(cfg.filters, cfg.kernels):
+            self.enc.append(_rows_conv(cin, f, k, width))
+            cin, width = f, 1
+        self.dec = nn.ModuleList()
+        for f, k in zip(reversed(cfg.filters), reversed(cfg.kernels)):
+            self.dec.append(_rows_conv(cin, f, k, transposed=True))
+            cin = f
+        self.head = _rows_conv(cin, 1, cfg.out_kernel)
+        self.channels = list(cfg.filters) + list(reversed(cfg.filters))
+        self.pool = nn.MaxPool2d((2, 1), (2, 1))
+        self.up = nn.Upsample(scale_factor=(2.0, 1.0), mode="nearest")
+        if cfg.conditioned:
+            self.film = nn.Sequential(nn.Linear(1, cfg.film_hidden), nn.ReLU(),
+                                      nn.Linear(cfg.film_hidden, 2 * sum(self.channels)))
+            nn.init.zeros_(self.film[2].weight)
+            nn.init.zeros_(self.film[2].bias)
+        else:
+            self.film = None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = x[:, :1]
+        mods: list[tuple[torch.Tensor, torch.Tensor]] = []
+        if self.film is not None:
+            c = x[:, 1:2].mean(dim=(2, 3))  # (N, 1): log10(ESR)
+            p = self.film(c)
+            o = 0
+            for ch in self.channels:
+                g = p[:, o : o + ch, None, None]
+                b = p[:, o + ch : o + 2 * ch, None, None]
+                mods.append((g, b))
+                o += 2 * ch
+        convs = list(self.enc) + list(self.dec)
+        for i, conv in enumerate(convs):
+            h = conv(h)
+            if mods:
+                g, b = mods[i]
+                h = h * (1.0 + g) + b
+            h = torch.relu(h)
+            h = self.pool(h) if i < len(self.enc) else self.up(h)  # encoder: 2x1 pooling; decoder: 2x1 upsampling
+        return torch.sigmoid(self.head(h))
+
+
+def macs_per_window(cfg: GeneralConfig) -> int:
+    """Multiply-accumulates of one window through the convolutions (the column family's layout, counted by
+    ``column.macs_per_window``) and the FiLM perceptron."""
+    from .column import macs_per_window as column_macs
+
+    film = cfg.film_hidden * (1 + 4 * sum(cfg.filters)) if cfg.conditioned else 0
+    return column_macs(cfg) + film  # type: ignore[arg-type]  # same filters / kernels / out_kernel fields
+
+
+LAYOUT = ("input plane 0: Conv (k x 16, valid across columns), then row-only Conv/ReLU/MaxPool 2x1 encoder, "
+          "Conv/ReLU/Upsample 2x1 decoder, 1-column sigmoid head; plane 1 (log10 ESR) drives a FiLM scale and "
+          "shift after every hidden convolution")
+
+
+INPUT_DOC = ("(N,2,256,16) float32: plane 0 the ROI resampled to 5 rows per chip (receiver.frontend.resample), "
+             "z-scored per window; plane 1 constant log10(ESR) of the declared exposure")
+OUTPUT_DOC = "(N,1,256,1): sigmoid chip level at the start of each canonical row's exposure"
+
+
+class GeneralFamily(Family):
+    """The registry's view of the scene-general CAE.  It is trained by ``python -m trainer.general`` on its own
+    generator (``trainer.general_data``), not by occ-train's per-exposure splits."""
+
+    name = "cae-general"
+    module_type = GeneralCAE
+    config_type = GeneralConfig
+
+    def card_fields(self, model: nn.Module) -> dict:
+        assert isinstance(model, GeneralCAE)
+        return {"architecture": model.cfg.to_dict() | {"layout": LAYOUT}, "input": INPUT_DOC, "output": OUTPUT_DOC,
+                "macs_per_window": macs_per_window(model.cfg)}
+
+    def loss_pair(self, model: nn.Module, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return model(x), y[..., :1]
+
+    def make_split(self, model, gcfg, pairs, val_fraction, seed):
+        raise ValueError("cae-general is trained by python -m trainer.general (its own scene-general generator), "
+                         "not by occ-train")
+
+    def export_graph(self, model: nn.Module) -> tuple[nn.Module, torch.Tensor, dict]:
+        return model, torch.zeros(2, PLANES, *WINDOW), {"input": {0: "batch"}, "output": {0: "batch"}}
+
+
+FAMILY = GeneralFamily()

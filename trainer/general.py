@@ -358,7 +358,7 @@ def quantize(src: str | Path, dst: str | Path, n_calib: int = 512, seed: int = 2
     from receiver.equalizers.models import load_onnx
 
     from . import export as _export
-    from . import quantize as _q
+    from . import int8 as _q
 
     src, dst = Path(src), Path(dst)
     float_card = json.loads(src.with_suffix(".json").read_text())

@@ -45,6 +45,7 @@ TRAINER_LAYERS = {
     "trainer.checkpoint": 5,
     "trainer.check": 5,
     "trainer.export": 6,
+    "trainer.int8": 6,
     "trainer.train": 7,
     # the scene-general CAE (issue 12, the cae branch): its data beside the nets, its nets above them,
     # its training and export beside trainer.train

@@ -6,9 +6,10 @@
 A small simulated capture (occ-sim: 64 x 1080 sRGB, 20 frames; ``dark``: the LED off, so
 every frame warns "no lit source"; ``data``: the paper's link at 444 us and 20 dB) is looped by
 :class:`LoopedReplay` (a real ReplayCamera whose frames carry ever-increasing indices and
-timestamps) through :class:`receiver.service.daemon.Daemon` with the real decoder (the default
-CAE), the real stdout sink writing to /dev/null and the real log formatter writing to a
-counting stream.  Replay runs at full speed.
+timestamps) through :class:`receiver.service.daemon.Daemon` with the real decoder
+(``--equalizer cae1d-lite-int8 --calibrate-every 0``, the defaults when the figures were taken),
+the real stdout sink writing to /dev/null and the real log formatter writing to a counting
+stream.  Replay runs at full speed.
 
 Measured: RSS (``/proc/self/statm``) sampled every 2,000 frames; its spread after the warm-up
 (the first ``--warmup`` frames) must stay within 5 MB; the log lines of each kind of warning
@@ -125,7 +126,9 @@ def soak(kind: str, frames: int, warmup: int, stats_interval: float, workdir: Pa
 
     log_stream = CountingStream()
     cli.setup_logging("info", journal=False, stream=log_stream)
-    s = resolve({"replay": str(cap), "stats_interval": stats_interval, "stdout": True})
+    # the configuration of the figures in docs/daemon.md (then the defaults): cae1d-lite-int8, no self-calibration
+    s = resolve({"replay": str(cap), "stats_interval": stats_interval, "stdout": True,
+                 "equalizer": "cae1d-lite-int8", "calibrate_every": 0})
     with open(os.devnull, "w") as devnull:
         d = Daemon(s, camera_factory=lambda st: LoopedReplay(st.replay, frames, on_frame=sample),
                    sinks=[StdoutSink(devnull)])

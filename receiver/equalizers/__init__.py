@@ -21,7 +21,6 @@ EQUALIZERS: dict[str, tuple[str, str | None]] = {
     # (receiver.equalizers.general; docs/training.md)
     "cae": ("the scene-general CAE: ROI resampled to 5 rows per chip, conditioned on the ESR, one model for "
             "every exposure and row period", DEFAULT_CAE),
-    "cae-int8": ("the scene-general CAE with static int8 (QDQ, per-channel) quantisation", "cae-general-int8"),
     "cae2": ("the paper's two-stage CAE", "cae2"),
     "cae3": ("the paper's three-stage CAE", "cae3"),
     "cae1d": ("the column-combining CAE: 256x16 windows, first layer spans the columns, then 1-D", "cae1d"),

@@ -114,8 +114,10 @@ ROWS = [
      "command line: gamma must be srgb, linear or a number from 0.1 to 10, got 'nan'"),
     ("header 11a1", lambda t, c: ["--replay", str(c), "--header", "11a1"],
      "command line: header must be 1 to 64 characters 0 and 1, got '11a1'"),
-    ("mlp model, cae equalizer", lambda t, c: ["--replay", str(c), "--model", str(MODELS / "mlp_444us.onnx")],
-     "mlp_444us.onnx: a mlp model, which the 'cae' equalizer cannot run (it needs a cae1d-lite-int8 model)"),
+    # (without --equalizer, auto runs the given model's own equalizer: --model alone is no error)
+    ("mlp model, cae equalizer", lambda t, c: ["--replay", str(c), "--equalizer", "cae", "--model",
+                                               str(MODELS / "mlp_444us.onnx")],
+     "mlp_444us.onnx: a mlp model, which the 'cae' equalizer cannot run (it needs a cae-general model)"),
     ("model with equalizer none", lambda t, c: ["--replay", str(c), "--equalizer", "none", "--model",
                                                 str(MODELS / "mlp_444us.onnx")],
      "the 'none' equalizer uses no model"),

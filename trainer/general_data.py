@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from receiver.equalizers.windows import standardize
+from receiver.equalizers.windows import zscore
 from receiver.frontend import resample
 from receiver.phy import exposure
 
@@ -101,7 +101,7 @@ def generate(ranges: SceneRanges, n: int, seed: int = 0, return_meta: bool = Fal
     pos = start[:, None] + np.arange(ROWS)[None, :] * ratio[:, None]
     idx, w = resample.taps(n_src, pos, ratio[:, None])
     win = resample.apply(img, idx, w)  # (n, 256, 16)
-    x = standardize(win[:, None])  # (n, 1, 256, 16)
+    x = zscore(win[:, None])  # (n, 1, 256, 16)
     x, mask = data.edge_augment(x, rng, ranges.edge_fraction, ranges.max_dark_rows)
 
     t_can = offset[:, None] + pos / npps[:, None]  # exposure start of each canonical row, chips

@@ -19,7 +19,7 @@ from receiver.types import Frame, SceneInfo
 from receiver.tools.scoring import score_packets
 
 HAVE_CAE = any(m.topology == "cae2" for m in available_models())
-# TRANSITIONAL: the former default while the general `cae` trains (branch cae)
+# the per-exposure cae1d-lite-int8: the scene-general `cae` is validated only up to ESR 3.3 (docs/training.md)
 EQUALIZERS = ["none", "mlse"] + (["cae1d-lite-int8"] if HAVE_CAE else [])
 
 
@@ -177,7 +177,7 @@ def test_declared_exposure_off_by_10_to_20_percent_is_calibrated_away(error):
     """With self-calibration the true exposure is found and packets decode as if declared right."""
     cfg = SimConfig(link=LinkParams(exposure_us=444.0), declared_exposure_us=444.0 * (1 + error), snr_db=25,
                     source_rows=(0.03, 0.97), seed=10).keep_columns(64)
-    # TRANSITIONAL: the former default while the general `cae` trains (branch cae)
+    # the per-exposure cae1d-lite-int8: the scene-general `cae` is validated only up to ESR 3.3 (docs/training.md)
     dec = FrameDecoder(cfg.scene(), equalizer="cae1d-lite-int8", calibrate_every=10)
     truth, got = [], []
     for frame, tr in simulate_frames(cfg, 40):

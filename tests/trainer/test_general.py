@@ -10,7 +10,8 @@ import torch
 
 from receiver.equalizers import models
 from receiver.frontend import resample
-from trainer import general, general_data as gdata, general_nets as gnets
+from trainer import general, general_data as gdata
+from trainer.nets import general as gnets
 
 
 def test_network_shapes_and_cost():
@@ -117,6 +118,12 @@ def test_training_stops_when_the_validation_curve_is_flat(tmp_path):
     res = general.train(_tiny_cfg(max_epochs=50, plateau=1, lr=1e-3, min_lr=6e-4), tmp_path / "c.pt",
                         log=lambda s: None)
     assert res.stopped.startswith("converged") and len(res.history) < 50
+
+
+def test_annealing_halves_the_rate_every_epoch_at_the_end_of_the_budget(tmp_path):
+    res = general.train(_tiny_cfg(max_epochs=3, max_minutes=10.0, anneal_minutes=10.0, plateau=100, min_lr=1e-5),
+                        tmp_path / "a.pt", log=lambda s: None)
+    assert [h["lr"] for h in res.history] == [2e-3, 1e-3, 5e-4]
 
 
 def test_search_is_resumable_in_sqlite(tmp_path):

@@ -21,16 +21,14 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from .nets.base import conv_same
+from .base import WINDOW, Family, conv_same, count_params
+
+PLANES = 2  # z-scored window, constant log10(ESR)
 
 
 def _rows_conv(cin: int, cout: int, k: int, cols: int = 1, transposed: bool = False) -> nn.Sequential:
-    """'same' along the rows, 'valid' across ``cols`` columns (was trainer.nets1d._rows_conv before main's
-    trainer/nets/ registry; the same modules, so the shipped state dict loads unchanged)."""
-    return conv_same(cin, cout, (k, cols), transposed, valid_columns=True)
-
-WINDOW = (256, 16)
-PLANES = 2  # z-scored window, constant log10(ESR)
+    """'same' along the rows, 'valid' across ``cols`` columns (the column family's convolution)."""
+    return conv_same(cin, cout, (k, cols), transposed=transposed, valid_columns=True)
 
 
 @dataclass(frozen=True)
@@ -99,41 +97,58 @@ class GeneralCAE(nn.Module):
                 b = p[:, o + ch : o + 2 * ch, None, None]
                 mods.append((g, b))
                 o += 2 * ch
-        i = 0
-        for conv in self.enc:
+        convs = list(self.enc) + list(self.dec)
+        for i, conv in enumerate(convs):
             h = conv(h)
             if mods:
                 g, b = mods[i]
                 h = h * (1.0 + g) + b
-            h = self.pool(torch.relu(h))
-            i += 1
-        for conv in self.dec:
-            h = conv(h)
-            if mods:
-                g, b = mods[i]
-                h = h * (1.0 + g) + b
-            h = self.up(torch.relu(h))
-            i += 1
+            h = torch.relu(h)
+            h = self.pool(h) if i < len(self.enc) else self.up(h)  # encoder: 2x1 pooling; decoder: 2x1 upsampling
         return torch.sigmoid(self.head(h))
 
 
-def count_params(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters() if p.requires_grad)
-
-
 def macs_per_window(cfg: GeneralConfig) -> int:
-    """Multiply-accumulates of one window through the convolutions and the FiLM perceptron."""
-    macs, cin, r, width = 0, 1, WINDOW[0], WINDOW[1]
-    for f, k in zip(cfg.filters, cfg.kernels):
-        macs += r * f * cin * k * width
-        cin, width, r = f, 1, r // 2
-    for f, k in zip(reversed(cfg.filters), reversed(cfg.kernels)):
-        macs += r * f * cin * k
-        cin, r = f, r * 2
+    """Multiply-accumulates of one window through the convolutions (the column family's layout, counted by
+    ``column.macs_per_window``) and the FiLM perceptron."""
+    from .column import macs_per_window as column_macs
+
     film = cfg.film_hidden * (1 + 4 * sum(cfg.filters)) if cfg.conditioned else 0
-    return macs + r * cin * cfg.out_kernel + film
+    return column_macs(cfg) + film  # type: ignore[arg-type]  # same filters / kernels / out_kernel fields
 
 
 LAYOUT = ("input plane 0: Conv (k x 16, valid across columns), then row-only Conv/ReLU/MaxPool 2x1 encoder, "
           "Conv/ReLU/Upsample 2x1 decoder, 1-column sigmoid head; plane 1 (log10 ESR) drives a FiLM scale and "
           "shift after every hidden convolution")
+
+
+INPUT_DOC = ("(N,2,256,16) float32: plane 0 the ROI resampled to 5 rows per chip (receiver.frontend.resample), "
+             "z-scored per window; plane 1 constant log10(ESR) of the declared exposure")
+OUTPUT_DOC = "(N,1,256,1): sigmoid chip level at the start of each canonical row's exposure"
+
+
+class GeneralFamily(Family):
+    """The registry's view of the scene-general CAE.  It is trained by ``python -m trainer.general`` on its own
+    generator (``trainer.general_data``), not by occ-train's per-exposure splits."""
+
+    name = "cae-general"
+    module_type = GeneralCAE
+    config_type = GeneralConfig
+
+    def card_fields(self, model: nn.Module) -> dict:
+        assert isinstance(model, GeneralCAE)
+        return {"architecture": model.cfg.to_dict() | {"layout": LAYOUT}, "input": INPUT_DOC, "output": OUTPUT_DOC,
+                "macs_per_window": macs_per_window(model.cfg)}
+
+    def loss_pair(self, model: nn.Module, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return model(x), y[..., :1]
+
+    def make_split(self, model, gcfg, pairs, val_fraction, seed):
+        raise ValueError("cae-general is trained by python -m trainer.general (its own scene-general generator), "
+                         "not by occ-train")
+
+    def export_graph(self, model: nn.Module) -> tuple[nn.Module, torch.Tensor, dict]:
+        return model, torch.zeros(2, PLANES, *WINDOW), {"input": {0: "batch"}, "output": {0: "batch"}}
+
+
+FAMILY = GeneralFamily()

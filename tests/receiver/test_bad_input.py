@@ -114,6 +114,7 @@ ROWS = [
      "command line: gamma must be srgb, linear or a positive number, got 'nan'"),
     ("header 11a1", lambda t, c: ["--replay", str(c), "--header", "11a1"],
      "command line: header must be 1 to 64 characters 0 and 1, got '11a1'"),
+    # (without --equalizer, auto runs the given model's own equalizer: --model alone is no error)
     ("mlp model, cae equalizer", lambda t, c: ["--replay", str(c), "--equalizer", "cae", "--model",
                                                str(MODELS / "mlp_444us.onnx")],
      "mlp_444us.onnx: a mlp model, which the 'cae' equalizer cannot run (it needs a "),

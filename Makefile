@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: help venv demo test models bench report clean
+.PHONY: help venv demo test models bench report clean aarch64-check
 
 help:
 	@echo "make demo    simulate a capture and decode it end to end, printing the packets"
@@ -12,6 +12,7 @@ help:
 	@echo "make models  retrain and export every shipped model into models/"
 	@echo "make bench   reduced evaluation grid and speed table (a few minutes)"
 	@echo "make report  full evaluation grid into docs/report/"
+	@echo "make aarch64-check  install and test the receiver on emulated arm64 Debian (root, slow; docs/pi.md)"
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -41,6 +42,9 @@ bench: $(STAMP)
 
 report: $(STAMP)
 	$(BIN)/python -m trainer.evaluate --grid full --out docs/report
+
+aarch64-check: $(STAMP)
+	sh scripts/aarch64-check.sh $(SUITES)
 
 clean:
 	rm -rf build .pytest_cache

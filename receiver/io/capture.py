@@ -27,7 +27,14 @@ crop_x, crop_y      no        where the stored frames sit in the sensor, default
 framing             no        packet format, default the paper's
 frames              no        list of file names; default ``*.png`` + ``*.npy`` in name order
 timestamps_ns       no        one integer per frame; default ``round(i * 1e9 / fps)``
+raw_format          no        frames are raw sensor buffers in this packed format (docs/pi.md)
 ==================  ========  ==========================================================
+
+A raw capture (``raw_format``, e.g. ``"SRGGB10_CSI2P"``) stores each frame as an NPY file of the
+sensor's packed rows (uint8, ``height`` x stride bytes); ``width``/``height`` are the raw frame's
+pixels, ``bit_depth``/``black_level`` its units.  The reader hands out the green sites of every
+row (:class:`receiver.io.raw.GreenPlane`, ``width / 2`` columns, unpacked where they are read),
+so :attr:`Capture.scene` says ``width / 2`` and ``channel`` ``"gray"``.
 """
 
 from __future__ import annotations
@@ -287,6 +294,25 @@ class Capture:
             raise CaptureError(self.directory, "capture directory not found")
         json_path = self.directory / CAPTURE_JSON
         self.scene, self.raw = read_capture_json(json_path)
+        self.raw_format = None
+        self.raw_width = 0
+        if self.raw.get("raw_format") is not None:
+            from dataclasses import replace
+
+            from receiver.io.raw import RawFormatError, parse_format
+
+            try:
+                self.raw_format = parse_format(self.raw["raw_format"])
+            except RawFormatError as e:
+                raise CaptureError(json_path, str(e)) from None
+            self.raw_width = self.scene.width
+            try:
+                self.raw_format.row_bytes(self.raw_width)
+                if self.raw_width % 4:
+                    raise RawFormatError(f"width {self.raw_width} is not a multiple of 4")
+            except RawFormatError as e:
+                raise CaptureError(json_path, str(e)) from None
+            self.scene = replace(self.scene, width=self.raw_width // 2, channel="gray")
         self.frame_names: list[str] = self._frame_names(json_path)
         self.timestamps_ns: list[int] | None = self._timestamps(json_path)
 
@@ -332,9 +358,26 @@ class Capture:
         if not path.exists():
             raise CaptureError(path, "frame listed in capture.json but missing")
         img = load_frame_file(path)
-        check_frame(img, self.scene, path)
+        if self.raw_format is not None:
+            img = self._green_plane(img, path)
+        else:
+            check_frame(img, self.scene, path)
         return Frame(image=img, index=i, timestamp_ns=self.timestamp_ns(i),
                      exposure_us=self.scene.link.exposure_us, source=str(path))
+
+    def _green_plane(self, buf: np.ndarray, path: Path):
+        from receiver.io.raw import GreenPlane, RawFormatError
+
+        fmt = self.raw_format
+        if buf.ndim != 2 or buf.dtype != np.uint8:
+            raise CaptureError(path, f"a {fmt.name} frame must be a 2-D uint8 array of packed rows, got "
+                                     f"{buf.dtype} {buf.shape}")
+        if buf.shape[0] != self.scene.height:
+            raise CaptureError(path, f"wrong number of rows {buf.shape[0]}: capture.json says height={self.scene.height}")
+        try:
+            return GreenPlane(buf, fmt, self.raw_width)
+        except RawFormatError as e:
+            raise CaptureError(path, str(e)) from None
 
     def __iter__(self) -> Iterator[Frame | CaptureError]:
         for i in range(len(self)):
@@ -367,7 +410,7 @@ class CaptureWriter:
     """
 
     def __init__(self, directory: str | os.PathLike, scene: SceneInfo, fmt: str = "png",
-                 extra: dict | None = None, flush_every: int = 30):
+                 extra: dict | None = None, flush_every: int = 30, raw_format: str | None = None):
         if fmt not in ("png", "npy"):
             raise ValueError(f"fmt must be 'png' or 'npy', got {fmt!r}")
         self.directory = Path(directory)
@@ -379,6 +422,14 @@ class CaptureWriter:
         self.frame_names: list[str] = []
         self.timestamps_ns: list[int | None] = []
         self.closed = False
+        self.raw_format = None
+        if raw_format is not None:
+            from receiver.io.raw import parse_format
+
+            if fmt != "npy":
+                raise ValueError("raw frames are stored as NPY (fmt='npy')")
+            self.raw_format = parse_format(raw_format)
+            self.extra["raw_format"] = self.raw_format.name
 
     def write(self, frame: Frame | np.ndarray) -> Path:
         if self.closed:
@@ -391,7 +442,13 @@ class CaptureWriter:
         path = self.directory / name
         if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
             raise CaptureError(path, f"cannot write a frame of shape {img.shape} (need H x W or H x W x 3)")
-        check_frame(img, self.scene, path)
+        if self.raw_format is not None:
+            need = self.raw_format.row_bytes(self.scene.width)
+            if img.dtype != np.uint8 or img.ndim != 2 or img.shape[0] != self.scene.height or img.shape[1] < need:
+                raise CaptureError(path, f"a {self.raw_format.name} frame must be {self.scene.height} rows of at "
+                                         f"least {need} bytes (uint8), got {img.dtype} {img.shape}")
+        else:
+            check_frame(img, self.scene, path)
         if self.fmt == "png":
             if img.dtype not in (np.uint8, np.uint16):
                 raise CaptureError(path, f"PNG frames must be uint8 or uint16, got {img.dtype} (use fmt='npy')")

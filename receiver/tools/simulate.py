@@ -489,6 +489,97 @@ def write_capture(cfg: SimConfig, n_frames: int, out_dir: str | Path, fmt: str |
     return out
 
 
+# --------------------------------------------------------------------------- raw and ISP-processed captures
+RAW_BLACK_LEVEL = 64  # IMX219, 10-bit units (SensorBlackLevels 4096 on libcamera's 16-bit scale)
+ISP_MODES = ("clean", "default")
+
+
+def _bayer_sim(cfg: SimConfig, fmt) -> Simulator:
+    """The scene as the sensor records it: linear, quantised to the raw format's bits."""
+    return Simulator(replace(cfg, gamma=1.0, bit_depth=min(fmt.bits, 16) if fmt.bits > 8 else 8,
+                             float_frames=False, channel="green" if cfg.channel == "gray" else cfg.channel))
+
+
+def render_raw(sim: Simulator, k: int, fmt, black_level: int) -> np.ndarray:
+    """Frame ``k`` as the sensor's packed raw buffer (rows, stride bytes): a Bayer mosaic of the
+    three planes (the signal's plane at the green sites for a green or gray source), offset by
+    the black level, packed as ``fmt`` (:mod:`receiver.io.raw`)."""
+    from receiver.io import raw
+
+    cfg = sim.cfg
+    rng = np.random.default_rng([cfg.seed, 2, k])
+    rows = sim.row_profile * sim.row_light(k)
+    full = (1 << fmt.bits) - 1
+    planes = {}
+    for name, p in _PLANE.items():
+        v = sim._camera_plane(rows, 1.0 if p == _PLANE[cfg.channel] else cfg.other_planes, rng)
+        planes[name] = (black_level + np.rint(v.astype(np.float64) * ((full - black_level) / full))).astype(np.uint16)
+    return raw.pack(raw.mosaic(planes, fmt), fmt)
+
+
+def write_raw_capture(cfg: SimConfig, n_frames: int, out_dir: str | Path, raw_format: str = "SRGGB10_CSI2P",
+                      black_level: int = RAW_BLACK_LEVEL) -> Path:
+    """A capture of raw sensor frames: NPY files of the packed rows, ``raw_format`` in capture.json.
+
+    ``width``/``height`` in capture.json are the sensor pixels of each raw frame; the receiver
+    decodes their green sites (``width / 2`` columns a row, docs/pi.md)."""
+    from receiver.io import raw
+
+    fmt = raw.parse_format(raw_format)
+    if cfg.float_frames:
+        raise SimError("raw frames are integers: drop --float")
+    if not 0 <= black_level < fmt.full_scale:
+        raise SimError(f"black level {black_level} does not fit {fmt.name}")
+    if cfg.out_width % 4 or cfg.out_height % 2 or cfg.crop_x % 2 or cfg.crop_y % 2:
+        raise SimError("a raw frame needs an even crop origin, a width that is a multiple of 4 and an even height")
+    sim = _bayer_sim(cfg, fmt)
+    out = Path(out_dir)
+    scene = replace(cfg.scene(), gamma=1.0, bit_depth=fmt.bits, black_level=float(black_level), channel="green")
+    extra = {"simulated": True, "generator": "occ-sim", "true_exposure_us": cfg.link.exposure_us}
+    packets: list[dict] = []
+    with CaptureWriter(out, scene, fmt="npy", extra=extra, raw_format=fmt.name) as writer:
+        for k in range(n_frames):
+            ts = int(round(k * 1e9 / cfg.fps))
+            writer.write(Frame(image=render_raw(sim, k, fmt, black_level), index=k, timestamp_ns=ts))
+            packets.extend(sim.truth_packets(k))
+    truth = sim.truth(n_frames, packets)
+    truth["sim"]["raw_format"] = fmt.name
+    write_truth(out, truth)
+    return out
+
+
+def render_isp(sim: Simulator, k: int) -> np.ndarray:
+    """Frame ``k``'s signal plane through the default ISP (:func:`receiver.io.isp.default_isp`),
+    8-bit: the processed stream of a camera left at its defaults."""
+    from receiver.io import isp
+
+    cfg = sim.cfg
+    rng = np.random.default_rng([cfg.seed, 2, k])
+    rows = sim.row_profile * sim.row_light(k)
+    linear = sim._camera_plane(rows, 1.0, rng)  # float32, noisy, linear (the simulator runs with float frames)
+    a, b = sim.lit_rows
+    level = float(np.mean(sim._decoding_pixels(sim.linear_frame(0)))) if b > a else cfg.background
+    sd = math.sqrt(max(sim.read_var + sim.shot_k * level, 0.0))
+    return np.rint(isp.default_isp(linear, sd) * 255).astype(np.uint8)
+
+
+def write_isp_capture(cfg: SimConfig, n_frames: int, out_dir: str | Path) -> Path:
+    """A capture of the processed stream of a Pi camera at its ISP defaults: denoise, adaptive
+    contrast, the default tone curve and sharpening, decoded as sRGB (what the receiver assumed
+    before it set the ISP itself).  Gray 8-bit PNG frames."""
+    sim = Simulator(replace(cfg, gamma=1.0, float_frames=True, channel="gray"))
+    scene = replace(cfg.scene(), gamma="srgb", bit_depth=8, channel="gray")
+    extra = {"simulated": True, "generator": "occ-sim", "true_exposure_us": cfg.link.exposure_us,
+             "isp": "default (simulated: denoise, adaptive contrast, Pi tone curve, sharpening)"}
+    packets: list[dict] = []
+    with CaptureWriter(Path(out_dir), scene, fmt="png", extra=extra) as writer:
+        for k in range(n_frames):
+            writer.write(Frame(image=render_isp(sim, k), index=k, timestamp_ns=int(round(k * 1e9 / cfg.fps))))
+            packets.extend(sim.truth_packets(k))
+    write_truth(out_dir, sim.truth(n_frames, packets))
+    return Path(out_dir)
+
+
 # --------------------------------------------------------------------------- command line
 def _gamma_arg(text: str) -> str | float:
     if text.lower() == "srgb":
@@ -583,6 +674,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--format", choices=("png", "npy"), default=None, help="frame files (default png)")
     g.add_argument("--channel", choices=CHANNELS, default=d.channel,
                    help="colour plane carrying the signal, or gray frames (default %(default)s)")
+    g.add_argument("--raw-format", default=None, metavar="FMT",
+                   help="write raw sensor frames in this packed format instead (e.g. SRGGB10_CSI2P, "
+                        "SRGGB12_CSI2P; NPY of the packed rows, docs/pi.md)")
+    g.add_argument("--black-level", type=int, default=RAW_BLACK_LEVEL,
+                   help="black level of raw frames, in the raw format's units (default %(default)s)")
+    g.add_argument("--isp", choices=ISP_MODES, default="clean",
+                   help="processed frames: 'clean' (sRGB tone curve, no filters: the receiver's ISP "
+                        "settings, default) or 'default' (a model of a Pi ISP left at its defaults)")
     g = p.add_argument_group("cropping")
     g.add_argument("--keep-columns", type=int, default=None, metavar="N",
                    help="store only N columns centred on the source (e.g. 64)")
@@ -630,8 +729,15 @@ def main(argv: list[str] | None = None) -> int:
         p.unlink()
     t0 = time.monotonic()
     try:
-        write_capture(cfg, a.frames, out, fmt=a.format, progress=not a.quiet)
+        if a.raw_format:
+            write_raw_capture(cfg, a.frames, out, a.raw_format, a.black_level)
+        elif a.isp == "default":
+            write_isp_capture(cfg, a.frames, out)
+        else:
+            write_capture(cfg, a.frames, out, fmt=a.format, progress=not a.quiet)
     except SimError as e:
+        parser.error(str(e))
+    except ValueError as e:  # RawFormatError: a format occ-sim cannot write
         parser.error(str(e))
     dt = time.monotonic() - t0
     if not a.quiet:

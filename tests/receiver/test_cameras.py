@@ -62,7 +62,7 @@ def test_picamera2_controls_fixed_exposure(standin, monkeypatch, new_controls):
     cam = Picamera2Camera(scene, gain=2.0)
     cam.start()
     pc = standin.instances[-1]
-    assert pc.configs[0]["main"] == {"size": (64, 48), "format": "RGB888"}
+    assert pc.configs[0]["main"] == {"size": (64, 48), "format": "XBGR8888"}
     ctl = pc.controls_log[-1]
     assert ctl["ExposureTime"] == 444 and ctl["AnalogueGain"] == 2.0
     assert ctl["AwbEnable"] is False
@@ -72,18 +72,30 @@ def test_picamera2_controls_fixed_exposure(standin, monkeypatch, new_controls):
     else:
         assert ctl["AeEnable"] is False and "ExposureTimeMode" not in ctl
 
+    assert ctl["Sharpness"] == 0.0 and ctl["NoiseReductionMode"] == 0 and ctl["Contrast"] == 1.0
+    # the tuning handed to Picamera2: adaptive contrast off, an sRGB tone curve
+    contrast = standin.Picamera2.find_tuning_algo(pc.tuning, "rpi.contrast")
+    assert contrast["ce_enable"] == 0
+    curve = np.array(contrast["gamma_curve"], float).reshape(-1, 2) / 65535
+    assert cam.tuned and curve[0].tolist() == [0, 0] and curve[-1].tolist() == [1, 1]
+    from receiver.phy.gamma import encode_gamma
+    assert np.allclose(curve[:, 1], encode_gamma(curve[:, 0], "srgb"), atol=1e-4)
+
     frames = [cam.read() for _ in range(3)]
     # the first frames still had the old (auto) exposure and were discarded
     assert cam.discarded == standin.LATENCY_FRAMES
     rounded = round(444 / standin.ROW_PERIOD_US) * standin.ROW_PERIOD_US
     for i, f in enumerate(frames):
         assert f.index == i
-        assert f.exposure_us == pytest.approx(rounded)  # what the sensor used, not what was asked
+        assert f.exposure_us == round(rounded)  # what the sensor used (libcamera: whole us), not what was asked
         assert f.timestamp_ns == 1_000_000_000 + (standin.LATENCY_FRAMES + i) * 33_333_333
-        assert f.image.shape == (48, 64, 3)
-        assert tuple(f.image[0, 0]) == (200, ((standin.LATENCY_FRAMES + i) * 7) % 256, 10)  # RGB order
-    assert cam.scene.link.exposure_us == pytest.approx(rounded)
-    assert pc.released == pc.handed_out  # every request went back to libcamera
+        assert f.image.shape == (48, 64)  # the green plane only
+        assert (f.image == ((standin.LATENCY_FRAMES + i) * 7) % 256).all()  # green, not red (200) or blue (10)
+    assert cam.scene.link.exposure_us == round(rounded)
+    assert cam.scene.channel == "gray" and cam.scene.gamma == "srgb"
+    assert pc.released == pc.handed_out - 3  # the frames still referenced hold their requests
+    del frames, f
+    assert pc.released == pc.handed_out  # every request went back to libcamera once its frame was gone
     cam.stop()
     assert pc.closed and not pc.started
 

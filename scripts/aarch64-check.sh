@@ -1,0 +1,86 @@
+#!/bin/sh
+# make aarch64-check: install the receiver on an emulated arm64 Debian the documented way, run the
+# receiver's tests and `make demo` there, and compare onnxruntime's outputs with this machine's.
+#
+#   sh scripts/aarch64-check.sh [bookworm|trixie ...]      (default: bookworm trixie)
+#
+# Needs root, debootstrap, qemu-user-static and binfmt-support (the aarch64 binfmt handler
+# enabled: update-binfmts --enable qemu-aarch64).  The root file systems are built once under
+# $AARCH64_ROOT (default /tmp/occ-arm64) and reused.  Raspberry Pi OS's python3-picamera2 is not
+# in Debian's archive: the check installs what it brings that matters here, apt's python3-numpy,
+# and the receiver's tests use the picamera2 stand-in as on any machine without a Pi camera.
+# Log: $AARCH64_ROOT/<suite>/check.log; summary in docs/pi.md.
+set -eu
+SRC=$(cd "$(dirname "$0")/.." && pwd)
+ROOTS=${AARCH64_ROOT:-/tmp/occ-arm64}
+SUITES=${*:-bookworm trixie}
+PY=${PYTHON:-$SRC/.venv/bin/python}
+mkdir -p "$ROOTS"
+
+need() { command -v "$1" >/dev/null || { echo "aarch64-check: $1 is missing: apt-get install -y debootstrap qemu-user-static binfmt-support" >&2; exit 2; }; }
+need debootstrap; need qemu-aarch64-static
+if [ ! -e /proc/sys/fs/binfmt_misc/qemu-aarch64 ]; then
+  mount -t binfmt_misc binfmt_misc /proc/sys/fs/binfmt_misc 2>/dev/null || true
+  update-binfmts --enable qemu-aarch64 >/dev/null 2>&1 || true
+fi
+[ -e /proc/sys/fs/binfmt_misc/qemu-aarch64 ] || { echo "aarch64-check: the kernel's aarch64 binfmt handler cannot be enabled here" >&2; exit 2; }
+
+"$PY" -m receiver.tools.onnx_outputs save "$ROOTS/onnx-host.npz"
+
+for suite in $SUITES; do
+  root=$ROOTS/$suite
+  log=$root.check.log
+  t0=$(date +%s)
+  if [ ! -f "$root/.second-stage-done" ]; then
+    rm -rf "$root"
+    debootstrap --arch=arm64 --foreign --variant=minbase --include=ca-certificates "$suite" "$root" http://deb.debian.org/debian
+    cp /usr/bin/qemu-aarch64-static "$root/usr/bin/"
+    chroot "$root" /debootstrap/debootstrap --second-stage
+    touch "$root/.second-stage-done"
+  fi
+  t1=$(date +%s)
+  cp /etc/resolv.conf "$root/etc/resolv.conf"
+  mountpoint -q "$root/proc" || mount -t proc proc "$root/proc"
+  mountpoint -q "$root/dev" || mount --bind /dev "$root/dev"
+  rm -rf "$root/tmp/occ-rx" && mkdir -p "$root/tmp/occ-rx"
+  (cd "$SRC" && git ls-files -co --exclude-standard | tar -cf - -T -) | tar -xf - -C "$root/tmp/occ-rx"
+  cp "$ROOTS/onnx-host.npz" "$root/tmp/onnx-host.npz"
+  # what runs inside: the README's "Install on a Raspberry Pi" commands (apt's picamera2 replaced
+  # by the numpy it depends on), then the receiver's tests, make demo, and the model outputs
+  cat > "$root/tmp/check-inside.sh" <<'INSIDE'
+set -eu
+export DEBIAN_FRONTEND=noninteractive PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+echo "== $(. /etc/os-release; echo "$PRETTY_NAME") $(uname -m), $(python3 --version 2>/dev/null || echo no python yet)"
+t=$(date +%s)
+apt-get update -q >/dev/null
+apt-get install -y -q python3-numpy python3-venv git make >/dev/null
+echo "== apt: $(dpkg-query -W -f='python3 ${Version}' python3), $(dpkg-query -W -f='python3-numpy ${Version}' python3-numpy) ($(( $(date +%s) - t )) s)"
+t=$(date +%s)
+sh /tmp/occ-rx/scripts/install-pi.sh /opt/occ-rx
+echo "== install ($(( $(date +%s) - t )) s)"
+/opt/occ-rx/bin/pip list 2>/dev/null | grep -iE '^(numpy|opencv|onnxruntime|pyserial|torch) ' || true
+echo "== entry points"
+ls /opt/occ-rx/bin | grep '^occ-' | tr '\n' ' '; echo
+/opt/occ-rx/bin/occ-train --help >/dev/null 2>/tmp/train.err && echo "occ-train runs (unexpected)" || echo "occ-train says: $(cat /tmp/train.err)"
+t=$(date +%s)
+/opt/occ-rx/bin/pip install -q pytest hypothesis
+cd /tmp/occ-rx
+echo "== receiver tests"
+/opt/occ-rx/bin/python -m pytest -q -p no:cacheprovider tests/receiver ${TEST_ARGS:-} 2>&1 | tail -15
+echo "== tests ($(( $(date +%s) - t )) s)"
+t=$(date +%s)
+echo "== make demo"
+touch /opt/occ-rx/.installed
+make demo VENV=/opt/occ-rx 2>&1 | tail -4
+echo "== demo ($(( $(date +%s) - t )) s)"
+/opt/occ-rx/bin/python -m receiver.tools.onnx_outputs save /tmp/onnx-aarch64.npz
+/opt/occ-rx/bin/python -m receiver.tools.onnx_outputs compare /tmp/onnx-host.npz /tmp/onnx-aarch64.npz
+INSIDE
+  echo "== $suite: root file system $(( t1 - t0 )) s" | tee "$log"
+  status=0
+  chroot "$root" /usr/bin/env -i PATH=/usr/sbin:/usr/bin:/sbin:/bin HOME=/root TEST_ARGS="${TEST_ARGS:-}" \
+    sh /tmp/check-inside.sh >> "$log" 2>&1 || status=$?
+  umount "$root/dev" "$root/proc" 2>/dev/null || true
+  echo "== $suite: exit $status, $(( $(date +%s) - t0 )) s in all" | tee -a "$log"
+  [ $status -eq 0 ] || { echo "aarch64-check: $suite failed, see $log" >&2; exit 1; }
+done

@@ -39,11 +39,13 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--out", default="build/pi-streams")
     p.add_argument("--json", default=None, help="write the results here too")
+    p.add_argument("--exposures", type=float, nargs="+", default=list(EXPOSURES))
+    p.add_argument("--snrs", type=float, nargs="+", default=list(SNRS))
     a = p.parse_args(argv)
     rows = []
     t0 = time.monotonic()
-    for exp in EXPOSURES:
-        for snr in SNRS:
+    for exp in a.exposures:
+        for snr in a.snrs:
             cfg = SimConfig(link=LinkParams(exposure_us=exp), snr_db=snr, source_rows=(0.03, 0.97),
                             seed=int(exp * 10 + snr)).keep_columns(64)
             for mode in MODES:

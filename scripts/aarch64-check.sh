@@ -40,8 +40,10 @@ for suite in $SUITES; do
   fi
   t1=$(date +%s)
   cp /etc/resolv.conf "$root/etc/resolv.conf"
+  # this machine's CA bundle, for a network whose proxy re-signs TLS (pip then trusts what the host trusts)
+  cp /etc/ssl/certs/ca-certificates.crt "$root/etc/ssl/certs/host-ca-certificates.crt"
   mountpoint -q "$root/proc" || mount -t proc proc "$root/proc"
-  mountpoint -q "$root/dev" || mount --bind /dev "$root/dev"
+  mountpoint -q "$root/dev" || mount --rbind /dev "$root/dev"
   rm -rf "$root/tmp/occ-rx" && mkdir -p "$root/tmp/occ-rx"
   (cd "$SRC" && git ls-files -co --exclude-standard | tar -cf - -T -) | tar -xf - -C "$root/tmp/occ-rx"
   cp "$ROOTS/onnx-host.npz" "$root/tmp/onnx-host.npz"
@@ -79,8 +81,10 @@ INSIDE
   echo "== $suite: root file system $(( t1 - t0 )) s" | tee "$log"
   status=0
   chroot "$root" /usr/bin/env -i PATH=/usr/sbin:/usr/bin:/sbin:/bin HOME=/root TEST_ARGS="${TEST_ARGS:-}" \
+    PIP_CERT=/etc/ssl/certs/host-ca-certificates.crt \
     sh /tmp/check-inside.sh >> "$log" 2>&1 || status=$?
-  umount "$root/dev" "$root/proc" 2>/dev/null || true
+  umount -R "$root/dev" 2>/dev/null || true
+  umount "$root/proc" 2>/dev/null || true
   echo "== $suite: exit $status, $(( $(date +%s) - t0 )) s in all" | tee -a "$log"
   [ $status -eq 0 ] || { echo "aarch64-check: $suite failed, see $log" >&2; exit 1; }
 done

@@ -54,6 +54,10 @@ OPTIONS: tuple[Option, ...] = (
     Option("height", int, 1080, "live frame height in pixels", SOURCE, metavar="PX"),
     Option("fps", float, 30.0, "live frame rate", SOURCE),
     Option("gain", float, 1.0, "analogue gain (picamera2 backend)", SOURCE),
+    Option("picamera2-stream", str, "main", "picamera2 stream to decode: main (processed, ISP set for clean "
+           "bands) or raw (the sensor's Bayer data, green sites, linear); docs/pi.md", SOURCE, choices=("main", "raw")),
+    Option("raw-format", str, None, "raw stream format, e.g. SRGGB10_CSI2P (default: the sensor mode's)", SOURCE,
+           metavar="FMT"),
     Option("gamma", str, None, "camera transfer function: srgb, linear or a power g "
            "(live default srgb; replay: capture.json)", SOURCE),
     Option("channel", str, None, "colour plane carrying the signal (live default green)", SOURCE,

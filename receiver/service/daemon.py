@@ -76,7 +76,8 @@ def default_camera_factory(s: Settings) -> Camera:
     if s.camera == "picamera2":
         from receiver.io.cameras.picamera2_backend import Picamera2Camera
 
-        return Picamera2Camera(scene, gain=s.gain, camera_num=s.camera_num)
+        return Picamera2Camera(scene, gain=s.gain, camera_num=s.camera_num, stream=s.picamera2_stream,
+                               raw_format=s.raw_format)
     if s.camera == "v4l2":
         from receiver.io.cameras.v4l2 import V4l2Camera
 

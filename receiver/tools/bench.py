@@ -31,7 +31,7 @@ import statistics
 import sys
 import time
 import tracemalloc
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -306,6 +306,168 @@ def run_bench(scene: SceneInfo, frames: list[Frame], equalizers: list[str], thre
     return results, paper_ms
 
 
+# --------------------------------------------------------------------------- the whole frame path
+class _PathRow:
+    """One whole-path row: a source's ``read()``, ``FrameDecoder.decode`` and a sink's write, per frame.
+
+    ``source=None`` is the reference: the decode alone, of frames already in memory."""
+
+    def __init__(self, label: str, scene: SceneInfo, source=None, frames: list[Frame] | None = None,
+                 threads: int = 1, models_dir=None) -> None:
+        from receiver.io.sinks import StdoutSink
+        from receiver.pipeline import FrameDecoder
+
+        self.label, self.source, self.frames = label, source, frames
+        self.dec = FrameDecoder(scene, equalizer="cae", threads=threads, models_dir=models_dir)
+        self.sink = StdoutSink(open(os.devnull, "w"))
+        self.total: list[float] = []
+        self.read: list[float] = []
+        self.decode: list[float] = []
+        self.packets = 0
+        self.i = 0
+
+    def step(self, timed: bool = True) -> None:
+        t0 = time.perf_counter()
+        if self.source is not None:
+            frame = self.source.read()
+        else:
+            frame = self.frames[self.i % len(self.frames)]
+        self.i += 1
+        t1 = time.perf_counter()
+        r = self.dec.decode(frame)
+        t2 = time.perf_counter()
+        for pk in r.packets:
+            self.sink.publish(pk)
+        del frame  # the frame (and a camera buffer it holds) goes back before the next read
+        t3 = time.perf_counter()
+        if timed:
+            self.read.append(1e3 * (t1 - t0))
+            self.decode.append(1e3 * (t2 - t1))
+            self.total.append(1e3 * (t3 - t0))
+            self.packets += len(r.packets)
+
+
+def video_file(frames: list[Frame], path: Path, fps: float = 30.0) -> Path:
+    """Write frames (RGB) as an MJPG AVI with OpenCV, the format a USB camera usually streams."""
+    import cv2
+
+    h, w = frames[0].image.shape[:2]
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h))
+    if not vw.isOpened():
+        raise RuntimeError(f"OpenCV cannot write {path}")
+    for f in frames:
+        img = f.image if f.image.ndim == 3 else np.repeat(f.image[..., None], 3, axis=2)
+        vw.write(np.ascontiguousarray(img[..., ::-1]))
+    vw.release()
+    return path
+
+
+class _LoopingV4l2:
+    """The V4L2 backend on a video file, reopened at its end (the file stands in for the device)."""
+
+    def __init__(self, scene: SceneInfo, path: Path) -> None:
+        import cv2
+
+        from receiver.io.cameras.v4l2 import V4l2Camera
+
+        self.make = lambda: V4l2Camera(scene, device=str(path), capture_factory=lambda d: cv2.VideoCapture(d))
+        self.cam = self.make()
+        self.cam.start()
+
+    def read(self):
+        from receiver.io.cameras.base import CameraError
+
+        try:
+            return self.cam.read()
+        except CameraError:
+            self.cam.stop()
+            self.cam = self.make()
+            self.cam.start()
+            return self.cam.read()
+
+
+def standin_camera(scene: SceneInfo, frames: list[Frame], stream: str = "main", raw_format: str = "SRGGB10_CSI2P"):
+    """The picamera2 backend on the STAND-IN module, its buffers holding ``frames`` (docs/pi.md)."""
+    from receiver.io import raw
+    from receiver.io.cameras import picamera2_standin as standin
+    from receiver.io.cameras.picamera2_backend import Picamera2Camera
+
+    def feed(cam, name, k):
+        img = frames[k % len(frames)].image
+        if name == "raw":
+            g = img[..., 1] if img.ndim == 3 else img
+            lin = g.astype(np.float64) / 255.0  # occ-sim's sRGB frames back to light, as 10 bits
+            from receiver.phy.gamma import decode_gamma
+
+            v = (64 + np.rint(decode_gamma(lin, "srgb") * (1023 - 64))).astype(np.uint16)
+            fmt = raw.parse_format(cam.camera_config["raw"]["format"])
+            mosaic = raw.mosaic({"red": v, "green": v, "blue": v}, fmt)
+            return standin.bayer_buffer(mosaic, fmt.name)
+        rgb = img if img.ndim == 3 else np.repeat(img[..., None], 3, axis=2)
+        return standin.rgb_buffer(rgb, cam.camera_config["main"]["format"])
+
+    standin.feed = feed
+    standin.distinct_frames = len(frames)
+    cam = Picamera2Camera(replace(scene, channel="green"), module=standin, stream=stream,
+                          raw_format=raw_format if stream == "raw" else None)
+    cam.start()
+    return cam
+
+
+def run_frame_path(scene: SceneInfo, frames: list[Frame], n_frames: int = 200, video: bool = True,
+                   models_dir=None, progress=None, block: int = BLOCK) -> list[dict]:
+    """Whole-path rows, taking turns of ``block`` frames: the decode alone (the reference), the picamera2
+    stand-in's main stream (XBGR8888) and raw stream (SRGGB10_CSI2P), and the V4L2 backend on an MJPG
+    file.  Each row: median ms per frame (read + decode + sink) and its ratio to the decode alone."""
+    import tempfile
+
+    rows = [_PathRow("decode alone", scene, frames=frames, models_dir=models_dir)]
+    cam = standin_camera(scene, frames)
+    rows.append(_PathRow("picamera2 stand-in, main XBGR8888", cam.scene, source=cam, models_dir=models_dir))
+    raw_cam = standin_camera(scene, frames, stream="raw")
+    rows.append(_PathRow("picamera2 stand-in, raw SRGGB10_CSI2P", raw_cam.scene, source=raw_cam,
+                         models_dir=models_dir))
+    tmp = tempfile.TemporaryDirectory()
+    if video:
+        path = video_file(frames, Path(tmp.name) / "frames.avi", scene.fps)
+        rows.append(_PathRow("v4l2 backend, MJPG video file", scene, source=_LoopingV4l2(scene, path),
+                             models_dir=models_dir))
+    for r in rows:
+        for _ in range(3):
+            r.step(timed=False)
+    done = 0
+    while done < n_frames:
+        k = min(block, n_frames - done)
+        for r in rows:
+            r.step(timed=False)
+            for _ in range(k):
+                r.step()
+        done += k
+    ref = statistics.median(rows[0].total)
+    out = []
+    for r in rows:
+        d = {"path": r.label, "frames": len(r.total), "median_ms": round(statistics.median(r.total), 3),
+             "p95_ms": round(percentile(r.total, 95), 3), "read_ms": round(statistics.median(r.read), 3),
+             "decode_ms": round(statistics.median(r.decode), 3),
+             "x_decode": round(statistics.median(r.total) / ref, 2), "packets": r.packets}
+        out.append(d)
+        if progress:
+            progress(f"{r.label}: {d['median_ms']:.2f} ms/frame ({d['x_decode']:.2f}x the decode alone)")
+    cam.stop()
+    raw_cam.stop()
+    tmp.cleanup()
+    return out
+
+
+def format_path_table(rows: list[dict]) -> str:
+    head = f"{'frame path':<40} {'median ms':>9} {'p95 ms':>8} {'read':>6} {'decode':>7} {'x decode':>8} {'packets':>7}"
+    lines = [head, "-" * len(head)]
+    for d in rows:
+        lines.append(f"{d['path']:<40} {d['median_ms']:>9.2f} {d['p95_ms']:>8.2f} {d['read_ms']:>6.2f} "
+                     f"{d['decode_ms']:>7.2f} {d['x_decode']:>8.2f} {d['packets']:>7}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="occ-rx bench",
@@ -331,6 +493,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="simulate only N columns around the source (default: full 1920-column frames)")
     p.add_argument("--models-dir", default=None, help="models directory (default: the shipped models/)")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    p.add_argument("--frame-path", action="store_true",
+                   help="time the whole frame path instead (source read + decode + sink write per frame): the "
+                        "picamera2 stand-in's main and raw streams and the V4L2 backend on an MJPG video file, "
+                        "against the decode alone (docs/pi.md)")
     a = p.parse_args(argv)
     if a.frames < 1 or a.distinct < 1:
         p.error("--frames and --distinct must be at least 1")
@@ -349,6 +515,20 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:
         say(str(e))
         return 2
+    if a.frame_path:
+        say(f"{src}; whole frame path, {a.frames} timed frames per row, in turns of {BLOCK}")
+        rows = run_frame_path(scene, frames, a.frames, models_dir=a.models_dir, progress=say)
+        print(f"occ-rx bench --frame-path on {platform_line()}")
+        print(f"frames: {src}")
+        print(format_path_table(rows))
+        print("times: wall clock per frame: the source's read(), FrameDecoder.decode (default equalizer, one "
+              "thread), the packets' JSON lines written to a sink; 'x decode' = median / the decode alone's")
+        if a.json:
+            import json
+
+            Path(a.json).write_text(json.dumps({"machine": platform_line(), "frames": src, "frame_path": rows},
+                                               indent=1))
+        return 0
     ok, notes = available_equalizers(scene, a.models_dir)
     eqs = a.equalizers or ok
     bad = [e for e in eqs if e not in EQUALIZERS]

@@ -156,10 +156,9 @@ def test_v4l2_backend_on_a_video_file(video):
             got.append(cam.read())
     assert len(got) == len(written)
     for i, f in enumerate(got):
-        assert f.index == i and f.image.shape == (48, 64, 3)
-        g = f.image[:, 20:36, 1].mean()  # RGB order: plane 1 is green
+        assert f.index == i and f.image.shape == (48, 64)  # one plane
+        g = f.image[:, 20:36].mean()  # the green plane (red is 10 there, blue 0)
         assert abs(g - (40 + 40 * i)) < 6, (i, g)
-        assert f.image[:, 20:36, 0].mean() < 20  # red is dim (the BGR->RGB swap happened)
     cam.stop()
 
 
@@ -192,11 +191,49 @@ def test_v4l2_settings_order_and_readback():
     assert calls.index(cv2.CAP_PROP_AUTO_EXPOSURE) < calls.index(cv2.CAP_PROP_EXPOSURE)
     assert cam.warnings == []  # 4 vs 4.44 units is within rounding
     assert cam.scene.link.exposure_us == pytest.approx(400.0)  # the exposure it really uses
+    assert cam.readback["buffersize"] == 1.0 and calls.index(cv2.CAP_PROP_BUFFERSIZE) > calls.index(cv2.CAP_PROP_FPS)
+    assert cv2.CAP_PROP_GAIN not in calls  # no gain asked for: the camera's stays
+
+
+def test_v4l2_gain_and_applied_exposure_are_read_back(caplog):
+    class Driver:
+        def __init__(self):
+            self.props = {}
+
+        def isOpened(self):
+            return True
+
+        def set(self, prop, value):
+            self.props[prop] = value
+            return True
+
+        def get(self, prop):
+            if prop == cv2.CAP_PROP_EXPOSURE:
+                return 4.0
+            if prop == cv2.CAP_PROP_GAIN:
+                return 3.0  # the driver has gain steps
+            return self.props.get(prop, 0.0)
+
+        def release(self):
+            pass
+
+    caplog.set_level("INFO")
+    cam = V4l2Camera(SceneInfo(link=LinkParams(exposure_us=444.0)), capture_factory=lambda d: Driver(), gain=8.0)
+    cam.start()
+    assert cam.readback["gain"] == 3.0
+    assert any("gain=8.0" in w for w in cam.warnings)
+    assert "444 us requested, 400 us applied" in caplog.text
 
 
 def test_v4l2_missing_device_is_a_camera_error(tmp_path):
     cam = V4l2Camera(SceneInfo(), device=str(tmp_path / "nope.avi"), capture_factory=lambda d: cv2.VideoCapture(d))
     with pytest.raises(CameraError, match="cannot open"):
+        cam.start()
+
+
+def test_v4l2_device_that_does_not_exist_is_a_settings_error():
+    cam = V4l2Camera(SceneInfo(), device="/dev/video97")  # the real V4L2 factory
+    with pytest.raises(CameraUnavailable, match="/dev/video97 does not exist"):
         cam.start()
 
 
@@ -229,3 +266,128 @@ def test_v4l2_device_names_become_indices(tmp_path):
     link.symlink_to("/dev/video7")
     assert device_index(str(link)) == 7
     assert device_index(str(tmp_path / "x.avi")) == str(tmp_path / "x.avi")
+
+
+# ---------------------------------------------------------------- picamera2: the lean frame path and raw
+def _sim_frames(n=4, columns=64):
+    from receiver.tools.simulate import SimConfig, simulate_frames
+
+    cfg = SimConfig(link=LinkParams(exposure_us=444.0), snr_db=20.0, source_rows=(0.03, 0.97), seed=11)
+    cfg = cfg.keep_columns(columns)
+    return cfg, [f for f, _ in simulate_frames(cfg, n)]
+
+
+def test_picamera2_main_stream_hands_a_view_of_its_buffer(standin):
+    """The plane is the green bytes of the request's own buffer: no copy until the decoder lags."""
+    cfg, frames = _sim_frames()
+    standin.feed = lambda cam, name, k: standin.rgb_buffer(frames[k % 4].image, cam.camera_config[name]["format"])
+    standin.distinct_frames = 4
+    try:
+        cam = Picamera2Camera(cfg.scene(), buffer_count=5)  # hold at most 2 requests
+        cam.start()
+        pc = standin.instances[-1]
+        assert pc.camera_config["main"]["format"] == "XBGR8888"
+        f1 = cam.read()
+        k = pc.frame - 1
+        buf = pc._pool[k % 4]["main"]
+        assert np.shares_memory(f1.image, buf)  # zero copy
+        assert np.array_equal(f1.image, frames[k % 4].image[..., 1])  # the green plane, R G B X order undone
+        f2 = cam.read()
+        assert np.shares_memory(f2.image, pc._pool[(pc.frame - 1) % 4]["main"])
+        f3 = cam.read()  # two requests held: this one is copied and released at once
+        assert not np.shares_memory(f3.image, pc._pool[(pc.frame - 1) % 4]["main"]) and cam.copied == 1
+        assert np.array_equal(f3.image, frames[(pc.frame - 1) % 4].image[..., 1])
+        assert pc.released == pc.handed_out - 2
+        view = f1.image[:, 10:26]  # a view of a held plane keeps its request too
+        del f1
+        assert pc.released == pc.handed_out - 2
+        del view, f2
+        assert pc.released == pc.handed_out
+        cam.stop()
+    finally:
+        standin.feed = None
+
+
+def test_picamera2_rgb888_plane_is_green_too(standin):
+    cfg, frames = _sim_frames(1)
+    standin.feed = lambda cam, name, k: standin.rgb_buffer(frames[0].image, cam.camera_config[name]["format"])
+    try:
+        cam = Picamera2Camera(cfg.scene(), main_format="RGB888")
+        cam.start()
+        f = cam.read()
+        assert np.array_equal(f.image, frames[0].image[..., 1])
+        cam.stop()
+    finally:
+        standin.feed = None
+
+
+def test_picamera2_raw_stream_decodes(standin):
+    """The raw stream: SRGGB10_CSI2P buffers, the green sites, the black level from SensorBlackLevels."""
+    from receiver.io import raw
+    from receiver.pipeline import FrameDecoder
+    from receiver.tools.simulate import _bayer_sim, render_raw
+
+    cfg, _ = _sim_frames(1)
+    fmt = raw.parse_format("SRGGB10_CSI2P")
+    sim = _bayer_sim(cfg, fmt)
+    truth = [sim.truth_packets(k) for k in range(12)]
+    standin.feed = lambda cam, name, k: render_raw(sim, k, fmt, 64) if name == "raw" else \
+        standin.rgb_buffer(np.zeros((360, 640, 3), np.uint8), "XBGR8888")
+    standin.distinct_frames = 12
+    try:
+        cam = Picamera2Camera(cfg.scene(), stream="raw")
+        cam.start()
+        pc = standin.instances[-1]
+        assert pc.configs[0]["raw"] == {"format": "SRGGB10_CSI2P", "size": (64, 1080)}
+        frames = []
+        for _ in range(12):
+            f = cam.read()
+            assert isinstance(f.image, raw.GreenPlane) and f.image.shape == (1080, 32)
+            frames.append((pc.frame - 1, np.asarray(f.image)))  # unpacked copy: the request goes back
+        scene = cam.scene
+        assert scene.black_level == 64.0 and scene.bit_depth == 10 and scene.gamma == 1.0 and scene.width == 32
+        dec = FrameDecoder(scene)
+        decoded, want = 0, 0
+        for k, img in frames:
+            got = {p.data_bits for p in dec.decode(Frame(image=img, index=k, exposure_us=435.0)).packets}
+            want += len(truth[k % 12])
+            decoded += sum(t["data_bits"] in got for t in truth[k % 12])
+        assert want >= 5 and decoded == want  # every packet wholly inside the lit rows (20 dB)
+        del f  # the last frame read still held its request
+        assert pc.released == pc.handed_out
+        cam.stop()
+    finally:
+        standin.feed = None
+
+
+def test_picamera2_raw_format_errors_are_one_line(standin):
+    with pytest.raises(CameraUnavailable, match="unknown raw format 'SRGGB14_CSI2P'") as e:
+        Picamera2Camera(SceneInfo(width=64, height=48), stream="raw", raw_format="SRGGB14_CSI2P")
+    assert "\n" not in str(e.value)
+    monkey_modes = [{"format": "BGGR_PISP_COMP1", "size": (64, 48)}]
+    cam = Picamera2Camera(SceneInfo(width=64, height=48), stream="raw")
+    orig = standin.Picamera2.__init__
+
+    def init(self, *a, **k):
+        orig(self, *a, **k)
+        self.sensor_modes = monkey_modes
+
+    standin.Picamera2.__init__ = init
+    try:
+        with pytest.raises(CameraUnavailable, match="PISP_COMP1.*SRGGB16"):
+            cam.start()
+    finally:
+        standin.Picamera2.__init__ = orig
+
+
+@pytest.mark.parametrize("fault", ["metadata", "buffer"])
+def test_picamera2_metadata_and_buffer_failures_are_camera_errors(standin, fault):
+    cam = Picamera2Camera(SceneInfo(width=16, height=8), settle_frames=1)
+    cam.start()
+    pc = standin.instances[-1]
+    cam.read()
+    pc.fail_on = fault
+    with pytest.raises(CameraError, match="metadata" if fault == "metadata" else "map the frame's buffer"):
+        cam.read()
+    assert pc.released == pc.handed_out  # the failed request was released too
+    cam.stop()

@@ -149,7 +149,10 @@ class Picamera2Camera(Camera):
         if main_format not in MAIN_FORMATS:
             raise CameraUnavailable(f"picamera2: unknown main stream format {main_format!r} "
                                     f"({', '.join(MAIN_FORMATS)})")
-        self.raw_format = rawfmt.parse_format(raw_format) if raw_format else None  # RawFormatError: one line
+        try:
+            self.raw_format = rawfmt.parse_format(raw_format) if raw_format else None
+        except rawfmt.RawFormatError as e:
+            raise CameraUnavailable(f"picamera2: {e}") from None
         self.requested = scene
         self.gain = float(gain)
         self.camera_num = int(camera_num)

@@ -27,6 +27,7 @@ how many different frames the pool holds.  Tests install the module with
 from __future__ import annotations
 
 import copy
+import time
 
 import numpy as np
 
@@ -43,6 +44,8 @@ RGB_FORMATS = ("XBGR8888", "XRGB8888", "RGB888", "BGR888")
 instances: list["Picamera2"] = []
 feed = None  # feed(camera, stream_name, k) -> buffer array in the stream's layout; None: a test pattern
 distinct_frames = 8  # frames in the buffer pool when ``feed`` is set
+pace_fps: float | None = None  # deliver frames in real time at this rate (a sensor's clock); None: at once
+max_frames: int | None = None  # after this many frames, every wait times out (the end of a timed run)
 
 
 def stride_for(fmt: str, width: int) -> int:
@@ -189,6 +192,8 @@ class Picamera2:
         self.black_levels: tuple | None = (BLACK_LEVEL_16,) * 4
         self.timeouts: list = []
         self._pool: list[dict] = []
+        self._t0: float | None = None
+        self.sensor_dropped = 0  # frames lost for want of a free buffer (paced mode)
         self.sensor_resolution = SENSOR_SIZE
         self.sensor_modes = [
             {"format": SENSOR_FORMAT, "unpacked": SENSOR_FORMAT.split("_")[0], "bit_depth": 10,
@@ -293,6 +298,23 @@ class Picamera2:
         self.timeouts.append(timeout)
         if self.stall_after is not None and self.frame >= self.stall_after:
             raise TimeoutError("no request completed")  # concurrent.futures.TimeoutError is this
+        if max_frames is not None and self.frame >= max_frames:
+            time.sleep(min(timeout or 0.0, 0.05))
+            raise TimeoutError("no request completed (the stand-in's max_frames)")
+        if pace_fps:
+            # frame k completes at t0 + k / fps; a reader that falls behind finds it waiting, and libcamera
+            # drops what it has no buffer for: frames that were due while the reader lagged are lost
+            now = time.monotonic()
+            if self._t0 is None:
+                self._t0 = now
+            due = self._t0 + self.frame / pace_fps
+            if due > now:
+                time.sleep(due - now)
+            else:
+                missed = int((now - due) * pace_fps) - (self.camera_config.get("buffer_count", 6) - 1)
+                if missed > 0:
+                    self.frame += missed
+                    self.sensor_dropped += missed
         return self._next_request()
 
     # -- frames
@@ -313,9 +335,19 @@ class Picamera2:
         n = max(1, int(distinct_frames))
         while len(self._pool) < n:
             j = len(self._pool)
-            self._pool.append({name: np.ascontiguousarray(feed(self, name, j), dtype=np.uint8)
+            self._pool.append({name: self._laid_out(name, feed(self, name, j))
                                for name in ("main", "raw") if name in self.camera_config})
         return self._pool[k % n]
+
+    def _laid_out(self, name: str, rows: np.ndarray) -> np.ndarray:
+        """A fed buffer at the stream's stride (rows narrower than the stride are padded, as the ISP pads)."""
+        stride = self.camera_config[name]["stride"]
+        rows = np.asarray(rows, dtype=np.uint8)
+        if rows.ndim != 2 or rows.shape[1] > stride:
+            raise ValueError(f"stand-in: a {name} buffer must be (rows, <= {stride} bytes), got {rows.shape}")
+        out = np.zeros((rows.shape[0], stride), np.uint8)
+        out[:, : rows.shape[1]] = rows
+        return out
 
     def _next_request(self) -> CompletedRequest:
         exposure = self.requested_exposure if self.frame >= (self.applied_at or 0) else 10000.0

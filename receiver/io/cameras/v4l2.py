@@ -2,8 +2,15 @@
 
 Settings go in the order V4L2 drivers need: pixel format (FOURCC) before frame size, then
 the frame rate, then manual exposure (``CAP_PROP_AUTO_EXPOSURE`` = 1 means manual on V4L2;
-``CAP_PROP_EXPOSURE`` is in units of 100 µs).  Every setting is read back and a warning
-names each one the camera did not take.
+``CAP_PROP_EXPOSURE`` is in units of 100 µs), gain, and one driver buffer
+(``CAP_PROP_BUFFERSIZE`` = 1, so a frame is never older than the last one read).  Every setting
+is read back and a warning names each one the camera did not take.  The exposure the driver
+applied (UVC: whole 100 µs steps, so 444 µs becomes 400 µs) is logged and is the exposure the
+frames carry, so decoding and the choice of model use it.  Frames carry the driver's buffer
+timestamp (``CAP_PROP_POS_MSEC``) where the driver gives one, else the time they were read.
+
+The decoder gets one colour plane (the green one, or the one ``scene.channel`` names), not a
+converted full frame.
 
 A Raspberry Pi CSI camera on the libcamera stack is not a plain V4L2 capture device: use
 the picamera2 backend for it.
@@ -36,8 +43,16 @@ def device_index(device: str | int) -> str | int:
     return int(m.group(1)) if m else device
 
 
+BGR_PLANE = {"blue": 0, "green": 1, "red": 2}
+
+
 def open_v4l2(device: str | int) -> cv2.VideoCapture:
     return cv2.VideoCapture(device_index(device), cv2.CAP_V4L2)
+
+
+def capture_is_device(device: str | int, factory) -> bool:
+    """Whether ``device`` names a device node that the default factory opens (a path under /dev)."""
+    return factory is open_v4l2 and isinstance(device, str) and device.startswith("/dev/")
 
 
 class V4l2Camera(Camera):
@@ -53,7 +68,8 @@ class V4l2Camera(Camera):
     live = True
 
     def __init__(self, scene: SceneInfo, device: str | int = "/dev/video0", fourcc: str = "MJPG",
-                 capture_factory: Callable[[str | int], cv2.VideoCapture] | None = None) -> None:
+                 capture_factory: Callable[[str | int], cv2.VideoCapture] | None = None,
+                 gain: float | None = None) -> None:
         super().__init__()
         if len(fourcc) != 4:
             raise CameraUnavailable(f"FOURCC must be four characters, got {fourcc!r}")
@@ -66,6 +82,8 @@ class V4l2Camera(Camera):
         self._index = 0
         self.readback: dict[str, float] = {}
         self.exposure_us: float | None = None
+        self.gain = gain
+        self._driver_clock = False
 
     @property
     def scene(self) -> SceneInfo:
@@ -85,6 +103,9 @@ class V4l2Camera(Camera):
         return got
 
     def start(self) -> None:
+        if capture_is_device(self.device, self._factory) and not os.path.exists(str(self.device)):
+            raise CameraUnavailable(f"V4L2 device {self.device} does not exist (is the camera plugged in? "
+                                    f"'ls /dev/video*' lists the devices; set --device)")
         try:
             cap = self._factory(self.device)
         except Exception as e:
@@ -105,7 +126,13 @@ class V4l2Camera(Camera):
         got_units = self._set(cv2.CAP_PROP_EXPOSURE, "exposure", units, tolerance=0.5,
                               show=lambda v: f"{v * EXPOSURE_UNIT_US:g} us")
         self._set(cv2.CAP_PROP_AUTO_WB, "auto_wb", 0.0, tolerance=0.0)
+        if self.gain is not None:
+            self._set(cv2.CAP_PROP_GAIN, "gain", float(self.gain), tolerance=0.5)
+        self._set(cv2.CAP_PROP_BUFFERSIZE, "buffersize", 1.0, tolerance=0.0)
         self.exposure_us = got_units * EXPOSURE_UNIT_US if got_units > 0 else None
+        if self.exposure_us is not None:
+            self.log.info("%s: exposure %g us requested, %g us applied (the driver's %g x 100 us)", self.device,
+                          req.link.exposure_us, self.exposure_us, got_units)
         link = req.link.with_exposure(self.exposure_us) if self.exposure_us else req.link
         self._scene = replace(req, link=link)
         self._index = 0
@@ -120,16 +147,28 @@ class V4l2Camera(Camera):
             if time.monotonic() - t0 >= timeout:
                 raise CameraTimeout(f"{self.device}: no frame within {timeout} s")
             raise CameraError(f"{self.device}: the camera delivered no frame (unplugged or stream ended)")
-        ts = time.monotonic_ns()
-        if image.ndim == 3:
-            image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        ts = self._timestamp_ns()
+        if image.ndim == 3:  # OpenCV delivers B, G, R: hand over one plane, no full-frame conversion
+            image = cv2.extractChannel(image, BGR_PLANE.get(self._scene.channel, 1))
         h, w = image.shape[:2]
         if (w, h) != (self._scene.width, self._scene.height):
             self._scene = replace(self._scene, width=w, height=h)
-        frame = Frame(image=np.ascontiguousarray(image), index=self._index, timestamp_ns=ts,
+        frame = Frame(image=image, index=self._index, timestamp_ns=ts,
                       exposure_us=self.exposure_us, source=str(self.device))
         self._index += 1
         return frame
+
+    def _timestamp_ns(self) -> int:
+        """The driver's buffer timestamp (ms on the monotonic clock through OpenCV), else now."""
+        now = time.monotonic_ns()
+        try:
+            ms = float(self._cap.get(cv2.CAP_PROP_POS_MSEC))
+        except Exception:
+            ms = 0.0
+        if ms > 0 and abs(ms * 1e6 - now) < 10e9:  # a monotonic-clock stamp (not a file position)
+            self._driver_clock = True
+            return int(round(ms * 1e6))
+        return now
 
     def stop(self) -> None:
         cap, self._cap = self._cap, None

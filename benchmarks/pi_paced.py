@@ -1,0 +1,62 @@
+"""The daemon on the picamera2 STAND-IN, paced at 30 fps: does the default keep up? (docs/pi.md)
+
+    taskset -c 0 python benchmarks/pi_paced.py [--frames 3000] [--stream main|raw]
+
+Runs :class:`receiver.service.daemon.Daemon` exactly as ``occ-rx --camera picamera2`` does, with the
+stand-in module in place of picamera2 (1920x1080 occ-sim frames in its buffers, 444 us, 20 dB),
+delivering frames in real time at 30 fps.  It stops after ``--frames`` frames and prints the
+daemon's counters: frames decoded, dropped by the daemon (frame queue full) and lost at the
+stand-in's sensor for want of a free buffer.  Both must be 0 for the receiver to hold 30 fps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import sys
+import time
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--frames", type=int, default=3000)
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--stream", choices=("main", "raw"), default="main")
+    a = p.parse_args(argv)
+
+    from receiver.io.cameras import picamera2_standin as standin
+    from receiver.service.config import resolve
+    from receiver.service.daemon import Daemon
+    from receiver.tools import bench
+
+    scene, frames = bench.synth_frames(n=12)
+    cam = bench.standin_camera(scene, frames, stream=a.stream)  # sets the stand-in's feed
+    cam.stop()
+    sys.modules["picamera2"] = standin
+    standin.pace_fps = a.fps
+    standin.max_frames = a.frames
+    settings = resolve({"camera": "picamera2", "stats_interval": 0.0, "picamera2_stream": a.stream})
+    out = io.StringIO()
+    d = Daemon(settings, stdout=out)
+    t0 = time.monotonic()
+    import threading
+
+    def stopper():
+        while standin.instances == [] or standin.instances[-1].frame < a.frames:
+            time.sleep(0.2)
+        time.sleep(0.5)
+        d.request_stop()
+
+    threading.Thread(target=stopper, daemon=True).start()
+    code = d.run()
+    dt = time.monotonic() - t0
+    c = d.stats.snapshot()
+    sensor = sum(i.sensor_dropped for i in standin.instances)
+    lines = out.getvalue().count("\n")
+    print(f"{a.stream} stream, {a.frames} frames paced at {a.fps:g} fps in {dt:.1f} s: exit {code}, "
+          f"counters {c}; lost at the sensor (no free buffer): {sensor}; {lines} packet lines")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -24,6 +24,10 @@ def wheel(tmp_path_factory) -> Path:
 def test_wheel_ships_the_receiver_and_every_model(wheel):
     names = zipfile.ZipFile(wheel).namelist()
     assert "receiver/pipeline.py" in names and "receiver/equalizers/cae.py" in names
+    # every module of the receiver's source tree (the layer folders included) is in the wheel
+    modules = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "receiver").rglob("*.py"))
+    missing = [m for m in modules if m not in names]
+    assert not missing, f"not in the wheel: {missing[:5]}"
     shipped = sorted(p.name for p in (ROOT / "models").glob("*.onnx"))
     assert shipped, "no model in models/"
     for name in shipped:
@@ -48,3 +52,22 @@ def test_receiver_never_imports_torch_or_trainer():
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_pi_extra_keeps_numpy_1_opencv_on_bookworm(wheel):
+    """The 'pi' extra: on Python 3.11 (Bookworm, apt numpy 1.24) numpy < 2 and an OpenCV built for numpy 1."""
+    meta = zipfile.ZipFile(wheel).read(next(n for n in zipfile.ZipFile(wheel).namelist()
+                                            if n.endswith("METADATA"))).decode()
+    pi = [line for line in meta.splitlines() if line.startswith("Requires-Dist:") and 'extra == "pi"' in line]
+    assert any("numpy<2" in x and "python_version < \"3.12\"" in x for x in pi), pi
+    assert any("opencv-contrib-python-headless" in x and "<4.12" in x for x in pi), pi
+
+
+def test_trainer_entry_points_say_what_is_missing():
+    code = ("import sys; sys.modules['torch'] = None\n"  # as on a Pi: no torch
+            "from trainer.entry import train, evaluate\n"
+            "sys.exit(train(['--help']) * 10 + evaluate(['--help']))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 22, r.stderr
+    assert "occ-train: needs torch" in r.stderr and "occ-eval: needs torch" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 2

@@ -26,6 +26,7 @@ from receiver.service.sdnotify import under_systemd
 # code.  Add a tool by adding a line here; the module is imported only when it is run.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("receiver.tools.bench:main", "measure decode speed on this machine (issue 6)"),
+    "probe": ("receiver.tools.probe:main", "measure a camera's row period and exposure (docs/pi.md)"),
 }
 
 EXAMPLES = f"""\

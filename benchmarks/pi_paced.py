@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import os
 import sys
 import time
 
@@ -34,27 +35,32 @@ def main(argv=None) -> int:
     cam.stop()
     sys.modules["picamera2"] = standin
     standin.pace_fps = a.fps
-    standin.max_frames = a.frames
+    standin.max_frames = None
     settings = resolve({"camera": "picamera2", "stats_interval": 0.0, "picamera2_stream": a.stream})
     out = io.StringIO()
     d = Daemon(settings, stdout=out)
     t0 = time.monotonic()
     import threading
 
-    def stopper():
-        while standin.instances == [] or standin.instances[-1].frame < a.frames:
-            time.sleep(0.2)
-        time.sleep(0.5)
+    def stopper():  # stop once the sensor has produced --frames frames
+        while not standin.instances or standin.instances[-1].frame < a.frames:
+            time.sleep(0.05)
         d.request_stop()
 
     threading.Thread(target=stopper, daemon=True).start()
     code = d.run()
     dt = time.monotonic() - t0
     c = d.stats.snapshot()
+    n = c["counts"]
     sensor = sum(i.sensor_dropped for i in standin.instances)
+    produced = sum(i.frame for i in standin.instances)
+    dec = c["stages"].get("decode", (0, 0.0, 0.0))
     lines = out.getvalue().count("\n")
-    print(f"{a.stream} stream, {a.frames} frames paced at {a.fps:g} fps in {dt:.1f} s: exit {code}, "
-          f"counters {c}; lost at the sensor (no free buffer): {sensor}; {lines} packet lines")
+    print(f"{a.stream} stream, paced at {a.fps:g} fps for {dt:.1f} s: the sensor produced {produced} frames; "
+          f"{n['frames_decoded']} decoded, {n['frames_dropped']} dropped by the daemon (frame queue full), "
+          f"{sensor} lost at the sensor (no free buffer), {n['camera_restarts']} camera restarts; decode "
+          f"{dec[1]:.2f} ms mean, {dec[2]:.1f} ms longest; {lines} packet lines; exit {code}")
+    print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     return 0
 
 

@@ -43,6 +43,7 @@ for suite in $SUITES; do
   # this machine's CA bundle, for a network whose proxy re-signs TLS (pip then trusts what the host trusts)
   cp /etc/ssl/certs/ca-certificates.crt "$root/etc/ssl/certs/host-ca-certificates.crt"
   mountpoint -q "$root/proc" || mount -t proc proc "$root/proc"
+  mountpoint -q "$root/sys" || mount -t sysfs sysfs "$root/sys"  # onnxruntime's cpuinfo reads it
   mountpoint -q "$root/dev" || mount --rbind /dev "$root/dev"
   rm -rf "$root/tmp/occ-rx" && mkdir -p "$root/tmp/occ-rx"
   (cd "$SRC" && git ls-files -co --exclude-standard | tar -cf - -T -) | tar -xf - -C "$root/tmp/occ-rx"
@@ -84,7 +85,7 @@ INSIDE
     PIP_CERT=/etc/ssl/certs/host-ca-certificates.crt \
     sh /tmp/check-inside.sh >> "$log" 2>&1 || status=$?
   umount -R "$root/dev" 2>/dev/null || true
-  umount "$root/proc" 2>/dev/null || true
+  umount "$root/proc" "$root/sys" 2>/dev/null || true
   echo "== $suite: exit $status, $(( $(date +%s) - t0 )) s in all" | tee -a "$log"
   [ $status -eq 0 ] || { echo "aarch64-check: $suite failed, see $log" >&2; exit 1; }
 done

@@ -404,6 +404,9 @@ def standin_camera(scene: SceneInfo, frames: list[Frame], stream: str = "main", 
             mosaic = raw.mosaic({"red": v, "green": v, "blue": v}, fmt)
             return standin.bayer_buffer(mosaic, fmt.name)
         rgb = img if img.ndim == 3 else np.repeat(img[..., None], 3, axis=2)
+        w, h = cam.camera_config["main"]["size"]
+        if rgb.shape[:2] != (h, w):  # the raw configuration's small main stream (unread)
+            rgb = np.zeros((h, w, 3), np.uint8)
         return standin.rgb_buffer(rgb, cam.camera_config["main"]["format"])
 
     standin.feed = feed

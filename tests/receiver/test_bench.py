@@ -125,3 +125,20 @@ def test_bench_rejects_unknown_equalizer(capsys):
         main(["-e", "bogus", "-n", "1", "--distinct", "1", "--keep-columns", "64"])
     assert e.value.code == 2
     assert "bogus" in capsys.readouterr().err
+
+
+def test_frame_path_rows(capsys):
+    """occ-rx bench --frame-path: the decode alone, the picamera2 stand-in (main and raw) and V4L2 on a
+    video file, each decoding the same packets (a real measurement; the figures go to docs/pi.md)."""
+    from receiver.tools import bench
+
+    scene, frames = bench.synth_frames(n=3, columns=64)
+    rows = bench.run_frame_path(scene, frames, n_frames=6, block=3)
+    names = [r["path"] for r in rows]
+    assert names[0] == "decode alone" and any("main XBGR8888" in n for n in names)
+    assert any("raw SRGGB10_CSI2P" in n for n in names) and any("v4l2" in n for n in names)
+    assert rows[0]["x_decode"] == 1.0
+    for r in rows:
+        assert r["frames"] == 6 and r["median_ms"] > 0 and r["packets"] > 0, r
+    text = bench.format_path_table(rows)
+    assert "x decode" in text and "picamera2 stand-in" in text

@@ -9,7 +9,9 @@ sensor, source over 94 % of the rows), occ-sim writes three captures of the same
 * ``clean``:   the processed stream as the receiver sets the ISP: sRGB tone curve, no
                sharpening / denoise / adaptive contrast, 8-bit;
 * ``default``: the processed stream with the ISP at its defaults (a model: denoise, adaptive
-               contrast, the Pi's default tone curve, sharpening), decoded as sRGB.
+               contrast, the Pi's default tone curve, sharpening), decoded as sRGB;
+* ``denoise`` / ``sharpen`` / ``curve``: the clean settings with one default left on
+               (``--modes`` picks; the first three by default).
 
 Each is decoded by ``occ-rx --replay`` (the default equalizer) and scored against the
 simulator's truth (SPEC section 1's BER: a missed packet counts half its bits).
@@ -31,7 +33,7 @@ from receiver.tools.simulate import SimConfig, write_capture, write_isp_capture,
 
 EXPOSURES = (161.0, 444.0, 633.0)
 SNRS = (10.0, 15.0, 20.0)
-MODES = ("raw", "clean", "default")
+MODES = ("raw", "clean", "default", "denoise", "sharpen", "curve")
 
 
 def main(argv=None) -> int:
@@ -41,6 +43,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, help="write the results here too")
     p.add_argument("--exposures", type=float, nargs="+", default=list(EXPOSURES))
     p.add_argument("--snrs", type=float, nargs="+", default=list(SNRS))
+    p.add_argument("--modes", nargs="+", default=list(MODES[:3]), choices=MODES)
     a = p.parse_args(argv)
     rows = []
     t0 = time.monotonic()
@@ -48,14 +51,14 @@ def main(argv=None) -> int:
         for snr in a.snrs:
             cfg = SimConfig(link=LinkParams(exposure_us=exp), snr_db=snr, source_rows=(0.03, 0.97),
                             seed=int(exp * 10 + snr)).keep_columns(64)
-            for mode in MODES:
+            for mode in a.modes:
                 out = Path(a.out) / f"{mode}_{exp:g}us_{snr:g}dB"
                 if mode == "raw":
                     write_raw_capture(cfg, a.frames, out)
-                elif mode == "default":
-                    write_isp_capture(cfg, a.frames, out)
-                else:
+                elif mode == "clean":
                     write_capture(cfg, a.frames, out)
+                else:
+                    write_isp_capture(cfg, a.frames, out, mode)
                 run = subprocess.run([sys.executable, "-m", "receiver.service.cli", "--replay", str(out)],
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
                 decoded = [json.loads(x) for x in run.stdout.splitlines() if x.strip()]

@@ -77,10 +77,30 @@ def sharpen(encoded: np.ndarray) -> np.ndarray:
     return np.clip(encoded + SHARPEN_STRENGTH * (encoded - blur), 0.0, 1.0)
 
 
+# what each simulated ISP setting switches on: (denoise, adaptive contrast, Pi default curve, sharpening)
+VARIANTS = {
+    "default": (True, True, True, True),  # the ISP as it comes
+    "denoise": (True, False, False, False),  # the clean settings with spatial denoise left on
+    "sharpen": (False, False, False, True),  # ... with sharpening left on
+    "curve": (False, True, True, False),  # ... with the default tone curve and adaptive contrast
+}
+
+
+def process(linear: np.ndarray, noise_sd: float, variant: str = "default") -> np.ndarray:
+    """A linear, noisy float plane (0..1) through the ISP settings ``variant`` (:data:`VARIANTS`): denoise,
+    adaptive contrast, the default tone curve (else sRGB), sharpening.  Returns the encoded plane
+    (0..1, float32), which the receiver decodes as sRGB."""
+    dn, ace, pi_curve, sharp = VARIANTS[variant]
+    x = np.clip(linear, 0.0, 1.0).astype(np.float32)
+    if dn:
+        x = denoise(x, noise_sd)
+    if ace:
+        x = adaptive_contrast(np.clip(x, 0.0, 1.0))
+    x = np.clip(x, 0.0, 1.0)
+    y = (pi_default_curve(x) if pi_curve else encode_gamma(x, "srgb")).astype(np.float32)
+    return (sharpen(y) if sharp else y).astype(np.float32)
+
+
 def default_isp(linear: np.ndarray, noise_sd: float) -> np.ndarray:
-    """A linear, noisy float plane (0..1) through the default ISP: denoise, adaptive contrast, the
-    default tone curve, sharpening.  Returns the encoded plane (0..1, float32)."""
-    x = denoise(np.clip(linear, 0.0, 1.0).astype(np.float32), noise_sd)
-    x = adaptive_contrast(np.clip(x, 0.0, 1.0))
-    y = pi_default_curve(np.clip(x, 0.0, 1.0)).astype(np.float32)
-    return sharpen(y).astype(np.float32)
+    """The default ISP: denoise, adaptive contrast, the default tone curve, sharpening."""
+    return process(linear, noise_sd, "default")

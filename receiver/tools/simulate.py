@@ -491,7 +491,7 @@ def write_capture(cfg: SimConfig, n_frames: int, out_dir: str | Path, fmt: str |
 
 # --------------------------------------------------------------------------- raw and ISP-processed captures
 RAW_BLACK_LEVEL = 64  # IMX219, 10-bit units (SensorBlackLevels 4096 on libcamera's 16-bit scale)
-ISP_MODES = ("clean", "default")
+ISP_MODES = ("clean", "default", "denoise", "sharpen", "curve")
 
 
 def _bayer_sim(cfg: SimConfig, fmt) -> Simulator:
@@ -548,9 +548,9 @@ def write_raw_capture(cfg: SimConfig, n_frames: int, out_dir: str | Path, raw_fo
     return out
 
 
-def render_isp(sim: Simulator, k: int) -> np.ndarray:
-    """Frame ``k``'s signal plane through the default ISP (:func:`receiver.io.isp.default_isp`),
-    8-bit: the processed stream of a camera left at its defaults."""
+def render_isp(sim: Simulator, k: int, variant: str = "default") -> np.ndarray:
+    """Frame ``k``'s signal plane through the ISP settings ``variant`` (:func:`receiver.io.isp.process`),
+    8-bit: ``default`` is the processed stream of a camera left at its defaults."""
     from receiver.io import isp
 
     cfg = sim.cfg
@@ -560,21 +560,28 @@ def render_isp(sim: Simulator, k: int) -> np.ndarray:
     a, b = sim.lit_rows
     level = float(np.mean(sim._decoding_pixels(sim.linear_frame(0)))) if b > a else cfg.background
     sd = math.sqrt(max(sim.read_var + sim.shot_k * level, 0.0))
-    return np.rint(isp.default_isp(linear, sd) * 255).astype(np.uint8)
+    return np.rint(isp.process(linear, sd, variant) * 255).astype(np.uint8)
 
 
-def write_isp_capture(cfg: SimConfig, n_frames: int, out_dir: str | Path) -> Path:
+def receiver_isp_flags(variant: str) -> list[bool]:
+    from receiver.io import isp
+
+    return list(isp.VARIANTS[variant])
+
+
+def write_isp_capture(cfg: SimConfig, n_frames: int, out_dir: str | Path, variant: str = "default") -> Path:
     """A capture of the processed stream of a Pi camera at its ISP defaults: denoise, adaptive
     contrast, the default tone curve and sharpening, decoded as sRGB (what the receiver assumed
     before it set the ISP itself).  Gray 8-bit PNG frames."""
     sim = Simulator(replace(cfg, gamma=1.0, float_frames=True, channel="gray"))
     scene = replace(cfg.scene(), gamma="srgb", bit_depth=8, channel="gray")
     extra = {"simulated": True, "generator": "occ-sim", "true_exposure_us": cfg.link.exposure_us,
-             "isp": "default (simulated: denoise, adaptive contrast, Pi tone curve, sharpening)"}
+             "isp": f"{variant} (simulated, receiver.io.isp.VARIANTS: denoise, adaptive contrast, Pi tone "
+                    f"curve, sharpening = {receiver_isp_flags(variant)})"}
     packets: list[dict] = []
     with CaptureWriter(Path(out_dir), scene, fmt="png", extra=extra) as writer:
         for k in range(n_frames):
-            writer.write(Frame(image=render_isp(sim, k), index=k, timestamp_ns=int(round(k * 1e9 / cfg.fps))))
+            writer.write(Frame(image=render_isp(sim, k, variant), index=k, timestamp_ns=int(round(k * 1e9 / cfg.fps))))
             packets.extend(sim.truth_packets(k))
     write_truth(out_dir, sim.truth(n_frames, packets))
     return Path(out_dir)
@@ -681,7 +688,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="black level of raw frames, in the raw format's units (default %(default)s)")
     g.add_argument("--isp", choices=ISP_MODES, default="clean",
                    help="processed frames: 'clean' (sRGB tone curve, no filters: the receiver's ISP "
-                        "settings, default) or 'default' (a model of a Pi ISP left at its defaults)")
+                        "settings, default), 'default' (a model of a Pi ISP left at its defaults), or the clean "
+                        "settings with one default left on: 'denoise', 'sharpen', 'curve' (docs/pi.md)")
     g = p.add_argument_group("cropping")
     g.add_argument("--keep-columns", type=int, default=None, metavar="N",
                    help="store only N columns centred on the source (e.g. 64)")
@@ -731,8 +739,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if a.raw_format:
             write_raw_capture(cfg, a.frames, out, a.raw_format, a.black_level)
-        elif a.isp == "default":
-            write_isp_capture(cfg, a.frames, out)
+        elif a.isp != "clean":
+            write_isp_capture(cfg, a.frames, out, a.isp)
         else:
             write_capture(cfg, a.frames, out, fmt=a.format, progress=not a.quiet)
     except SimError as e:

@@ -277,48 +277,76 @@ def _sim_frames(n=4, columns=64):
     return cfg, [f for f, _ in simulate_frames(cfg, n)]
 
 
-def test_picamera2_main_stream_hands_a_view_of_its_buffer(standin):
+@pytest.fixture
+def fed(standin):
+    """``fed(frames)``: the stand-in's buffers hold these frames (in its main stream's layout)."""
+
+    def install(frames):
+        standin.feed = lambda cam, name, k: standin.rgb_buffer(frames[k % len(frames)].image,
+                                                                cam.camera_config[name]["format"])
+        standin.distinct_frames = len(frames)
+
+    yield install
+    standin.feed = None
+
+
+def test_picamera2_main_stream_hands_a_view_of_its_buffer(standin, fed):
     """The plane is the green bytes of the request's own buffer: no copy until the decoder lags."""
     cfg, frames = _sim_frames()
-    standin.feed = lambda cam, name, k: standin.rgb_buffer(frames[k % 4].image, cam.camera_config[name]["format"])
-    standin.distinct_frames = 4
-    try:
-        cam = Picamera2Camera(cfg.scene(), buffer_count=5)  # hold at most 2 requests
-        cam.start()
-        pc = standin.instances[-1]
-        assert pc.camera_config["main"]["format"] == "XBGR8888"
-        f1 = cam.read()
-        k = pc.frame - 1
-        buf = pc._pool[k % 4]["main"]
-        assert np.shares_memory(f1.image, buf)  # zero copy
-        assert np.array_equal(f1.image, frames[k % 4].image[..., 1])  # the green plane, R G B X order undone
-        f2 = cam.read()
-        assert np.shares_memory(f2.image, pc._pool[(pc.frame - 1) % 4]["main"])
-        f3 = cam.read()  # two requests held: this one is copied and released at once
-        assert not np.shares_memory(f3.image, pc._pool[(pc.frame - 1) % 4]["main"]) and cam.copied == 1
-        assert np.array_equal(f3.image, frames[(pc.frame - 1) % 4].image[..., 1])
-        assert pc.released == pc.handed_out - 2
-        view = f1.image[:, 10:26]  # a view of a held plane keeps its request too
-        del f1
-        assert pc.released == pc.handed_out - 2
-        del view, f2
-        assert pc.released == pc.handed_out
-        cam.stop()
-    finally:
-        standin.feed = None
+    fed(frames)
+    cam = Picamera2Camera(cfg.scene(), buffer_count=5)  # hold at most 2 requests
+    cam.start()
+    pc = standin.instances[-1]
+    assert pc.camera_config["main"]["format"] == "XBGR8888"
+    f1 = cam.read()
+    k = pc.frame - 1
+    buf = pc._pool[k % 4]["main"]
+    assert np.shares_memory(f1.image, buf)  # zero copy
+    assert np.array_equal(f1.image, frames[k % 4].image[..., 1])  # the green plane, R G B X order undone
+    f2 = cam.read()
+    assert np.shares_memory(f2.image, pc._pool[(pc.frame - 1) % 4]["main"])
+    f3 = cam.read()  # two requests held: this one is copied and released at once
+    assert not np.shares_memory(f3.image, pc._pool[(pc.frame - 1) % 4]["main"]) and cam.copied == 1
+    assert np.array_equal(f3.image, frames[(pc.frame - 1) % 4].image[..., 1])
+    assert pc.released == pc.handed_out - 2
+    view = f1.image[:, 10:26]  # a view of a held plane keeps its request too
+    del f1
+    assert pc.released == pc.handed_out - 2
+    del view, f2
+    assert pc.released == pc.handed_out
+    cam.stop()
 
 
-def test_picamera2_rgb888_plane_is_green_too(standin):
+def test_standin_copies_as_picamera2_does(standin, fed):
+    """make_array / capture_array / make_buffer are copies; MappedArray is the buffer itself."""
     cfg, frames = _sim_frames(1)
-    standin.feed = lambda cam, name, k: standin.rgb_buffer(frames[0].image, cam.camera_config[name]["format"])
-    try:
-        cam = Picamera2Camera(cfg.scene(), main_format="RGB888")
-        cam.start()
-        f = cam.read()
-        assert np.array_equal(f.image, frames[0].image[..., 1])
-        cam.stop()
-    finally:
-        standin.feed = None
+    fed(frames)
+    pc = standin.Picamera2()
+    pc.configure(pc.create_video_configuration(main={"size": (64, 1080), "format": "RGB888"}))
+    pc.start()
+    req = pc.capture_request()
+    buf = req.buffers["main"]
+    arr = req.make_array("main")
+    assert arr.shape == (1080, 64, 3) and not np.shares_memory(arr, buf)
+    assert np.array_equal(arr[..., ::-1], frames[0].image)  # RGB888 is B, G, R in memory
+    assert req.make_buffer("main").ndim == 1 and not np.shares_memory(req.make_buffer("main"), buf)
+    with standin.MappedArray(req, "main") as m:
+        assert np.shares_memory(m.array, buf)
+    req.release()
+    with pytest.raises(RuntimeError, match="after release"):
+        req.make_array("main")
+    full = pc.capture_array()
+    assert np.array_equal(full, arr) and pc.released == pc.handed_out
+
+
+def test_picamera2_rgb888_plane_is_green_too(standin, fed):
+    cfg, frames = _sim_frames(1)
+    fed(frames)
+    cam = Picamera2Camera(cfg.scene(), main_format="RGB888")
+    cam.start()
+    f = cam.read()
+    assert np.array_equal(f.image, frames[0].image[..., 1])
+    cam.stop()
 
 
 def test_picamera2_raw_stream_decodes(standin):

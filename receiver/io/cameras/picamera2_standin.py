@@ -357,6 +357,14 @@ class Picamera2:
         self.handed_out += 1
         return req
 
+    def capture_array(self, name: str = "main", wait=None) -> np.ndarray:
+        """picamera2's ``capture_array``: the next frame's array, a copy (``make_array``), the request released."""
+        req = self.capture_request()
+        try:
+            return req.make_array(name)
+        finally:
+            req.release()
+
     def stop(self) -> None:
         self.started = False
 

@@ -12,7 +12,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from receiver.decoder import DecodeConfig, PacketDecoder
-from receiver.equalizers import make_equalizer, model_topology
+from receiver.equalizers import Equalizer, make_equalizer, model_topology, models
+from receiver.equalizers.calibration import ExposureCalibrator
 from receiver.phy.link import LinkParams
 from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
 from receiver.types import Frame, Packet, SceneInfo
@@ -39,7 +40,9 @@ class FrameDecoder:
 
     Args:
         scene: how the camera made the frames (link timing, gamma, ...).
-        equalizer: ``cae`` (default), ``cae2``, ``cae3``, ``mlp``, ``none`` or ``mlse``.
+        equalizer: a name of ``receiver.equalizers.EQUALIZERS`` (``cae``, the default, ``cae2``, ``mlse``,
+            ...), or an equalizer instance, used for every frame as it is (``model`` and
+            ``equalizer_options`` then do not apply).
         model: path of an ONNX model; overrides the automatic choice.
         threads: onnxruntime intra-op threads.
         models_dir: where to look for shipped models (default: the package's ``models/``).
@@ -52,7 +55,7 @@ class FrameDecoder:
     def __init__(
         self,
         scene: SceneInfo,
-        equalizer: str = "cae",
+        equalizer: str | Equalizer = "cae",
         model: str | Path | None = None,
         threads: int = 1,
         models_dir: str | Path | None = None,
@@ -62,32 +65,34 @@ class FrameDecoder:
         calibrate_every: int = 0,
     ):
         self.scene = scene
-        self.equalizer_name = equalizer
-        self.topology = model_topology(equalizer)
+        #: the equalizer instance given, if one was (else None: built by name, per model and link)
+        self.equalizer: Equalizer | None = None if isinstance(equalizer, str) else equalizer
+        self.equalizer_name = equalizer if isinstance(equalizer, str) else equalizer.name
+        self.topology = model_topology(equalizer) if isinstance(equalizer, str) else None
         self.model_path = Path(model) if model else None
         self.threads = int(threads)
         self.models_dir = models_dir
         self.decode_config = decode_config or DecodeConfig()
         self.preprocessor = Preprocessor(scene, preprocess_config)
         self.equalizer_options = equalizer_options or {}
-        self._equalizers: dict[object, object] = {}
+        self._equalizers: dict[object, Equalizer] = {}
         self._chosen: dict[LinkParams, Path] = {}  # the model chosen for each link timing seen
         self._decoders: dict[LinkParams, PacketDecoder] = {}
         self._warned: set[str] = set()
         self.model_warning: str | None = None
         self.calibrate_every = max(0, int(calibrate_every))
-        self._calibrator = None
+        self._calibrator: ExposureCalibrator | None = None
         self._equalizer_for(scene.link)  # load and check the model now, not at the first frame
 
     # -- stage construction, cached per exposure -----------------------------
     def _equalizer_for(self, link: LinkParams):
+        if self.equalizer is not None:
+            return self.equalizer, None
         if self.topology is None:
             key = self.equalizer_name
             if key not in self._equalizers:
                 self._equalizers[key] = make_equalizer(self.equalizer_name, **self.equalizer_options)
             return self._equalizers[key], None
-        from receiver.equalizers import models
-
         if self.model_path is not None:
             path = self.model_path
         elif link in self._chosen:
@@ -125,8 +130,6 @@ class FrameDecoder:
 
     def _calibrated(self, roi, link: LinkParams) -> tuple[LinkParams, dict | None]:
         """Update the self-calibration (every N-th frame) and the link to decode with."""
-        from receiver.equalizers.calibration import ExposureCalibrator
-
         cal = self._calibrator
         if cal is None or abs(cal.declared.exposure_us - link.exposure_us) > 0.01 * link.exposure_us:
             cal = self._calibrator = ExposureCalibrator(link, every=self.calibrate_every)

@@ -1,7 +1,7 @@
-"""``occ-train`` / ``occ-eval`` entry points: a clear message where the trainer's packages are missing.
+"""The ``occ-train`` entry point: a clear message where the trainer's packages are missing.
 
-A Raspberry Pi installs the receiver only (no torch, no matplotlib; scripts/install-pi.sh), yet
-a wheel's entry points are installed with it.  These check first and say what is missing.
+A Raspberry Pi installs the receiver only (no torch; scripts/install-pi.sh), yet a wheel's
+entry points are installed with it.  This checks first and says what is missing.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib.util
 import sys
 
-NEEDS = {"occ-train": ("torch", "onnx"), "occ-eval": ("torch", "matplotlib")}
+NEEDS = {"occ-train": ("torch", "onnx")}
 
 
 def _missing(prog: str) -> int | None:
@@ -27,14 +27,5 @@ def train(argv: list[str] | None = None) -> int:
     if code is not None:
         return code
     from trainer.train import main
-
-    return main(argv)
-
-
-def evaluate(argv: list[str] | None = None) -> int:
-    code = _missing("occ-eval")
-    if code is not None:
-        return code
-    from trainer.evaluate import main
 
     return main(argv)

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from receiver.equalizers import DEFAULT_CAE
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -30,10 +32,38 @@ def test_wheel_ships_the_receiver_and_every_model(wheel):
     assert not missing, f"not in the wheel: {missing[:5]}"
     shipped = sorted(p.name for p in (ROOT / "models").glob("*.onnx"))
     assert shipped, "no model in models/"
-    for name in shipped:
-        assert any(n.endswith(f"share/occ-rx/models/{name}") for n in names), f"{name} is not in the wheel"
+    for name in shipped:  # package data of receiver.models, beside the code (not a guessed data-files prefix)
+        assert f"receiver/models/{name}" in names, f"{name} is not in the wheel"
         card = name.replace(".onnx", ".json")
-        assert any(n.endswith(f"share/occ-rx/models/{card}") for n in names), f"{card} is not in the wheel"
+        assert f"receiver/models/{card}" in names, f"{card} is not in the wheel"
+    assert not any(".data/data/" in n for n in names), "nothing goes to the install prefix"
+
+
+def test_installed_wheel_finds_its_models_by_importlib_resources(wheel, tmp_path):
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), str(wheel)],
+                   check=True, capture_output=True)
+    deps = [p for p in sys.path if p.endswith("site-packages")]
+    code = ("import sys; sys.path[:0] = [sys.argv[1]]; sys.path += sys.argv[2:]; "
+            "from receiver.equalizers.models import default_models_dir, available_models, choose_model; "
+            "from receiver.phy.link import LinkParams; "
+            "d = default_models_dir(); info, _ = choose_model(LinkParams()); "
+            "print(d, len(available_models()), info.path.name)")
+    # -S: no site-packages .pth files (the checkout's editable install stays out); run away from the checkout
+    r = subprocess.run([sys.executable, "-S", "-c", code, str(target), *deps], capture_output=True, text=True,
+                       cwd=tmp_path, env={"PATH": "/usr/bin:/bin"})
+    assert r.returncode == 0, r.stderr
+    d, n, chosen = r.stdout.split()
+    assert Path(d) == target / "receiver" / "models"
+    assert int(n) == len(list((ROOT / "models").glob("*.onnx")))
+    assert chosen.startswith(DEFAULT_CAE + "_")  # the default equalizer's topology (no cae2 default)
+
+
+def test_models_dir_environment_variable_wins(tmp_path, monkeypatch):
+    from receiver.equalizers.models import default_models_dir
+
+    monkeypatch.setenv("OCC_RX_MODELS", str(tmp_path))
+    assert default_models_dir() == tmp_path
 
 
 def test_receiver_requirements_exclude_torch(wheel):
@@ -63,11 +93,11 @@ def test_pi_extra_keeps_numpy_1_opencv_on_bookworm(wheel):
     assert any("opencv-contrib-python-headless" in x and "<4.12" in x for x in pi), pi
 
 
-def test_trainer_entry_points_say_what_is_missing():
+def test_trainer_entry_point_says_what_is_missing():
     code = ("import sys; sys.modules['torch'] = None\n"  # as on a Pi: no torch
-            "from trainer.entry import train, evaluate\n"
-            "sys.exit(train(['--help']) * 10 + evaluate(['--help']))")
+            "from trainer.entry import train\n"
+            "sys.exit(train(['--help']))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 22, r.stderr
-    assert "occ-train: needs torch" in r.stderr and "occ-eval: needs torch" in r.stderr
-    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 2
+    assert r.returncode == 2, r.stderr
+    assert "occ-train: needs torch" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1

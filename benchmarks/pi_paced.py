@@ -42,8 +42,12 @@ def main(argv=None) -> int:
     t0 = time.monotonic()
     import threading
 
-    def stopper():  # stop once the sensor has produced --frames frames
+    first: dict = {}
+
+    def stopper():  # stop once the sensor has produced --frames frames; note the counts after the first 60
         while not standin.instances or standin.instances[-1].frame < a.frames:
+            if not first and standin.instances and standin.instances[-1].frame >= 60:
+                first.update(d.stats.snapshot()["counts"])
             time.sleep(0.05)
         d.request_stop()
 
@@ -60,6 +64,12 @@ def main(argv=None) -> int:
           f"{n['frames_decoded']} decoded, {n['frames_dropped']} dropped by the daemon (frame queue full), "
           f"{sensor} lost at the sensor (no free buffer), {n['camera_restarts']} camera restarts; decode "
           f"{dec[1]:.2f} ms mean, {dec[2]:.1f} ms longest; {lines} packet lines; exit {code}")
+    lost = [k for i in standin.instances for k in i.lost_frames]
+    if first:
+        print(f"after the first 60 frames (start-up: the model loads while the sensor already streams): "
+              f"{first.get('frames_dropped', 0)} dropped by the daemon; frames lost at the sensor: {lost[:20]}"
+              f"{' ...' if len(lost) > 20 else ''}; in frames 60..{a.frames}: "
+              f"{n['frames_dropped'] - first.get('frames_dropped', 0)} dropped, {sum(k >= 60 for k in lost)} lost")
     print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     return 0
 

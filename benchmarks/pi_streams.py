@@ -43,6 +43,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, help="write the results here too")
     p.add_argument("--exposures", type=float, nargs="+", default=list(EXPOSURES))
     p.add_argument("--snrs", type=float, nargs="+", default=list(SNRS))
+    p.add_argument("--seed-offset", type=int, default=0, help="other scenes of the same kind")
     p.add_argument("--modes", nargs="+", default=list(MODES[:3]), choices=MODES)
     a = p.parse_args(argv)
     rows = []
@@ -50,7 +51,7 @@ def main(argv=None) -> int:
     for exp in a.exposures:
         for snr in a.snrs:
             cfg = SimConfig(link=LinkParams(exposure_us=exp), snr_db=snr, source_rows=(0.03, 0.97),
-                            seed=int(exp * 10 + snr)).keep_columns(64)
+                            seed=int(exp * 10 + snr) + a.seed_offset).keep_columns(64)
             for mode in a.modes:
                 out = Path(a.out) / f"{mode}_{exp:g}us_{snr:g}dB"
                 if mode == "raw":
@@ -60,7 +61,9 @@ def main(argv=None) -> int:
                 else:
                     write_isp_capture(cfg, a.frames, out, mode)
                 run = subprocess.run([sys.executable, "-m", "receiver.service.cli", "--replay", str(out)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                if run.returncode != 0:  # a failed decode must not read as missed packets
+                    raise SystemExit(f"occ-rx --replay {out} failed ({run.returncode}): {run.stderr[-500:]}")
                 decoded = [json.loads(x) for x in run.stdout.splitlines() if x.strip()]
                 s = score_packets((read_truth(out) or {})["packets"], decoded)
                 rows.append({"mode": mode, "exposure_us": exp, "snr_db": snr, "bits": s.bits,

@@ -194,6 +194,7 @@ class Picamera2:
         self._pool: list[dict] = []
         self._t0: float | None = None
         self.sensor_dropped = 0  # frames lost for want of a free buffer (paced mode)
+        self.lost_frames: list[int] = []  # which ones
         self.sensor_resolution = SENSOR_SIZE
         self.sensor_modes = [
             {"format": SENSOR_FORMAT, "unpacked": SENSOR_FORMAT.split("_")[0], "bit_depth": 10,
@@ -313,6 +314,7 @@ class Picamera2:
             else:
                 missed = int((now - due) * pace_fps) - (self.camera_config.get("buffer_count", 6) - 1)
                 if missed > 0:
+                    self.lost_frames.extend(range(self.frame, self.frame + missed))
                     self.frame += missed
                     self.sensor_dropped += missed
         return self._next_request()

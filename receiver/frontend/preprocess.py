@@ -171,6 +171,7 @@ def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float,
         centre = p + band // 2
         floor = float(np.median(bright))
         if 0 <= centre < bright.size and bright[centre] - floor >= 0.9 * (bright[top] - floor):
+            assert prefer is not None  # p is prefer // stride
             return int(prefer), False, float(z[best])
     return max(0, top - band // 2) * stride, False, float(z[best])
 
@@ -246,7 +247,7 @@ def repair_outlier_rows(pixels: np.ndarray, k: float = 8.0, level: np.ndarray | 
     if bad.size > max(3, n // 50):  # many "outliers": that is the signal, not defects
         return np.zeros(0, dtype=int)
     for r in bad:
-        lo, hi = max(0, r - 1), min(n - 1, r + 1)
+        lo, hi = max(0, int(r) - 1), min(n - 1, int(r) + 1)
         neighbours = [i for i in (lo, hi) if i != r and i not in bad]
         if neighbours:
             pixels[r] = pixels[neighbours].mean(axis=0)
@@ -428,6 +429,7 @@ class Preprocessor:
         reuse = (geo is not None and geo[0] == col0 and n_avg >= 4 and self._geometry_age < cfg.geometry_every
                  and not bad_rows.any())
         if reuse:
+            assert geo is not None
             _, lit, bg, profile = geo
             ref = float(np.mean(avg[lit[0] : lit[1]])) - bg
             if float(np.mean(level[lit[0] : lit[1]])) - bg < 0.5 * ref:

@@ -381,6 +381,7 @@ class Capture:
         from receiver.io.raw import GreenPlane, RawFormatError
 
         fmt = self.raw_format
+        assert fmt is not None
         if buf.ndim != 2 or buf.dtype != np.uint8:
             raise CaptureError(path, f"a {fmt.name} frame must be a 2-D uint8 array of packed rows, got "
                                      f"{buf.dtype} {buf.shape}")

@@ -13,7 +13,7 @@ import sys
 import threading
 import time
 from collections import deque
-from typing import Callable, Protocol, TextIO
+from typing import Any, Callable, Protocol, TextIO
 
 from receiver.io import kiss
 
@@ -126,7 +126,7 @@ class SerialSink:
         self._cond = threading.Condition()
         self._closing = False
         self._deadline = float("inf")
-        self._port = None
+        self._port: Any = None
         self._need_separator = False
         self.sent = 0
         self.dropped = 0

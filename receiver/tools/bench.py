@@ -331,6 +331,7 @@ class _PathRow:
         if self.source is not None:
             frame = self.source.read()
         else:
+            assert self.frames is not None
             frame = self.frames[self.i % len(self.frames)]
         self.i += 1
         t1 = time.perf_counter()
@@ -352,7 +353,7 @@ def video_file(frames: list[Frame], path: Path, fps: float = 30.0) -> Path:
     import cv2
 
     h, w = frames[0].image.shape[:2]
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h))
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), fps, (w, h))
     if not vw.isOpened():
         raise RuntimeError(f"OpenCV cannot write {path}")
     for f in frames:

@@ -36,14 +36,15 @@ def save(out: Path, models_dir: Path) -> int:
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
-    result = {}
+    result: dict[str, np.ndarray] = {}
     for i, path in enumerate(sorted(models_dir.glob("*.onnx"))):
         sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         inp = sess.get_inputs()[0]
         x = _inputs(inp.shape, seed=i)
         y = sess.run(None, {inp.name: x})[0]
         result[path.stem] = np.asarray(y, dtype=np.float32)
-    np.savez(out, **result, __machine__=np.array(f"{platform.machine()} onnxruntime {ort.__version__}"))
+    result["__machine__"] = np.array(f"{platform.machine()} onnxruntime {ort.__version__}")
+    np.savez(out, **result)  # type: ignore[arg-type]
     print(f"{len(result)} models, {platform.machine()}, onnxruntime {ort.__version__} -> {out}")
     return 0
 

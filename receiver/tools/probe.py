@@ -69,7 +69,7 @@ class ProbeResult:
 
 
 # ----------------------------------------------------------------------------- measuring
-def band_signal(frames, scene) -> tuple[list[np.ndarray], list[np.ndarray], int, tuple[int, int], object]:
+def band_signal(frames, scene) -> tuple[list[np.ndarray], list[np.ndarray], int, tuple[int, int]]:
     """The per-row signal of the source's columns in each frame (the preprocessing's ROI, linear light)."""
     from receiver.frontend.preprocess import Preprocessor
 
@@ -86,14 +86,16 @@ def band_signal(frames, scene) -> tuple[list[np.ndarray], list[np.ndarray], int,
     if not modulated:
         raise ProbeError("the source is lit but shows no bands: is the LED blinking (a square wave or the "
                          "transmitter's packets) and the exposure shorter than its period?")
+    frame_lit = (0, 0)
     for r in modulated:
         roi = r.roi
-        a, b = roi.lit
+        assert roi is not None and roi.valid is not None
+        a, b = roi.lit if roi.lit is not None else (0, roi.rows)
         y = roi.pixels[a:b].mean(axis=1).astype(np.float64)
         ys.append(y)
         valids.append(roi.valid[a:b] & np.isfinite(y))
-    frame_lit = (modulated[-1].roi.row0 + modulated[-1].roi.lit[0], modulated[-1].roi.row0 + modulated[-1].roi.lit[1])
-    return ys, valids, modulated[-1].col0, frame_lit, modulated[-1]
+        frame_lit = (roi.row0 + a, roi.row0 + b)
+    return ys, valids, int(modulated[-1].col0 or 0), frame_lit
 
 
 def spectral_half_period(y: np.ndarray, min_rows: float = 1.5) -> tuple[float, float]:
@@ -152,7 +154,7 @@ def probe(frames, scene, square_hz: float | None = None, symbol_us: float | None
     if (square_hz is None) == (symbol_us is None):
         raise ProbeError("give the square wave's frequency (--square-hz) or the packet stream's chip time "
                          "(--packets --symbol-us)")
-    ys, valids, col0, lit, _ = band_signal(frames, scene)
+    ys, valids, col0, lit = band_signal(frames, scene)
     ts_list, e_list, p_list, e_rows = [], [], [], []
     for y, v in zip(ys, valids):
         if square_hz is not None:
@@ -167,6 +169,7 @@ def probe(frames, scene, square_hz: float | None = None, symbol_us: float | None
         else:
             from receiver.equalizers.calibration import measure_timing
 
+            assert symbol_us is not None
             ts0 = mode.row_period_us if mode else scene.link.row_period_us
             fit = measure_timing(y, v, scene.link.exposure_us / ts0, symbol_us / ts0, search=0.25)
             if fit is None:

@@ -217,9 +217,13 @@ def test_v4l2_gain_and_applied_exposure_are_read_back(caplog):
         def release(self):
             pass
 
-    caplog.set_level("INFO")
     cam = V4l2Camera(SceneInfo(link=LinkParams(exposure_us=444.0)), capture_factory=lambda d: Driver(), gain=8.0)
-    cam.start()
+    cam.log.addHandler(caplog.handler)  # whatever other tests did to the occ-rx loggers' propagation
+    cam.log.setLevel("INFO")
+    try:
+        cam.start()
+    finally:
+        cam.log.removeHandler(caplog.handler)
     assert cam.readback["gain"] == 3.0
     assert any("gain=8.0" in w for w in cam.warnings)
     assert "444 us requested, 400 us applied" in caplog.text

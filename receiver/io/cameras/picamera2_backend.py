@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import importlib
 import threading
+from typing import Any
 from dataclasses import replace
 
 import cv2
@@ -274,6 +275,7 @@ class Picamera2Camera(Camera):
         req = self.requested
         if self.stream == "raw":
             fmt = self.raw_format
+            assert fmt is not None  # set by start()
             if metadata and metadata.get("SensorBlackLevels"):
                 black = rawfmt.black_level_from_metadata(metadata, fmt)
             else:
@@ -294,7 +296,7 @@ class Picamera2Camera(Camera):
         TimeoutError when no frame comes (a timed-out job is dropped with the camera, which the
         daemon then restarts).  Old picamera2 versions without ``wait`` block instead.
         """
-        cam = self._cam
+        cam: Any = self._cam
         if hasattr(cam, "wait"):
             job = cam.capture_request(wait=False)
             return cam.wait(job, timeout=timeout)

@@ -27,6 +27,7 @@ how many different frames the pool holds.  Tests install the module with
 from __future__ import annotations
 
 import copy
+from typing import Any
 import time
 
 import numpy as np
@@ -42,7 +43,7 @@ BLACK_LEVEL_16 = 4096  # IMX219: 64 in 10-bit units, reported on the 16-bit scal
 RGB_FORMATS = ("XBGR8888", "XRGB8888", "RGB888", "BGR888")
 
 instances: list["Picamera2"] = []
-feed = None  # feed(camera, stream_name, k) -> buffer array in the stream's layout; None: a test pattern
+feed: Any = None  # feed(camera, stream_name, k) -> buffer array in the stream's layout; None: a test pattern
 distinct_frames = 8  # frames in the buffer pool when ``feed`` is set
 pace_fps: float | None = None  # deliver frames in real time at this rate (a sensor's clock); None: at once
 max_frames: int | None = None  # after this many frames, every wait times out (the end of a timed run)
@@ -112,7 +113,7 @@ class CompletedRequest:
             raise RuntimeError("stand-in: get_metadata after release()")
         if self.picam2.fail_on == "metadata":
             raise RuntimeError("stand-in: request has no metadata")
-        md = {"ExposureTime": int(round(self.exposure)), "SensorTimestamp": self.ts,
+        md: dict[str, Any] = {"ExposureTime": int(round(self.exposure)), "SensorTimestamp": self.ts,
               "AnalogueGain": self.picam2.gain_applied, "DigitalGain": 1.0,
               "FrameDuration": 33333}
         if self.picam2.black_levels is not None:
@@ -155,7 +156,7 @@ class MappedArray:
 
     def __init__(self, request: CompletedRequest, stream: str, reshape: bool = True, write: bool = True) -> None:
         self.request, self.stream, self.reshape = request, stream, reshape
-        self._array = None
+        self._array: np.ndarray | None = None
 
     def __enter__(self) -> "MappedArray":
         buf = self.request._buffer(self.stream)
@@ -183,7 +184,7 @@ class Picamera2:
         self.closed = False
         self.frame = 0
         self.requested_exposure = 10000.0  # auto exposure's choice before we set ours
-        self.applied_at = None
+        self.applied_at: int | None = None
         self.gain_applied = 1.0
         self.released = 0
         self.handed_out = 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import Callable
 
-from receiver.io.capture import CaptureError, open_capture
+from receiver.io.capture import Capture, CaptureError, open_capture
 from receiver.types import Frame, SceneInfo
 from receiver.io.cameras.base import BadFrame, Camera, CameraUnavailable, EndOfStream
 
@@ -32,7 +32,7 @@ class ReplayCamera(Camera):
         self.live = self.pace
         self.adjust = adjust
         self._exposure_override: float | None = None
-        self._capture = None
+        self._capture: Capture | None = None
         self._scene: SceneInfo | None = None
         self._next = 0
         self._t0: float | None = None
@@ -48,6 +48,7 @@ class ReplayCamera(Camera):
             self._capture = open_capture(self.directory)
         except CaptureError as e:
             raise CameraUnavailable(str(e)) from e
+        assert self._capture is not None
         declared = self._capture.scene
         scene = self.adjust(declared) if self.adjust else declared
         self._scene = scene

@@ -115,7 +115,7 @@ class V4l2Camera(Camera):
                               f"capture device; a Pi CSI camera needs --camera picamera2)")
         self._cap = cap
         req = self.requested
-        fourcc_code = cv2.VideoWriter_fourcc(*self.fourcc)
+        fourcc_code = cv2.VideoWriter.fourcc(*self.fourcc)
         self._set(cv2.CAP_PROP_FOURCC, "FOURCC", float(fourcc_code), tolerance=0.0,
                   show=lambda v: int(v).to_bytes(4, "little").decode("latin-1", "replace"))
         self._set(cv2.CAP_PROP_FRAME_WIDTH, "width", float(req.width))
@@ -162,6 +162,7 @@ class V4l2Camera(Camera):
         """The driver's buffer timestamp (ms on the monotonic clock through OpenCV), else now."""
         now = time.monotonic_ns()
         try:
+            assert self._cap is not None
             ms = float(self._cap.get(cv2.CAP_PROP_POS_MSEC))
         except Exception:
             ms = 0.0

@@ -9,7 +9,8 @@
 # $AARCH64_ROOT (default /tmp/occ-arm64) and reused.  Raspberry Pi OS's python3-picamera2 is not
 # in Debian's archive: the check installs what it brings that matters here, apt's python3-numpy,
 # and the receiver's tests use the picamera2 stand-in as on any machine without a Pi camera.
-# Log: $AARCH64_ROOT/<suite>/check.log; summary in docs/pi.md.
+# TESTS=... runs those test files instead of all of tests/receiver (a shorter check).
+# Log: $AARCH64_ROOT/<suite>.check.log; summary in docs/pi.md.
 set -eu
 SRC=$(cd "$(dirname "$0")/.." && pwd)
 ROOTS=${AARCH64_ROOT:-/tmp/occ-arm64}
@@ -69,7 +70,7 @@ t=$(date +%s)
 /opt/occ-rx/bin/pip install -q pytest hypothesis
 cd /tmp/occ-rx
 echo "== receiver tests"
-/opt/occ-rx/bin/python -m pytest -q -p no:cacheprovider tests/receiver ${TEST_ARGS:-} 2>&1 | tail -15
+/opt/occ-rx/bin/python -m pytest -q -p no:cacheprovider ${TESTS:-tests/receiver} ${TEST_ARGS:-} 2>&1 | tail -15
 echo "== tests ($(( $(date +%s) - t )) s)"
 t=$(date +%s)
 echo "== make demo"
@@ -81,7 +82,7 @@ echo "== demo ($(( $(date +%s) - t )) s)"
 INSIDE
   echo "== $suite: root file system $(( t1 - t0 )) s" | tee "$log"
   status=0
-  chroot "$root" /usr/bin/env -i PATH=/usr/sbin:/usr/bin:/sbin:/bin HOME=/root TEST_ARGS="${TEST_ARGS:-}" \
+  chroot "$root" /usr/bin/env -i PATH=/usr/sbin:/usr/bin:/sbin:/bin HOME=/root TEST_ARGS="${TEST_ARGS:-}" TESTS="${TESTS:-}" \
     PIP_CERT=/etc/ssl/certs/host-ca-certificates.crt \
     sh /tmp/check-inside.sh >> "$log" 2>&1 || status=$?
   umount -R "$root/dev" 2>/dev/null || true

@@ -224,6 +224,7 @@ def test_v4l2_gain_and_applied_exposure_are_read_back(caplog):
         cam.start()
     finally:
         cam.log.removeHandler(caplog.handler)
+        cam.log.setLevel("NOTSET")
     assert cam.readback["gain"] == 3.0
     assert any("gain=8.0" in w for w in cam.warnings)
     assert "444 us requested, 400 us applied" in caplog.text

@@ -244,13 +244,18 @@ def _frames(a):
             scene = replace(scene, link=scene.link.with_exposure(a.exposure_us))
         return scene, frames
     from receiver.io.cameras.base import CameraError, CameraUnavailable
-    from receiver.service.config import resolve
-    from receiver.service.daemon import default_camera_factory
+    from receiver.phy.link import LinkParams
+    from receiver.types import SceneInfo
 
-    values = {"camera": a.camera, "exposure_us": a.exposure_us or 444.0}
-    if a.device:
-        values["device"] = a.device
-    cam = default_camera_factory(resolve(values))
+    scene0 = SceneInfo(link=LinkParams(exposure_us=a.exposure_us or 444.0))
+    if a.camera == "picamera2":
+        from receiver.io.cameras.picamera2_backend import Picamera2Camera
+
+        cam = Picamera2Camera(scene0)
+    else:
+        from receiver.io.cameras.v4l2 import V4l2Camera
+
+        cam = V4l2Camera(scene0, device=a.device or "/dev/video0")
     try:
         cam.start()
         frames = [cam.read() for _ in range(a.frames)]

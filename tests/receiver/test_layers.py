@@ -47,6 +47,7 @@ TRAINER_LAYERS = {
     "trainer.quantize": 8,
     "trainer.reproduce": 8,
     "trainer.hpo": 8,
+    "trainer.entry": 8,  # occ-train's entry point: says what is missing where torch is not installed
 }
 ORCHESTRATION = {m for m, layer in TRAINER_LAYERS.items() if layer == 8}
 

@@ -92,3 +92,32 @@ def test_probe_on_a_packet_stream(tmp_path):
     cfg = dict(line.split(" = ") for line in r.stdout.splitlines() if " = " in line and not line.startswith("#"))
     assert float(cfg["row-period-us"]) == pytest.approx(20.0, rel=0.01)
     assert float(cfg["exposure-us"]) == pytest.approx(312.0, rel=0.05)
+
+
+def test_probe_live_through_the_picamera2_standin(tmp_path, monkeypatch, capsys):
+    """``occ-rx probe --camera picamera2``: frames from the picamera2 STAND-IN (its buffers hold a square
+    wave seen by the receiver's physics, 1920x1080), measured like a capture."""
+    from receiver.io.cameras import picamera2_standin as standin
+    from receiver.io.capture import open_capture
+    from receiver.tools import probe
+
+    cap = open_capture(square_wave_capture(tmp_path / "sq", hz=1000.0, ts_us=18.904, exposure_us=300.0))
+    small = [cap.read_frame(i).image for i in range(len(cap))]
+
+    def feed(cam, name, k):
+        w, h = cam.camera_config[name]["size"]
+        full = np.zeros((h, w, 3), np.uint8)
+        full[:, 900:964] = small[k % len(small)][..., None]  # the LED's columns in a 1920-wide frame
+        return standin.rgb_buffer(full, cam.camera_config[name]["format"])
+
+    monkeypatch.setitem(sys.modules, "picamera2", standin)
+    monkeypatch.setattr(standin, "feed", feed)
+    monkeypatch.setattr(standin, "distinct_frames", len(small))
+    code = probe.main(["--camera", "picamera2", "--square-hz", "1000", "--exposure-us", "300", "--frames", "6",
+                       "--preview", str(tmp_path / "p.png")])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    cfg = dict(line.split(" = ") for line in out.splitlines() if " = " in line and not line.startswith("#"))
+    assert float(cfg["row-period-us"]) == pytest.approx(18.904, rel=0.002)
+    assert float(cfg["exposure-us"]) == pytest.approx(300.0, rel=0.03)
+    assert cv2.imread(str(tmp_path / "p.png")).shape == (1080, 1920 + 320, 3)

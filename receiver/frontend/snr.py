@@ -1,4 +1,4 @@
-"""The scene's SNR measured from the frames themselves (SPEC section 1's definition, estimated).
+"""The scene's SNR measured from the frames themselves (docs/spec.md section 1's definition, estimated).
 
 ``SNR_dB = 10 log10(mean(s^2) / sigma^2)`` per pixel in the linear domain.  The ROI's columns see
 the same chips (the column band is a few pixels of one source), so the difference of two
@@ -7,7 +7,7 @@ ROI's mean square less ``sigma^2``.  Only the lit rows count; no equalizer is ne
 estimate costs two passes over 16 x ~1,000 values (a few tens of microseconds).
 
 The ROI is background-subtracted and fall-off compensated, so the estimate leaves out the dim
-background's share of ``s`` (SPEC's ``s`` includes the DC level): occ-sim scenes read about 0.3 dB
+background's share of ``s`` (the ``s`` of docs/spec.md includes the DC level): occ-sim scenes read about 0.3 dB
 low for it.  Measured against occ-sim's SNR in docs/auto.md.
 """
 

@@ -18,6 +18,7 @@ from pathlib import Path
 from collections.abc import Mapping
 from typing import Any, Callable
 
+from receiver.messages.profile import DEFAULT_PROFILE, PROFILES, get_profile
 from receiver.phy.framing import Framing, FramingError
 from receiver.phy.link import LinkError, LinkParams
 from receiver.phy.sensors import SensorError, SensorMode, lookup
@@ -37,13 +38,11 @@ MAX_CONFIG_BYTES = 1 << 20  # a config file is a few hundred bytes; anything lar
 
 
 def _gamma_text(v: str) -> str | None:
-    if v in ("srgb", "linear"):
-        return None
     try:
-        g = float(v)
+        g = parse_gamma(v)  # the one reading of a gamma (receiver.phy.gamma)
     except ValueError:
         return "must be srgb, linear or a positive number"
-    return None if math.isfinite(g) and 0.1 <= g <= 10 else "must be srgb, linear or a number from 0.1 to 10"
+    return None if g == "srgb" or 0.1 <= g <= 10 else "must be srgb, linear or a number from 0.1 to 10"
 
 
 def _bits_text(v: str) -> str | None:
@@ -134,14 +133,20 @@ OPTIONS: tuple[Option, ...] = (
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",
            OUTPUT, metavar="PORT"),
     Option("baud", int, 115200, "serial line speed", OUTPUT, range=(50, 4000000)),
-    Option("serial-format", str, "jsonl", "jsonl: the JSON lines of standard output; kiss: KISS data "
-           "frames carrying the packet's data bytes", OUTPUT, choices=("jsonl", "kiss")),
+    Option("serial-format", str, "jsonl", "jsonl: the JSON lines of standard output; kiss: raw KISS data "
+           "frames carrying the packet's data bytes; ax25: the same bytes in AX.25 UI frames inside KISS "
+           "(for direwolf's kissutil, kissattach, APRS clients)", OUTPUT, choices=("jsonl", "kiss", "ax25")),
     Option("serial-queue", int, 1024, "packets that may wait while the port is gone; beyond, the oldest "
            "are dropped and counted", OUTPUT, metavar="N", range=(1, 1000000)),
     Option("serial-write-timeout", float, 2.0, "seconds a serial write may take", OUTPUT, metavar="S",
            range=(0.01, 3600)),
     Option("stdout", bool, None, "also write JSON lines to standard output (default: only when no "
-           "serial port is set)", OUTPUT),
+           "serial port or MQTT broker is set)", OUTPUT),
+    Option("output", str, "packets", "packets: every verified packet (docs/spec.md section 3 lines); "
+           "messages: the messages occ-tx sent, reassembled, checked and published once each (class "
+           "message, section 6)", OUTPUT, choices=("packets", "messages")),
+    Option("profile", str, DEFAULT_PROFILE, "message profile, the transmitter's (occ-tx --profile); sets the "
+           "packets' data bits", OUTPUT, choices=tuple(PROFILES)),
     Option("record", str, None, "record the frames as a capture directory (replayable)", RECORD, metavar="DIR"),
     Option("record-columns", int, 64, "columns kept around the source when recording (0 = whole frame)",
            RECORD, metavar="N", check=_record_columns),
@@ -167,6 +172,56 @@ OPTIONS += (
            "step), e.g. imx219-1080p, imx477-2028x1080, imx708-1080p, ov5647-1080p, uvc-1080p30; "
            "--row-period-us overrides its row period (docs/cameras.md)", LINK, metavar="NAME"),
 )
+
+# -- consumers (issue 14, item 5): line classes, stats lines, the MQTT sink, AX.25 over KISS ---------
+CONSUMERS, MQTT = "consumers (stats lines, AX.25)", "mqtt (one topic per receiver)"
+
+CONSUMER_OPTIONS: tuple[Option, ...] = (
+    Option("stats-lines", bool, False, "publish a stats line (\"class\": \"stats\") on every sink every "
+           "stats-interval seconds and when the run ends", CONSUMERS),
+    Option("ax25-source", str, None, "source callsign of the AX.25 UI frames of --serial-format ax25 "
+           "(your callsign, e.g. N0CALL-1)", CONSUMERS, metavar="CALL"),
+    Option("ax25-dest", str, "OCCRX", "destination callsign of the AX.25 UI frames", CONSUMERS, metavar="CALL"),
+    Option("mqtt", str, None, "publish every line to this MQTT broker (HOST or HOST:PORT; needs paho-mqtt: "
+           "pip install 'occ-rx[mqtt]')", MQTT, metavar="HOST[:PORT]"),
+    Option("mqtt-id", str, None, "this receiver's topic level (default: the host name)", MQTT, metavar="ID"),
+    Option("mqtt-topic", str, "occ-rx", "topic prefix: lines go to PREFIX/ID/packet, /message, /stats; "
+           "PREFIX/ID/status is a retained online/offline", MQTT, metavar="PREFIX"),
+    Option("mqtt-qos", int, 1, "MQTT quality of service of the lines", MQTT, choices=(0, 1, 2)),
+    Option("mqtt-queue", int, 1024, "lines that may wait while the broker is gone (unacknowledged ones "
+           "included); beyond, the oldest are dropped and counted", MQTT, metavar="N", range=(1, 1000000)),
+    Option("mqtt-username", str, None, "MQTT user name", MQTT, metavar="NAME"),
+    Option("mqtt-password", str, None, "MQTT password (better in the config file than on the command line)",
+           MQTT, metavar="PASSWORD"),
+    Option("mqtt-tls", bool, False, "connect with TLS (default port 8883), verifying the broker's certificate "
+           "against the system's CAs or mqtt-ca", MQTT),
+    Option("mqtt-ca", str, None, "CA certificate file (PEM) that signed the broker's certificate; implies "
+           "mqtt-tls", MQTT, metavar="FILE"),
+)
+OPTIONS += CONSUMER_OPTIONS
+
+
+def check_consumers(s: "Settings") -> None:
+    """The AX.25 callsigns and the MQTT broker and topic, checked when the settings are resolved
+    (so that a bad value in a reloaded config file keeps the previous settings)."""
+    if s.serial_format == "ax25" and not s.ax25_source:
+        raise ConfigError("serial-format ax25 needs ax25-source, the callsign the frames come from (e.g. N0CALL-1)")
+    if s.ax25_source:
+        from receiver.io.ax25 import Ax25Error, UiFramer
+
+        try:
+            UiFramer.parse(s.ax25_source, s.ax25_dest)
+        except Ax25Error as e:
+            raise ConfigError(str(e)) from None
+    if s.mqtt:
+        from receiver.io.mqtt import check_topic, parse_broker
+        from receiver.io.sinks import SinkError
+
+        try:
+            parse_broker(s.mqtt, bool(s.mqtt_tls or s.mqtt_ca))
+            check_topic(s.mqtt_topic, s.mqtt_id if s.mqtt_id is not None else "receiver")
+        except SinkError as e:
+            raise ConfigError(str(e)) from None
 
 BY_KEY = {o.key: o for o in OPTIONS}
 
@@ -214,7 +269,7 @@ def check_value(opt: Option, value: Any, where: str) -> Any:
                           + (f" from {_fmt(opt.range[0])} to {_fmt(opt.range[1])}" if opt.range else "")
                           + f", got {value!r}")
     if opt.choices and value not in opt.choices:
-        raise ConfigError(f"{where}: {opt.name} must be one of {', '.join(opt.choices)}, got {value!r}")
+        raise ConfigError(f"{where}: {opt.name} must be one of {', '.join(map(str, opt.choices))}, got {value!r}")
     if opt.range is not None and not opt.range[0] <= value <= opt.range[1]:
         raise ConfigError(f"{where}: {opt.name} must be from {_fmt(opt.range[0])} to {_fmt(opt.range[1])}, "
                           f"got {value!r}")
@@ -292,8 +347,10 @@ def resolve(cli: Mapping[str, Any], file_values: Mapping[str, Any] | None = None
             if k in BY_KEY:
                 s[k] = check_value(BY_KEY[k], v, where)
     if s.stdout is None:
-        s["stdout"] = s.serial is None
+        s["stdout"] = s.serial is None and s.mqtt is None
+    check_consumers(s)
     camera_mode(s)  # a wrong camera model name fails here, with the known names
+    framing_from(s, Framing())  # so does a data-bits that contradicts the message profile
     return s
 
 
@@ -337,8 +394,14 @@ def link_from(s: Settings, base: LinkParams) -> LinkParams:
 
 
 def framing_from(s: Settings, base: Framing) -> Framing:
-    """``base`` Framing with the given overrides applied (validated)."""
+    """``base`` Framing with the given overrides applied (validated); with ``--output messages``
+    the data bits are the profile's."""
     kw = {k: s[k] for k in ("header", "data_bits", "stuff_every", "trailer") if s[k] is not None}
+    if s.get("output") == "messages":
+        prof = get_profile(s.get("profile") or DEFAULT_PROFILE)
+        if kw.setdefault("data_bits", prof.data_bits) != prof.data_bits:
+            raise ConfigError(f"data-bits {kw['data_bits']} contradicts profile {prof.name} "
+                              f"({prof.data_bits} data bits a packet); leave data-bits out")
     try:
         return replace(base, **kw) if kw else base
     except FramingError as e:

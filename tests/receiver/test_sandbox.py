@@ -8,6 +8,7 @@ Skipped only where a tool is missing: ``systemd-analyze`` (package systemd), lib
 from __future__ import annotations
 
 import ctypes.util
+import json
 import os
 import shutil
 import subprocess
@@ -84,7 +85,10 @@ def test_receiver_decodes_the_same_under_the_filter(capture, tmp_path):
     boxed = subprocess.run([sys.executable, str(HERE / "unit_sandbox.py"), "run", "--", *_receiver(capture)],
                            capture_output=True, text=True, timeout=600, env=_env(tmp_path))
     assert boxed.returncode == 0, boxed.stderr[-2000:]
-    assert plain.stdout.count("\n") >= 2 and boxed.stdout == plain.stdout  # the same packets, byte for byte
+    def packets(out: str) -> list[dict]:  # every key but the wall-clock "time" of publication
+        return [{k: v for k, v in json.loads(x).items() if k != "time"} for x in out.splitlines() if x.strip()]
+
+    assert len(packets(plain.stdout)) >= 2 and packets(boxed.stdout) == packets(plain.stdout)  # the same packets
     assert "Traceback" not in boxed.stderr
 
 

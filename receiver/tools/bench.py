@@ -447,6 +447,9 @@ def run_frame_path(scene: SceneInfo, frames: list[Frame], n_frames: int = 200, v
             for _ in range(k):
                 r.step()
         done += k
+    from receiver.io.cameras import picamera2_standin
+
+    picamera2_standin.feed = None  # the stand-in's module state back as it was (the cameras hold their pools)
     ref = statistics.median(rows[0].total)
     out = []
     for r in rows:

@@ -23,6 +23,8 @@ import picamera2_standin  # tests/picamera2_standin.py (pytest puts tests/ on sy
 def standin(monkeypatch):
     picamera2_standin.instances.clear()
     monkeypatch.setattr(picamera2_standin, "NEW_CONTROLS", True)
+    for name, value in (("feed", None), ("distinct_frames", 8), ("pace_fps", None), ("max_frames", None)):
+        monkeypatch.setattr(picamera2_standin, name, value)  # whatever another test (or the bench) left
     monkeypatch.setitem(sys.modules, "picamera2", picamera2_standin)
     return picamera2_standin
 

@@ -45,7 +45,13 @@ TRAINER_LAYERS = {
     "trainer.checkpoint": 5,
     "trainer.check": 5,
     "trainer.export": 6,
+    "trainer.int8": 6,
     "trainer.train": 7,
+    # the scene-general CAE (issue 12, the cae branch): its data beside the nets, its nets above them,
+    # its training and export beside trainer.train
+    "trainer.general_data": 3,
+    "trainer.general_nets": 4,
+    "trainer.general": 7,
     "trainer.make_models": 8,
     "trainer.quantize": 8,
     "trainer.reproduce": 8,

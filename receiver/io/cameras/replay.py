@@ -54,6 +54,7 @@ class ReplayCamera(Camera):
             self._capture = open_capture(self.directory)
         except CaptureError as e:
             raise CameraUnavailable(str(e)) from e
+        assert self._capture is not None
         declared = self._capture.scene
         scene = self.adjust(declared) if self.adjust else declared
         self._scene = scene

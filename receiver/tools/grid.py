@@ -34,6 +34,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from receiver.tools.evaluation.report import cpu_model
 from receiver.tools.grid_report import FEC_LIMIT, HOLD_BER, fec_crossing, holds, passes, threshold, write_report
 EXPOSURES = tuple(float(e) for e in range(85, 801, 25))
 ROW_PERIODS = {"imx219-1080p": None, "imx477-2028x1080": None, "imx708-2304x1296": None}  # filled from the table
@@ -228,14 +229,7 @@ def summarize(cells: list[dict]) -> dict:
 
 
 def machine_line() -> str:
-    cpu = platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model(platform.machine())
     load = f", load average {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
     return f"{platform.machine()}, {os.cpu_count()} logical CPUs ({cpu}), no GPU, shared{load}"
 

@@ -127,15 +127,19 @@ def speed_ber_table(speed_rows: list[dict], ref_rows: list[dict], grid: Grid, la
     return "\n".join(lines)
 
 
-def machine_line() -> str:
-    cpu = platform.processor() or platform.machine()
+def cpu_model(default: str) -> str:
+    """The CPU's model name from /proc/cpuinfo, or ``default`` where there is none."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+                return line.split(":", 1)[1].strip()
     except OSError:
         pass
+    return default
+
+
+def machine_line() -> str:
+    cpu = cpu_model(platform.processor() or platform.machine())
     gpu = "no GPU"
     load = f", load average at the end {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
     return (f"{platform.machine()} {platform.system()}, {os.cpu_count()} logical CPUs ({cpu}), {gpu}, "

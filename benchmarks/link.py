@@ -186,11 +186,17 @@ def main() -> int:
     ap.add_argument("--out", default="build/link")
     ap.add_argument("--quick", action="store_true", help="20 dB only, 120 frames (a smoke run)")
     ap.add_argument("--messages", type=int, default=11000, help="integrity Monte-Carlo messages")
+    ap.add_argument("--fast-general", action="store_true",
+                    help="only section 3b: faster chips with the exposure scaled to keep the ESR (--esr), "
+                         "for the scene-general CAE (cae), auto and mlse")
+    ap.add_argument("--esr", type=float, default=4.7, help="the ESR section 3b keeps (default %(default)s)")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     cache = Cache(out / "cache.json")
     nf = 120 if a.quick else a.frames
+    if a.fast_general:
+        return fast_general(cache, nf, a.esr, out)
     snrs = [20.0] if a.quick else [0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0]
     heights = [0.5, 0.75, 0.9]
     base = LinkParams()
@@ -241,6 +247,35 @@ def main() -> int:
     (out / "link.json").write_text(json.dumps(res, indent=1))
     plot(res, out / "goodput.png")
     print_tables(res)
+    return 0
+
+
+def fast_general(cache: "Cache", nf: int, esr: float, out: Path) -> int:
+    """3b. Faster chips as a user would run them: the exposure shortened with the chip (same ESR), so the
+    scene-general CAE, which resamples to 5 rows a chip, stays in its band; 20 dB, source over 90 %."""
+    base = LinkParams()
+    rows = []
+    for rpc in (5, 4, 3, 2.5, 2):
+        chip = round(base.row_period_us * rpc, 3)
+        link = LinkParams(symbol_us=chip, exposure_us=round(esr * chip, 1))
+        prof, _ = fit_profile(0.9 * ROWS, FPS, link)
+        for eq in ("cae", "auto", "mlse"):
+            n = nf if eq != "mlse" else min(nf, 150)
+            rows.append(cache.get(f"fastgen {prof.name} rpc{rpc} esr{esr:g} {eq} f{n}",
+                                  lambda: run_point(prof, 0.9, 20.0, link, n, seed=15, equalizer=eq)))
+    res = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}", "esr": esr,
+           "frames": nf, "message_bytes": MESSAGE_BYTES, "fast_general": rows}
+    (out / "fast_general.json").write_text(json.dumps(res, indent=1))
+    print(f"\nmachine: {res['machine']}; ESR {esr:g} kept (exposure = ESR x chip); 20 dB, source over 90 %")
+    print("\n| rows a chip | chip us | exposure us | equalizer | profile | decoded | wrong | msgs | wrong msgs | "
+          "goodput bit/s | % of paper raw limit | CPU ms/frame |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    paper = raw_limit(base)
+    for g in rows:
+        print(f"| {g['rows_per_chip']:.2f} | {g['chip_us']:g} | {round(esr * g['chip_us'], 1):g} | {g['equalizer']} | "
+              f"{g['profile']['name']} | {g['decoded_packets']} | {g['wrong_packets']} | {g['messages_delivered']} | "
+              f"{g['wrong_messages']} | {g['goodput_bps']:.0f} | {g['goodput_bps'] / paper:.1%} | "
+              f"{1e3 * g['cpu_s'] / g['frames']:.0f} |")
     return 0
 
 

@@ -61,6 +61,8 @@ class GeneralTrainConfig:
     anneal_minutes: float = 0.0  # the last minutes of max_minutes: the learning rate halves after every epoch
     threads: int = 1
     seed: int = 0
+    name: str = "cae-general"  # the card's name; every member of the family has topology cae-general
+    init_from: str | None = None  # a checkpoint whose best weights start the training (a band's warm start)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -118,6 +120,16 @@ def train(cfg: GeneralTrainConfig, checkpoint: str | Path | None = None, resume:
     ranges = gdata.SceneRanges.from_dict(cfg.ranges)
     arch = gnets.GeneralConfig.from_dict(cfg.arch)
     model = gnets.GeneralCAE(arch)
+    if cfg.init_from:
+        src = torch.load(cfg.init_from, map_location="cpu", weights_only=False)
+        base = {k: v for k, v in arch.to_dict().items() if k not in ("chain_dilations", "chain_width")}
+        if src.get("arch") not in (arch.to_dict(), base):
+            raise SystemExit(f"{cfg.init_from}: checkpoint is of another architecture ({src.get('arch')})")
+        missing, unexpected = model.load_state_dict(src.get("best_state") or src["model"], strict=False)
+        if unexpected or any(not k.startswith("chain.") for k in missing):
+            raise SystemExit(f"{cfg.init_from}: weights do not fit ({missing} missing, {unexpected} unexpected)")
+        log(f"[general] weights from {cfg.init_from} (its best epoch {src.get('best_epoch', -1) + 1})"
+            + (f"; the chain block {list(arch.chain_dilations)} starts as the identity" if missing else ""))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ckpt = Path(checkpoint) if checkpoint else None
     history: list[dict] = []
@@ -286,7 +298,7 @@ def make_card(res: GeneralResult, reproduce: str, validated: dict | None = None,
     hist = res.history
     card = {
         "format": "occ-rx-model/1",
-        "name": "cae-general",
+        "name": cfg.name,
         "topology": "cae-general",
         "architecture": model.cfg.to_dict() | {"layout": gnets.LAYOUT},
         "params": gnets.count_params(model),
@@ -463,6 +475,17 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--threads", type=int, default=1)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--blind", action="store_true", help="no ESR conditioning (for comparison)")
+    r0 = gdata.SceneRanges()
+    t.add_argument("--esr", type=float, nargs=2, default=list(r0.esr), metavar=("LO", "HI"),
+                   help="training ESR range, log-uniform (default %(default)s)")
+    t.add_argument("--rows-per-chip", type=float, nargs=2, default=list(r0.rows_per_chip), metavar=("LO", "HI"),
+                   help="training rows per chip, uniform (default %(default)s)")
+    t.add_argument("--snr", type=float, nargs=2, default=list(r0.snr_db), metavar=("LO", "HI"),
+                   help="training camera-domain SNR in dB, uniform (default %(default)s)")
+    t.add_argument("--esr-jitter", type=float, default=r0.esr_jitter,
+                   help="declared ESR off by up to this fraction on half the windows (default %(default)s)")
+    t.add_argument("--name", default="cae-general", help="the card's name (a band of the family: cae-general-high)")
+    t.add_argument("--init-from", default=None, help="start from this checkpoint's best weights (same architecture)")
     t.add_argument("--log", default=None, help="append the log to this file too")
     t.add_argument("--validated", default=None,
                    help="JSON {\"esr\": [lo, hi], \"rows_per_chip\": [lo, hi]}: the measured range for the card")
@@ -493,7 +516,12 @@ def main(argv: list[str] | None = None) -> int:
         cfg = GeneralTrainConfig(arch=arch.to_dict(), epoch_windows=a.epoch_windows, val_windows=a.val_windows,
                                  batch_size=a.batch_size, lr=a.lr, plateau=a.plateau, min_lr=a.min_lr,
                                  max_epochs=a.max_epochs, max_minutes=a.max_minutes, anneal_minutes=a.anneal_minutes,
-                                 threads=a.threads, seed=a.seed)
+                                 threads=a.threads, seed=a.seed, name=a.name, init_from=a.init_from,
+                                 ranges=gdata.SceneRanges(esr=tuple(a.esr), rows_per_chip=tuple(a.rows_per_chip),
+                                                          snr_db=tuple(a.snr), esr_jitter=a.esr_jitter).to_dict())
+        for what, (lo, hi) in (("--esr", a.esr), ("--rows-per-chip", a.rows_per_chip), ("--snr", a.snr)):
+            if not lo < hi or (what != "--snr" and lo <= 0):
+                p.error(f"{what} {lo:g} {hi:g}: need 0 < LO < HI" if what != "--snr" else f"{what}: need LO < HI")
         res = train(cfg, a.checkpoint, a.resume, log=log)
         if a.out:
             cmd = "python -m trainer.general " + " ".join(argv if argv is not None else sys.argv[1:])

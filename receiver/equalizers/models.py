@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib.resources
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -327,6 +328,28 @@ def available_models(models_dir: str | Path | None = None) -> list[ModelInfo]:
     return sorted(out, key=lambda m: (m.topology, m.exposure_us))
 
 
+def _distance(v: float, lo: float, hi: float) -> float:
+    """How far ``v`` lies outside ``[lo, hi]`` in log terms (0 inside)."""
+    return max(math.log(lo / v), math.log(v / hi), 0.0)
+
+
+def choose_general(general: list[ModelInfo], link: LinkParams) -> ModelInfo:
+    """The member of a scene-general family for ``link``: the one whose *validated* ESR and rows-per-chip
+    ranges hold the link (nearest the centre of its validated ESR band when several do), else the one
+    whose trained ranges hold it, else the one nearest in log ESR.  Ties go to the first by file name."""
+    esr, npps = link.esr, link.rows_per_chip
+
+    def key(m: ModelInfo) -> tuple:
+        g = m.general or {}
+        v, t = g["validated"], g["trained"]
+        out_v = _distance(esr, *v["esr"]) + _distance(npps, *v["rows_per_chip"])
+        out_t = _distance(esr, *t["esr"]) + _distance(npps, *t["rows_per_chip"])
+        centre = abs(math.log(esr / math.sqrt(v["esr"][0] * v["esr"][1])))
+        return (out_v > 0, out_t > 0, out_v, out_t, centre, m.path.name)
+
+    return min(general, key=key)
+
+
 def choose_model(link: LinkParams, topology: str | None = None,
                  models_dir: str | Path | None = None) -> tuple[ModelInfo, str | None]:
     """The model of ``topology`` (default: that of the default equalizer, ``cae``) whose training ESR is
@@ -345,8 +368,8 @@ def choose_model(link: LinkParams, topology: str | None = None,
         have = sorted({m.topology for m in available_models(models_dir)})
         raise ModelError(f"{d}: no {topology} model (topologies present: {', '.join(have) or 'none'})")
     general = [m for m in models if m.general]
-    if general:  # scene-general: one model for every scene it can serve, checked against its ranges
-        best = general[0]
+    if general:  # scene-general: a small family, each member serving an ESR band; checked against its ranges
+        best = choose_general(general, link)
         return best, check_general_scene(best, link)
     best = min(models, key=lambda m: (abs(m.esr - link.esr), abs(m.row_period_us - link.row_period_us)))
     problems = []

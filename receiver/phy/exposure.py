@@ -15,6 +15,8 @@ detector all call these functions.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -102,3 +104,34 @@ def overlap_matrix(
     lo = np.maximum(rs, edges[None, :-1])
     hi = np.minimum(rs + exposure, edges[None, 1:])
     return np.clip(hi - lo, 0.0, None) / exposure
+
+
+#: how close (relative) an ESR must come to an even integer ``2k`` (k >= 2) to count as a Manchester null
+NULL_TOLERANCE = 0.05
+
+
+def manchester_null(esr: float, tol: float = NULL_TOLERANCE) -> int | None:
+    """``k`` if the exposure lasts ``k >= 2`` whole Manchester bits to within ``tol`` (ESR ~ 2k), else None.
+
+    Every Manchester bit holds the LED on for exactly half its time, so an exposure of ``k`` whole bits
+    starting ``phi`` into bit ``n`` integrates a constant plus ``min(phi, 1 - phi) * (b[n] - b[n + k])``:
+    the row signal carries only the differences of bits ``k`` apart.  Each chain ``b[n], b[n+k], ...`` is
+    then known only from where a difference is non-zero; an equalizer must resolve it over the whole
+    chain (the MLSE trellis does, at a cost of about 2-3 dB; a network that sees 25 bits at a time
+    mostly does not).  ``k = 1`` (ESR 2) is no null in practice: neighbouring bits form one chain."""
+    if not math.isfinite(esr) or esr <= 0:
+        return None
+    k = round(esr / 2.0)
+    if k >= 2 and abs(esr - 2 * k) <= tol * 2 * k:
+        return int(k)
+    return None
+
+
+def off_null_exposures(exposure_us: float, symbol_us: float, tol: float = NULL_TOLERANCE) -> tuple[float, float]:
+    """The nearest exposures below and above ``exposure_us`` that are clear of the Manchester null it sits on
+    (``manchester_null``), at twice the tolerance."""
+    k = manchester_null(exposure_us / symbol_us, tol)
+    if k is None:
+        return exposure_us, exposure_us
+    centre = 2 * k * symbol_us
+    return centre * (1 - 2 * tol), centre * (1 + 2 * tol)

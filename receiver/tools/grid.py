@@ -270,6 +270,24 @@ def write_table(out: Path, cells: list[dict], argv: list[str], min_bits: int) ->
     return table
 
 
+def merge_tables(old: dict, new: dict, methods: list[str]) -> dict:
+    """``old`` with the rows of ``methods`` taken from ``new``; the card keeps ``old``'s provenance and lists
+    the update (its command, commit, date, machine and cells) under ``updates``."""
+    if old.get("format") != FORMAT:
+        raise SystemExit(f"occ-rx validate: the shipped table is not {FORMAT}; rerun without --update")
+    merged = json.loads(json.dumps(old))
+    for m in methods:
+        if m in new["methods"]:
+            merged["methods"][m] = new["methods"][m]
+    c = new["card"]
+    merged["card"].setdefault("updates", []).append(
+        {"methods": [m for m in methods if m in new["methods"]], "command": c["command"], "commit": c["commit"],
+         "date": c["date"], "machine": c["machine"], "cells": c["cells"],
+         "min_bits_per_cell": c["min_bits_per_cell"]})
+    merged["card"]["min_bits_per_cell"] = min(merged["card"]["min_bits_per_cell"], c["min_bits_per_cell"])
+    return merged
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     p = argparse.ArgumentParser(
@@ -288,6 +306,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="measure only these SNRs (default: search each method's FEC crossing, 1 dB steps)")
     p.add_argument("--min-bits", type=int, default=1600, help="data bits per cell at least (default 1600)")
     p.add_argument("--install", action="store_true", help="copy validation.json to the shipped models/")
+    p.add_argument("--update", action="store_true",
+                   help="with --install: replace only the rows of --methods in the shipped table (the other "
+                        "methods keep their rows and provenance; the card lists the update)")
     p.add_argument("--report-only", action="store_true", help="measure nothing: table and report from the cache")
     p.add_argument("-q", "--quiet", action="store_true")
     a = p.parse_args(argv)
@@ -316,7 +337,11 @@ def main(argv: list[str] | None = None) -> int:
         from receiver.equalizers.models import default_models_dir
 
         dest = default_models_dir() / "validation.json"
-        dest.write_text((out / "validation.json").read_text())
+        if a.update and dest.is_file():
+            merged = merge_tables(json.loads(dest.read_text()), table, a.methods)
+            dest.write_text(json.dumps(merged, indent=1) + "\n")
+        else:
+            dest.write_text((out / "validation.json").read_text())
         if progress:
             progress(f"installed {dest}")
     return 0

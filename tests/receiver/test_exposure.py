@@ -93,3 +93,40 @@ def test_outside_the_chips_is_dark_and_short_exposure_samples():
 def test_exposure_must_be_positive():
     with pytest.raises(ValueError, match="exposure must be positive"):
         exposure.integrate_rows(np.ones(3), 0.0, 1.0, np.zeros(2), 0.0)
+
+
+def _rows(bits, esr, rows_per_chip=5.0):
+    from receiver.phy import manchester
+
+    chips = manchester.encode(np.asarray(bits, np.uint8)).astype(np.float64)
+    t = 2 * 2 + np.arange(int((len(chips) - esr - 6) * rows_per_chip)) / rows_per_chip  # rows inside the chips
+    return exposure.integrate_rows(chips, 0.0, 1.0, t, esr)
+
+
+@pytest.mark.parametrize("k", [2, 3, 4])
+def test_an_exposure_of_whole_bits_sees_only_bit_differences(k):
+    # ESR 2k: two sequences whose bits k apart differ alike give the same rows (a Manchester null) ...
+    rng = np.random.default_rng(k)
+    n = 40
+    b = rng.integers(0, 2, n)
+    chain = np.arange(n) % k == 0  # flip one whole chain b[0], b[k], b[2k], ... made constant first
+    b[chain] = 1
+    flipped = b.copy()
+    flipped[chain] = 0
+    a, c = _rows(b, 2.0 * k), _rows(flipped, 2.0 * k)
+    np.testing.assert_allclose(a, c, atol=1e-12)
+    assert exposure.manchester_null(2.0 * k) == k
+    # ... and 10 % off the null the same two sequences differ by a visible amount
+    a, c = _rows(b, 2.2 * k), _rows(flipped, 2.2 * k)
+    assert np.abs(a - c).max() > 0.01
+    assert exposure.manchester_null(2.2 * k) is None
+
+
+def test_null_classification_and_the_way_out():
+    assert exposure.manchester_null(1.98) is None  # ESR 2: one chain of neighbours, no null in practice
+    assert exposure.manchester_null(4.07) == 2 and exposure.manchester_null(5.93) == 3
+    assert exposure.manchester_null(4.6) is None and exposure.manchester_null(float("nan")) is None
+    lo, hi = exposure.off_null_exposures(567.0, 94.5)  # ESR 6.0
+    assert exposure.manchester_null(lo / 94.5) is None and exposure.manchester_null(hi / 94.5) is None
+    assert lo < 567.0 < hi and hi - lo < 0.25 * 567.0
+    assert exposure.off_null_exposures(444.0, 94.5) == (444.0, 444.0)

@@ -24,46 +24,56 @@ from receiver.types import RoiSignal, SceneInfo
 MIN_BITS = 1_600
 
 
-def _general():
+def _family() -> list[models.ModelInfo]:
     found = [m for m in models.available_models() if m.topology == "cae-general"]
     if not found:
-        pytest.fail("the shipped scene-general model models/cae-general.onnx is missing")
-    return found[0]
+        pytest.fail("the shipped scene-general models (models/cae-general*.onnx) are missing")
+    return found
 
 
-def test_the_shipped_model_takes_two_planes_and_says_its_ranges():
-    info = _general()
-    assert info.input_shape == ("N", 2, 256, 16)
-    g = info.general
-    assert g["canonical_rows_per_chip"] == 5.0
-    e_lo, e_hi = g["trained"]["esr"]
-    assert e_lo <= 0.53 and e_hi >= 10.5  # 50-1000 us at the 94.5 us chip
-    n_lo, n_hi = g["trained"]["rows_per_chip"]
-    assert n_lo <= 3.26 and n_hi >= 7.07  # row periods 13.36-29 us
-    # the validated range (measured, docs/training.md) lies inside what the receiver would run at all
-    v_esr, v_npps = g["validated"]["esr"], g["validated"]["rows_per_chip"]
-    assert models.SERVABLE_ESR[0] <= v_esr[0] < v_esr[1] <= models.SERVABLE_ESR[1] * e_hi
-    assert models.SERVABLE_ROWS_PER_CHIP[0] <= v_npps[0] < v_npps[1] <= models.SERVABLE_ROWS_PER_CHIP[1] * n_hi
-    m = models.load_onnx(info.path)
-    z = np.random.default_rng(0).standard_normal((3, 2, 256, 16)).astype(np.float32)
-    z[:, 1] = np.log10(4.7)
-    y = m.run(z)
-    assert y.shape == (3, 1, 256, 1) and np.isfinite(y).all() and (y >= 0).all() and (y <= 1).all()
-    with pytest.raises(ValueError, match=r"input must be \(N, 2, 256, 16\)"):
-        m.run(z[:, :1])
+def _member_for(esr: float) -> models.ModelInfo:
+    return models.choose_general(_family(), LinkParams(exposure_us=esr * 94.5))
+
+
+def test_the_shipped_family_takes_two_planes_and_says_its_ranges():
+    fam = _family()
+    assert 1 <= len(fam) <= 4  # "one network, or a very small family"
+    for info in fam:
+        assert info.input_shape == ("N", 2, 256, 16)
+        g = info.general
+        assert g["canonical_rows_per_chip"] == 5.0
+        e_lo, e_hi = g["trained"]["esr"]
+        n_lo, n_hi = g["trained"]["rows_per_chip"]
+        assert n_lo <= 3.26 and n_hi >= 7.07  # row periods 13.36-29 us
+        # the validated range (measured, docs/training.md) lies inside what the receiver would run at all
+        v_esr, v_npps = g["validated"]["esr"], g["validated"]["rows_per_chip"]
+        assert models.SERVABLE_ESR[0] <= v_esr[0] < v_esr[1] <= models.SERVABLE_ESR[1] * e_hi
+        assert models.SERVABLE_ROWS_PER_CHIP[0] <= v_npps[0] < v_npps[1] <= models.SERVABLE_ROWS_PER_CHIP[1] * n_hi
+        m = models.load_onnx(info.path)
+        z = np.random.default_rng(0).standard_normal((3, 2, 256, 16)).astype(np.float32)
+        z[:, 1] = np.log10(4.7)
+        y = m.run(z)
+        assert y.shape == (3, 1, 256, 1) and np.isfinite(y).all() and (y >= 0).all() and (y <= 1).all()
+        with pytest.raises(ValueError, match=r"input must be \(N, 2, 256, 16\)"):
+            m.run(z[:, :1])
+    # together the members were trained over 50-1000 us at the 94.5 us chip
+    assert min(m.general["trained"]["esr"][0] for m in fam) <= 0.53
+    assert max(m.general["trained"]["esr"][1] for m in fam) * models.SERVABLE_ESR[1] >= 10.5
 
 
 def test_conditioning_plane_changes_the_output():
-    # the network reads the ESR: the same window with ESR 1 and ESR 8 declared gives different chip levels
-    m = models.load_onnx(_general().path)
-    z = np.random.default_rng(1).standard_normal((1, 2, 256, 16)).astype(np.float32)
-    a, b = z.copy(), z.copy()
-    a[:, 1], b[:, 1] = 0.0, np.log10(8.0)
-    assert np.abs(m.run(a) - m.run(b)).mean() > 0.01
+    # the network reads the ESR: the same window with two ESRs of its band declared gives different chip levels
+    for info in _family():
+        lo, hi = info.general["trained"]["esr"]
+        m = models.load_onnx(info.path)
+        z = np.random.default_rng(1).standard_normal((1, 2, 256, 16)).astype(np.float32)
+        a, b = z.copy(), z.copy()
+        a[:, 1], b[:, 1] = np.log10(lo), np.log10(hi)
+        assert np.abs(m.run(a) - m.run(b)).mean() > 0.01, info.path.name
 
 
 def test_equalized_keeps_one_level_per_roi_row_at_every_row_period():
-    m = models.load_onnx(_general().path)
+    m = models.load_onnx(_member_for(312.0 / 94.5).path)
     eq = GeneralCaeEqualizer(m)
     rng = np.random.default_rng(2)
     for ts in (13.36, 18.904, 29.0):
@@ -76,9 +86,9 @@ def test_equalized_keeps_one_level_per_roi_row_at_every_row_period():
 
 
 def test_a_scene_outside_the_validated_range_is_logged(caplog):
-    info = _general()
-    v_hi = info.general["validated"]["esr"][1]
-    t_hi = info.general["trained"]["esr"][1]
+    fam = _family()
+    v_hi = max(m.general["validated"]["esr"][1] for m in fam)
+    t_hi = max(m.general["trained"]["esr"][1] for m in fam)
     esr = min(v_hi * 1.1, t_hi * 1.15)
     if esr <= v_hi:
         pytest.skip("validated up to the servable limit")
@@ -89,13 +99,14 @@ def test_a_scene_outside_the_validated_range_is_logged(caplog):
     assert any("outside its validated range" in r.getMessage() for r in caplog.records)
 
 
-def test_in_range_scene_has_no_warning():
-    v = _general().general["validated"]
-    esr = float(np.sqrt(v["esr"][0] * v["esr"][1]))
-    npps = 0.5 * (v["rows_per_chip"][0] + v["rows_per_chip"][1])
-    link = LinkParams(row_period_us=94.5 / npps, exposure_us=esr * 94.5)
-    _, warning = models.choose_model(link, topology="cae-general")
-    assert warning is None
+def test_in_range_scenes_have_no_warning_and_get_their_own_member():
+    for info in _family():
+        v = info.general["validated"]
+        esr = float(np.sqrt(v["esr"][0] * v["esr"][1]))
+        npps = 0.5 * (v["rows_per_chip"][0] + v["rows_per_chip"][1])
+        link = LinkParams(row_period_us=94.5 / npps, exposure_us=esr * 94.5)
+        chosen, warning = models.choose_model(link, topology="cae-general")
+        assert warning is None and chosen.path == info.path
 
 
 @pytest.mark.parametrize("link, what", [
@@ -143,3 +154,44 @@ def test_ber_at_an_untrained_exposure_and_a_non_imx219_row_period(ts, exposure_u
     assert s.bits >= MIN_BITS, f"only {s.bits} data bits"
     assert s.ber <= 1e-3, s.describe()
     assert s.false_packets == 0
+
+
+def _member(name: str, validated: tuple[float, float], trained: tuple[float, float]) -> models.ModelInfo:
+    from pathlib import Path
+
+    g = {"canonical_rows_per_chip": 5.0, "conditioning": "log10_esr",
+         "trained": {"esr": list(trained), "rows_per_chip": [2.5, 9.0]},
+         "validated": {"esr": list(validated), "rows_per_chip": [3.25, 7.08]}}
+    return models.ModelInfo(path=Path(name), exposure_us=444.0, row_period_us=18.9, symbol_us=94.5,
+                            topology="cae-general", esr=4.7, train_snr_db=None, val_loss=None, params=None,
+                            version="test", general=g)
+
+
+@pytest.mark.parametrize("exposure_us, row_period_us, expected", [
+    (150.0, 18.9, "low.onnx"),      # ESR 1.6: only the low band validates it
+    (400.0, 18.9, "mid.onnx"),      # ESR 4.2
+    (600.0, 18.9, "high.onnx"),     # ESR 6.3
+    (340.0, 18.9, "mid.onnx"),      # ESR 3.6: low and mid both trained there; mid validated
+    (20.0, 18.9, "low.onnx"),       # ESR 0.21: below every band, the low band's trained range is nearest
+    (950.0, 18.9, "high.onnx"),     # ESR 10: above every validated band, inside the high band's trained one
+    (600.0, 8.0, "high.onnx"),      # 11.8 rows per chip: outside every rows range, ESR still decides
+])
+def test_the_family_member_is_the_one_whose_band_holds_the_scene(exposure_us, row_period_us, expected):
+    family = [_member("low.onnx", (0.9, 3.3), (0.3, 11.0)), _member("mid.onnx", (3.3, 5.0), (2.8, 5.6)),
+              _member("high.onnx", (5.0, 8.5), (4.6, 11.0))]
+    link = LinkParams(row_period_us=row_period_us, exposure_us=exposure_us)
+    for order in (family, family[::-1]):
+        assert models.choose_general(order, link).path.name == expected
+
+
+def test_a_cae_on_a_manchester_null_says_so_and_names_the_way_out(caplog):
+    link = LinkParams(exposure_us=567.0)  # ESR 6.0: three whole bits
+    with caplog.at_level(logging.WARNING, logger="occ-rx.pipeline"):
+        dec = FrameDecoder(SceneInfo(link=link), equalizer="cae")
+    w = dec.model_warning or ""
+    assert "3 whole Manchester bits" in w and "mlse" in w, w
+    assert " 510 or 624 us" in w  # 10 % either side of the null
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="occ-rx.pipeline"):
+        dec = FrameDecoder(SceneInfo(link=LinkParams(exposure_us=640.0)), equalizer="cae")
+    assert "Manchester" not in (dec.model_warning or "")

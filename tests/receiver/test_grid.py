@@ -35,3 +35,21 @@ def test_thresholds_and_the_fec_crossing():
     assert 10 < x < 11  # log-interpolated between 10 dB (1e-2) and 11 dB (2e-3)
     assert threshold([_cell(20, 0.0, false=1)], holds) is None  # a wrong packet never holds
     assert fec_crossing([_cell(20, 0.3), _cell(25, 0.1)]) is None
+
+
+def test_update_replaces_only_the_measured_methods_and_says_so(tmp_path, monkeypatch):
+    models_dir = tmp_path / "models"
+    models_dir.mkdir()
+    monkeypatch.setenv("OCC_RX_MODELS", str(models_dir))
+    base = ["validate", "--cameras", "imx219-1080p", "--exposures", "161", "--snr", "20", "--min-bits", "200", "-q"]
+    assert occ_rx(base + ["--out", str(tmp_path / "a"), "--methods", "none", "mlse", "--install"]) == 0
+    before = json.loads((models_dir / "validation.json").read_text())
+    assert occ_rx(base + ["--out", str(tmp_path / "b"), "--methods", "none", "--exposures", "311",
+                          "--install", "--update"]) == 0
+    after = json.loads((models_dir / "validation.json").read_text())
+    assert after["methods"]["mlse"] == before["methods"]["mlse"]  # untouched
+    assert [p["exposure_us"] for p in after["methods"]["none"]["points"]] == [311.0]  # replaced
+    assert after["card"]["command"] == before["card"]["command"]  # the first run's provenance stays
+    (upd,) = after["card"]["updates"]
+    assert upd["methods"] == ["none"] and "--update" in upd["command"] and upd["cells"] == 1
+    assert set(ValidationTable.load(models_dir / "validation.json").points) == {"none", "mlse"}

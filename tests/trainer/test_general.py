@@ -87,8 +87,9 @@ def test_generator_uses_the_receivers_resampling(monkeypatch):
 
 
 def _tiny_cfg(**kw) -> general.GeneralTrainConfig:
-    arch = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4).to_dict()
-    return general.GeneralTrainConfig(arch=arch, epoch_windows=256, val_windows=128, batch_size=32, **kw)
+    kw.setdefault("arch", gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3,
+                                              film_hidden=4).to_dict())
+    return general.GeneralTrainConfig(epoch_windows=256, val_windows=128, batch_size=32, **kw)
 
 
 def test_training_learns_checkpoints_resumes_and_exports(tmp_path):
@@ -133,3 +134,36 @@ def test_search_is_resumable_in_sqlite(tmp_path):
     st = general.run_search(1, url, "t", max_epochs=2, epoch_windows=64, val_windows=64, log=lambda s: None)
     assert len(st.trials) == 3
     assert all(t.state in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED) for t in st.trials)
+
+
+def test_the_chain_block_starts_as_the_identity_and_exports(tmp_path):
+    # a warm start of the plain layout gains the chain block without changing its function; the block's
+    # dilated convolutions survive the ONNX export and run in onnxruntime
+    torch.manual_seed(3)
+    plain_cfg = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4)
+    chain_cfg = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4,
+                                    chain_dilations=(20, 30), chain_width=4)
+    assert gnets.GeneralConfig.from_dict(chain_cfg.to_dict()) == chain_cfg
+    assert "chain_dilations" not in plain_cfg.to_dict()  # cards written before the block read as before
+    assert gnets.macs_per_window(chain_cfg) == gnets.macs_per_window(plain_cfg) + 2 * 2 * 256 * 3 * 8 * 4
+    plain = general.train(_tiny_cfg(max_epochs=1, arch=plain_cfg.to_dict()), tmp_path / "p.pt", log=lambda s: None)
+    res = general.train(_tiny_cfg(max_epochs=0, arch=chain_cfg.to_dict(), init_from=str(tmp_path / "p.pt")),
+                        None, log=lambda s: None)
+    x, _, _ = gdata.generate(gdata.SceneRanges(), 4, seed=9)
+    with torch.no_grad():
+        a = plain.model(torch.from_numpy(x)).numpy()
+        b = res.model(torch.from_numpy(x)).numpy()
+    np.testing.assert_array_equal(a, b)
+    with torch.no_grad():  # a trained block changes the output, and the exported graph agrees with torch
+        for p in res.model.chain.parameters():
+            torch.nn.init.normal_(p, std=0.2)
+        want = res.model(torch.from_numpy(x)).numpy()
+    assert np.abs(want - a).max() > 1e-3
+    res.history = [{"epoch": 0, "train_loss": 0.1, "val_loss": 0.1, "val_row_error": 0.1, "lr": 1e-3, "seconds": 1}]
+    res.best_val, res.seconds = 0.1, 1.0
+    out = tmp_path / "chain.onnx"
+    general.export(res, out, "python -m trainer.general train ...")
+    np.testing.assert_allclose(models.load_onnx(out).run(x), want, atol=1e-5)
+    with pytest.raises(SystemExit, match="another architecture"):
+        other = gnets.GeneralConfig(filters=(8, 8, 16), kernels=(5, 5, 3), out_kernel=3, film_hidden=4).to_dict()
+        general.train(_tiny_cfg(max_epochs=0, arch=other, init_from=str(tmp_path / "p.pt")), None, log=lambda s: None)

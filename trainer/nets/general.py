@@ -39,6 +39,12 @@ class GeneralConfig:
     film_hidden: int = 16
     conditioned: bool = True
     name: str = "cae-general"
+    # the chain block (empty: none): residual branches at the full canonical resolution, each two 3-tap row
+    # convolutions dilated by one of these many canonical rows (10 = one bit at 5 rows a chip), so that bits
+    # whole bits apart meet in one layer: at an exposure of k whole bits the rows carry only b[n] - b[n+k]
+    # (receiver.phy.exposure.manchester_null) and the equalizer must follow those chains
+    chain_dilations: tuple[int, ...] = ()
+    chain_width: int = 16
 
     def __post_init__(self) -> None:
         if len(self.filters) != len(self.kernels) or not self.filters:
@@ -49,13 +55,18 @@ class GeneralConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["filters"], d["kernels"] = list(self.filters), list(self.kernels)
+        if self.chain_dilations:
+            d["chain_dilations"] = list(self.chain_dilations)
+        else:  # no chain block: the dict of the layouts written before it existed
+            del d["chain_dilations"], d["chain_width"]
         return d
 
     @staticmethod
     def from_dict(d: dict) -> "GeneralConfig":
         return GeneralConfig(tuple(int(f) for f in d["filters"]), tuple(int(k) for k in d["kernels"]),
                              int(d["out_kernel"]), int(d.get("film_hidden", 16)), bool(d.get("conditioned", True)),
-                             d.get("name", "cae-general"))
+                             d.get("name", "cae-general"), tuple(int(x) for x in d.get("chain_dilations", ())),
+                             int(d.get("chain_width", 16)))
 
 
 class GeneralCAE(nn.Module):
@@ -74,6 +85,14 @@ class GeneralCAE(nn.Module):
             self.dec.append(_rows_conv(cin, f, k, transposed=True))
             cin = f
         self.head = _rows_conv(cin, 1, cfg.out_kernel)
+        self.chain = nn.ModuleList()
+        c0 = cfg.filters[0]
+        for d in cfg.chain_dilations:
+            inner = nn.Conv2d(c0, cfg.chain_width, (3, 1), dilation=(d, 1), padding=(d, 0))
+            outer = nn.Conv2d(cfg.chain_width, c0, (3, 1), dilation=(d, 1), padding=(d, 0))
+            nn.init.zeros_(outer.weight)  # a new branch starts as the identity: warm starts keep their function
+            nn.init.zeros_(outer.bias)
+            self.chain.append(nn.Sequential(inner, nn.ReLU(), outer))
         self.channels = list(cfg.filters) + list(reversed(cfg.filters))
         self.pool = nn.MaxPool2d((2, 1), (2, 1))
         self.up = nn.Upsample(scale_factor=(2.0, 1.0), mode="nearest")
@@ -104,6 +123,8 @@ class GeneralCAE(nn.Module):
                 g, b = mods[i]
                 h = h * (1.0 + g) + b
             h = torch.relu(h)
+            if i == 0 and len(self.chain):
+                h = h + sum(branch(h) for branch in self.chain)
             h = self.pool(h) if i < len(self.enc) else self.up(h)  # encoder: 2x1 pooling; decoder: 2x1 upsampling
         return torch.sigmoid(self.head(h))
 
@@ -114,7 +135,8 @@ def macs_per_window(cfg: GeneralConfig) -> int:
     from .column import macs_per_window as column_macs
 
     film = cfg.film_hidden * (1 + 4 * sum(cfg.filters)) if cfg.conditioned else 0
-    return column_macs(cfg) + film  # type: ignore[arg-type]  # same filters / kernels / out_kernel fields
+    chain = len(cfg.chain_dilations) * 2 * WINDOW[0] * 3 * cfg.filters[0] * cfg.chain_width
+    return column_macs(cfg) + film + chain  # type: ignore[arg-type]  # same filters / kernels / out_kernel fields
 
 
 LAYOUT = ("input plane 0: Conv (k x 16, valid across columns), then row-only Conv/ReLU/MaxPool 2x1 encoder, "

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from receiver.decoder import DecodeConfig, PacketDecoder
 from receiver.equalizers import Equalizer, make_equalizer, model_topology, models
-from receiver.equalizers.calibration import ExposureCalibrator
+from receiver.equalizers.calibration import BackgroundCalibration, ExposureCalibrator
 from receiver.phy.exposure import manchester_null, off_null_exposures
 from receiver.phy.link import LinkParams
 from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
@@ -51,6 +51,9 @@ class FrameDecoder:
         models_dir: where to look for shipped models (default: the package's ``models/``).
         calibrate_every: measure the true exposure and chip period from every N-th frame
             (0: off) and decode with the tracked estimate once it is confident.
+        calibrate_in_background: measure on a worker thread (``BackgroundCalibration``), so that a
+            live camera's frames never wait for a measurement; replay leaves it off (its output
+            then does not depend on timing).
     """
 
     MAX_CACHED = 8  # equalizers / decoders kept for different link timings
@@ -68,6 +71,7 @@ class FrameDecoder:
         equalizer_options: dict | None = None,
         calibrate_every: int = 0,
         validation=None,
+        calibrate_in_background: bool = False,
     ):
         self.scene = scene
         #: the equalizer instance given, if one was (else None: built by name, per model and link)
@@ -86,7 +90,8 @@ class FrameDecoder:
         self._warned: set[str] = set()
         self.model_warning: str | None = None
         self.calibrate_every = max(0, int(calibrate_every))
-        self._calibrator: ExposureCalibrator | None = None
+        self._calibrator: ExposureCalibrator | BackgroundCalibration | None = None
+        self.calibrate_in_background = bool(calibrate_in_background)
         # auto's choice (or, for a named equalizer, the check that it runs where it was validated)
         self._auto = _AutoState(self, validation, models_dir) if self.equalizer is None else None
         if self.equalizer_name != "auto":
@@ -150,7 +155,10 @@ class FrameDecoder:
         """Update the self-calibration (every N-th frame) and the link to decode with."""
         cal = self._calibrator
         if cal is None or abs(cal.declared.exposure_us - link.exposure_us) > 0.01 * link.exposure_us:
-            cal = self._calibrator = ExposureCalibrator(link, every=self.calibrate_every, warmup=self.CAL_WARMUP)
+            cal = ExposureCalibrator(link, every=self.calibrate_every, warmup=self.CAL_WARMUP)
+            if self.calibrate_in_background:
+                cal = BackgroundCalibration(cal)
+            self._calibrator = cal
         est = cal.update(roi)
         for w in est.warnings:
             log.debug("%s", w)

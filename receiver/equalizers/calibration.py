@@ -334,6 +334,18 @@ class ExposureCalibrator:
             v = np.ones(pixels.shape[0], dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
         if self._n_updates > self.warmup and (self._n_updates - 1) % self.every:
             return self.estimate
+        return self._measure(pixels, v, row0)
+
+    def due(self, n: int) -> bool:
+        """Whether the ``n``-th update (from 1) is measured under this calibrator's schedule."""
+        return n <= self.warmup or (n - 1) % self.every == 0
+
+    def measure(self, signal: RoiSignal) -> CalibrationEstimate:
+        """Measure this frame now, whatever the schedule (``BackgroundCalibration`` keeps the schedule)."""
+        return self._measure(np.asarray(signal.pixels, dtype=np.float64), np.asarray(signal.valid, dtype=bool),
+                             signal.row0)
+
+    def _measure(self, pixels: np.ndarray, v: np.ndarray, row0: int) -> CalibrationEstimate:
         v = v & np.all(np.isfinite(pixels), axis=1)
         if v.sum() < self.min_rows:
             return replace(self.estimate, warnings=(f"calibration: only {int(v.sum())} valid rows, frame not measured",))
@@ -361,3 +373,68 @@ class ExposureCalibrator:
         warn = () if ok else (f"calibration: this frame's exposure {fit.exposure_rows * cur.row_period_us:.1f} us "
                               f"is far from the track; not used",)
         return replace(self.estimate, frame_exposure_us=fit.exposure_rows * cur.row_period_us, warnings=warn)
+
+
+class BackgroundCalibration:
+    """Runs an :class:`ExposureCalibrator`'s measurements on a worker thread, off the frame path.
+
+    A live camera cannot wait for a measurement (the first one scans the exposure: over 100 ms on a
+    1,080-row ROI): each frame ``update`` returns the latest published estimate at once and, when the
+    schedule says the frame is due and the worker is idle, hands the worker a copy of the ROI. A due
+    frame that finds the worker busy is not measured (counted in ``skipped``). Replay decodes keep
+    the synchronous calibrator, so that their output does not depend on timing.
+    """
+
+    def __init__(self, calibrator: ExposureCalibrator):
+        import threading
+
+        self.calibrator = calibrator
+        self.latest: CalibrationEstimate = calibrator.estimate
+        self.n = 0
+        self.skipped = 0
+        self.measured = 0
+        self._busy = threading.Event()
+        self._lock = threading.Lock()
+
+    @property
+    def declared(self) -> LinkParams:
+        return self.calibrator.declared
+
+    @property
+    def frames(self) -> int:
+        return self.latest.frames
+
+    def update(self, roi: RoiSignal) -> CalibrationEstimate:
+        import threading
+
+        self.n += 1
+        est = self.latest  # this frame decodes with what was known before it (never waits for its own)
+        if self.calibrator.due(self.n):
+            if self._busy.is_set():
+                self.skipped += 1
+            else:
+                self._busy.set()
+                copy = RoiSignal(pixels=np.array(roi.pixels, dtype=np.float32, copy=True), row0=roi.row0,
+                                 link=roi.link, valid=np.array(roi.valid, copy=True), lit=roi.lit)
+                threading.Thread(target=self._run, args=(copy,), name="occ-calibration", daemon=True).start()
+        return est
+
+    def _run(self, roi: RoiSignal) -> None:
+        try:
+            with self._lock:
+                est = self.calibrator.measure(roi)
+            self.latest = est  # one reference: the frame path reads either the old or the new estimate
+            self.measured += 1
+        except Exception as e:  # a failed measurement must not end the daemon; the estimate stays
+            self.latest = replace(self.latest, warnings=(f"calibration: {type(e).__name__}: {e}",))
+        finally:
+            self._busy.clear()
+
+    def wait(self, timeout: float = 10.0) -> bool:
+        """Wait until no measurement runs (tests; a stop). True if idle."""
+        import time as _time
+
+        end = _time.monotonic() + timeout
+        while self._busy.is_set() and _time.monotonic() < end:
+            _time.sleep(0.005)
+        return not self._busy.is_set()

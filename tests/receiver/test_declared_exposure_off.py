@@ -34,3 +34,50 @@ def test_default_path_with_the_declared_exposure_20_percent_off(true_us, factor,
     assert s.bits >= 1_600, s.describe()
     assert s.ber <= 1e-3 and s.false_packets == 0, f"{s.describe()}, missed {s.missed}"
     assert abs(res.exposure_us / true_us - 1) < 0.01  # decoded with the measured exposure, not the declared
+
+
+def test_background_calibration_never_holds_a_frame_and_converges_like_the_synchronous_one():
+    # the live path: a measurement runs on a worker thread; the frame that started it decodes with what was
+    # known before (the declared exposure), and once the worker has published, frames use the estimate
+    from receiver.equalizers.calibration import BackgroundCalibration
+    from receiver.pipeline import FrameDecoder
+
+    true_us = 444.0
+    cfg = SimConfig(link=LinkParams(exposure_us=true_us), declared_exposure_us=355.2, framing=Framing(data_bits=18),
+                    snr_db=20.0, source_rows=(0.05, 0.95), seed=7).keep_columns(32)
+    frames = [f for f, _ in simulate_frames(cfg, 12)]
+    sync = FrameDecoder(cfg.scene(), equalizer="none", calibrate_every=30)
+    bg = FrameDecoder(cfg.scene(), equalizer="none", calibrate_every=30, calibrate_in_background=True)
+    first_sync, first_bg = sync.decode(frames[0]), bg.decode(frames[0])
+    assert first_sync.calibration["frames"] == 1  # the synchronous one measured frame 0 before decoding it
+    assert first_bg.calibration["frames"] == 0 and first_bg.exposure_us == 355.2  # the live one did not wait
+    cal = bg._calibrator
+    assert isinstance(cal, BackgroundCalibration) and cal.wait()
+    for f in frames[1:]:
+        r_bg = bg.decode(f)
+        cal.wait()  # in a test, let each measurement finish (a camera would not wait)
+        r_sync = sync.decode(f)
+    assert cal.measured == 3 and cal.skipped == 0  # the warm-up frames 0-2; then every 30th (none yet)
+    assert abs(r_bg.exposure_us / true_us - 1) < 0.01 and abs(r_sync.exposure_us / true_us - 1) < 0.01
+    assert r_bg.calibration["frames"] == r_sync.calibration["frames"] == 3
+
+
+def test_a_due_frame_that_finds_the_worker_busy_is_skipped_not_queued():
+    from receiver.equalizers.calibration import BackgroundCalibration, ExposureCalibrator
+    from receiver.types import RoiSignal
+
+    import numpy as np
+    import threading
+
+    link = LinkParams(exposure_us=444.0)
+    cal = ExposureCalibrator(link, every=1)
+    gate = threading.Event()
+    real = cal.measure
+    cal.measure = lambda roi: (gate.wait(5), real(roi))[1]  # a measurement that lasts until released
+    bg = BackgroundCalibration(cal)
+    roi = RoiSignal(pixels=np.random.default_rng(0).random((300, 8)).astype(np.float32), row0=0, link=link)
+    for _ in range(4):
+        bg.update(roi)  # every frame is due; the worker holds the first
+    assert bg.skipped == 3
+    gate.set()
+    assert bg.wait() and bg.measured == 1  # one measurement ran; the three due frames behind it were dropped

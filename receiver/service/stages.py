@@ -107,5 +107,8 @@ def default_decoder_factory(scene: SceneInfo, s: Settings) -> Decoder:
     check_model_fits(equalizer, s.model)
     decode = DecodeConfig(sync_threshold=s.sync_threshold, min_bit_margin=s.min_bit_margin,
                           max_violations=s.max_violations)
+    # a live camera (or a paced replay, which stands for one) never waits for a calibration measurement;
+    # a plain replay measures in line, so that its output does not depend on timing
+    live = not s.replay or s.pace
     return FrameDecoder(scene, equalizer=equalizer, model=s.model, threads=s.threads, decode_config=decode,
-                        calibrate_every=s.calibrate_every)
+                        calibrate_every=s.calibrate_every, calibrate_in_background=live)

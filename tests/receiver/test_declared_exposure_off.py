@@ -81,3 +81,11 @@ def test_a_due_frame_that_finds_the_worker_busy_is_skipped_not_queued():
     assert bg.skipped == 3
     gate.set()
     assert bg.wait() and bg.measured == 1  # one measurement ran; the three due frames behind it were dropped
+
+
+@pytest.mark.parametrize("overrides, background", [({"replay": "cap"}, False), ({"replay": "cap", "pace": True}, True),
+                                                   ({}, True)])
+def test_the_daemon_calibrates_in_the_background_only_for_live_sources(overrides, background):
+    settings, _ = load_settings(overrides, None, env={})
+    dec = default_decoder_factory(SimConfig().scene(), settings)
+    assert dec.calibrate_in_background is background

@@ -328,26 +328,24 @@ def available_models(models_dir: str | Path | None = None) -> list[ModelInfo]:
     return sorted(out, key=lambda m: (m.topology, m.exposure_us))
 
 
-def _distance(v: float, lo: float, hi: float) -> float:
-    """How far ``v`` lies outside ``[lo, hi]`` in log terms (0 inside)."""
-    return max(math.log(lo / v), math.log(v / hi), 0.0)
-
-
 def choose_general(general: list[ModelInfo], link: LinkParams) -> ModelInfo:
-    """The member of a scene-general family for ``link``: the one whose *validated* ESR and rows-per-chip
-    ranges hold the link (nearest the centre of its validated ESR band when several do), else the one
-    whose trained ranges hold it, else the one nearest in log ESR.  Ties go to the first by file name."""
-    esr, npps = link.esr, link.rows_per_chip
+    """The member of a scene-general family for ``link``: among the members whose *trained* ESR range holds
+    the link's ESR (all of them if none does), the one whose trained band is centred nearest it (in log
+    ESR); ties go to the first by file name.  The choice depends only on how the members were trained, so
+    re-measuring their validated ranges never changes which member serves a scene; the validated range
+    then says whether the receiver warns (``check_general_scene``)."""
+    esr = link.esr
 
-    def key(m: ModelInfo) -> tuple:
-        g = m.general or {}
-        v, t = g["validated"], g["trained"]
-        out_v = _distance(esr, *v["esr"]) + _distance(npps, *v["rows_per_chip"])
-        out_t = _distance(esr, *t["esr"]) + _distance(npps, *t["rows_per_chip"])
-        centre = abs(math.log(esr / math.sqrt(v["esr"][0] * v["esr"][1])))
-        return (out_v > 0, out_t > 0, out_v, out_t, centre, m.path.name)
+    def centre(m: ModelInfo) -> float:
+        lo, hi = (m.general or {})["trained"]["esr"]
+        return math.sqrt(lo * hi)
 
-    return min(general, key=key)
+    def holds(m: ModelInfo) -> bool:
+        lo, hi = (m.general or {})["trained"]["esr"]
+        return lo <= esr <= hi
+
+    eligible = [m for m in general if holds(m)] or general
+    return min(eligible, key=lambda m: (abs(math.log(esr / centre(m))), m.path.name))
 
 
 def choose_model(link: LinkParams, topology: str | None = None,

@@ -107,7 +107,7 @@ def overlap_matrix(
 
 
 #: how close (relative) an ESR must come to an even integer ``2k`` (k >= 2) to count as a Manchester null
-NULL_TOLERANCE = 0.05
+NULL_TOLERANCE = 0.08
 
 
 def manchester_null(esr: float, tol: float = NULL_TOLERANCE) -> int | None:

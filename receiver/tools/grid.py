@@ -270,6 +270,38 @@ def write_table(out: Path, cells: list[dict], argv: list[str], min_bits: int) ->
     return table
 
 
+def retime(table: dict, periods: dict[str, float], frames: int, progress=None, exposure_us: float = 444.0) -> dict:
+    """Replace each method's ``ms_per_frame`` by its median over the same frames (``frames`` a point, one point
+    per camera at ``exposure_us``, 20 dB), the methods taking turns frame by frame; the card says how."""
+    from receiver.pipeline import FrameDecoder
+
+    methods = sorted(table["methods"])
+    times: dict[str, list[float]] = {m: [] for m in methods}
+    for cam, ts in periods.items():
+        pt = Point(exposure_us, ts, cam)
+        cfg = scene(pt, 20.0, point_seed(pt, 20.0))
+        from receiver.tools.simulate import Simulator
+
+        sim = Simulator(cfg)
+        decs = {m: FrameDecoder(cfg.scene(), equalizer=m) for m in methods}
+        for k in range(frames):
+            fr = sim.render(k)
+            for m in methods:
+                t0 = time.perf_counter()
+                decs[m].decode(fr)
+                times[m].append(time.perf_counter() - t0)
+    for m in methods:
+        t = sorted(times[m][len(periods):])  # each decoder's first frame builds its sessions: not counted
+        table["methods"][m]["ms_per_frame"] = round(1e3 * t[len(t) // 2], 3)
+        if progress:
+            progress(f"retime {m}: {table['methods'][m]['ms_per_frame']} ms per frame (median of {len(t)})")
+    table["card"]["ms_per_frame"] = (f"median decode time of one 1080 x 48 frame, re-measured for every method in one "
+                                     f"run ({frames} frames at {exposure_us:g} us, 20 dB, at each of "
+                                     f"{', '.join(periods)}; the methods in turns), {machine_line()}, "
+                                     f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
+    return table
+
+
 def merge_tables(old: dict, new: dict, methods: list[str]) -> dict:
     """``old`` with the rows of ``methods`` taken from ``new``; the card keeps ``old``'s provenance and lists
     the update (its command, commit, date, machine and cells) under ``updates``."""
@@ -310,6 +342,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="with --install: replace only the rows of --methods in the shipped table (the other "
                         "methods keep their rows and provenance; the card lists the update)")
     p.add_argument("--report-only", action="store_true", help="measure nothing: table and report from the cache")
+    p.add_argument("--retime", type=int, default=0, metavar="FRAMES",
+                   help="time every method of the table on the same FRAMES frames of three points (one per camera, "
+                        "444 us), in turns, and take those medians as the table's ms_per_frame (the cost auto "
+                        "orders by), so that cells measured at other times and loads do not decide it")
     p.add_argument("-q", "--quiet", action="store_true")
     a = p.parse_args(argv)
     import logging
@@ -332,6 +368,9 @@ def main(argv: list[str] | None = None) -> int:
                     search(pt, m, store, cache, fixed=a.snr, progress=progress)
     cells = list(cache.cells.values())
     table = write_table(out, cells, argv, a.min_bits)
+    if a.retime:
+        retime(table, periods, a.retime, progress)
+        (out / "validation.json").write_text(json.dumps(table, indent=1) + "\n")
     write_report(out, cells, table)
     if a.install:
         from receiver.equalizers.models import default_models_dir

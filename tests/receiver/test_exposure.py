@@ -128,5 +128,5 @@ def test_null_classification_and_the_way_out():
     assert exposure.manchester_null(4.6) is None and exposure.manchester_null(float("nan")) is None
     lo, hi = exposure.off_null_exposures(567.0, 94.5)  # ESR 6.0
     assert exposure.manchester_null(lo / 94.5) is None and exposure.manchester_null(hi / 94.5) is None
-    assert lo < 567.0 < hi and hi - lo < 0.25 * 567.0
+    assert lo < 567.0 < hi and hi - lo < 0.35 * 567.0
     assert exposure.off_null_exposures(444.0, 94.5) == (444.0, 444.0)

@@ -171,10 +171,11 @@ def _member(name: str, validated: tuple[float, float], trained: tuple[float, flo
     (150.0, 18.9, "low.onnx"),      # ESR 1.6: only the low band validates it
     (400.0, 18.9, "mid.onnx"),      # ESR 4.2
     (600.0, 18.9, "high.onnx"),     # ESR 6.3
-    (340.0, 18.9, "mid.onnx"),      # ESR 3.6: low and mid both trained there; mid validated
+    (340.0, 18.9, "mid.onnx"),      # ESR 3.6: low and mid both trained there; mid's band is centred nearer
     (20.0, 18.9, "low.onnx"),       # ESR 0.21: below every band, the low band's trained range is nearest
-    (950.0, 18.9, "high.onnx"),     # ESR 10: above every validated band, inside the high band's trained one
-    (600.0, 8.0, "high.onnx"),      # 11.8 rows per chip: outside every rows range, ESR still decides
+    (950.0, 18.9, "high.onnx"),     # ESR 10: low and high trained there; high's band is centred nearer
+    (600.0, 8.0, "high.onnx"),      # 11.8 rows per chip: rows per chip do not choose (every band has them)
+    (280.0, 18.9, "mid.onnx"),      # ESR 2.96: the choice follows the trained bands, not the validated ones
 ])
 def test_the_family_member_is_the_one_whose_band_holds_the_scene(exposure_us, row_period_us, expected):
     family = [_member("low.onnx", (0.9, 3.3), (0.3, 11.0)), _member("mid.onnx", (3.3, 5.0), (2.8, 5.6)),
@@ -190,7 +191,7 @@ def test_a_cae_on_a_manchester_null_says_so_and_names_the_way_out(caplog):
         dec = FrameDecoder(SceneInfo(link=link), equalizer="cae")
     w = dec.model_warning or ""
     assert "3 whole Manchester bits" in w and "mlse" in w, w
-    assert " 510 or 624 us" in w  # 10 % either side of the null
+    assert " 476 or 658 us" in w  # 16 % either side of the null
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="occ-rx.pipeline"):
         dec = FrameDecoder(SceneInfo(link=LinkParams(exposure_us=640.0)), equalizer="cae")

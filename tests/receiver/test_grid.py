@@ -53,3 +53,23 @@ def test_update_replaces_only_the_measured_methods_and_says_so(tmp_path, monkeyp
     (upd,) = after["card"]["updates"]
     assert upd["methods"] == ["none"] and "--update" in upd["command"] and upd["cells"] == 1
     assert set(ValidationTable.load(models_dir / "validation.json").points) == {"none", "mlse"}
+
+
+def test_retime_puts_every_methods_cost_on_one_footing(tmp_path):
+    # cells measured at different times (another load) must not decide auto's order: --retime times every
+    # method on the same frames in turns and writes those medians
+    out = tmp_path / "grid"
+    args = ["validate", "--out", str(out), "--cameras", "imx219-1080p", "--exposures", "161", "--methods",
+            "none", "mlse", "--snr", "20", "--min-bits", "200", "-q"]
+    assert occ_rx(args) == 0
+    cells = [json.loads(l) for l in (out / "cells.jsonl").read_text().splitlines()]
+    for c in cells:  # as if none had been timed under a heavy load
+        if c["method"] == "none":
+            c["ms_per_frame"] = 1e4
+    (out / "cells.jsonl").write_text("".join(json.dumps(c) + "\n" for c in cells))
+    assert occ_rx(args + ["--report-only"]) == 0
+    assert ValidationTable.load(out / "validation.json").methods[0] == "mlse"  # the stale cost decides
+    assert occ_rx(args + ["--report-only", "--retime", "6"]) == 0
+    table = ValidationTable.load(out / "validation.json")
+    assert table.methods[0] == "none"  # the threshold is cheaper than the trellis on the same frames
+    assert "in one run" in table.card["ms_per_frame"]

@@ -245,6 +245,16 @@ def chip_check(run, esr: tuple[float, float], rows_per_chip: tuple[float, float]
     r = gdata.SceneRanges(esr=tuple(esr), rows_per_chip=tuple(rows_per_chip), snr_db=(snr_db, snr_db),
                           jitter_share=0.0, edge_fraction=0.0)
     x, y, _, meta = gdata.generate(r, windows, seed=seed, return_meta=True)
+    # windows on a Manchester null (an exposure of k >= 2 whole bits, receiver.phy.exposure.manchester_null)
+    # are not counted: there the rows carry only bit differences, no band is validated, the receiver warns
+    # and auto does not choose a network; how the model does there is measured apart (docs/training.md)
+    from receiver.phy.exposure import manchester_null
+
+    off_null = np.array([manchester_null(float(e)) is None for e in meta["esr"]])
+    n_null = int((~off_null).sum())
+    if n_null:
+        x, y = x[off_null], y[off_null]
+        meta = {k: v[off_null] for k, v in meta.items()}
     out = np.concatenate([run(x[i : i + 256]) for i in range(0, len(x), 256)])[:, 0, :, 0].astype(np.float64)
     t = meta["chip_time"]
     k = np.floor(t).astype(np.int64)
@@ -266,9 +276,12 @@ def chip_check(run, esr: tuple[float, float], rows_per_chip: tuple[float, float]
     chips = int(keep.sum())
     errors = int(wrong.sum())
     acc = 1.0 - errors / max(chips, 1)
-    return {"snr_db": snr_db, "esr": list(esr), "rows_per_chip": list(rows_per_chip), "windows": windows,
-            "chips": chips, "errors": errors, "accuracy": round(acc, 6), "bar": CHECK_BAR,
-            "passed": bool(acc >= CHECK_BAR)}
+    out = {"snr_db": snr_db, "esr": list(esr), "rows_per_chip": list(rows_per_chip), "windows": windows,
+           "chips": chips, "errors": errors, "accuracy": round(acc, 6), "bar": CHECK_BAR,
+           "passed": bool(acc >= CHECK_BAR)}
+    if n_null:
+        out["null_windows_excluded"] = n_null
+    return out
 
 
 # -- export ------------------------------------------------------------------
@@ -506,6 +519,9 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("out")
     e.add_argument("--validated", default=None, help="JSON {\"esr\": [lo, hi], \"rows_per_chip\": [lo, hi]}")
     e.add_argument("--reproduce", default=None, help="the command recorded in the card")
+    e.add_argument("--chip-waiver", default=None,
+                   help="why the model ships although its chip check is below the bar (recorded in the card; "
+                        "trainer.reproduce then reports the shortfall instead of failing)")
     a = p.parse_args(argv)
     if a.cmd == "train":
         log = _logger(a.log)
@@ -550,7 +566,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     res = load_checkpoint(a.checkpoint)
     card = export(res, a.out, a.reproduce or f"python -m trainer.general export {a.checkpoint} {a.out}",
-                  json.loads(a.validated) if a.validated else None)
+                  json.loads(a.validated) if a.validated else None,
+                  {"chip_check_waiver": a.chip_waiver} if a.chip_waiver else None)
     print(f"wrote {a.out} (best val mse {card['val_loss']:.5f})")
     return 0
 

@@ -51,8 +51,12 @@ def main(argv: list[str] | None = None) -> int:
             if not a.dry_run:
                 subprocess.run(step, cwd=REPO, check=True)
         if not a.dry_run:
-            check = json.loads(card.read_text()).get("chip_check") or {}
-            if not check.get("passed"):
+            written = json.loads(card.read_text())
+            check = written.get("chip_check") or {}
+            if not check.get("passed") and written.get("chip_check_waiver"):
+                print(f"[{card.name}] chip check below the bar ({check.get('errors')}/{check.get('chips')} errors), "
+                      f"shipped as the card says: {written['chip_check_waiver']}", file=sys.stderr)
+            elif not check.get("passed"):
                 print(f"[{card.name}] chip check not passed: {check.get('errors')}/{check.get('chips')} errors",
                       file=sys.stderr)
                 failed.append(card.name)

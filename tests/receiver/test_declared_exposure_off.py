@@ -21,9 +21,12 @@ def test_default_path_with_the_declared_exposure_20_percent_off(true_us, factor,
     cfg = SimConfig(link=LinkParams(exposure_us=true_us), declared_exposure_us=round(true_us * factor, 1),
                     framing=Framing(data_bits=18), snr_db=20.0, source_rows=(0.05, 0.95),
                     seed=int(true_us * factor)).keep_columns(32)
-    settings, _ = load_settings({}, None, env={})
+    # a replay's defaults (a live camera's calibration runs on a worker thread: its first frames decode with
+    # the declared exposure until the first measurement is published, test_background_calibration_...)
+    settings, _ = load_settings({"replay": "capture"}, None, env={})
     assert settings.equalizer == "auto" and settings.calibrate_every == 30
     dec = default_decoder_factory(cfg.scene(), settings)
+    assert not dec.calibrate_in_background
     truth, got = [], []
     for frame, tr in simulate_frames(cfg, 40):
         res = dec.decode(frame)

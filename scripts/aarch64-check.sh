@@ -9,7 +9,9 @@
 # $AARCH64_ROOT (default /tmp/occ-arm64) and reused.  Raspberry Pi OS's python3-picamera2 is not
 # in Debian's archive: the check installs what it brings that matters here, apt's python3-numpy,
 # and the receiver's tests use the picamera2 stand-in as on any machine without a Pi camera.
-# TESTS=... runs those test files instead of all of tests/receiver (a shorter check).
+# TESTS=... runs those test files instead of all of tests/receiver (a shorter check); COMPARE=0
+# leaves out the onnxruntime comparison (about 30 min under emulation).  The check fails when a
+# receiver test fails.
 # Log: $AARCH64_ROOT/<suite>.check.log; summary in docs/pi.md.
 set -eu
 SRC=$(cd "$(dirname "$0")/.." && pwd)
@@ -26,7 +28,7 @@ if [ ! -e /proc/sys/fs/binfmt_misc/qemu-aarch64 ]; then
 fi
 [ -e /proc/sys/fs/binfmt_misc/qemu-aarch64 ] || { echo "aarch64-check: the kernel's aarch64 binfmt handler cannot be enabled here" >&2; exit 2; }
 
-"$PY" -m receiver.tools.onnx_outputs save "$ROOTS/onnx-host.npz"
+[ "${COMPARE:-1}" != 1 ] || "$PY" -m receiver.tools.onnx_outputs save "$ROOTS/onnx-host.npz"
 
 for suite in $SUITES; do
   root=$ROOTS/$suite
@@ -48,7 +50,7 @@ for suite in $SUITES; do
   mountpoint -q "$root/dev" || mount --rbind /dev "$root/dev"
   rm -rf "$root/tmp/occ-rx" && mkdir -p "$root/tmp/occ-rx"
   (cd "$SRC" && git ls-files -co --exclude-standard | tar -cf - -T -) | tar -xf - -C "$root/tmp/occ-rx"
-  cp "$ROOTS/onnx-host.npz" "$root/tmp/onnx-host.npz"
+  [ "${COMPARE:-1}" != 1 ] || cp "$ROOTS/onnx-host.npz" "$root/tmp/onnx-host.npz"
   # what runs inside: the README's "Install on a Raspberry Pi" commands (apt's picamera2 replaced
   # by the numpy it depends on), then the receiver's tests, make demo, and the model outputs
   cat > "$root/tmp/check-inside.sh" <<'INSIDE'
@@ -60,6 +62,7 @@ apt-get update -q >/dev/null
 apt-get install -y -q python3-numpy python3-venv git make >/dev/null
 echo "== apt: $(dpkg-query -W -f='python3 ${Version}' python3), $(dpkg-query -W -f='python3-numpy ${Version}' python3-numpy) ($(( $(date +%s) - t )) s)"
 t=$(date +%s)
+rm -rf /opt/occ-rx  # a fresh install each time, as on a new Pi
 sh /tmp/occ-rx/scripts/install-pi.sh /opt/occ-rx
 echo "== install ($(( $(date +%s) - t )) s)"
 /opt/occ-rx/bin/pip list 2>/dev/null | grep -iE '^(numpy|opencv|onnxruntime|pyserial|torch) ' || true
@@ -67,22 +70,39 @@ echo "== entry points"
 ls /opt/occ-rx/bin | grep '^occ-' | tr '\n' ' '; echo
 /opt/occ-rx/bin/occ-train --help >/dev/null 2>/tmp/train.err && echo "occ-train runs (unexpected)" || echo "occ-train says: $(cat /tmp/train.err)"
 t=$(date +%s)
-/opt/occ-rx/bin/pip install -q pytest hypothesis
 cd /tmp/occ-rx
-echo "== receiver tests"
-/opt/occ-rx/bin/python -m pytest -q -p no:cacheprovider ${TESTS:-tests/receiver} ${TEST_ARGS:-} 2>&1 | tail -15
-echo "== tests ($(( $(date +%s) - t )) s)"
+# the receiver's test extra (pyproject.toml's [project.optional-dependencies] test: pytest,
+# hypothesis, mypy, paho-mqtt, onnx; no torch), numpy held at the system's as install-pi.sh holds it
+/opt/occ-rx/bin/python - > /tmp/test-extra.txt <<'PY'
+import tomllib
+print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["optional-dependencies"]["test"]))
+PY
+echo "numpy==$(python3 -c 'import numpy; print(numpy.__version__)')" > /tmp/numpy-system.txt
+echo "== test extra: $(tr '\n' ' ' < /tmp/test-extra.txt)"
+/opt/occ-rx/bin/pip install -q --constraint /tmp/numpy-system.txt -r /tmp/test-extra.txt
+/opt/occ-rx/bin/pip list 2>/dev/null | grep -iE '^(numpy|onnx|pytest|hypothesis|mypy|paho-mqtt) ' | tr -s ' ' | tr '\n' ';'; echo
+echo "== receiver tests: python -m pytest -q -p no:cacheprovider -rfE --durations=20 ${TESTS:-tests/receiver} ${TEST_ARGS:-}"
+tests=0
+/opt/occ-rx/bin/python -m pytest -q -p no:cacheprovider -rfE --durations=20 ${TESTS:-tests/receiver} ${TEST_ARGS:-} \
+  > /tmp/pytest.log 2>&1 || tests=$?
+tail -45 /tmp/pytest.log
+echo "== tests exit $tests ($(( $(date +%s) - t )) s; the whole output: /tmp/pytest.log in the root file system)"
 t=$(date +%s)
 echo "== make demo"
 touch /opt/occ-rx/.installed
 make demo VENV=/opt/occ-rx 2>&1 | tail -4
 echo "== demo ($(( $(date +%s) - t )) s)"
-/opt/occ-rx/bin/python -m receiver.tools.onnx_outputs save /tmp/onnx-aarch64.npz
-/opt/occ-rx/bin/python -m receiver.tools.onnx_outputs compare /tmp/onnx-host.npz /tmp/onnx-aarch64.npz
+if [ "${COMPARE:-1}" = 1 ]; then
+  t=$(date +%s)
+  /opt/occ-rx/bin/python -m receiver.tools.onnx_outputs save /tmp/onnx-aarch64.npz
+  /opt/occ-rx/bin/python -m receiver.tools.onnx_outputs compare /tmp/onnx-host.npz /tmp/onnx-aarch64.npz
+  echo "== onnx outputs compared ($(( $(date +%s) - t )) s)"
+fi
+exit $tests
 INSIDE
   echo "== $suite: root file system $(( t1 - t0 )) s" | tee "$log"
   status=0
-  chroot "$root" /usr/bin/env -i PATH=/usr/sbin:/usr/bin:/sbin:/bin HOME=/root TEST_ARGS="${TEST_ARGS:-}" TESTS="${TESTS:-}" \
+  chroot "$root" /usr/bin/env -i PATH=/usr/sbin:/usr/bin:/sbin:/bin HOME=/root TEST_ARGS="${TEST_ARGS:-}" TESTS="${TESTS:-}" COMPARE="${COMPARE:-1}" \
     PIP_CERT=/etc/ssl/certs/host-ca-certificates.crt \
     sh /tmp/check-inside.sh >> "$log" 2>&1 || status=$?
   umount -R "$root/dev" 2>/dev/null || true

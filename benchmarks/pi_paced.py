@@ -66,7 +66,7 @@ def main(argv=None) -> int:
           f"{dec[1]:.2f} ms mean, {dec[2]:.1f} ms longest; {lines} packet lines; exit {code}")
     lost = [k for i in standin.instances for k in i.lost_frames]
     if first:
-        print(f"after the first 60 frames (start-up: the model loads while the sensor already streams): "
+        print(f"after the first 60 frames (start-up; the daemon warms the decoder before the camera starts): "
               f"{first.get('frames_dropped', 0)} dropped by the daemon; frames lost at the sensor: {lost[:20]}"
               f"{' ...' if len(lost) > 20 else ''}; in frames 60..{a.frames}: "
               f"{n['frames_dropped'] - first.get('frames_dropped', 0)} dropped, {sum(k >= 60 for k in lost)} lost")

@@ -11,12 +11,14 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
+
 from receiver.decoder import DecodeConfig, PacketDecoder
 from receiver.equalizers import Equalizer, make_equalizer, model_topology, models
 from receiver.equalizers.calibration import ExposureCalibrator
 from receiver.phy.link import LinkParams
 from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
-from receiver.types import Frame, Packet, SceneInfo
+from receiver.types import Frame, Packet, RoiSignal, SceneInfo
 
 log = logging.getLogger("occ-rx.pipeline")
 
@@ -124,6 +126,29 @@ class FrameDecoder:
             self._equalizers[(name, path)] = make_equalizer(name, model=model, **self.equalizer_options)
             log.info("equalizer %s with model %s", name, path.name)
         return self._equalizers[(name, path)], path
+
+    def warm_up(self) -> list[str]:
+        """Build every equalizer this decoder may use for its scene's link (``auto``: each one its
+        validation table can choose there) and run each model-based one once on a dummy ROI of the
+        scene's height, so that neither the onnxruntime session nor its first inference falls on a
+        frame.  Outputs do not change: those equalizers keep no state between ROIs (only a window
+        layout cache keyed by the ROI's height); the preprocessor, auto's SNR and the calibration
+        are not touched, nor is an equalizer instance given to the constructor.  Returns the
+        equalizers built."""
+        link = self.scene.link
+        self._decoder_for(link)
+        if self.equalizer is not None:
+            return [self.equalizer_name]
+        table = self._auto.table if self._auto is not None else None
+        names = table.possible(link) if self.equalizer_name == "auto" and table is not None else [self.equalizer_name]
+        names = [n for n in names if n != "auto"]
+        dummy = np.random.default_rng(0).random((self.scene.height, self.preprocessor.config.columns),
+                                                dtype=np.float32)
+        for name in names:
+            equalizer, _ = self.equalizer_for(link, name)
+            if model_topology(name) is not None:
+                equalizer.equalize(RoiSignal(dummy, row0=0, link=link))
+        return names
 
     def _decoder_for(self, link: LinkParams) -> PacketDecoder:
         dec = self._decoders.get(link)

@@ -145,6 +145,12 @@ class ValidationTable:
             return False, f"{why}, needs {need + margin:g} dB, SNR is {snr_db:.1f} dB"
         return True, why
 
+    def possible(self, link: LinkParams) -> list[str]:
+        """Every equalizer :meth:`choose` can return for ``link`` at some SNR: those validated around the
+        link's ESR and rows per chip, and the fallback (the daemon builds them all before it streams)."""
+        held = [m for m in self.methods if self.needed_snr(m, link.esr, link.rows_per_chip)[0] is not None]
+        return held + ([FALLBACK] if FALLBACK not in held else [])
+
     def choose(self, link: LinkParams, snr_db: float | None, current: str | None = None,
                candidates: tuple[str, ...] | None = None) -> Choice:
         scene = f"ESR {link.esr:.2f}, {link.rows_per_chip:.2f} rows per chip, SNR " + (

@@ -16,7 +16,9 @@ restarts), 2 bad settings or input (systemd does not).
 Signals: SIGTERM/SIGINT finish the frame in hand, flush the serial queue for at most
 ``flush-timeout`` seconds and return 0; SIGHUP re-reads the config file and restarts the
 source and decoder with the new settings (a bad new config is reported and ignored; a replay
-goes on from the first frame not yet decoded).  systemd: READY=1 once the camera streams,
+goes on from the first frame not yet decoded).  Start-up: the decoder is built and warmed up (its
+models loaded and run once) on the scene the camera expects before the camera starts, so that the
+first frames are decoded in time.  systemd: READY=1 once the camera streams,
 WATCHDOG=1 from the main loop, STATUS= with the live counters.
 """
 
@@ -27,6 +29,7 @@ import queue
 import signal
 import threading
 import time
+from dataclasses import fields
 from pathlib import Path
 from types import FrameType
 from typing import Any, Callable, TextIO
@@ -54,6 +57,21 @@ __all__ = ["Daemon", "EXIT_OK", "EXIT_FAILURE", "EXIT_CONFIG", "adjust_scene", "
            "default_decoder_factory", "live_scene", "recording_directory"]
 
 SignalHandler = Callable[[int, "FrameType | None"], Any] | int | None
+
+
+def _scene_change(old: SceneInfo | None, new: SceneInfo) -> str:
+    """What differs between two scenes, for the log (``exposure_us 444.0 -> 400.0``)."""
+    if old is None:
+        return "none expected"
+    parts = []
+    for k in fields(new):
+        a, b = getattr(old, k.name), getattr(new, k.name)
+        if k.name == "link" and a != b:
+            parts += [f"{f.name} {getattr(a, f.name)} -> {getattr(b, f.name)}" for f in fields(b)
+                      if getattr(a, f.name) != getattr(b, f.name)]
+        elif a != b:
+            parts.append(f"{k.name} {a} -> {b}")
+    return ", ".join(parts)
 
 
 class Daemon:
@@ -241,20 +259,25 @@ class Daemon:
         if self._resume is not None and s.replay and self._resume[0] == s.replay:
             camera.skip_to(self._resume[1])
         self._resume = None
+        # the decoder first, models loaded and run once: a live camera streams from start(), and
+        # frames it delivers while a model still loads are lost (7 of 3,000 paced: docs/pi.md)
+        expected = camera.expected_scene()
+        decoder = self._build_decoder(expected) if expected is not None else None
         started = self._start_camera(camera)
         if not started:
             if started is False:
                 camera.stop()
             return None if self._reload.is_set() else EXIT_OK
         scene = camera.scene
-        try:
-            decoder = self.decoder_factory(scene, s)
-        except ConfigError:
-            camera.stop()
-            raise
-        except Exception as e:  # a bad --model, --equalizer or link: a settings problem
-            camera.stop()
-            raise ConfigError(f"cannot build the decoder: {type(e).__name__}: {e}") from e
+        if decoder is None or scene != expected:
+            if decoder is not None:
+                log.info("camera %s: the frames' scene is not the expected one (%s); building the decoder again",
+                         camera.name, _scene_change(expected, scene))
+            try:
+                decoder = self._build_decoder(scene)
+            except ConfigError:
+                camera.stop()
+                raise
         recorder = Recorder(rec_dir, s.record_columns, s.record_format, self.stats, self.warnings) \
             if rec_dir else None
         frames: queue.Queue[QueueItem] = queue.Queue(maxsize=s.frame_queue)
@@ -319,6 +342,22 @@ class Daemon:
         if exit_code in (None, _RESTART) and s.replay and next_index is not None:
             self._resume = (s.replay, next_index)  # the next session goes on there: no packet twice
         return exit_code
+
+    def _build_decoder(self, scene: SceneInfo) -> Decoder:
+        """The decoder for ``scene``, warmed up (its equalizers built and run once) if it can be."""
+        t0 = time.perf_counter()
+        try:
+            decoder = self.decoder_factory(scene, self.settings)
+            warm_up = getattr(decoder, "warm_up", None)
+            warmed = warm_up() if callable(warm_up) else None
+        except ConfigError:
+            raise
+        except Exception as e:  # a bad --model, --equalizer or link: a settings problem
+            raise ConfigError(f"cannot build the decoder: {type(e).__name__}: {e}") from e
+        if warmed is not None:
+            log.info("decoder ready in %.0f ms (equalizers built and run once: %s)",
+                     (time.perf_counter() - t0) * 1e3, ", ".join(warmed) or "none")
+        return decoder
 
     def _unstick(self, capture: CaptureThread) -> int:
         """The camera's read() hangs: stop the camera from here; restart, or exit 1 if its thread stays stuck."""

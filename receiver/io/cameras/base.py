@@ -77,6 +77,13 @@ class Camera(abc.ABC):
     def scene(self) -> SceneInfo:
         """What the receiver must know about the frames (size, link timing, gamma, ...)."""
 
+    def expected_scene(self) -> SceneInfo | None:
+        """The scene the frames will have, as far as it is known before :meth:`start`; None where
+        only start() can tell.  The daemon builds and warms the decoder on it before it starts the
+        camera, so that the first frames a live camera delivers are decoded in time; ``scene`` after
+        start() is what counts (the daemon rebuilds the decoder if it differs)."""
+        return None
+
     @abc.abstractmethod
     def start(self) -> None:
         """Open the device and start streaming; raises CameraError or CameraUnavailable."""

@@ -179,6 +179,13 @@ class Picamera2Camera(Camera):
     def scene(self) -> SceneInfo:
         return self._scene
 
+    def expected_scene(self) -> SceneInfo | None:
+        """The stream's scene as start() will set it; None for the raw stream without ``raw_format``
+        (the sensor mode's format is known once the camera is open)."""
+        if self.stream == "raw" and self.raw_format is None:
+            return None
+        return self._stream_scene(None)
+
     def build_controls(self, available: dict) -> dict:
         """The controls for a fixed exposure (and a clean ISP), given the camera's ``camera_controls``."""
         link = self.requested.link

@@ -49,6 +49,15 @@ class ReplayCamera(Camera):
             raise RuntimeError("ReplayCamera.scene is known after start()")
         return self._scene
 
+    def expected_scene(self) -> SceneInfo | None:
+        """The capture's declared scene with the overrides, as start() will set it (None for a capture
+        that cannot be opened: start() reports that)."""
+        try:
+            declared = open_capture(self.directory).scene
+        except CaptureError:
+            return None
+        return self.adjust(declared) if self.adjust else declared
+
     def start(self) -> None:
         try:
             self._capture = open_capture(self.directory)

@@ -89,6 +89,14 @@ class V4l2Camera(Camera):
     def scene(self) -> SceneInfo:
         return self._scene
 
+    def expected_scene(self) -> SceneInfo | None:
+        """The requested scene with the exposure in the driver's 100 us units (start() reads back what
+        the driver really applied)."""
+        units = round(self.requested.link.exposure_us / EXPOSURE_UNIT_US)
+        if units <= 0:
+            return self.requested
+        return replace(self.requested, link=self.requested.link.with_exposure(units * EXPOSURE_UNIT_US))
+
     def _set(self, prop: int, name: str, value: float, tolerance: float = 0.5, show=None) -> float:
         cap = self._cap
         assert cap is not None

@@ -23,6 +23,8 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=3000)
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--stream", choices=("main", "raw"), default="main")
+    p.add_argument("--frame-queue", type=int, default=None, help="the daemon's --frame-queue (default: its default)")
+    p.add_argument("--calibrate-every", type=int, default=None, help="the daemon's --calibrate-every (default: its default)")
     a = p.parse_args(argv)
 
     from receiver.io.cameras import picamera2_standin as standin
@@ -36,7 +38,8 @@ def main(argv=None) -> int:
     sys.modules["picamera2"] = standin
     standin.pace_fps = a.fps
     standin.max_frames = None
-    settings = resolve({"camera": "picamera2", "stats_interval": 0.0, "picamera2_stream": a.stream})
+    chosen = {k: v for k, v in (("frame_queue", a.frame_queue), ("calibrate_every", a.calibrate_every)) if v is not None}
+    settings = resolve({"camera": "picamera2", "stats_interval": 0.0, "picamera2_stream": a.stream, **chosen})
     out = io.StringIO()
     d = Daemon(settings, stdout=out)
     t0 = time.monotonic()
@@ -60,7 +63,8 @@ def main(argv=None) -> int:
     produced = sum(i.frame for i in standin.instances)
     dec = c["stages"].get("decode", (0, 0.0, 0.0))
     lines = out.getvalue().count("\n")
-    print(f"{a.stream} stream, paced at {a.fps:g} fps for {dt:.1f} s: the sensor produced {produced} frames; "
+    print(f"{a.stream} stream, frame queue {settings.frame_queue}, calibrate-every {settings.calibrate_every}, "
+          f"paced at {a.fps:g} fps for {dt:.1f} s: the sensor produced {produced} frames; "
           f"{n['frames_decoded']} decoded, {n['frames_dropped']} dropped by the daemon (frame queue full), "
           f"{sensor} lost at the sensor (no free buffer), {n['camera_restarts']} camera restarts; decode "
           f"{dec[1]:.2f} ms mean, {dec[2]:.1f} ms longest; {lines} packet lines; exit {code}")

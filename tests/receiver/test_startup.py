@@ -165,3 +165,20 @@ def test_a_replay_and_picamera2_expect_what_start_sets(tmp_path, standin):
         assert expected == cam.scene, kw
         cam.stop()
     assert Picamera2Camera(scene, module=standin, stream="raw").expected_scene() is None
+
+
+def test_the_standin_sensor_streams_from_start(standin, monkeypatch):
+    """The picamera2 stand-in's clock runs from start(), as libcamera's does: a reader that begins
+    0.5 s late at 30 fps with 6 buffers finds frames lost (what the daemon's warm-up avoids)."""
+    from receiver.io.cameras.picamera2_backend import Picamera2Camera
+    from receiver.service.config import resolve as res
+    from receiver.service.stages import live_scene
+
+    monkeypatch.setattr(standin, "pace_fps", 30.0)
+    cam = Picamera2Camera(replace(live_scene(res({})), channel="green"), module=standin, settle_frames=0)
+    cam.start()
+    threading.Event().wait(0.5)
+    cam.read()
+    cam.stop()
+    sensor = standin.instances[-1]
+    assert sensor.sensor_dropped >= 1 and sensor.lost_frames[0] == 0  # 15 frames due, 5 waiting buffers

@@ -286,7 +286,13 @@ class Picamera2:
         self._apply(controls)
 
     def start(self) -> None:
+        """Stream from now on, as libcamera does: the sensor's clock (``pace_fps``) starts here, so a
+        reader that begins late finds frames lost.  The fed pool is rendered first (the ISP's work,
+        free on a Pi), so rendering it costs the reader nothing."""
+        if feed is not None:
+            self._buffers(0)
         self.started = True
+        self._t0 = time.monotonic() if pace_fps else None
 
     def capture_request(self, wait=None, flush=None):
         """``wait=False`` gives a job for :meth:`wait`, as picamera2 does; otherwise the request."""
@@ -304,7 +310,7 @@ class Picamera2:
             time.sleep(min(timeout or 0.0, 0.05))
             raise TimeoutError("no request completed (the stand-in's max_frames)")
         if pace_fps:
-            # frame k completes at t0 + k / fps; a reader that falls behind finds it waiting, and libcamera
+            # frame k completes at t0 (start()) + k / fps; a reader that falls behind finds it waiting, and libcamera
             # drops what it has no buffer for: frames that were due while the reader lagged are lost
             now = time.monotonic()
             if self._t0 is None:

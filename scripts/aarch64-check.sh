@@ -11,7 +11,8 @@
 # and the receiver's tests use the picamera2 stand-in as on any machine without a Pi camera.
 # TESTS=... runs those test files instead of all of tests/receiver (a shorter check); COMPARE=0
 # leaves out the onnxruntime comparison (about 30 min under emulation).  The check fails when a
-# receiver test fails.
+# receiver test fails.  The tests run with OCC_RX_TEST_SLOWDOWN=10: their limits on waiting for a
+# subprocess stretch tenfold (tests/receiver/tools_support.py), as Python under qemu-user is slow.
 # Log: $AARCH64_ROOT/<suite>.check.log; summary in docs/pi.md.
 set -eu
 SRC=$(cd "$(dirname "$0")/.." && pwd)
@@ -102,7 +103,7 @@ exit $tests
 INSIDE
   echo "== $suite: root file system $(( t1 - t0 )) s" | tee "$log"
   status=0
-  chroot "$root" /usr/bin/env -i PATH=/usr/sbin:/usr/bin:/sbin:/bin HOME=/root TEST_ARGS="${TEST_ARGS:-}" TESTS="${TESTS:-}" COMPARE="${COMPARE:-1}" \
+  chroot "$root" /usr/bin/env -i PATH=/usr/sbin:/usr/bin:/sbin:/bin HOME=/root TEST_ARGS="${TEST_ARGS:-}" TESTS="${TESTS:-}" COMPARE="${COMPARE:-1}" OCC_RX_TEST_SLOWDOWN=10 \
     PIP_CERT=/etc/ssl/certs/host-ca-certificates.crt \
     sh /tmp/check-inside.sh >> "$log" 2>&1 || status=$?
   umount -R "$root/dev" 2>/dev/null || true

@@ -10,6 +10,7 @@ import pytest
 
 from receiver.tools.macs import count_macs, layer_macs
 from receiver.equalizers.models import available_models
+from tools_support import time_limit
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -104,7 +105,7 @@ def test_occ_rx_bench_runs_without_torch(tmp_path):
         f" '--threads', '1', '--json', {str(out)!r}])\n"
         "assert 'torch' not in sys.modules and 'trainer' not in sys.modules, 'bench imported torch/trainer'\n"
         "sys.exit(rc)\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=time_limit(300))
     assert r.returncode == 0, r.stderr
     assert "x paper" in r.stdout and "paper" in r.stdout
     d = json.loads(out.read_text())

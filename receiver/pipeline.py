@@ -15,7 +15,8 @@ import numpy as np
 
 from receiver.decoder import DecodeConfig, PacketDecoder
 from receiver.equalizers import Equalizer, make_equalizer, model_topology, models
-from receiver.equalizers.calibration import ExposureCalibrator
+from receiver.equalizers.calibration import BackgroundCalibration, ExposureCalibrator
+from receiver.phy.exposure import manchester_null, off_null_exposures
 from receiver.phy.link import LinkParams
 from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
 from receiver.types import Frame, Packet, RoiSignal, SceneInfo
@@ -52,6 +53,9 @@ class FrameDecoder:
         models_dir: where to look for shipped models (default: the package's ``models/``).
         calibrate_every: measure the true exposure and chip period from every N-th frame
             (0: off) and decode with the tracked estimate once it is confident.
+        calibrate_in_background: measure on a worker thread (``BackgroundCalibration``), so that a
+            live camera's frames never wait for a measurement; replay leaves it off (its output
+            then does not depend on timing).
     """
 
     MAX_CACHED = 8  # equalizers / decoders kept for different link timings
@@ -69,6 +73,7 @@ class FrameDecoder:
         equalizer_options: dict | None = None,
         calibrate_every: int = 0,
         validation=None,
+        calibrate_in_background: bool = False,
     ):
         self.scene = scene
         #: the equalizer instance given, if one was (else None: built by name, per model and link)
@@ -87,7 +92,8 @@ class FrameDecoder:
         self._warned: set[str] = set()
         self.model_warning: str | None = None
         self.calibrate_every = max(0, int(calibrate_every))
-        self._calibrator: ExposureCalibrator | None = None
+        self._calibrator: ExposureCalibrator | BackgroundCalibration | None = None
+        self.calibrate_in_background = bool(calibrate_in_background)
         # auto's choice (or, for a named equalizer, the check that it runs where it was validated)
         self._auto = _AutoState(self, validation, models_dir) if self.equalizer is None else None
         if self.equalizer_name != "auto":
@@ -115,6 +121,13 @@ class FrameDecoder:
             if len(self._chosen) >= self.MAX_CACHED:
                 self._chosen.clear()
             self._chosen[(link, topology)] = path
+            null = manchester_null(link.esr)
+            if null is not None and self.equalizer_name != "auto":
+                lo, hi = off_null_exposures(link.exposure_us, link.symbol_us)
+                note = (f"exposure {link.exposure_us:g} us is {null} whole Manchester bits (ESR {link.esr:.2f}): "
+                        f"rows see only differences of bits {null} apart, where the networks are weakest "
+                        f"(docs/training.md); {lo:.0f} or {hi:.0f} us avoids it, or use --equalizer mlse or auto")
+                warning = f"{warning}; {note}" if warning else note
             if warning and warning not in self._warned and self.equalizer_name != "auto":
                 self._warned.add(warning)
                 self.model_warning = warning
@@ -167,7 +180,10 @@ class FrameDecoder:
         """Update the self-calibration (every N-th frame) and the link to decode with."""
         cal = self._calibrator
         if cal is None or abs(cal.declared.exposure_us - link.exposure_us) > 0.01 * link.exposure_us:
-            cal = self._calibrator = ExposureCalibrator(link, every=self.calibrate_every, warmup=self.CAL_WARMUP)
+            cal = ExposureCalibrator(link, every=self.calibrate_every, warmup=self.CAL_WARMUP)
+            if self.calibrate_in_background:
+                cal = BackgroundCalibration(cal)
+            self._calibrator = cal
         est = cal.update(roi)
         for w in est.warnings:
             log.debug("%s", w)

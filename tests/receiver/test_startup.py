@@ -182,3 +182,14 @@ def test_the_standin_sensor_streams_from_start(standin, monkeypatch):
     cam.stop()
     sensor = standin.instances[-1]
     assert sensor.sensor_dropped >= 1 and sensor.lost_frames[0] == 0  # 15 frames due, 5 waiting buffers
+
+
+def test_a_live_camera_calibrates_off_the_frame_path(tmp_path):
+    """Live: the self-calibration measures on a worker thread (its first exposure scan would hold up
+    the first frame for about 10 frame periods); replay: in line, so its output does not depend on timing."""
+    from receiver.service.stages import default_decoder_factory, live_scene
+
+    live = resolve({"camera": "picamera2"})
+    assert default_decoder_factory(live_scene(live), live).calibrate_in_background
+    replay = resolve({"replay": str(make_capture(tmp_path / "cap", n_frames=1))})
+    assert not default_decoder_factory(open_capture(replay.replay).scene, replay).calibrate_in_background

@@ -107,7 +107,5 @@ def default_decoder_factory(scene: SceneInfo, s: Settings) -> Decoder:
     check_model_fits(equalizer, s.model)
     decode = DecodeConfig(sync_threshold=s.sync_threshold, min_bit_margin=s.min_bit_margin,
                           max_violations=s.max_violations)
-    # a live camera's frames never wait for a self-calibration measurement (the first one scans the
-    # exposure: 10 frame periods here, frames dropped at start-up); a replay's output must not depend on timing
     return FrameDecoder(scene, equalizer=equalizer, model=s.model, threads=s.threads, decode_config=decode,
-                        calibrate_every=s.calibrate_every, calibrate_in_background=not s.replay)
+                        calibrate_every=s.calibrate_every)

@@ -66,8 +66,8 @@ def test_the_model_is_loaded_and_run_once_before_the_camera_starts(standin, even
     s = resolve({"camera": "picamera2", "stats_interval": 0.0, "stdout": False})
     d = Daemon(s, sinks=[])
 
-    def stopper():  # 10 frames through the real backend and decoder, then stop
-        while not standin.instances or standin.instances[-1].frame < 10:
+    def stopper():  # 5 frames through the real backend and decoder, then stop
+        while d.stats["frames_decoded"] < 5:
             threading.Event().wait(0.02)
         d.request_stop()
 
@@ -77,7 +77,7 @@ def test_the_model_is_loaded_and_run_once_before_the_camera_starts(standin, even
     k = events.index("camera start")
     assert events[:k].count("session") >= 1 and events[:k].index("session") < events[:k].index("inference"), events
     assert "session" not in events[k:], events  # nothing loads while the camera streams
-    assert events.count("camera start") == 1 and d.stats["frames_decoded"] > 0
+    assert events.count("camera start") == 1 and d.stats["frames_decoded"] >= 5
 
 
 def test_a_scene_that_differs_after_start_rebuilds_the_decoder(tmp_path):
@@ -184,12 +184,40 @@ def test_the_standin_sensor_streams_from_start(standin, monkeypatch):
     assert sensor.sensor_dropped >= 1 and sensor.lost_frames[0] == 0  # 15 frames due, 5 waiting buffers
 
 
-def test_a_live_camera_calibrates_off_the_frame_path(tmp_path):
-    """Live: the self-calibration measures on a worker thread (its first exposure scan would hold up
-    the first frame for about 10 frame periods); replay: in line, so its output does not depend on timing."""
-    from receiver.service.stages import default_decoder_factory, live_scene
+def test_a_live_camera_calibrates_off_the_frame_path(tmp_path, standin):
+    """The daemon on a live camera: the self-calibration measures on a worker thread (its first
+    exposure scan would hold up the first frame for about 10 frame periods); on a replay in line, so
+    that the output does not depend on timing."""
+    from receiver.equalizers.calibration import BackgroundCalibration, ExposureCalibrator
+    from receiver.service.stages import default_decoder_factory
 
-    live = resolve({"camera": "picamera2"})
-    assert default_decoder_factory(live_scene(live), live).calibrate_in_background
-    replay = resolve({"replay": str(make_capture(tmp_path / "cap", n_frames=1))})
-    assert not default_decoder_factory(open_capture(replay.replay).scene, replay).calibrate_in_background
+    def run(settings, frames=None):
+        built = []
+
+        def factory(scene, st):
+            built.append(default_decoder_factory(scene, st))
+            return built[-1]
+
+        d = Daemon(settings, decoder_factory=factory, sinks=[])
+        if frames:
+            standin.feed = lambda cam, name, k: standin.rgb_buffer(frames[k % len(frames)].image,
+                                                                   cam.camera_config[name]["format"])
+            standin.distinct_frames = len(frames)
+
+            def stopper():  # 3 frames with the source decoded, then stop
+                while d.stats["frames_decoded"] < 3:
+                    threading.Event().wait(0.02)
+                d.request_stop()
+
+            threading.Thread(target=stopper, daemon=True).start()
+        assert d.run() == 0
+        return built[-1]
+
+    cap = make_capture(tmp_path / "cap", n_frames=4)
+    frames = list(open_capture(cap))
+    rgb = [replace(f, image=np.repeat(f.image[..., None], 3, axis=2)) if f.image.ndim == 2 else f for f in frames]
+    h, w = rgb[0].image.shape[:2]
+    live = run(resolve({"camera": "picamera2", "width": w, "height": h, "stats_interval": 0.0, "stdout": False}), rgb)
+    assert live.calibrate_in_background and isinstance(live._calibrator, BackgroundCalibration)
+    replay = run(resolve({"replay": str(cap), "stats_interval": 0.0, "stdout": False}))
+    assert not replay.calibrate_in_background and isinstance(replay._calibrator, ExposureCalibrator)

@@ -11,7 +11,7 @@
 # and the receiver's tests use the picamera2 stand-in as on any machine without a Pi camera.
 # TESTS=... runs those test files instead of all of tests/receiver (a shorter check); COMPARE=0
 # leaves out the onnxruntime comparison (about 30 min under emulation).  The check fails when a
-# receiver test fails.  The tests run with OCC_RX_TEST_SLOWDOWN=10: their limits on waiting for a
+# receiver test or make demo fails.  The tests run with OCC_RX_TEST_SLOWDOWN=10: their limits on waiting for a
 # subprocess stretch tenfold (tests/receiver/tools_support.py), as Python under qemu-user is slow.
 # Log: $AARCH64_ROOT/<suite>.check.log; summary in docs/pi.md.
 set -eu
@@ -66,7 +66,7 @@ t=$(date +%s)
 rm -rf /opt/occ-rx  # a fresh install each time, as on a new Pi
 sh /tmp/occ-rx/scripts/install-pi.sh /opt/occ-rx
 echo "== install ($(( $(date +%s) - t )) s)"
-/opt/occ-rx/bin/pip list 2>/dev/null | grep -iE '^(numpy|opencv|onnxruntime|pyserial|torch) ' || true
+/opt/occ-rx/bin/pip list 2>/dev/null | grep -iE '^(numpy|opencv[a-z-]*|onnxruntime|pyserial|torch) ' || true
 echo "== entry points"
 ls /opt/occ-rx/bin | grep '^occ-' | tr '\n' ' '; echo
 /opt/occ-rx/bin/occ-train --help >/dev/null 2>/tmp/train.err && echo "occ-train runs (unexpected)" || echo "occ-train says: $(cat /tmp/train.err)"
@@ -91,8 +91,11 @@ echo "== tests exit $tests ($(( $(date +%s) - t )) s; the whole output: /tmp/pyt
 t=$(date +%s)
 echo "== make demo"
 touch /opt/occ-rx/.installed
-make demo VENV=/opt/occ-rx 2>&1 | tail -4
-echo "== demo ($(( $(date +%s) - t )) s)"
+demo=0
+make demo VENV=/opt/occ-rx > /tmp/demo.log 2>&1 || demo=$?
+grep -v '"class": "packet"' /tmp/demo.log | tail -6  # its summary (stderr), not the packet lines
+echo "== demo exit $demo ($(( $(date +%s) - t )) s)"
+[ $tests -ne 0 ] || tests=$demo
 if [ "${COMPARE:-1}" = 1 ]; then
   t=$(date +%s)
   /opt/occ-rx/bin/python -m receiver.tools.onnx_outputs save /tmp/onnx-aarch64.npz

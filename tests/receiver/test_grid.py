@@ -9,12 +9,17 @@ from receiver.service.cli import main as occ_rx
 from receiver.tools.grid_report import fec_crossing, threshold, holds
 
 
-def test_validate_writes_cells_table_and_report_and_resumes(tmp_path):
-    out = tmp_path / "grid"
+def _small_grid(out) -> tuple[list[str], list[dict]]:
+    """One point (IMX219, 161 us, 20 dB), none and mlse, 200 bits: the arguments and the cells."""
     args = ["validate", "--out", str(out), "--cameras", "imx219-1080p", "--exposures", "161", "--methods",
             "none", "mlse", "--snr", "20", "--min-bits", "200", "-q"]
     assert occ_rx(args) == 0
-    cells = [json.loads(l) for l in (out / "cells.jsonl").read_text().splitlines()]
+    return args, [json.loads(l) for l in (out / "cells.jsonl").read_text().splitlines()]
+
+
+def test_validate_writes_cells_table_and_report_and_resumes(tmp_path):
+    out = tmp_path / "grid"
+    args, cells = _small_grid(out)
     assert {(c["method"], c["snr_db"]) for c in cells} == {("none", 20.0), ("mlse", 20.0)}
     assert all(c["bits"] >= 200 and c["esr"] > 1.7 and abs(c["rows_per_chip"] - 5.0) < 0.01 for c in cells)
     table = ValidationTable.load(out / "validation.json")  # the format auto reads
@@ -59,10 +64,7 @@ def test_retime_puts_every_methods_cost_on_one_footing(tmp_path):
     # cells measured at different times (another load) must not decide auto's order: --retime times every
     # method on the same frames in turns and writes those medians
     out = tmp_path / "grid"
-    args = ["validate", "--out", str(out), "--cameras", "imx219-1080p", "--exposures", "161", "--methods",
-            "none", "mlse", "--snr", "20", "--min-bits", "200", "-q"]
-    assert occ_rx(args) == 0
-    cells = [json.loads(l) for l in (out / "cells.jsonl").read_text().splitlines()]
+    args, cells = _small_grid(out)
     for c in cells:  # as if none had been timed under a heavy load
         if c["method"] == "none":
             c["ms_per_frame"] = 1e4

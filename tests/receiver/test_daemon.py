@@ -16,6 +16,7 @@ import pytest
 import serial
 
 from daemon_support import NullModem, SlowDecoder, make_capture, read_exactly, tiny_capture
+from tools_support import time_limit
 from receiver.io.cameras.v4l2 import V4l2Camera
 from receiver.service.cli import main
 from receiver.service.config import resolve
@@ -85,14 +86,14 @@ def notify_socket(tmp_path):
     s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     path = str(tmp_path / "notify.sock")
     s.bind(path)
-    s.settimeout(10.0)
+    s.settimeout(time_limit(10.0))
     yield path, s
     s.close()
 
 
 def _messages(sock, until: str, timeout: float = 20.0) -> list[str]:
     got = []
-    end = time.monotonic() + timeout
+    end = time.monotonic() + time_limit(timeout)
     while time.monotonic() < end:
         try:
             m = sock.recv(4096).decode()
@@ -135,7 +136,7 @@ def test_sigterm_finishes_the_frame_flushes_and_exits_0(tmp_path, notify_socket)
         _messages(sock, "READY=1")
         time.sleep(1.2)  # two or three frames in
         p.send_signal(signal.SIGTERM)
-        out, err = p.communicate(timeout=20)
+        out, err = p.communicate(timeout=time_limit(20))
         assert p.returncode == 0, err
         assert "STOPPING=1" in _messages(sock, "STOPPING=1")
         data = read_exactly(consumer, 1 << 16, timeout=1.0)
@@ -168,7 +169,7 @@ def test_sighup_reloads_the_config(tmp_path, notify_socket):
         _messages(sock, "RELOADING=1")
         _messages(sock, "READY=1")
         p.send_signal(signal.SIGTERM)
-        out, err = p.communicate(timeout=20)
+        out, err = p.communicate(timeout=time_limit(20))
     finally:
         if p.poll() is None:
             p.kill()

@@ -354,11 +354,6 @@ class Daemon:
             raise
         except Exception as e:  # a bad --model, --equalizer or link: a settings problem
             raise ConfigError(f"cannot build the decoder: {type(e).__name__}: {e}") from e
-        if not self.settings.replay and hasattr(decoder, "calibrate_in_background"):
-            # a live camera's frames never wait for a self-calibration measurement (the first one scans
-            # the exposure: 10 frame periods here, frames dropped at start-up); replay measures in line,
-            # so that its output does not depend on timing
-            decoder.calibrate_in_background = True
         if warmed is not None:
             log.info("decoder ready in %.0f ms (equalizers built and run once: %s)",
                      (time.perf_counter() - t0) * 1e3, ", ".join(warmed) or "none")

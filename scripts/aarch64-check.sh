@@ -80,8 +80,10 @@ print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["optional-
 PY
 echo "numpy==$(python3 -c 'import numpy; print(numpy.__version__)')" > /tmp/numpy-system.txt
 echo "== test extra: $(tr '\n' ' ' < /tmp/test-extra.txt)"
-/opt/occ-rx/bin/pip install -q --constraint /tmp/numpy-system.txt -r /tmp/test-extra.txt
-/opt/occ-rx/bin/pip list 2>/dev/null | grep -iE '^(numpy|onnx|pytest|hypothesis|mypy|paho-mqtt) ' | tr -s ' ' | tr '\n' ';'; echo
+# and setuptools >= 70, as the Makefile's receiver venv has: test_packaging builds the wheel without
+# build isolation (apt's Python 3.11 venv brings setuptools 66, which cannot build this pyproject.toml)
+/opt/occ-rx/bin/pip install -q --constraint /tmp/numpy-system.txt -r /tmp/test-extra.txt 'setuptools>=70'
+/opt/occ-rx/bin/pip list 2>/dev/null | grep -iE '^(numpy|onnx|pytest|hypothesis|mypy|paho-mqtt|setuptools) ' | tr -s ' ' | tr '\n' ';'; echo
 echo "== receiver tests: python -m pytest -q -p no:cacheprovider -rfE --durations=20 ${TESTS:-tests/receiver} ${TEST_ARGS:-}"
 tests=0
 /opt/occ-rx/bin/python -m pytest -q -p no:cacheprovider -rfE --durations=20 ${TESTS:-tests/receiver} ${TEST_ARGS:-} \

@@ -44,7 +44,8 @@ def test_installed_wheel_finds_its_models_by_importlib_resources(wheel, tmp_path
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), str(wheel)],
                    check=True, capture_output=True)
-    deps = [p for p in sys.path if p.endswith("site-packages")]
+    # the dependencies' folders: a venv's site-packages, and Debian's dist-packages where a Pi's apt numpy is
+    deps = [p for p in sys.path if p.endswith(("site-packages", "dist-packages"))]
     code = ("import sys; sys.path[:0] = [sys.argv[1]]; sys.path += sys.argv[2:]; "
             "from receiver.equalizers.models import default_models_dir, available_models, choose_model; "
             "from receiver.phy.link import LinkParams; "

@@ -109,9 +109,14 @@ def test_a_scene_that_differs_after_start_rebuilds_the_decoder(tmp_path):
                restart_backoff=(0.05, 0.1))
     real_add = d.stats.add
 
-    def add(name, n=1):  # the 3-frame file ends (a camera fault); stop at that first restart
-        real_add(name, n)
+    def add(name, n=1):  # the 3-frame file ends (a camera fault); stop at that first restart, once the
+        real_add(name, n)  # decoding thread has taken the queued frames (it may lag the camera's thread)
         if name == "camera_restarts":
+            import time
+
+            end = time.monotonic() + 20.0
+            while not (len(built) > 1 and built[-1][1].seen) and time.monotonic() < end:
+                time.sleep(0.01)
             d.request_stop()
 
     d.stats.add = add

@@ -121,17 +121,18 @@ class FrameDecoder:
             if len(self._chosen) >= self.MAX_CACHED:
                 self._chosen.clear()
             self._chosen[(link, topology)] = path
-            null = manchester_null(link.esr)
-            if null is not None and self.equalizer_name != "auto":
-                lo, hi = off_null_exposures(link.exposure_us, link.symbol_us)
-                note = (f"exposure {link.exposure_us:g} us is {null} whole Manchester bits (ESR {link.esr:.2f}): "
-                        f"rows see only differences of bits {null} apart, where the networks are weakest "
-                        f"(docs/training.md); {lo:.0f} or {hi:.0f} us avoids it, or use --equalizer mlse or auto")
-                warning = f"{warning}; {note}" if warning else note
-            if warning and warning not in self._warned and self.equalizer_name != "auto":
-                self._warned.add(warning)
-                self.model_warning = warning
-                log.warning("%s", warning)
+            if self.equalizer_name != "auto":  # auto's own log says what it chose and why
+                null = manchester_null(link.esr)
+                if null is not None:
+                    lo, hi = off_null_exposures(link.exposure_us, link.symbol_us)
+                    note = (f"exposure {link.exposure_us:g} us is {null} whole Manchester bits (ESR {link.esr:.2f}): "
+                            f"rows see only differences of bits {null} apart, where the networks are weakest "
+                            f"(docs/training.md); {lo:.0f} or {hi:.0f} us avoids it, or use --equalizer mlse or auto")
+                    warning = f"{warning}; {note}" if warning else note
+                if warning and warning not in self._warned:
+                    self._warned.add(warning)
+                    self.model_warning = warning
+                    log.warning("%s", warning)
         if (name, path) not in self._equalizers:
             if len(self._equalizers) >= self.MAX_CACHED:
                 self._equalizers.clear()

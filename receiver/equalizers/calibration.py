@@ -32,6 +32,7 @@ synchronous with the transmitter.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -332,7 +333,7 @@ class ExposureCalibrator:
             if pixels.ndim != 2:
                 raise ValueError(f"calibration input must be a RoiSignal, (rows,) or (rows, columns); got {pixels.shape}")
             v = np.ones(pixels.shape[0], dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
-        if self._n_updates > self.warmup and (self._n_updates - 1) % self.every:
+        if not self.due(self._n_updates):
             return self.estimate
         return self._measure(pixels, v, row0)
 
@@ -386,15 +387,13 @@ class BackgroundCalibration:
     """
 
     def __init__(self, calibrator: ExposureCalibrator):
-        import threading
-
         self.calibrator = calibrator
         self.latest: CalibrationEstimate = calibrator.estimate
         self.n = 0
         self.skipped = 0
         self.measured = 0
-        self._busy = threading.Event()
-        self._lock = threading.Lock()
+        self._idle = threading.Event()  # clear while a measurement runs: at most one at a time
+        self._idle.set()
 
     @property
     def declared(self) -> LinkParams:
@@ -405,15 +404,13 @@ class BackgroundCalibration:
         return self.latest.frames
 
     def update(self, roi: RoiSignal) -> CalibrationEstimate:
-        import threading
-
         self.n += 1
         est = self.latest  # this frame decodes with what was known before it (never waits for its own)
         if self.calibrator.due(self.n):
-            if self._busy.is_set():
+            if not self._idle.is_set():
                 self.skipped += 1
             else:
-                self._busy.set()
+                self._idle.clear()
                 copy = RoiSignal(pixels=np.array(roi.pixels, dtype=np.float32, copy=True), row0=roi.row0,
                                  link=roi.link, valid=np.array(roi.valid, copy=True), lit=roi.lit)
                 threading.Thread(target=self._run, args=(copy,), name="occ-calibration", daemon=True).start()
@@ -421,20 +418,14 @@ class BackgroundCalibration:
 
     def _run(self, roi: RoiSignal) -> None:
         try:
-            with self._lock:
-                est = self.calibrator.measure(roi)
+            est = self.calibrator.measure(roi)
             self.latest = est  # one reference: the frame path reads either the old or the new estimate
             self.measured += 1
         except Exception as e:  # a failed measurement must not end the daemon; the estimate stays
             self.latest = replace(self.latest, warnings=(f"calibration: {type(e).__name__}: {e}",))
         finally:
-            self._busy.clear()
+            self._idle.set()
 
     def wait(self, timeout: float = 10.0) -> bool:
         """Wait until no measurement runs (tests; a stop). True if idle."""
-        import time as _time
-
-        end = _time.monotonic() + timeout
-        while self._busy.is_set() and _time.monotonic() < end:
-            _time.sleep(0.005)
-        return not self._busy.is_set()
+        return self._idle.wait(timeout)

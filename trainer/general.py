@@ -144,7 +144,8 @@ def train(cfg: GeneralTrainConfig, checkpoint: str | Path | None = None, resume:
         history, best_val, best_epoch = st["history"], st["best_val"], st["best_epoch"]
         best_state, bad, lr = st["best_state"], st["bad_epochs"], st["lr"]
         start_epoch, seconds = st["epoch"] + 1, st["seconds"]
-        if st.get("finished"):
+        spent = cfg.max_minutes is not None and seconds > 60 * cfg.max_minutes  # a larger budget continues it
+        if st.get("finished") or spent:
             log(f"[general] {ckpt}: already finished ({st.get('stopped')}); exporting its best weights")
             model.load_state_dict(best_state)
             return GeneralResult(model, cfg, history, best_val, best_epoch, seconds, st.get("stopped", ""))

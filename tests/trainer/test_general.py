@@ -167,3 +167,15 @@ def test_the_chain_block_starts_as_the_identity_and_exports(tmp_path):
     with pytest.raises(SystemExit, match="another architecture"):
         other = gnets.GeneralConfig(filters=(8, 8, 16), kernels=(5, 5, 3), out_kernel=3, film_hidden=4).to_dict()
         general.train(_tiny_cfg(max_epochs=0, arch=other, init_from=str(tmp_path / "p.pt")), None, log=lambda s: None)
+
+
+def test_resuming_a_run_that_spent_its_time_budget_trains_no_further(tmp_path):
+    # a chain of commands (a card's reproduce) resumes its base checkpoint: the same budget must not add
+    # an epoch each time; a larger budget continues
+    ckpt = tmp_path / "t.pt"
+    first = general.train(_tiny_cfg(max_epochs=50, max_minutes=1e-6), ckpt, log=lambda s: None)
+    assert len(first.history) == 1 and first.stopped.startswith("time budget")
+    again = general.train(_tiny_cfg(max_epochs=50, max_minutes=1e-6), ckpt, resume=True, log=lambda s: None)
+    assert len(again.history) == 1
+    more = general.train(_tiny_cfg(max_epochs=2, max_minutes=60.0), ckpt, resume=True, log=lambda s: None)
+    assert len(more.history) == 2

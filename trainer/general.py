@@ -500,6 +500,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="declared ESR off by up to this fraction on half the windows (default %(default)s)")
     t.add_argument("--name", default="cae-general", help="the card's name (a band of the family: cae-general-high)")
     t.add_argument("--init-from", default=None, help="start from this checkpoint's best weights (same architecture)")
+    t.add_argument("--chip-waiver", default=None,
+                   help="why the exported model ships although its chip check is below the bar (in the card)")
     t.add_argument("--log", default=None, help="append the log to this file too")
     t.add_argument("--validated", default=None,
                    help="JSON {\"esr\": [lo, hi], \"rows_per_chip\": [lo, hi]}: the measured range for the card")
@@ -542,7 +544,8 @@ def main(argv: list[str] | None = None) -> int:
         res = train(cfg, a.checkpoint, a.resume, log=log)
         if a.out:
             cmd = "python -m trainer.general " + " ".join(argv if argv is not None else sys.argv[1:])
-            card = export(res, a.out, cmd, json.loads(a.validated) if a.validated else None)
+            card = export(res, a.out, cmd, json.loads(a.validated) if a.validated else None,
+                          {"chip_check_waiver": a.chip_waiver} if a.chip_waiver else None)
             log(f"[general] wrote {a.out} (best val mse {card['val_loss']:.5f}, {res.stopped})")
         return 0
     if a.cmd == "hpo":

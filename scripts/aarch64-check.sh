@@ -9,7 +9,8 @@
 # $AARCH64_ROOT (default /tmp/occ-arm64) and reused.  Raspberry Pi OS's python3-picamera2 is not
 # in Debian's archive: the check installs what it brings that matters here, apt's python3-numpy,
 # and the receiver's tests use the picamera2 stand-in as on any machine without a Pi camera.
-# TESTS=... runs those test files instead of all of tests/receiver (a shorter check); COMPARE=0
+# TESTS=... runs those test files instead of all of tests/receiver (a shorter check); JOBS=N runs
+# N test files at a time (default 2, one pytest each); COMPARE=0
 # leaves out the onnxruntime comparison (about 30 min under emulation).  The check fails when a
 # receiver test or make demo fails.  The tests run with OCC_RX_TEST_SLOWDOWN=10: their limits on waiting for a
 # subprocess stretch tenfold (tests/receiver/tools_support.py), as Python under qemu-user is slow.
@@ -84,12 +85,34 @@ echo "== test extra: $(tr '\n' ' ' < /tmp/test-extra.txt)"
 # build isolation (apt's Python 3.11 venv brings setuptools 66, which cannot build this pyproject.toml)
 /opt/occ-rx/bin/pip install -q --constraint /tmp/numpy-system.txt -r /tmp/test-extra.txt 'setuptools>=70'
 /opt/occ-rx/bin/pip list 2>/dev/null | grep -iE '^(numpy|onnx|pytest|hypothesis|mypy|paho-mqtt|setuptools) ' | tr -s ' ' | tr '\n' ';'; echo
-echo "== receiver tests: python -m pytest -q -p no:cacheprovider -rfE --durations=20 ${TESTS:-tests/receiver} ${TEST_ARGS:-}"
+# one pytest per test file, JOBS at a time (default 2), longest first: a crash of the emulated
+# interpreter (qemu-user has aborted one) then costs one file, not the rest of the suite, and both
+# cores work.  Each file's output: /tmp/pytest/<file>.log; one line a file in /tmp/pytest/summary.
+files=${TESTS:-$(ls tests/receiver/test_*.py)}
+echo "== receiver tests: python -m pytest -q -p no:cacheprovider -rfEs FILE ${TEST_ARGS:-}, $(echo $files | wc -w) files, ${JOBS:-2} at a time"
+rm -rf /tmp/pytest /tmp/pt && mkdir -p /tmp/pytest /tmp/pt
+for f in $files; do echo "$f"; done | sort -t/ -k3 > /tmp/test-files.txt
+# the files that take longest natively first, so that the last one to start is short
+for f in test_tx_link test_pipeline_accuracy test_mqtt test_stamina test_serial test_daemon test_soak test_evaluation \
+         test_messages test_false_packets test_ax25 test_examples test_general_cae test_pipeline_hard; do
+  grep "/$f.py$" /tmp/test-files.txt || true
+done > /tmp/test-order.txt
+grep -vxF -f /tmp/test-order.txt /tmp/test-files.txt >> /tmp/test-order.txt || true
+cat > /tmp/run-one.sh <<'ONE'
+f=$1; n=$(basename "$f" .py); s=$(date +%s)
+/opt/occ-rx/bin/python -m pytest -q -p no:cacheprovider -rfEs --basetemp=/tmp/pt/$n "$f" ${TEST_ARGS:-} > /tmp/pytest/$n.log 2>&1
+rc=$?
+echo "$n exit $rc, $(( $(date +%s) - s )) s: $(grep -E '(passed|failed|error|skipped)' /tmp/pytest/$n.log | tail -1 | tr -d '=')" >> /tmp/pytest/summary
+ONE
+xargs -P "${JOBS:-2}" -n 1 sh /tmp/run-one.sh < /tmp/test-order.txt
+sort /tmp/pytest/summary
 tests=0
-/opt/occ-rx/bin/python -m pytest -q -p no:cacheprovider -rfE --durations=20 ${TESTS:-tests/receiver} ${TEST_ARGS:-} \
-  > /tmp/pytest.log 2>&1 || tests=$?
-tail -45 /tmp/pytest.log
-echo "== tests exit $tests ($(( $(date +%s) - t )) s; the whole output: /tmp/pytest.log in the root file system)"
+grep -q ' exit [^0]' /tmp/pytest/summary && tests=1
+if [ $tests -ne 0 ]; then for n in $(grep ' exit [^0]' /tmp/pytest/summary | cut -d' ' -f1); do echo "-- $n"; tail -30 /tmp/pytest/$n.log; done; fi
+passed=$(grep -oE '[0-9]+ passed' /tmp/pytest/summary | awk '{s+=$1} END {print s+0}')
+failed=$(grep -oE '[0-9]+ failed' /tmp/pytest/summary | awk '{s+=$1} END {print s+0}')
+skipped=$(grep -oE '[0-9]+ skipped' /tmp/pytest/summary | awk '{s+=$1} END {print s+0}')
+echo "== tests exit $tests: $passed passed, $failed failed, $skipped skipped in $(wc -l < /tmp/pytest/summary) files ($(( $(date +%s) - t )) s; each file's output: /tmp/pytest/ in the root file system)"
 t=$(date +%s)
 echo "== make demo"
 touch /opt/occ-rx/.installed
@@ -108,7 +131,7 @@ exit $tests
 INSIDE
   echo "== $suite: root file system $(( t1 - t0 )) s" | tee "$log"
   status=0
-  chroot "$root" /usr/bin/env -i PATH=/usr/sbin:/usr/bin:/sbin:/bin HOME=/root TEST_ARGS="${TEST_ARGS:-}" TESTS="${TESTS:-}" COMPARE="${COMPARE:-1}" OCC_RX_TEST_SLOWDOWN=10 \
+  chroot "$root" /usr/bin/env -i PATH=/usr/sbin:/usr/bin:/sbin:/bin HOME=/root TEST_ARGS="${TEST_ARGS:-}" TESTS="${TESTS:-}" COMPARE="${COMPARE:-1}" JOBS="${JOBS:-2}" OCC_RX_TEST_SLOWDOWN=10 \
     PIP_CERT=/etc/ssl/certs/host-ca-certificates.crt \
     sh /tmp/check-inside.sh >> "$log" 2>&1 || status=$?
   umount -R "$root/dev" 2>/dev/null || true

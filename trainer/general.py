@@ -409,28 +409,52 @@ def quantize(src: str | Path, dst: str | Path, n_calib: int = 512, seed: int = 2
 
 
 # -- architecture search -------------------------------------------------------
-def suggest(trial) -> tuple[gnets.GeneralConfig, float]:
+#: the chain block's choices, in whole bits (10 canonical rows a bit at 5 rows a chip): none, the shipped 2/3/4
+#: bits (the nulls at ESR 4 / 6 / 8), those with one bit added, and 2/4 only
+CHAIN_BITS = {"none": (), "2-3-4": (2, 3, 4), "1-2-3-4": (1, 2, 3, 4), "2-4": (2, 4)}
+
+
+def suggest(trial, chain: bool = True) -> tuple[gnets.GeneralConfig, float]:
+    """A layout from the search space; ``chain=False``: the first study's space (no chain block)."""
     n = trial.suggest_int("stages", 3, 4)
     filters = tuple(trial.suggest_categorical(f"filters_{i}", [8, 16, 24, 32, 48]) for i in range(n))
     kernels = tuple(trial.suggest_categorical(f"kernel_{i}", [3, 5, 7, 9, 11]) for i in range(n))
     out_k = trial.suggest_categorical("out_kernel", [3, 5, 7])
     lr = trial.suggest_categorical("lr", [1e-3, 2e-3, 4e-3])
-    return gnets.GeneralConfig(filters, kernels, out_k), lr
+    dil: tuple[int, ...] = ()
+    width = 16
+    if chain:
+        rows_per_bit = int(round(2 * gdata.SceneRanges().canonical))
+        dil = tuple(b * rows_per_bit for b in CHAIN_BITS[trial.suggest_categorical("chain", list(CHAIN_BITS))])
+        if dil:
+            width = trial.suggest_categorical("chain_width", [8, 16])
+    return gnets.GeneralConfig(filters, kernels, out_k, chain_dilations=dil, chain_width=width), lr
+
+
+#: the shipped layout (cae-general-mid / -high), queued as a study's first trial so that every other
+#: trial is compared with it on the same budget
+SHIPPED_TRIAL = {"stages": 4, "filters_0": 16, "filters_1": 32, "filters_2": 32, "filters_3": 32,
+                 "kernel_0": 9, "kernel_1": 7, "kernel_2": 5, "kernel_3": 5, "out_kernel": 5, "lr": 2e-3,
+                 "chain": "2-3-4", "chain_width": 16}
 
 
 def run_search(trials: int, storage: str | None = DEFAULT_STORAGE, study: str = "cae-general",
                max_epochs: int = 9, epoch_windows: int = 4096, val_windows: int = 2048, seed: int = 0,
-               max_macs: int = 4_000_000, timeout_s: float | None = None, log=print):
+               max_macs: int = 4_000_000, timeout_s: float | None = None, log=print,
+               ranges: gdata.SceneRanges | None = None, chain: bool = False):
+    """Run (or continue) a study.  ``chain``: the space with the chain block, the shipped layout queued first;
+    ``ranges``: the scenes the windows come from (default the base model's)."""
     import optuna
 
     if storage and storage.startswith("sqlite:///"):
         Path(storage[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
     base = GeneralTrainConfig(epoch_windows=epoch_windows, val_windows=val_windows, seed=seed,
-                              max_epochs=max_epochs, plateau=max_epochs, min_lr=0.0)
+                              max_epochs=max_epochs, plateau=max_epochs, min_lr=0.0,
+                              ranges=(ranges or gdata.SceneRanges()).to_dict())
     val = validation_set(base)
 
     def objective(trial):
-        arch, lr = suggest(trial)
+        arch, lr = suggest(trial, chain)
         macs = gnets.macs_per_window(arch)
         trial.set_user_attr("macs_per_window", macs)
         trial.set_user_attr("params", gnets.count_params(gnets.GeneralCAE(arch)))
@@ -441,17 +465,35 @@ def run_search(trials: int, storage: str | None = DEFAULT_STORAGE, study: str = 
         def report(epoch, v):
             trial.report(v, epoch + 1)
             if trial.should_prune():
+                log(f"[hpo] trial {trial.number}: {arch.to_dict()} lr {lr}: pruned at epoch {epoch + 1} "
+                    f"(val mse {v:.5f}), {macs} MACs")
                 raise optuna.TrialPruned(f"pruned at epoch {epoch + 1} (val mse {v:.5f})")
 
+        t0 = time.time()
         res = train(cfg, log=lambda s: None, on_epoch=report, val=val)
-        log(f"[hpo] trial {trial.number}: {arch.to_dict()} lr {lr}: val mse {res.best_val:.5f}, {macs} MACs")
+        trial.set_user_attr("seconds", round(time.time() - t0, 1))
+        log(f"[hpo] trial {trial.number}: {arch.to_dict()} lr {lr}: val mse {res.best_val:.5f}, {macs} MACs, "
+            f"{time.time() - t0:.0f} s")
         return res.best_val
 
     pruner = optuna.pruners.HyperbandPruner(min_resource=1, max_resource=max_epochs, reduction_factor=3)
     st = optuna.create_study(study_name=study, storage=storage, direction="minimize", pruner=pruner,
                              sampler=optuna.samplers.TPESampler(seed=seed), load_if_exists=True)
+    if chain and not st.trials:
+        st.enqueue_trial(SHIPPED_TRIAL)
     st.optimize(objective, n_trials=trials, timeout=timeout_s)
     return st
+
+
+def cheapest_near_best(study, tolerance: float = 0.02):
+    """The complete trial with the fewest MACs whose validation MSE is within ``tolerance`` (relative) of the
+    best one's: the search's choice when cost matters as much as accuracy (None: no trial is complete)."""
+    done = [t for t in study.trials if t.state.name == "COMPLETE" and t.value is not None]
+    if not done:
+        return None
+    best = min(t.value for t in done)
+    near = [t for t in done if t.value <= best * (1 + tolerance)]
+    return min(near, key=lambda t: (t.user_attrs.get("macs_per_window", 0), t.value))
 
 
 # -- command line ----------------------------------------------------------------
@@ -513,6 +555,12 @@ def main(argv: list[str] | None = None) -> int:
     h.add_argument("--epoch-windows", type=int, default=4096)
     h.add_argument("--timeout-s", type=float, default=None)
     h.add_argument("--threads", type=int, default=1)
+    h.add_argument("--max-macs", type=int, default=4_000_000, help="prune layouts above this many MACs a window")
+    h.add_argument("--chain", action="store_true",
+                   help="search the chain block too (dilations in whole bits, width); the shipped layout runs first")
+    h.add_argument("--esr", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="the windows' ESR range (default the base model's, %s)" % list(gdata.SceneRanges().esr))
+    h.add_argument("--esr-jitter", type=float, default=None, help="declared-ESR error (default the base model's)")
     h.add_argument("--log", default=None)
     q = sub.add_parser("quantize", help="static int8 version of an exported general model")
     q.add_argument("src")
@@ -554,14 +602,23 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(a.threads)
         optuna.logging.set_verbosity(optuna.logging.WARNING)
         log = _logger(a.log)
+        r = gdata.SceneRanges()
+        if a.esr:
+            if not 0 < a.esr[0] < a.esr[1]:
+                p.error(f"--esr {a.esr[0]:g} {a.esr[1]:g}: need 0 < LO < HI")
+            r = gdata.SceneRanges(**(asdict(r) | {"esr": tuple(a.esr)}))
+        if a.esr_jitter is not None:
+            r = gdata.SceneRanges(**(asdict(r) | {"esr_jitter": a.esr_jitter}))
         st = run_search(a.trials, a.storage or None, a.study, a.max_epochs, a.epoch_windows, timeout_s=a.timeout_s,
-                        log=log)
+                        log=log, max_macs=a.max_macs, ranges=r, chain=a.chain)
         done = [x for x in st.trials if x.state.name == "COMPLETE"]
         log(f"[hpo] {len(st.trials)} trials ({len(done)} complete, "
             f"{sum(x.state.name == 'PRUNED' for x in st.trials)} pruned)")
         if done:
             b = st.best_trial
             log(f"[hpo] best val mse {b.value:.5f} (trial {b.number}): {b.params} {b.user_attrs}")
+            c = cheapest_near_best(st)
+            log(f"[hpo] cheapest within 2 % of it: trial {c.number}, val mse {c.value:.5f}: {c.params} {c.user_attrs}")
         return 0
     if a.cmd == "quantize":
         card = quantize(a.src, a.dst)

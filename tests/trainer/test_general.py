@@ -179,3 +179,26 @@ def test_resuming_a_run_that_spent_its_time_budget_trains_no_further(tmp_path):
     assert len(again.history) == 1
     more = general.train(_tiny_cfg(max_epochs=2, max_minutes=60.0), ckpt, resume=True, log=lambda s: None)
     assert len(more.history) == 2
+
+
+def test_chain_search_runs_the_shipped_layout_first_and_picks_the_cheapest_near_the_best(tmp_path):
+    optuna = pytest.importorskip("optuna")
+    url = f"sqlite:///{tmp_path / 'chain.db'}"
+    ranges = gdata.SceneRanges(esr=(2.8, 5.4), esr_jitter=0.03)
+    st = general.run_search(2, url, "c", max_epochs=1, epoch_windows=32, val_windows=32, log=lambda s: None,
+                            ranges=ranges, chain=True, max_macs=4_100_000)
+    first = st.trials[0]
+    assert first.params == general.SHIPPED_TRIAL
+    shipped = gnets.GeneralConfig(chain_dilations=(20, 30, 40))  # the cards' layout: 16/32/32/32, 9/7/5/5, head 5
+    assert first.user_attrs["macs_per_window"] == gnets.macs_per_window(shipped) == 4_041_744
+    for t in st.trials:  # every layout the space makes is a valid network, its chain in whole bits
+        arch, _ = general.suggest(optuna.trial.FixedTrial(t.params))
+        assert all(d % 10 == 0 for d in arch.chain_dilations)
+    # the cost-aware choice: among trials within 2 % of the best MSE, the one with the fewest MACs
+    st2 = optuna.create_study(direction="minimize")
+    for value, macs in ((0.100, 4_000_000), (0.101, 1_000_000), (0.110, 500_000)):
+        st2.add_trial(optuna.trial.create_trial(params={}, distributions={}, value=value,
+                                                user_attrs={"macs_per_window": macs}))
+    assert general.cheapest_near_best(st2).user_attrs["macs_per_window"] == 1_000_000
+    assert general.cheapest_near_best(st2, tolerance=0.0).value == 0.100
+    assert general.cheapest_near_best(optuna.create_study()) is None

@@ -1,5 +1,6 @@
 """occ-eval end to end on a tiny grid: the report's numbers, read back, are sane and as configured."""
 
+import importlib.util
 import json
 import math
 import sys
@@ -40,10 +41,16 @@ def truth_bits(cfg, n):
 def test_files_written(report):
     _, out, _, log = report
     for name in ("README.md", "ber_vs_exposure.csv", "ber_vs_snr.csv", "exposure_mismatch.csv", "speed.csv",
-                 "ber_vs_exposure.png", "ber_vs_snr.png", "speed_vs_ber.png", "summary.json"):
+                 "summary.json"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
-    for png in out.glob("*.png"):
-        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    pngs = ("ber_vs_exposure.png", "ber_vs_snr.png", "speed_vs_ber.png")
+    if importlib.util.find_spec("matplotlib") is not None:
+        for name in pngs:
+            assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    else:  # a receiver-only install (a Pi's: no 'plots' extra): the tables without pictures, and the log says why
+        assert not any((out / name).exists() for name in pngs)
+        assert any(line.startswith("no plots:") and "occ-rx[plots]" in line for line in log)
+        assert "](ber_vs_exposure.png)" not in (out / "README.md").read_text()
     assert any("ETA" in line for line in log) and any("report:" in line for line in log)
 
 

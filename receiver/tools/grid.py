@@ -242,8 +242,9 @@ def git_commit() -> str:
         return "?"
 
 
-def write_table(out: Path, cells: list[dict], argv: list[str], min_bits: int) -> dict:
-    table = {
+def make_table(cells: list[dict], argv: list[str], min_bits: int) -> dict:
+    """The validation table (``validation.json``'s content) of the measured cells."""
+    return {
         "format": FORMAT,
         "card": {
             "how": "occ-sim scenes (sRGB 8-bit, 18-bit packets, source over 90 % of the rows, 48 columns, "
@@ -266,8 +267,6 @@ def write_table(out: Path, cells: list[dict], argv: list[str], min_bits: int) ->
         },
         "methods": summarize(cells),
     }
-    (out / "validation.json").write_text(json.dumps(table, indent=1) + "\n")
-    return table
 
 
 def retime(table: dict, periods: dict[str, float], frames: int, progress=None, exposure_us: float = 444.0) -> dict:
@@ -367,10 +366,10 @@ def main(argv: list[str] | None = None) -> int:
                 for m in a.methods:
                     search(pt, m, store, cache, fixed=a.snr, progress=progress)
     cells = list(cache.cells.values())
-    table = write_table(out, cells, argv, a.min_bits)
+    table = make_table(cells, argv, a.min_bits)
     if a.retime:
         retime(table, periods, a.retime, progress)
-        (out / "validation.json").write_text(json.dumps(table, indent=1) + "\n")
+    (out / "validation.json").write_text(json.dumps(table, indent=1) + "\n")  # once, with the timings it ships
     write_report(out, cells, table)
     if a.install:
         from receiver.equalizers.models import default_models_dir

@@ -1,0 +1,98 @@
+"""What folding the ESR's FiLM into the convolutions would buy (issue 12, the 10x speed bar).
+
+A scene-general CAE (``models/cae-general*.onnx``) computes, for every window, a FiLM scale and
+shift per channel from the conditioning plane (log10 ESR) and applies them after each hidden
+convolution.  The ESR is one number per link, so those are constants of the link: with the plane's
+mean replaced by a constant (this script does that with the ``onnx`` package, on a copy),
+onnxruntime's own graph optimizer folds the perceptron away and fuses the scale and shift into the
+convolutions' weights (its Conv-Mul and Conv-Add fusions).  This script times the shipped graph and
+that constant-ESR copy on the same windows, in turns, one thread, and checks that they agree.
+
+    python benchmarks/film_fold.py [--model models/cae-general-mid.onnx] [--esr 4.0] [--windows 5]
+
+Needs the receiver's ``test`` extra (onnx); no torch.  The receiver does not do this yet: it would
+need either ``onnx`` at run time or a second export of each general model (docs/training.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+from onnx import numpy_helper
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def constant_esr(model: onnx.ModelProto, log10_esr: float) -> onnx.ModelProto:
+    """A copy whose conditioning (the ReduceMean of input plane 1) is the constant ``log10_esr``."""
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    means = [n for n in m.graph.node if n.op_type == "ReduceMean"]
+    if len(means) != 1:
+        raise SystemExit(f"expected one ReduceMean (the conditioning plane's mean), found {len(means)}")
+    out = means[0].output[0]
+    m.graph.node.remove(means[0])
+    m.graph.initializer.append(numpy_helper.from_array(np.array([[log10_esr]], np.float32), out))
+    return m
+
+
+def session(model: onnx.ModelProto) -> ort.InferenceSession:
+    o = ort.SessionOptions()
+    o.intra_op_num_threads = o.inter_op_num_threads = 1
+    o.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(model.SerializeToString(), o, providers=["CPUExecutionProvider"])
+
+
+def optimized_ops(model: onnx.ModelProto) -> Counter:
+    o = ort.SessionOptions()
+    o.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED  # portable ops, no NCHWc
+    o.optimized_model_filepath = str(Path("/tmp") / "film_fold_optimized.onnx")
+    o.log_severity_level = 3
+    ort.InferenceSession(model.SerializeToString(), o, providers=["CPUExecutionProvider"])
+    return Counter(n.op_type for n in onnx.load(o.optimized_model_filepath).graph.node)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", default=str(ROOT / "models" / "cae-general-mid.onnx"))
+    p.add_argument("--esr", type=float, default=4.0)
+    p.add_argument("--windows", type=int, default=5, help="windows a call (a 1080-row frame at 5 rows a chip: 5)")
+    p.add_argument("--runs", type=int, default=300)
+    a = p.parse_args()
+    shipped = onnx.load(a.model)
+    folded = constant_esr(shipped, float(np.log10(a.esr)))
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((a.windows, 2, 256, 16)).astype(np.float32)
+    x[:, 1] = np.log10(a.esr)
+    s0, s1 = session(shipped), session(folded)
+    name = s0.get_inputs()[0].name
+    y0, y1 = s0.run(None, {name: x})[0], s1.run(None, {name: x})[0]
+    times: dict[str, list[float]] = {"shipped": [], "constant ESR": []}
+    for _ in range(a.runs):  # in turns, so that load changes hit both alike
+        for label, s in (("shipped", s0), ("constant ESR", s1)):
+            t0 = time.perf_counter()
+            s.run(None, {name: x})
+            times[label].append(1e3 * (time.perf_counter() - t0))
+    med = {k: statistics.median(v) for k, v in times.items()}
+    print(f"{Path(a.model).name}, ESR {a.esr:g}, {a.windows} windows a call, {a.runs} calls each in turns, one thread; "
+          f"{platform.machine()} {platform.system()}, {len(__import__('os').sched_getaffinity(0))} CPUs, "
+          f"onnxruntime {ort.__version__}")
+    print(f"  max |difference| of the outputs: {float(np.abs(y0 - y1).max()):.2e}")
+    for k, v in med.items():
+        print(f"  {k:13s} median {v:.3f} ms a call")
+    print(f"  ratio: {med['shipped'] / med['constant ESR']:.2f}x")
+    print(f"  ops after onnxruntime's optimizer: shipped {dict(optimized_ops(shipped))}")
+    print(f"                                     constant ESR {dict(optimized_ops(folded))}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

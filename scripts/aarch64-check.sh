@@ -14,6 +14,8 @@
 # leaves out the onnxruntime comparison (about 30 min under emulation).  The check fails when a
 # receiver test or make demo fails.  The tests run with OCC_RX_TEST_SLOWDOWN=10: their limits on waiting for a
 # subprocess stretch tenfold (tests/receiver/tools_support.py), as Python under qemu-user is slow.
+# qemu emulates a Raspberry Pi 4's core (QEMU_CPU=cortex-a72; cortex-a76 is a Pi 5's): its default,
+# "max", offers SVE and SME, which no Pi has, and onnxruntime ran a CAE window 1.4x slower on it.
 # Log: $AARCH64_ROOT/<suite>.check.log; summary in docs/pi.md.
 set -eu
 SRC=$(cd "$(dirname "$0")/.." && pwd)
@@ -131,7 +133,7 @@ exit $tests
 INSIDE
   echo "== $suite: root file system $(( t1 - t0 )) s" | tee "$log"
   status=0
-  chroot "$root" /usr/bin/env -i PATH=/usr/sbin:/usr/bin:/sbin:/bin HOME=/root TEST_ARGS="${TEST_ARGS:-}" TESTS="${TESTS:-}" COMPARE="${COMPARE:-1}" JOBS="${JOBS:-2}" OCC_RX_TEST_SLOWDOWN=10 \
+  chroot "$root" /usr/bin/env -i QEMU_CPU="${QEMU_CPU:-cortex-a72}" PATH=/usr/sbin:/usr/bin:/sbin:/bin HOME=/root TEST_ARGS="${TEST_ARGS:-}" TESTS="${TESTS:-}" COMPARE="${COMPARE:-1}" JOBS="${JOBS:-2}" OCC_RX_TEST_SLOWDOWN=10 \
     PIP_CERT=/etc/ssl/certs/host-ca-certificates.crt \
     sh /tmp/check-inside.sh >> "$log" 2>&1 || status=$?
   umount -R "$root/dev" 2>/dev/null || true

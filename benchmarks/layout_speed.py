@@ -1,7 +1,7 @@
 """onnxruntime's time for scene-general CAE layouts, with random weights (a layout's speed does not
 depend on its training): one frame's windows through each, one thread, the layouts in turns.
 
-    python benchmarks/layout_speed.py                      # the shipped layout and the chain search's pick
+    python benchmarks/layout_speed.py                      # -high's layout and -mid's (the chain search's pick)
     python benchmarks/layout_speed.py --study cae-general-chain --storage sqlite:///build/hpo/general.db
 
 With ``--study``, every complete trial of that Optuna study is timed.  Needs torch (the trainer's
@@ -24,8 +24,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 LAYOUTS = {  # name: GeneralConfig fields
-    "shipped (-mid, -high)": dict(chain_dilations=(20, 30, 40)),
-    "search pick (trial 41)": dict(filters=(16, 8, 32), kernels=(3, 7, 3), out_kernel=3,
+    "-high (session 2 -mid)": dict(chain_dilations=(20, 30, 40)),
+    "-mid (search, trial 41)": dict(filters=(16, 8, 32), kernels=(3, 7, 3), out_kernel=3,
                                    chain_dilations=(10, 20, 30, 40), chain_width=16),
 }
 

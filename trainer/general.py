@@ -431,8 +431,8 @@ def suggest(trial, chain: bool = True) -> tuple[gnets.GeneralConfig, float]:
     return gnets.GeneralConfig(filters, kernels, out_k, chain_dilations=dil, chain_width=width), lr
 
 
-#: the shipped layout (cae-general-mid / -high), queued as a study's first trial so that every other
-#: trial is compared with it on the same budget
+#: session 2's banded layout (cae-general-high's; cae-general-mid's until the chain search replaced it), queued as
+#: a chain study's first trial so that every other trial is compared with it on the same budget
 SHIPPED_TRIAL = {"stages": 4, "filters_0": 16, "filters_1": 32, "filters_2": 32, "filters_3": 32,
                  "kernel_0": 9, "kernel_1": 7, "kernel_2": 5, "kernel_3": 5, "out_kernel": 5, "lr": 2e-3,
                  "chain": "2-3-4", "chain_width": 16}
@@ -497,6 +497,17 @@ def cheapest_near_best(study, tolerance: float = 0.02):
 
 
 # -- command line ----------------------------------------------------------------
+def _card_extra(a) -> dict | None:
+    """What ``train``/``export`` add to the card: a chip-check waiver, the architecture search's record."""
+    extra = {}
+    if a.chip_waiver:
+        extra["chip_check_waiver"] = a.chip_waiver
+    if a.architecture_search:
+        extra["architecture_search"] = json.loads(a.architecture_search)
+    return extra or None
+
+
+
 def _logger(path: str | None):
     fh = open(path, "a", buffering=1) if path else None
 
@@ -545,6 +556,8 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--chip-waiver", default=None,
                    help="why the exported model ships although its chip check is below the bar (in the card)")
     t.add_argument("--log", default=None, help="append the log to this file too")
+    t.add_argument("--architecture-search", default=None, metavar="JSON",
+                   help="where the layout came from (the Optuna study, storage and trial), recorded in the card")
     t.add_argument("--validated", default=None,
                    help="JSON {\"esr\": [lo, hi], \"rows_per_chip\": [lo, hi]}: the measured range for the card")
     h = sub.add_parser("hpo", help="Optuna Hyperband architecture search (resumable SQLite study)")
@@ -573,6 +586,8 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--chip-waiver", default=None,
                    help="why the model ships although its chip check is below the bar (recorded in the card; "
                         "trainer.reproduce then reports the shortfall instead of failing)")
+    e.add_argument("--architecture-search", default=None, metavar="JSON",
+                   help="where the layout came from (the Optuna study, storage and trial), recorded in the card")
     a = p.parse_args(argv)
     if a.cmd == "train":
         log = _logger(a.log)
@@ -593,7 +608,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.out:
             cmd = "python -m trainer.general " + " ".join(argv if argv is not None else sys.argv[1:])
             card = export(res, a.out, cmd, json.loads(a.validated) if a.validated else None,
-                          {"chip_check_waiver": a.chip_waiver} if a.chip_waiver else None)
+                          _card_extra(a))
             log(f"[general] wrote {a.out} (best val mse {card['val_loss']:.5f}, {res.stopped})")
         return 0
     if a.cmd == "hpo":
@@ -628,7 +643,7 @@ def main(argv: list[str] | None = None) -> int:
     res = load_checkpoint(a.checkpoint)
     card = export(res, a.out, a.reproduce or f"python -m trainer.general export {a.checkpoint} {a.out}",
                   json.loads(a.validated) if a.validated else None,
-                  {"chip_check_waiver": a.chip_waiver} if a.chip_waiver else None)
+                  _card_extra(a))
     print(f"wrote {a.out} (best val mse {card['val_loss']:.5f})")
     return 0
 

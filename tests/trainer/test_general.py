@@ -189,7 +189,7 @@ def test_chain_search_runs_the_shipped_layout_first_and_picks_the_cheapest_near_
                             ranges=ranges, chain=True, max_macs=4_100_000)
     first = st.trials[0]
     assert first.params == general.SHIPPED_TRIAL
-    shipped = gnets.GeneralConfig(chain_dilations=(20, 30, 40))  # the cards' layout: 16/32/32/32, 9/7/5/5, head 5
+    shipped = gnets.GeneralConfig(chain_dilations=(20, 30, 40))  # -high's card: 16/32/32/32, 9/7/5/5, head 5
     assert first.user_attrs["macs_per_window"] == gnets.macs_per_window(shipped) == 4_041_744
     for t in st.trials:  # every layout the space makes is a valid network, its chain in whole bits
         arch, _ = general.suggest(optuna.trial.FixedTrial(t.params))
@@ -202,3 +202,17 @@ def test_chain_search_runs_the_shipped_layout_first_and_picks_the_cheapest_near_
     assert general.cheapest_near_best(st2).user_attrs["macs_per_window"] == 1_000_000
     assert general.cheapest_near_best(st2, tolerance=0.0).value == 0.100
     assert general.cheapest_near_best(optuna.create_study()) is None
+
+
+def test_export_records_where_the_layout_came_from(tmp_path):
+    # the card of a searched layout names its study and trial, and a card re-made by its reproduce command
+    # (train ... --architecture-search) keeps that record
+    ckpt = tmp_path / "s.pt"
+    general.train(_tiny_cfg(max_epochs=1), ckpt, log=lambda s: None)
+    record = {"study": "cae-general-chain", "storage": "sqlite:///x.db", "trial": 41}
+    out = tmp_path / "s.onnx"
+    assert general.main(["export", str(ckpt), str(out), "--architecture-search", json.dumps(record)]) == 0
+    card = json.loads(out.with_suffix(".json").read_text())
+    assert card["architecture_search"] == record
+    assert general.main(["export", str(ckpt), str(tmp_path / "t.onnx")]) == 0
+    assert "architecture_search" not in json.loads((tmp_path / "t.json").read_text())

@@ -63,7 +63,7 @@ export DEBIAN_FRONTEND=noninteractive PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION
 echo "== $(. /etc/os-release; echo "$PRETTY_NAME") $(uname -m), $(python3 --version 2>/dev/null || echo no python yet)"
 t=$(date +%s)
 apt-get update -q >/dev/null
-apt-get install -y -q python3-numpy python3-venv git make >/dev/null
+apt-get install -y -q python3-numpy python3-venv git make systemd procps >/dev/null  # test_systemd runs systemd-analyze (as .ci/run installs it) on a unit whose ExecReload is /bin/kill (procps; minbase lacks both, a Pi OS has them)
 echo "== apt: $(dpkg-query -W -f='python3 ${Version}' python3), $(dpkg-query -W -f='python3-numpy ${Version}' python3-numpy) ($(( $(date +%s) - t )) s)"
 t=$(date +%s)
 rm -rf /opt/occ-rx  # a fresh install each time, as on a new Pi

@@ -17,7 +17,6 @@ need either ``onnx`` at run time or a second export of each general model (docs/
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 from collections import Counter
@@ -27,6 +26,8 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 from onnx import numpy_helper
+
+from receiver.tools.bench import platform_line
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -83,8 +84,7 @@ def main() -> int:
             times[label].append(1e3 * (time.perf_counter() - t0))
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"{Path(a.model).name}, ESR {a.esr:g}, {a.windows} windows a call, {a.runs} calls each in turns, one thread; "
-          f"{platform.machine()} {platform.system()}, {len(__import__('os').sched_getaffinity(0))} CPUs, "
-          f"onnxruntime {ort.__version__}")
+          f"{platform_line()}")
     print(f"  max |difference| of the outputs: {float(np.abs(y0 - y1).max()):.2e}")
     for k, v in med.items():
         print(f"  {k:13s} median {v:.3f} ms a call")

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import os
-import platform
 import statistics
 import sys
 import time
@@ -34,6 +32,7 @@ def main() -> int:
     import onnxruntime as ort
     import torch
 
+    from receiver.tools.bench import platform_line
     from trainer import general
     from trainer.nets.general import GeneralCAE, GeneralConfig, macs_per_window
 
@@ -71,9 +70,7 @@ def main() -> int:
             t0 = time.perf_counter()
             s.run(None, {"input": x})
             times[k].append(1e3 * (time.perf_counter() - t0))
-    print(f"{a.windows} windows a call, {a.runs} calls each in turns, one thread; {platform.machine()} "
-          f"{platform.system()}, {len(os.sched_getaffinity(0))} CPUs, onnxruntime {ort.__version__}, "
-          f"load average {os.getloadavg()[0]:.1f}")
+    print(f"{a.windows} windows a call, {a.runs} calls each in turns, one thread; {platform_line()}")
     base = statistics.median(times[next(iter(times))])
     for k, v in times.items():
         med = statistics.median(v)

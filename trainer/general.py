@@ -31,7 +31,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -507,7 +507,6 @@ def _card_extra(a) -> dict | None:
     return extra or None
 
 
-
 def _logger(path: str | None):
     fh = open(path, "a", buffering=1) if path else None
 
@@ -617,13 +616,10 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(a.threads)
         optuna.logging.set_verbosity(optuna.logging.WARNING)
         log = _logger(a.log)
-        r = gdata.SceneRanges()
-        if a.esr:
-            if not 0 < a.esr[0] < a.esr[1]:
-                p.error(f"--esr {a.esr[0]:g} {a.esr[1]:g}: need 0 < LO < HI")
-            r = gdata.SceneRanges(**(asdict(r) | {"esr": tuple(a.esr)}))
-        if a.esr_jitter is not None:
-            r = gdata.SceneRanges(**(asdict(r) | {"esr_jitter": a.esr_jitter}))
+        if a.esr and not 0 < a.esr[0] < a.esr[1]:
+            p.error(f"--esr {a.esr[0]:g} {a.esr[1]:g}: need 0 < LO < HI")
+        given = {"esr": tuple(a.esr) if a.esr else None, "esr_jitter": a.esr_jitter}
+        r = replace(gdata.SceneRanges(), **{k: v for k, v in given.items() if v is not None})
         st = run_search(a.trials, a.storage or None, a.study, a.max_epochs, a.epoch_windows, timeout_s=a.timeout_s,
                         log=log, max_macs=a.max_macs, ranges=r, chain=a.chain)
         done = [x for x in st.trials if x.state.name == "COMPLETE"]

@@ -11,7 +11,7 @@
 # and the receiver's tests use the picamera2 stand-in as on any machine without a Pi camera.
 # TESTS=... runs those test files instead of all of tests/receiver (a shorter check); JOBS=N runs
 # N test files at a time (default 2, one pytest each); COMPARE=0
-# leaves out the onnxruntime comparison (about 30 min under emulation).  The check fails when a
+# leaves out the onnxruntime comparison (about 30 min under emulation; it runs as the queue's last job).  The check fails when a
 # receiver test or make demo fails.  The tests run with OCC_RX_TEST_SLOWDOWN=10: their limits on waiting for a
 # subprocess stretch tenfold (tests/receiver/tools_support.py), as Python under qemu-user is slow.
 # qemu emulates a Raspberry Pi 4's core (QEMU_CPU=cortex-a72; cortex-a76 is a Pi 5's): its default,
@@ -100,8 +100,18 @@ for f in test_tx_link test_pipeline_accuracy test_mqtt test_stamina test_serial 
   grep "/$f.py$" /tmp/test-files.txt || true
 done > /tmp/test-order.txt
 grep -vxF -f /tmp/test-order.txt /tmp/test-files.txt >> /tmp/test-order.txt || true
+# the onnxruntime comparison is one more job in the same queue, started last: it then runs on the
+# core that the longest test file leaves idle, not after the whole suite
+[ "${COMPARE:-1}" != 1 ] || echo COMPARE >> /tmp/test-order.txt
 cat > /tmp/run-one.sh <<'ONE'
 f=$1; n=$(basename "$f" .py); s=$(date +%s)
+if [ "$f" = COMPARE ]; then
+  { /opt/occ-rx/bin/python -m receiver.tools.onnx_outputs save /tmp/onnx-aarch64.npz &&
+    /opt/occ-rx/bin/python -m receiver.tools.onnx_outputs compare /tmp/onnx-host.npz /tmp/onnx-aarch64.npz; } > /tmp/compare.log 2>&1
+  rc=$?; echo $rc > /tmp/compare.rc
+  echo "== onnx outputs compared, exit $rc, $(( $(date +%s) - s )) s" >> /tmp/compare.log
+  exit 0
+fi
 /opt/occ-rx/bin/python -m pytest -q -p no:cacheprovider -rfEs --basetemp=/tmp/pt/$n "$f" ${TEST_ARGS:-} > /tmp/pytest/$n.log 2>&1
 rc=$?
 echo "$n exit $rc, $(( $(date +%s) - s )) s: $(grep -E '(passed|failed|error|skipped)' /tmp/pytest/$n.log | tail -1 | tr -d '=')" >> /tmp/pytest/summary
@@ -124,10 +134,9 @@ grep -v '"class": "packet"' /tmp/demo.log | tail -6  # its summary (stderr), not
 echo "== demo exit $demo ($(( $(date +%s) - t )) s)"
 [ $tests -ne 0 ] || tests=$demo
 if [ "${COMPARE:-1}" = 1 ]; then
-  t=$(date +%s)
-  /opt/occ-rx/bin/python -m receiver.tools.onnx_outputs save /tmp/onnx-aarch64.npz
-  /opt/occ-rx/bin/python -m receiver.tools.onnx_outputs compare /tmp/onnx-host.npz /tmp/onnx-aarch64.npz
-  echo "== onnx outputs compared ($(( $(date +%s) - t )) s)"
+  echo "== onnx outputs, aarch64 vs this host"
+  cat /tmp/compare.log
+  [ "$(cat /tmp/compare.rc 2>/dev/null)" = 0 ] || tests=1
 fi
 exit $tests
 INSIDE

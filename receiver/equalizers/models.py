@@ -217,11 +217,11 @@ def read_info(path: str | Path) -> ModelInfo:
     return info
 
 
-def _session(path: Path, threads: int, read_only: bool = False):
+def _options(threads: int, read_only: bool = False):
+    """Session options for a small CPU: ``threads`` intra-op threads, sequential, all graph optimisations
+    (none when only the metadata is read)."""
     import onnxruntime as ort
 
-    if not path.is_file():
-        raise ModelError(f"{path}: no such model file")
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = max(1, int(threads))
     opts.inter_op_num_threads = 1
@@ -229,11 +229,26 @@ def _session(path: Path, threads: int, read_only: bool = False):
     opts.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_DISABLE_ALL if read_only
                                      else ort.GraphOptimizationLevel.ORT_ENABLE_ALL)
     opts.log_severity_level = 3
+    return opts
+
+
+def _session(path: Path, threads: int, read_only: bool = False):
+    if not path.is_file():
+        raise ModelError(f"{path}: no such model file")
+    return _session_from_bytes(str(path), threads, read_only, what=f"{path}: not a loadable ONNX model")
+
+
+def _session_from_bytes(model: bytes | str, threads: int, read_only: bool = False,
+                        what: str = "the edited graph does not load"):
+    """An inference session on a model file (its path) or a model held in memory (its bytes)."""
+    import onnxruntime as ort
+
     try:
-        return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(model, sess_options=_options(threads, read_only),
+                                    providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types for a bad protobuf or graph
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ModelError(f"{path}: not a loadable ONNX model ({first})") from None
+        raise ModelError(f"{what} ({first})") from None
 
 
 def _check_io(path: Path, sess, info: ModelInfo) -> None:
@@ -258,13 +273,74 @@ def _check_io(path: Path, sess, info: ModelInfo) -> None:
 
 
 class OnnxModel:
-    """One loaded model: ``run`` maps a batch of windows to chip levels."""
+    """One loaded model: ``run`` maps a batch of windows to chip levels.
 
-    def __init__(self, info: ModelInfo, session):
+    A scene-general model runs a batch whose ESR plane is one value throughout (every batch a link
+    makes) through a copy of its graph with that ESR made a constant, which onnxruntime folds
+    (``receiver.equalizers.fold``): the same outputs, to float32 rounding, for less work.  The copy
+    is built the first time an ESR is seen (about 20 ms), checked against the shipped graph on that
+    batch, and kept for the last ``FOLDED_KEEP`` ESRs; a mixed-ESR batch runs the shipped graph.
+    ``fold_esr = False`` turns this off; a copy that cannot be made or does not agree turns it off
+    for the model, with a warning saying why.
+    """
+
+    FOLDED_KEEP = 4
+    FOLD_TOLERANCE = 1e-3  # the largest |difference| of chip levels (0-1) accepted from the folded copy
+
+    def __init__(self, info: ModelInfo, session, threads: int = 1):
         self.info = info
         self._sess = session
         self._in = session.get_inputs()[0].name
         self._out = session.get_outputs()[0].name
+        self._threads = threads
+        self.fold_esr = bool(info.general)
+        self._folded: dict[float, object] = {}  # log10 ESR (float32) -> its folded session, oldest first
+
+    def _session_for(self, x: np.ndarray):
+        """The folded session for this batch's ESR, or the shipped one."""
+        if not self.fold_esr or x.shape[1] != GENERAL_PLANES:
+            return self._sess
+        plane = x[:, 1]
+        c = plane.flat[0]
+        if not (plane == c).all():
+            return self._sess
+        key = float(c)
+        sess = self._folded.pop(key, None)
+        if sess is None:
+            sess = self._make_folded(key, x)
+            if sess is None:
+                return self._sess
+        self._folded[key] = sess  # most recently used last
+        while len(self._folded) > self.FOLDED_KEEP:
+            self._folded.pop(next(iter(self._folded)))
+        return sess
+
+    def _make_folded(self, log10_esr: float, x: np.ndarray):
+        import logging
+
+        from receiver.equalizers.fold import FoldError, fold_constant_esr
+
+        log = logging.getLogger(__name__)
+        try:
+            data = fold_constant_esr(self.info.path.read_bytes(), log10_esr)
+            sess = _session_from_bytes(data, self._threads)
+            probe = np.ascontiguousarray(x[:1])
+            ref = self._sess.run([self._out], {self._in: probe})[0]
+            got = sess.run([self._out], {self._in: probe})[0]
+        except (FoldError, ImportError, OSError, ModelError) as e:
+            log.warning("%s: running the shipped graph, the constant-ESR copy could not be made (%s)",
+                        self.info.path.name, e)
+            self.fold_esr = False
+            return None
+        err = float(np.abs(ref - got).max()) if ref.shape == got.shape else float("inf")
+        if not err <= self.FOLD_TOLERANCE:
+            log.warning("%s: running the shipped graph, the constant-ESR copy differs from it by %.3g at ESR %.3g",
+                        self.info.path.name, err, 10 ** log10_esr)
+            self.fold_esr = False
+            return None
+        log.debug("%s: ESR %.3g folded into the graph (largest difference %.2g)", self.info.path.name,
+                  10 ** log10_esr, err)
+        return sess
 
     def run(self, batch: np.ndarray, standardize: bool = False) -> np.ndarray:
         """(N, 1, 256, 16) float32 -> (N, 1, 256, 16) or (N, 1, 256, 1) (the MLP: (N, 1, L) -> (N, 1, L)).
@@ -286,7 +362,8 @@ class OnnxModel:
         if standardize:
             x = x.copy()
             x[:, :1] = zscore(x[:, :1])  # a general model's conditioning plane is not a signal
-        y = self._sess.run([self._out], {self._in: np.ascontiguousarray(x)})[0]
+        x = np.ascontiguousarray(x)
+        y = self._session_for(x).run([self._out], {self._in: x})[0]
         if self.info.topology != "mlp" and (y.shape[:3] != (x.shape[0], 1, WINDOW[0])
                                             or y.shape[3] not in (1, WINDOW[1])):
             raise ModelError(f"{self.info.path.name}: output shape {y.shape} is neither (N, 1, {WINDOW[0]}, "
@@ -307,7 +384,7 @@ def load_onnx(path: str | Path, threads: int = 1) -> OnnxModel:
     sess = _session(path, threads)
     info = _info_from_metadata(path, dict(sess.get_modelmeta().custom_metadata_map))
     _check_io(path, sess, info)
-    return OnnxModel(info, sess)
+    return OnnxModel(info, sess, threads)
 
 
 def available_models(models_dir: str | Path | None = None) -> list[ModelInfo]:

@@ -1,17 +1,16 @@
-"""What folding the ESR's FiLM into the convolutions would buy (issue 12, the 10x speed bar).
+"""What folding the ESR's FiLM into the convolutions buys (issue 12, the 10x speed bar).
 
 A scene-general CAE (``models/cae-general*.onnx``) computes, for every window, a FiLM scale and
 shift per channel from the conditioning plane (log10 ESR) and applies them after each hidden
 convolution.  The ESR is one number per link, so those are constants of the link: with the plane's
-mean replaced by a constant (this script does that with the ``onnx`` package, on a copy),
+mean replaced by a constant (``receiver.equalizers.fold``, what the receiver runs since session 4),
 onnxruntime's own graph optimizer folds the perceptron away and fuses the scale and shift into the
 convolutions' weights (its Conv-Mul and Conv-Add fusions).  This script times the shipped graph and
 that constant-ESR copy on the same windows, in turns, one thread, and checks that they agree.
 
     python benchmarks/film_fold.py [--model models/cae-general-mid.onnx] [--esr 4.0] [--windows 5]
 
-Needs the receiver's ``test`` extra (onnx); no torch.  The receiver does not do this yet: it would
-need either ``onnx`` at run time or a second export of each general model (docs/training.md).
+Needs the receiver's ``test`` extra (onnx, to list the optimized graph's operators); no torch.
 """
 
 from __future__ import annotations
@@ -25,39 +24,26 @@ from pathlib import Path
 import numpy as np
 import onnx
 import onnxruntime as ort
-from onnx import numpy_helper
 
+from receiver.equalizers.fold import fold_constant_esr
 from receiver.tools.bench import platform_line
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def constant_esr(model: onnx.ModelProto, log10_esr: float) -> onnx.ModelProto:
-    """A copy whose conditioning (the ReduceMean of input plane 1) is the constant ``log10_esr``."""
-    m = onnx.ModelProto()
-    m.CopyFrom(model)
-    means = [n for n in m.graph.node if n.op_type == "ReduceMean"]
-    if len(means) != 1:
-        raise SystemExit(f"expected one ReduceMean (the conditioning plane's mean), found {len(means)}")
-    out = means[0].output[0]
-    m.graph.node.remove(means[0])
-    m.graph.initializer.append(numpy_helper.from_array(np.array([[log10_esr]], np.float32), out))
-    return m
-
-
-def session(model: onnx.ModelProto) -> ort.InferenceSession:
+def session(model: bytes) -> ort.InferenceSession:
     o = ort.SessionOptions()
     o.intra_op_num_threads = o.inter_op_num_threads = 1
     o.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(model.SerializeToString(), o, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(model, o, providers=["CPUExecutionProvider"])
 
 
-def optimized_ops(model: onnx.ModelProto) -> Counter:
+def optimized_ops(model: bytes) -> Counter:
     o = ort.SessionOptions()
     o.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED  # portable ops, no NCHWc
     o.optimized_model_filepath = str(Path("/tmp") / "film_fold_optimized.onnx")
     o.log_severity_level = 3
-    ort.InferenceSession(model.SerializeToString(), o, providers=["CPUExecutionProvider"])
+    ort.InferenceSession(model, o, providers=["CPUExecutionProvider"])
     return Counter(n.op_type for n in onnx.load(o.optimized_model_filepath).graph.node)
 
 
@@ -68,8 +54,8 @@ def main() -> int:
     p.add_argument("--windows", type=int, default=5, help="windows a call (a 1080-row frame at 5 rows a chip: 5)")
     p.add_argument("--runs", type=int, default=300)
     a = p.parse_args()
-    shipped = onnx.load(a.model)
-    folded = constant_esr(shipped, float(np.log10(a.esr)))
+    shipped = Path(a.model).read_bytes()
+    folded = fold_constant_esr(shipped, float(np.float32(np.log10(a.esr))))
     rng = np.random.default_rng(0)
     x = rng.standard_normal((a.windows, 2, 256, 16)).astype(np.float32)
     x[:, 1] = np.log10(a.esr)

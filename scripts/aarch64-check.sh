@@ -94,17 +94,29 @@ files=${TESTS:-$(ls tests/receiver/test_*.py)}
 echo "== receiver tests: python -m pytest -q -p no:cacheprovider -rfEs FILE ${TEST_ARGS:-}, $(echo $files | wc -w) files, ${JOBS:-2} at a time"
 rm -rf /tmp/pytest /tmp/pt && mkdir -p /tmp/pytest /tmp/pt
 for f in $files; do echo "$f"; done | sort -t/ -k3 > /tmp/test-files.txt
-# the files that take longest natively first, so that the last one to start is short
-for f in test_tx_link test_pipeline_accuracy test_mqtt test_stamina test_serial test_daemon test_soak test_evaluation \
-         test_messages test_false_packets test_ax25 test_examples test_general_cae test_pipeline_hard; do
+# the files that take longest first, so that the last one to start is short.  SPLIT: test
+# cases that run as jobs of their own, so that both cores share their file (the paper's cae2 over 760
+# frames is most of test_pipeline_accuracy under emulation); their file's job deselects them.
+SPLIT="tests/receiver/test_pipeline_accuracy.py::test_cae_444us_20db_ber_below_1e4_and_plain_clearly_worse[cae2]"
+for t in $SPLIT; do grep -qxF "${t%%::*}" /tmp/test-files.txt && echo "$t"; done > /tmp/test-split.txt || true
+cp /tmp/test-split.txt /tmp/test-order.txt
+# (the order of the last emulated run's times, docs/pi.md)
+for f in test_pipeline_accuracy test_false_packets test_pipeline_hard test_evaluation test_tx_link test_bench \
+         test_general_cae test_camera_replays test_golden test_messages test_fast_paths test_soak; do
   grep "/$f.py$" /tmp/test-files.txt || true
-done > /tmp/test-order.txt
+done >> /tmp/test-order.txt
 grep -vxF -f /tmp/test-order.txt /tmp/test-files.txt >> /tmp/test-order.txt || true
 # the onnxruntime comparison is one more job in the same queue, started last: it then runs on the
 # core that the longest test file leaves idle, not after the whole suite
 [ "${COMPARE:-1}" != 1 ] || echo COMPARE >> /tmp/test-order.txt
 cat > /tmp/run-one.sh <<'ONE'
-f=$1; n=$(basename "$f" .py); s=$(date +%s)
+set -f  # no globbing: a test id holds [ ]
+f=$1; n=$(basename "${f%%::*}" .py); s=$(date +%s)
+deselect=""
+case "$f" in
+  *::*) n="$n-$(echo "${f#*::}" | tr -c 'A-Za-z0-9_.\n-' '_')" ;;  # one test case of a split file
+  *) for t in $(grep -F "$f::" /tmp/test-split.txt); do deselect="$deselect --deselect $t"; done ;;
+esac
 if [ "$f" = COMPARE ]; then
   { /opt/occ-rx/bin/python -m receiver.tools.onnx_outputs save /tmp/onnx-aarch64.npz &&
     /opt/occ-rx/bin/python -m receiver.tools.onnx_outputs compare /tmp/onnx-host.npz /tmp/onnx-aarch64.npz; } > /tmp/compare.log 2>&1
@@ -112,7 +124,7 @@ if [ "$f" = COMPARE ]; then
   echo "== onnx outputs compared, exit $rc, $(( $(date +%s) - s )) s" >> /tmp/compare.log
   exit 0
 fi
-/opt/occ-rx/bin/python -m pytest -q -p no:cacheprovider -rfEs --basetemp=/tmp/pt/$n "$f" ${TEST_ARGS:-} > /tmp/pytest/$n.log 2>&1
+/opt/occ-rx/bin/python -m pytest -q -p no:cacheprovider -rfEs --basetemp=/tmp/pt/$n "$f" $deselect ${TEST_ARGS:-} > /tmp/pytest/$n.log 2>&1
 rc=$?
 echo "$n exit $rc, $(( $(date +%s) - s )) s: $(grep -E '(passed|failed|error|skipped)' /tmp/pytest/$n.log | tail -1 | tr -d '=')" >> /tmp/pytest/summary
 ONE

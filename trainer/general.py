@@ -396,7 +396,7 @@ def quantize(src: str | Path, dst: str | Path, n_calib: int = 512, seed: int = 2
     fm, qm = load_onnx(src), load_onnx(dst)
     card = dict(float_card)
     card["name"] = card["topology"] = "cae-general-int8"
-    card["quantization"] = {"format": "QDQ", "weights": "int8 per channel", "activations": "int8 per tensor",
+    card["quantization"] = {"format": "QDQ", "weights": _q.weights_note(), "activations": "int8 per tensor",
                             "calibration": "MinMax", "calibration_windows": n_calib, "calibration_seed": seed,
                             "calibration_data": "trainer.general_data over the training ranges (edge windows "
                                                 "included)", "float_model": src.name,

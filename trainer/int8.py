@@ -26,6 +26,18 @@ from .generator import generate
 
 CALIBRATION_EDGE_FRACTION = 0.3  # share of calibration windows that cross a source's edge (as in training)
 CALIBRATION_EDGE_ROWS = 60
+# Weights in 7 bits ([-64, 63]): on an x86 CPU without VNNI, onnxruntime's int8 convolutions multiply
+# with AVX2's vpmaddubsw, which adds two u8 x s8 products into an int16 and saturates there when the
+# weights use all 8 bits (255 * 127 * 2 > 32767).  That made the same int8 model give other outputs on
+# such a CPU than on a VNNI one or an ARM one, and lose packets.  With 7 bits (255 * 64 * 2 < 32767) the
+# sum cannot saturate, and the outputs are the same on every CPU (docs/speed.md, "int8 and the CPU").
+REDUCE_RANGE = True
+
+
+def weights_note(per_channel: bool = True) -> str:
+    """How the weights are quantised, for the model's metadata and card."""
+    return (("int8 per output channel" if per_channel else "int8")
+            + (", 7-bit range (reduce_range: no int16 saturation on x86 CPUs without VNNI)" if REDUCE_RANGE else ""))
 
 
 def calibration_windows(exposure_us: float, n: int = 512, snr_db: tuple[float, float] = (0.0, 40.0),
@@ -78,11 +90,11 @@ def quantize_file(src: str | Path, dst: str | Path, n_calib: int = 512, seed: in
         quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
         quantize_static(str(pre), str(dst), _Reader(windows, "input"), quant_format=QuantFormat.QDQ,
                         per_channel=per_channel, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=CalibrationMethod.MinMax)
+                        calibrate_method=CalibrationMethod.MinMax, reduce_range=REDUCE_RANGE)
     q = onnx.load(str(dst))
     meta = {p.key: p.value for p in onnx.load(str(src)).metadata_props}
     meta["topology"] = f"{info.topology}-int8"
-    meta["quantization"] = json.dumps({"format": "QDQ", "weights": "int8 per channel" if per_channel else "int8",
+    meta["quantization"] = json.dumps({"format": "QDQ", "weights": weights_note(per_channel),
                                        "activations": "int8 per tensor", "calibration": "MinMax",
                                        "calibration_windows": n_calib, "calibration_seed": seed,
                                        "calibration_edge_fraction": CALIBRATION_EDGE_FRACTION,

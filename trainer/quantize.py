@@ -25,8 +25,8 @@ import time
 from pathlib import Path
 
 from . import check
-from .int8 import (CALIBRATION_EDGE_FRACTION, CALIBRATION_EDGE_ROWS, calibration_windows, chip_agreement,
-                   quantize_file)
+from .int8 import (CALIBRATION_EDGE_FRACTION, CALIBRATION_EDGE_ROWS, calibration_windows,
+                   chip_agreement, quantize_file, weights_note)
 
 __all__ = ["AGREEMENT_BAR", "BARRED_SNRS", "calibration_windows", "chip_agreement", "make_quantized", "main",
            "quantize_file"]
@@ -49,7 +49,8 @@ def make_quantized(src: str | Path, dst: str | Path | None = None, n_calib: int 
     card["topology"] = f"{card['topology']}-int8"
     card["float_model"] = src.name
     card["quantization"] = {"tool": "onnxruntime.quantization.quantize_static", "format": "QDQ",
-                            "weights": "int8, per output channel", "activations": "int8, per tensor, MinMax",
+                            "weights": weights_note(),
+                            "activations": "int8, per tensor, MinMax",
                             "calibration": f"{n_calib} synthetic windows of the model's exposure, z-scored, "
                                            f"SNR {card['data']['snr_db']} dB camera domain, "
                                            f"{100 * CALIBRATION_EDGE_FRACTION:.0f} % crossing a source's edge "

@@ -344,7 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--retime", type=int, default=0, metavar="FRAMES",
                    help="time every method of the table on the same FRAMES frames of three points (one per camera, "
                         "444 us), in turns, and take those medians as the table's ms_per_frame (the cost auto "
-                        "orders by), so that cells measured at other times and loads do not decide it")
+                        "orders by), so that cells measured at other times and loads do not decide it; with --install "
+                        "--update: every method of the installed table")
     p.add_argument("-q", "--quiet", action="store_true")
     a = p.parse_args(argv)
     import logging
@@ -367,19 +368,23 @@ def main(argv: list[str] | None = None) -> int:
                     search(pt, m, store, cache, fixed=a.snr, progress=progress)
     cells = list(cache.cells.values())
     table = make_table(cells, argv, a.min_bits)
+    from receiver.equalizers.models import default_models_dir
+
+    dest = default_models_dir() / "validation.json"
+    merged = None
+    if a.install and a.update and dest.is_file():
+        merged = merge_tables(json.loads(dest.read_text()), table, a.methods)
     if a.retime:
-        retime(table, periods, a.retime, progress)
+        # with --update, every method of the merged table, so that all its costs come from one run
+        retime(merged if merged is not None else table, periods, a.retime, progress)
+        if merged is not None:
+            for m in table["methods"]:
+                table["methods"][m]["ms_per_frame"] = merged["methods"][m]["ms_per_frame"]
+            table["card"]["ms_per_frame"] = merged["card"]["ms_per_frame"]
     (out / "validation.json").write_text(json.dumps(table, indent=1) + "\n")  # once, with the timings it ships
     write_report(out, cells, table)
     if a.install:
-        from receiver.equalizers.models import default_models_dir
-
-        dest = default_models_dir() / "validation.json"
-        if a.update and dest.is_file():
-            merged = merge_tables(json.loads(dest.read_text()), table, a.methods)
-            dest.write_text(json.dumps(merged, indent=1) + "\n")
-        else:
-            dest.write_text((out / "validation.json").read_text())
+        dest.write_text(json.dumps(merged if merged is not None else table, indent=1) + "\n")
         if progress:
             progress(f"installed {dest}")
     return 0

@@ -60,6 +60,26 @@ def test_update_replaces_only_the_measured_methods_and_says_so(tmp_path, monkeyp
     assert set(ValidationTable.load(models_dir / "validation.json").points) == {"none", "mlse"}
 
 
+def test_update_with_retime_times_every_method_of_the_installed_table(tmp_path, monkeypatch):
+    # replacing one method's rows must not leave the others' costs from another machine or load
+    models_dir = tmp_path / "models"
+    models_dir.mkdir()
+    monkeypatch.setenv("OCC_RX_MODELS", str(models_dir))
+    base = ["validate", "--cameras", "imx219-1080p", "--exposures", "161", "--snr", "20", "--min-bits", "200", "-q"]
+    assert occ_rx(base + ["--out", str(tmp_path / "a"), "--methods", "none", "mlse", "--install"]) == 0
+    shipped = json.loads((models_dir / "validation.json").read_text())
+    shipped["methods"]["mlse"]["ms_per_frame"] = 1e4  # as if timed elsewhere, under a heavy load
+    (models_dir / "validation.json").write_text(json.dumps(shipped))
+    assert occ_rx(base + ["--out", str(tmp_path / "b"), "--methods", "none", "--install", "--update",
+                          "--retime", "4"]) == 0
+    after = json.loads((models_dir / "validation.json").read_text())
+    assert after["methods"]["mlse"]["points"] == shipped["methods"]["mlse"]["points"]  # its rows stay
+    assert 0 < after["methods"]["mlse"]["ms_per_frame"] < 1e3  # but its cost is from this run
+    assert "in one run" in after["card"]["ms_per_frame"]
+    run = json.loads((tmp_path / "b" / "validation.json").read_text())
+    assert run["methods"]["none"]["ms_per_frame"] == after["methods"]["none"]["ms_per_frame"]
+
+
 def test_retime_puts_every_methods_cost_on_one_footing(tmp_path):
     # cells measured at different times (another load) must not decide auto's order: --retime times every
     # method on the same frames in turns and writes those medians

@@ -127,6 +127,8 @@ def measure(store: FrameStore, snr_db: float, method: str, models_dir=None, tabl
         "ms_per_frame": round(1e3 * sum(times) / max(len(times), 1), 3),
         "ms_median": round(1e3 * times[len(times) // 2], 3) if times else None,
         "models": sorted(models), "chosen": sorted(choices),
+        # where and when: cells of one table may come from several runs, and their ms only compare within one
+        "cpu": cpu_model(platform.machine()), "date": time.strftime("%Y-%m-%d", time.gmtime()),
     }
 
 

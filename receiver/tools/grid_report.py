@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections import Counter
 from pathlib import Path
 
 FEC_LIMIT = 3.8e-3  # hard-decision FEC limit (7 % overhead), as the paper and docs/evaluation.md use
@@ -107,7 +108,15 @@ def write_report(out: Path, cells: list[dict], table: dict) -> Path:
          f"- command: `{card['command']}`; commit {card['commit']}; {card['date']}",
          f"- machine: {card['machine']}",
          f"- cells: {card['cells']}, at least {card['min_bits_per_cell']:,} data bits each "
-         f"(target {card['bits_per_cell_target']:,})\n"]
+         f"(target {card['bits_per_cell_target']:,})"]
+    runs = Counter((c.get("cpu") or "earlier runs, not recorded per cell", c.get("date") or "") for c in cells)
+    several = len(runs) > 1
+    if several:
+        L.append("- the cells come from several runs: " + "; ".join(
+            f"{cpu}{', ' + day if day else ''}: {n:,} cell{'s' if n != 1 else ''}" for (cpu, day), n in sorted(runs.items(), key=lambda r: -r[1]))
+                 + ". Their ms compare only within one run; the table's ms_per_frame, which `auto` orders by, "
+                   "comes from one run (`--retime`; validation.json's card says which)")
+    L.append("")
     pic = _plot(out, cells, cameras, methods)
     if pic:
         L.append(f"![BER against exposure at 20 dB]({pic})\n")
@@ -115,7 +124,7 @@ def write_report(out: Path, cells: list[dict], table: dict) -> Path:
     L.append("## SNR at the FEC limit (3.8e-3) and ms per frame\n")
     L.append("SNR (camera domain, dB) at which each method's BER reaches the FEC limit, at the grid exposure "
              "nearest each reference ESR; `>30`: not reached by 30 dB; ms: mean decode time of a 1080 x 48 "
-             "frame at that point (this machine).\n")
+             "frame at that point (" + ("the machine of the cell's run, above" if several else "this machine") + ").\n")
     head = "| camera | ESR (exposure) | " + " | ".join(methods) + " |"
     L += [head, "|" + "---|" * (len(methods) + 2)]
     for cam in cameras:

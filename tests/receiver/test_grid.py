@@ -95,3 +95,19 @@ def test_retime_puts_every_methods_cost_on_one_footing(tmp_path):
     table = ValidationTable.load(out / "validation.json")
     assert table.methods[0] == "none"  # the threshold is cheaper than the trellis on the same frames
     assert "in one run" in table.card["ms_per_frame"]
+
+
+def test_report_says_when_its_cells_come_from_several_runs(tmp_path):
+    # cells measured on other machines or days have ms that do not compare with this run's: the report says so
+    out = tmp_path / "grid"
+    args, cells = _small_grid(out)
+    assert all(c["cpu"] and c["date"] for c in cells)  # each cell records where and when it was measured
+    assert "several runs" not in (out / "README.md").read_text()
+    older = dict(cells[0], method="cae1d-lite-int8")
+    del older["cpu"], older["date"]  # a cell from before the fields existed
+    with open(out / "cells.jsonl", "a") as f:
+        f.write(json.dumps(older) + "\n")
+    assert occ_rx(["validate", "--out", str(out), "--report-only", "-q"]) == 0
+    text = (out / "README.md").read_text()
+    assert "the cells come from several runs" in text and "not recorded per cell: 1 cell." in text
+    assert f"{cells[0]['cpu']}, {cells[0]['date']}: 2 cells" in text

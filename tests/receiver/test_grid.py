@@ -42,12 +42,19 @@ def test_thresholds_and_the_fec_crossing():
     assert fec_crossing([_cell(20, 0.3), _cell(25, 0.1)]) is None
 
 
-def test_update_replaces_only_the_measured_methods_and_says_so(tmp_path, monkeypatch):
+def _installed_none_and_mlse(tmp_path, monkeypatch) -> tuple:
+    """A models dir (OCC_RX_MODELS) with a table of none and mlse at one point installed; its dir and the
+    arguments of that run without --out and --methods."""
     models_dir = tmp_path / "models"
     models_dir.mkdir()
     monkeypatch.setenv("OCC_RX_MODELS", str(models_dir))
     base = ["validate", "--cameras", "imx219-1080p", "--exposures", "161", "--snr", "20", "--min-bits", "200", "-q"]
     assert occ_rx(base + ["--out", str(tmp_path / "a"), "--methods", "none", "mlse", "--install"]) == 0
+    return models_dir, base
+
+
+def test_update_replaces_only_the_measured_methods_and_says_so(tmp_path, monkeypatch):
+    models_dir, base = _installed_none_and_mlse(tmp_path, monkeypatch)
     before = json.loads((models_dir / "validation.json").read_text())
     assert occ_rx(base + ["--out", str(tmp_path / "b"), "--methods", "none", "--exposures", "311",
                           "--install", "--update"]) == 0
@@ -62,11 +69,7 @@ def test_update_replaces_only_the_measured_methods_and_says_so(tmp_path, monkeyp
 
 def test_update_with_retime_times_every_method_of_the_installed_table(tmp_path, monkeypatch):
     # replacing one method's rows must not leave the others' costs from another machine or load
-    models_dir = tmp_path / "models"
-    models_dir.mkdir()
-    monkeypatch.setenv("OCC_RX_MODELS", str(models_dir))
-    base = ["validate", "--cameras", "imx219-1080p", "--exposures", "161", "--snr", "20", "--min-bits", "200", "-q"]
-    assert occ_rx(base + ["--out", str(tmp_path / "a"), "--methods", "none", "mlse", "--install"]) == 0
+    models_dir, base = _installed_none_and_mlse(tmp_path, monkeypatch)
     shipped = json.loads((models_dir / "validation.json").read_text())
     shipped["methods"]["mlse"]["ms_per_frame"] = 1e4  # as if timed elsewhere, under a heavy load
     (models_dir / "validation.json").write_text(json.dumps(shipped))

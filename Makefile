@@ -23,7 +23,7 @@ help:
 
 $(STAMP): pyproject.toml setup.py
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q --upgrade pip 'setuptools>=77'
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e '.[train,test,tx-test]'
 	touch $(STAMP)
@@ -33,7 +33,7 @@ venv: $(STAMP)
 # No torch, no trainer extra: the receiver's dependencies, its test tools (occ-tx's PIO assembler among them) and matplotlib for occ-eval's plots.
 $(RSTAMP): pyproject.toml setup.py
 	$(PY) -m venv $(RVENV)
-	$(RBIN)/pip install -q --upgrade pip 'setuptools>=70'
+	$(RBIN)/pip install -q --upgrade pip 'setuptools>=77'
 	$(RBIN)/pip install -q -e '.[test,plots,tx-test]'
 	touch $(RSTAMP)
 

@@ -83,9 +83,9 @@ print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["optional-
 PY
 echo "numpy==$(python3 -c 'import numpy; print(numpy.__version__)')" > /tmp/numpy-system.txt
 echo "== test extra: $(tr '\n' ' ' < /tmp/test-extra.txt)"
-# and setuptools >= 70, as the Makefile's receiver venv has: test_packaging builds the wheel without
+# and setuptools >= 77, as the Makefile's receiver venv has: test_packaging builds the wheel without
 # build isolation (apt's Python 3.11 venv brings setuptools 66, which cannot build this pyproject.toml)
-/opt/occ-rx/bin/pip install -q --constraint /tmp/numpy-system.txt -r /tmp/test-extra.txt 'setuptools>=70'
+/opt/occ-rx/bin/pip install -q --constraint /tmp/numpy-system.txt -r /tmp/test-extra.txt 'setuptools>=77'
 /opt/occ-rx/bin/pip list 2>/dev/null | grep -iE '^(numpy|onnx|pytest|hypothesis|mypy|paho-mqtt|setuptools) ' | tr -s ' ' | tr '\n' ';'; echo
 # one pytest per test file, JOBS at a time (default 2), longest first: a crash of the emulated
 # interpreter (qemu-user has aborted one) then costs one file, not the rest of the suite, and both

@@ -98,7 +98,7 @@ for f in $files; do echo "$f"; done | sort -t/ -k3 > /tmp/test-files.txt
 # cases that run as jobs of their own, so that both cores share their file (the paper's cae2 over 760
 # frames is most of test_pipeline_accuracy under emulation); their file's job deselects them.
 SPLIT="tests/receiver/test_pipeline_accuracy.py::test_cae_444us_20db_ber_below_1e4_and_plain_clearly_worse[cae2]"
-for t in $SPLIT; do grep -qxF "${t%%::*}" /tmp/test-files.txt && echo "$t"; done > /tmp/test-split.txt || true
+for id in $SPLIT; do grep -qxF "${id%%::*}" /tmp/test-files.txt && echo "$id"; done > /tmp/test-split.txt || true  # (not $t: it times the tests)
 cp /tmp/test-split.txt /tmp/test-order.txt
 # (the order of the last emulated run's times, docs/pi.md)
 for f in test_pipeline_accuracy test_false_packets test_pipeline_hard test_evaluation test_tx_link test_bench \

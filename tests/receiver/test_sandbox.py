@@ -2,7 +2,10 @@
 ``systemd-analyze``, loaded with libseccomp) and address families, without systemd as PID 1.
 
 Skipped only where a tool is missing: ``systemd-analyze`` (package systemd), libseccomp
-(libseccomp2) and, for the list of calls the receiver makes, ``strace``.
+(libseccomp2) and, for the list of calls the receiver makes, ``strace``; the two tests that load
+the filter also where the system refuses to load any filter (qemu-user, as in ``make
+aarch64-check``: the skip gives what libseccomp answered).  ``.ci/run`` sets
+OCC_RX_SANDBOX_REQUIRED=1, which turns that skip into a failure.
 """
 
 from __future__ import annotations
@@ -78,8 +81,18 @@ def test_every_call_the_receiver_makes_is_allowed(capture, tmp_path):
     assert denied == [], f"the receiver calls {denied}, which systemd/occ-rx.service denies"
 
 
+@pytest.fixture(scope="module")
+def loadable():
+    """Skips a test that loads the filter where no filter can be loaded (why: unit_sandbox.filter_refused)."""
+    why = unit_sandbox.filter_refused()
+    if why is not None:
+        if os.environ.get("OCC_RX_SANDBOX_REQUIRED") == "1":  # .ci/run: there the filter must load
+            pytest.fail(f"OCC_RX_SANDBOX_REQUIRED=1 but this system loads no seccomp filter: {why}")
+        pytest.skip(f"this system loads no seccomp filter: {why}")
+
+
 @needs_tools
-def test_receiver_decodes_the_same_under_the_filter(capture, tmp_path):
+def test_receiver_decodes_the_same_under_the_filter(loadable, capture, tmp_path):
     plain = subprocess.run(_receiver(capture), capture_output=True, text=True, timeout=600, env=_env(tmp_path))
     assert plain.returncode == 0, plain.stderr
     boxed = subprocess.run([sys.executable, str(HERE / "unit_sandbox.py"), "run", "--", *_receiver(capture)],
@@ -93,7 +106,7 @@ def test_receiver_decodes_the_same_under_the_filter(capture, tmp_path):
 
 
 @needs_tools
-def test_filter_really_applies(tmp_path):
+def test_filter_really_applies(loadable, tmp_path):
     """The sandbox is not a no-op: a denied call fails with EPERM and a TCP socket with EAFNOSUPPORT."""
     code = ("import errno, os, socket\n"
             "try:\n    os.setpriority(os.PRIO_PROCESS, 0, 5)\nexcept PermissionError:\n    print('setpriority EPERM')\n"

@@ -147,6 +147,24 @@ def load_filter(allowed: set[str], families: list[str]) -> None:
         raise OSError("seccomp_load (system calls) failed")
 
 
+def filter_refused() -> str | None:
+    """Why this process cannot load a seccomp filter, or None when it can.  qemu-user refuses
+    (prctl(PR_SET_SECCOMP) answers EINVAL: a guest's filter, in the guest's system-call numbers,
+    cannot be applied to the emulator itself), and so may a kernel built without seccomp.  Tried
+    in a child process, as loading a filter cannot be undone."""
+    code = ("import ctypes, sys; sys.path.insert(0, %r); import unit_sandbox as u; lib = u._lib(); "
+            "ctx = lib.seccomp_init(u.SCMP_ACT_ALLOW); rc = lib.seccomp_load(ctypes.c_void_p(ctx)); "
+            "print(rc, ctypes.get_errno())" % str(Path(__file__).resolve().parent))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    try:
+        rc, err = (int(x) for x in r.stdout.split())
+    except ValueError:
+        return f"the probe failed: {r.stderr.strip()[-300:]}"
+    if rc == 0:
+        return None
+    return f"seccomp_load of an allow-all filter returned {rc} ({os.strerror(err) if err else 'no errno'})"
+
+
 def unit_environment(props: dict[str, list[str]]) -> dict[str, str]:
     env = {}
     for line in props.get("Environment", []):

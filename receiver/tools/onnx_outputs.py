@@ -6,7 +6,9 @@
 ``save`` runs each model once (one thread, onnxruntime's default CPU provider) on 8 seeded
 windows of its input shape (z-scored normal noise plus a Manchester-like square wave, as the
 equalizers feed them) and stores the outputs; ``compare`` prints, per model, the largest
-absolute difference and how many outputs differ at all.
+absolute difference and how many outputs differ at all, and exits 1 when a model differs by more
+than ``--tol`` (default 1e-4, on outputs of order 1: float32 rounding gives about 1e-6) or is on
+one side only.
 """
 
 from __future__ import annotations
@@ -45,23 +47,33 @@ def save(out: Path, models_dir: Path) -> int:
         result[path.stem] = np.asarray(y, dtype=np.float32)
     result["__machine__"] = np.array(f"{platform.machine()} onnxruntime {ort.__version__}")
     np.savez(out, **result)  # type: ignore[arg-type]
-    print(f"{len(result)} models, {platform.machine()}, onnxruntime {ort.__version__} -> {out}")
+    print(f"{len(result) - 1} models, {platform.machine()}, onnxruntime {ort.__version__} -> {out}")
     return 0
 
 
-def compare(a: Path, b: Path) -> int:
+def compare(a: Path, b: Path, tol: float = 1e-4) -> int:
     A, B = np.load(a), np.load(b)
     print(f"A: {A['__machine__']}   B: {B['__machine__']}")
     names = sorted(set(A.files) & set(B.files) - {"__machine__"})
-    worst = 0.0
+    worst, over = 0.0, []
     for n in names:
+        if A[n].shape != B[n].shape:
+            print(f"  {n:28s} shapes differ: {A[n].shape} against {B[n].shape}")
+            over.append(n)
+            continue
         d = np.abs(A[n].astype(np.float64) - B[n].astype(np.float64))
+        d[np.isnan(d)] = np.inf  # a NaN on one side is a difference, not a match
         worst = max(worst, float(d.max()))
+        if d.max() > tol:
+            over.append(n)
         print(f"  {n:28s} max |A-B| {d.max():.3g}   outputs that differ: {np.count_nonzero(d)} of {d.size}")
     missing = sorted(set(A.files) ^ set(B.files))
     if missing:
         print(f"  only on one side: {', '.join(missing)}")
     print(f"{len(names)} models compared; largest difference {worst:.3g}")
+    if over or missing:
+        print(f"differ by more than {tol:g}: {', '.join(over + missing)}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -74,8 +86,9 @@ def main(argv=None) -> int:
     c = sub.add_parser("compare")
     c.add_argument("a", type=Path)
     c.add_argument("b", type=Path)
+    c.add_argument("--tol", type=float, default=1e-4, help="largest absolute difference allowed (default 1e-4)")
     a = p.parse_args(argv)
-    return save(a.out, a.models) if a.cmd == "save" else compare(a.a, a.b)
+    return save(a.out, a.models) if a.cmd == "save" else compare(a.a, a.b, a.tol)
 
 
 if __name__ == "__main__":

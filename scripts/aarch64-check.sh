@@ -64,6 +64,9 @@ echo "== $(. /etc/os-release; echo "$PRETTY_NAME") $(uname -m), $(python3 --vers
 t=$(date +%s)
 apt-get update -q >/dev/null
 apt-get install -y -q python3-numpy python3-venv git make systemd procps >/dev/null  # test_systemd runs systemd-analyze (as .ci/run installs it) on a unit whose ExecReload is /bin/kill (procps; minbase lacks both, a Pi OS has them)
+# the MQTT and AX.25 sinks' tests need a real broker and direwolf's kissutil, as .ci/run installs them
+# (strace is left out: qemu-user cannot ptrace, so the system-call trace test is skipped here)
+apt-get install -y -q --no-install-recommends mosquitto direwolf openssl >/dev/null
 echo "== apt: $(dpkg-query -W -f='python3 ${Version}' python3), $(dpkg-query -W -f='python3-numpy ${Version}' python3-numpy) ($(( $(date +%s) - t )) s)"
 t=$(date +%s)
 rm -rf /opt/occ-rx  # a fresh install each time, as on a new Pi
@@ -75,11 +78,12 @@ ls /opt/occ-rx/bin | grep '^occ-' | tr '\n' ' '; echo
 /opt/occ-rx/bin/occ-train --help >/dev/null 2>/tmp/train.err && echo "occ-train runs (unexpected)" || echo "occ-train says: $(cat /tmp/train.err)"
 t=$(date +%s)
 cd /tmp/occ-rx
-# the receiver's test extra (pyproject.toml's [project.optional-dependencies] test: pytest,
-# hypothesis, mypy, paho-mqtt, onnx; no torch), numpy held at the system's as install-pi.sh holds it
+# the receiver's test extras (pyproject.toml's [project.optional-dependencies] test: pytest,
+# hypothesis, mypy, paho-mqtt, onnx; tx-test: pioasm; no torch), numpy held at the system's as install-pi.sh holds it
 /opt/occ-rx/bin/python - > /tmp/test-extra.txt <<'PY'
 import tomllib
-print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["optional-dependencies"]["test"]))
+extras = tomllib.load(open("pyproject.toml", "rb"))["project"]["optional-dependencies"]
+print("\n".join(extras["test"] + extras["tx-test"]))  # tx-test: occ-tx's PIO assembler (pure Python)
 PY
 echo "numpy==$(python3 -c 'import numpy; print(numpy.__version__)')" > /tmp/numpy-system.txt
 echo "== test extra: $(tr '\n' ' ' < /tmp/test-extra.txt)"

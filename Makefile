@@ -19,7 +19,7 @@ help:
 	@echo "make bench   reduced evaluation grid and speed table (a few minutes)"
 	@echo "make report  full evaluation grid into docs/report/"
 	@echo "make soak    100,000 frames through the daemon, dark scene and data: RSS and log volume (docs/daemon.md)"
-	@echo "make aarch64-check  install and test the receiver on emulated arm64 Debian (root, slow; docs/pi.md)"
+	@echo "make aarch64-check  install and test the receiver on emulated arm64 Debian (root; Bookworm ~40 min on 2 cores; docs/pi.md)"
 
 $(STAMP): pyproject.toml setup.py
 	$(PY) -m venv $(VENV)

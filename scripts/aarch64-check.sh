@@ -11,12 +11,14 @@
 # and the receiver's tests use the picamera2 stand-in as on any machine without a Pi camera.
 # TESTS=... runs those test files instead of all of tests/receiver (a shorter check); JOBS=N runs
 # N test files at a time (default 2, one pytest each); COMPARE=0
-# leaves out the onnxruntime comparison (about 30 min under emulation; it runs as the queue's last job).  The check fails when a
+# leaves out the onnxruntime comparison (about a minute under emulation; it runs as the queue's last job
+# and fails the check above onnx_outputs' tolerance, 1e-4).  The check fails when a
 # receiver test or make demo fails.  The tests run with OCC_RX_TEST_SLOWDOWN=10: their limits on waiting for a
 # subprocess stretch tenfold (tests/receiver/tools_support.py), as Python under qemu-user is slow.
 # qemu emulates a Raspberry Pi 4's core (QEMU_CPU=cortex-a72; cortex-a76 is a Pi 5's): its default,
 # "max", offers SVE and SME, which no Pi has, and onnxruntime ran a CAE window 1.4x slower on it.
-# Log: $AARCH64_ROOT/<suite>.check.log; summary in docs/pi.md.
+# Log: $AARCH64_ROOT/<suite>.check.log; summary in docs/pi.md.  Bookworm takes about 40 min on 2 idle
+# x86-64 cores (a reused root file system; debootstrap adds about 4 min); Trixie several times that.
 set -eu
 SRC=$(cd "$(dirname "$0")/.." && pwd)
 ROOTS=${AARCH64_ROOT:-/tmp/occ-arm64}

@@ -63,10 +63,11 @@ def compare(a: Path, b: Path, tol: float = 1e-4) -> int:
             continue
         d = np.abs(A[n].astype(np.float64) - B[n].astype(np.float64))
         d[np.isnan(d)] = np.inf  # a NaN on one side is a difference, not a match
-        worst = max(worst, float(d.max()))
-        if d.max() > tol:
+        m = float(d.max())
+        worst = max(worst, m)
+        if m > tol:
             over.append(n)
-        print(f"  {n:28s} max |A-B| {d.max():.3g}   outputs that differ: {np.count_nonzero(d)} of {d.size}")
+        print(f"  {n:28s} max |A-B| {m:.3g}   outputs that differ: {np.count_nonzero(d)} of {d.size}")
     missing = sorted(set(A.files) ^ set(B.files))
     if missing:
         print(f"  only on one side: {', '.join(missing)}")

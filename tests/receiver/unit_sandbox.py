@@ -152,10 +152,7 @@ def filter_refused() -> str | None:
     (prctl(PR_SET_SECCOMP) answers EINVAL: a guest's filter, in the guest's system-call numbers,
     cannot be applied to the emulator itself), and so may a kernel built without seccomp.  Tried
     in a child process, as loading a filter cannot be undone."""
-    code = ("import ctypes, sys; sys.path.insert(0, %r); import unit_sandbox as u; lib = u._lib(); "
-            "ctx = lib.seccomp_init(u.SCMP_ACT_ALLOW); rc = lib.seccomp_load(ctypes.c_void_p(ctx)); "
-            "print(rc, ctypes.get_errno())" % str(Path(__file__).resolve().parent))
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, __file__, "probe"], capture_output=True, text=True, timeout=120)
     try:
         rc, err = (int(x) for x in r.stdout.split())
     except ValueError:
@@ -186,6 +183,11 @@ def run(cmd: list[str]) -> None:
 def main(argv: list[str]) -> int:
     if argv[:1] == ["allowed"]:
         print("\n".join(sorted(allowed_syscalls())))
+        return 0
+    if argv[:1] == ["probe"]:  # filter_refused's child: load an allow-all filter, print libseccomp's answer
+        lib = _lib()
+        rc = lib.seccomp_load(ctypes.c_void_p(lib.seccomp_init(SCMP_ACT_ALLOW)))
+        print(rc, ctypes.get_errno())
         return 0
     if argv[:1] == ["run"]:
         cmd = argv[1:]

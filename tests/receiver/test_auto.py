@@ -206,3 +206,33 @@ def test_auto_without_a_table_is_a_clear_error(tmp_path):
 
     with pytest.raises(ValidationError, match="validation table not found"):
         FrameDecoder(_scene(120.0, 20.0).scene(), equalizer="auto", validation=tmp_path / "missing.json")
+
+
+def test_auto_on_a_demosaiced_scene_chooses_by_the_noise_the_equalizers_see():
+    """660 us on the IMX219 row period at 14 dB, every frame blurred [1, 2, 1] / 4 across the columns
+    as a demosaic does (the shipped table: the general CAE holds there from 21 dB, mlse from 10 dB).
+    The blur hides noise from neighbour differences: the estimate before receiver/frontend/snr.py
+    read these frames at 22.1 dB, so auto chose the CAE and lost 42 of 1,620 bits (4 packets).  Now
+    it reads about 13 dB, runs mlse, and holds (>= 1,600 data bits, BER <= 1e-3, no wrong packet)."""
+    from dataclasses import replace
+
+    import cv2
+    import numpy as np
+
+    from receiver.pipeline import FrameDecoder
+    from receiver.tools import grid
+    from receiver.tools.scoring import score_packets
+
+    frames, cfg = grid.FrameStore(grid.Point(660.0, 18.903508771929825, "imx219-1080p"), 1600).get(14.0)
+    blur = np.array([[0.25, 0.5, 0.25]], np.float32)
+    dec = FrameDecoder(cfg.scene(), equalizer="auto")
+    truth, got, used, snr = [], [], set(), None
+    for frame, tr in frames:
+        res = dec.decode(replace(frame, image=cv2.filter2D(frame.image, -1, blur, borderType=cv2.BORDER_REFLECT)))
+        truth += tr
+        got += [p.to_dict() for p in res.packets]
+        used.add(res.equalizer)
+        snr = res.snr_db
+    score = score_packets(truth, got)
+    assert used == {"mlse"} and snr < 15.0, (used, snr)
+    assert score.bits >= 1600 and score.ber <= 1e-3 and score.false_packets == 0, score.describe()

@@ -57,6 +57,7 @@ __all__ = [
     "build_trellis",
     "branch_metrics",
     "viterbi",
+    "viterbi_metrics",
     "max_log_bcjr",
     "model_rows",
 ]
@@ -166,6 +167,21 @@ class Trellis:
     def n_states(self) -> int:
         return 1 << (self.memory_bits - 1)
 
+    def square_sums(self, valid: np.ndarray | None = None) -> np.ndarray:
+        """(n_bits, 2**K): per bit, the sum over its valid rows of each hypothesis's squared noiseless
+        level.  Kept for the last valid-row mask (the lit rows rarely change between frames)."""
+        key = None if valid is None or valid.all() else valid.tobytes()
+        kept = self.__dict__.get("_square_sums")
+        if kept is not None and kept[0] == key:
+            return kept[1]
+        sq = np.square(self.local_w @ self.hyp_chips)  # (rows, 2**K)
+        if key is not None:
+            sq[~valid] = 0.0
+        cs = np.concatenate([np.zeros((1, sq.shape[1])), np.cumsum(sq, axis=0)])
+        out = cs[self.bit_slices[1:]] - cs[self.bit_slices[:-1]]
+        object.__setattr__(self, "_square_sums", (key, out))
+        return out
+
 
 def _hypothesis_chips(k: int) -> np.ndarray:
     """Chips (2K, 2**K) of branch ``h``: bit ``m`` (oldest first) is ``(h >> (K-1-m)) & 1``."""
@@ -201,16 +217,30 @@ def build_trellis(n_rows: int, exposure_rows: float, chip_period_rows: float, ch
     return Trellis(k, n_bits, last, local_w, slices, _hypothesis_chips(k))
 
 
+def _bit_sums(x: np.ndarray, slices: np.ndarray) -> np.ndarray:
+    """Sums of ``x``'s rows (rows[, m]) over each bit's rows ``[slices[j], slices[j + 1])``."""
+    cs = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
+    return cs[slices[1:]] - cs[slices[:-1]]
+
+
 def branch_metrics(y: np.ndarray, tr: Trellis, gain: float, offset: float,
                    valid: np.ndarray | None = None) -> np.ndarray:
-    """Sum of squared residuals of each bit's rows under each of the 2**K hypotheses (n_bits, 2**K)."""
-    mean = tr.local_w @ tr.hyp_chips  # (rows, 2**K)
-    r = (np.asarray(y, dtype=np.float64)[:, None] - offset) - gain * mean
-    r *= r
+    """Sum of squared residuals of each bit's rows under each of the 2**K hypotheses (n_bits, 2**K).
+
+    With ``d = y - offset`` and ``m_h`` a row's noiseless level under hypothesis ``h``, a bit's
+    metric is ``sum d^2 - 2 gain sum d m_h + gain^2 sum m_h^2`` over its valid rows.  The middle
+    sum is ``(sum d w) @ chips_h`` with ``w`` the row's 2K chip overlaps, so no (rows x 2**K) array
+    is made per call; the last one belongs to the trellis and the valid rows, and is kept
+    (:meth:`Trellis.square_sums`).  In float64 this is the direct sum to about 1e-12 relative.
+    """
+    d = np.asarray(y, dtype=np.float64) - offset
     if valid is not None:
-        r[~np.asarray(valid, dtype=bool)] = 0.0
-    cs = np.concatenate([np.zeros((1, r.shape[1])), np.cumsum(r, axis=0)])
-    return cs[tr.bit_slices[1:]] - cs[tr.bit_slices[:-1]]
+        valid = np.asarray(valid, dtype=bool)
+        d = np.where(valid, d, 0.0)
+    a = _bit_sums(d * d, tr.bit_slices)  # (n_bits,)
+    b = _bit_sums(d[:, None] * tr.local_w, tr.bit_slices) @ tr.hyp_chips  # (n_bits, 2**K)
+    bm = a[:, None] - (2.0 * gain) * b + (gain * gain) * tr.square_sums(valid)
+    return np.maximum(bm, 0.0, out=bm)  # a sum of squares; rounding may leave -1e-15
 
 
 # --------------------------------------------------------------------------------------
@@ -255,16 +285,37 @@ def viterbi(bm: np.ndarray, traceback: bool = True) -> tuple[np.ndarray | None, 
     return bits, total
 
 
-def max_log_bcjr(bm: np.ndarray, noise_var: float, llr_clip: float = 40.0) -> tuple[np.ndarray, np.ndarray, float]:
-    """Max-log BCJR: per-bit LLRs (positive = 1), hard bits (= the Viterbi path) and the path metric.
+def viterbi_metrics(bms: list[np.ndarray]) -> np.ndarray:
+    """The minimum path metric of each of several branch-metric arrays of one width (2S), at once.
 
-    ``bm`` are sums of squared residuals; the log-likelihood of a branch is
-    ``-bm / (2 noise_var)``.
+    The same recursion as ``viterbi(bm, traceback=False)`` for every array, run as one loop over
+    bits with numpy over (arrays, states), so its Python overhead is paid once (the detector's
+    timing search scores 8 phase candidates this way).  A shorter array is padded with zero-metric
+    bits at its end; that leaves its minimum unchanged, because every state is a predecessor of
+    some state, so the values are those of separate calls.
     """
+    if not bms:
+        return np.zeros(0)
+    two_s = bms[0].shape[1]
+    if any(b.ndim != 2 or b.shape[1] != two_s for b in bms):
+        raise ValueError("viterbi_metrics: every branch-metric array must be (n_bits, 2S) with one 2S")
+    n = max(b.shape[0] for b in bms)
+    s = two_s // 2
+    stack = np.zeros((len(bms), n, two_s))
+    for i, b in enumerate(bms):
+        stack[i, : b.shape[0]] = b
+    prev = np.arange(two_s) >> 1
+    metric = np.zeros((len(bms), s))
+    for j in range(n):
+        metric = (metric[:, prev] + stack[:, j]).reshape(len(bms), 2, s).min(axis=1)
+    return metric.min(axis=1)
+
+
+def _bcjr_minima(bm: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Max-log BCJR's forward/backward pass: per bit, the smallest total metric of a path through a
+    0 and through a 1, and the minimum path metric (the sum of the forward renormalisations)."""
     n, two_s = bm.shape
     s = two_s // 2
-    if n == 0:
-        return np.zeros(0), np.zeros(0, dtype=np.uint8), 0.0
     h = np.arange(two_s)
     prev, nxt = h >> 1, h & (s - 1)
     alpha = np.empty((n + 1, s))
@@ -281,11 +332,23 @@ def max_log_bcjr(bm: np.ndarray, noise_var: float, llr_clip: float = 40.0) -> tu
         b = (bm[j] + beta[j + 1][nxt]).reshape(s, 2).min(axis=1)
         beta[j] = b - b.min()
     tot = alpha[:-1][:, prev] + bm + beta[1:][:, nxt]  # (n, 2S)
-    m0 = tot[:, 0::2].min(axis=1)
-    m1 = tot[:, 1::2].min(axis=1)
-    llr = np.clip((m0 - m1) / (2.0 * max(noise_var, _TINY)), -llr_clip, llr_clip)
-    bits = (m1 < m0).astype(np.uint8)
-    return llr, bits, float(shift)  # the minimum path metric: the renormalisation offsets add up to it
+    return tot[:, 0::2].min(axis=1), tot[:, 1::2].min(axis=1), float(shift)
+
+
+def max_log_bcjr(bm: np.ndarray, noise_var: float, llr_clip: float = 40.0) -> tuple[np.ndarray, np.ndarray, float]:
+    """Max-log BCJR: per-bit LLRs (positive = 1), hard bits (= the Viterbi path) and the path metric.
+
+    ``bm`` are sums of squared residuals; the log-likelihood of a branch is
+    ``-bm / (2 noise_var)``.
+    """
+    if bm.shape[0] == 0:
+        return np.zeros(0), np.zeros(0, dtype=np.uint8), 0.0
+    m0, m1, metric = _bcjr_minima(bm)
+    return _llr(m0, m1, noise_var, llr_clip), (m1 < m0).astype(np.uint8), metric
+
+
+def _llr(m0: np.ndarray, m1: np.ndarray, noise_var: float, llr_clip: float) -> np.ndarray:
+    return np.clip((m0 - m1) / (2.0 * max(noise_var, _TINY)), -llr_clip, llr_clip)
 
 
 # --------------------------------------------------------------------------------------
@@ -446,12 +509,19 @@ class MlseEqualizer:
                 g = gf if channel.gain is None else g
                 o = of if channel.offset is None else o
                 bm = branch_metrics(y, tr, g, o, v)
+        # the noise variance comes from the minimum path metric, which BCJR's forward pass gives too
+        # (a separate Viterbi pass for it cost a tenth of the detector)
+        if bm.shape[0]:
+            m0, m1, metric = _bcjr_minima(bm)
+            bits = (m1 < m0).astype(np.uint8)
+        else:
+            m0 = m1 = np.zeros(0)
+            bits, metric = np.zeros(0, dtype=np.uint8), 0.0
         if channel.noise_std is not None:
             noise_var = float(channel.noise_std) ** 2
         else:
-            bits, metric = viterbi(bm)
             noise_var = max(metric / max(int(v.sum()) - 3, 1), (1e-6 * abs(g)) ** 2, _TINY)
-        llr, bits, metric = max_log_bcjr(bm, noise_var, cfg.llr_clip)
+        llr = _llr(m0, m1, noise_var, cfg.llr_clip)
         if g <= 0 or not math.isfinite(g):
             warnings.append("mlse: no usable signal swing (gain <= 0)")
         return self._result(y, v, bits, llr, c0, p, e, g, o, math.sqrt(noise_var), metric, tr.memory_bits, warnings)
@@ -473,17 +543,32 @@ class MlseEqualizer:
         o = float(yv.mean()) - 0.5 * g
         return g, o
 
+    def _coarse_trellis(self, n_rows: int, e: float, p: float, c: float) -> Trellis:
+        """The trellis of one timing candidate: the same for every frame of a link, so kept."""
+        key = (n_rows, e, p, c, self.config.max_memory_bits)
+        cache = self.__dict__.setdefault("_trellises", {})
+        tr = cache.get(key)
+        if tr is None:
+            if len(cache) >= 4 * max(self.config.n_phase, 1):  # another link or ROI height: start again
+                cache.clear()
+            tr = cache[key] = build_trellis(n_rows, e, p, c, self.config.max_memory_bits)
+        return tr
+
     def _coarse_phase(self, y, v, e, p, g, o) -> float:
+        """The candidate (of ``n_phase`` over one bit) with the smallest Viterbi path metric; the
+        first one on a tie, and the first when none is finite."""
         bitlen = 2 * p
         n = self.config.n_phase
         cands = -bitlen * (np.arange(n) + 0.5) / n
-        best, best_c = float("inf"), float(cands[0])
-        for c in cands:
-            tr = build_trellis(y.size, e, p, float(c), self.config.max_memory_bits)
-            _, metric = viterbi(branch_metrics(y, tr, g, o, v), traceback=False)
-            if metric < best:
-                best, best_c = metric, float(c)
-        return best_c
+        trellises = [self._coarse_trellis(y.size, e, p, float(c)) for c in cands]
+        metrics = np.full(n, np.inf)
+        widths: dict[int, list[int]] = {}
+        for i, tr in enumerate(trellises):  # candidates whose windows span another number of bits
+            widths.setdefault(tr.memory_bits, []).append(i)
+        for idx in widths.values():
+            metrics[idx] = viterbi_metrics([branch_metrics(y, trellises[i], g, o, v) for i in idx])
+        metrics[~np.isfinite(metrics)] = np.inf
+        return float(cands[int(np.argmin(metrics))])
 
     @staticmethod
     def _refine_phase(y, v, chips, c0, e, p, half_span) -> float:
@@ -503,7 +588,7 @@ class MlseEqualizer:
         for _ in range(2):
             offs = np.linspace(-span, span, 9)
             starts = ti[None, :] - (center + offs)[:, None]
-            r = expo.integrate_rows(np.broadcast_to(lv, (offs.size, lv.size)), 0.0, p, starts, e)
+            r = expo.integrate_rows(lv, 0.0, p, starts, e)  # one waveform, (9, rows) row starts
             rm = r.mean(axis=1, keepdims=True)
             rc = r - rm
             yc = yi - yi.mean()

@@ -18,6 +18,7 @@ from receiver.equalizers.mlse import (
     build_trellis,
     max_log_bcjr,
     viterbi,
+    viterbi_metrics,
 )
 from receiver.phy.link import LinkParams
 
@@ -115,6 +116,57 @@ def test_viterbi_equals_brute_force(esr, n_bits):
         flipped = sse[allb[:, j] != vit[j]].min()
         assert abs(llr[j]) == pytest.approx(min((flipped - sse[best]) / (2 * 0.15**2), 40.0), rel=1e-6)
         assert np.sign(llr[j]) == (1 if vit[j] else -1)
+
+
+@pytest.mark.parametrize("esr", [1.7, 4.7, 8.0])
+def test_branch_metrics_are_the_direct_sums_of_squares(esr):
+    """The expanded form (sum d^2 - 2 g sum d m + g^2 sum m^2, the last kept per trellis and valid
+    mask) against the residuals summed row by row, with invalid rows and a mask that changes."""
+    rng = np.random.default_rng(5)
+    e = esr * P
+    tr = build_trellis(700, e, P, -rng.uniform(0, 2 * P))
+    mean = tr.local_w @ tr.hyp_chips
+    for valid in (None, rng.random(700) > 0.1, np.arange(700) > 40, None):
+        y = rng.uniform(0, 1, 700)
+        g, o = rng.uniform(0.3, 1.0), rng.uniform(0, 0.2)
+        r = np.square((y[:, None] - o) - g * mean)
+        if valid is not None:
+            r[~valid] = 0.0
+        want = np.array([r[a:b].sum(axis=0) for a, b in zip(tr.bit_slices[:-1], tr.bit_slices[1:])])
+        got = branch_metrics(y, tr, g, o, valid)
+        assert got.shape == want.shape and (got >= 0).all()
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
+def test_batched_path_metrics_equal_separate_viterbi_runs():
+    """viterbi_metrics over arrays of different lengths gives each array's own traceback-free
+    Viterbi metric (zero-padding a shorter one changes nothing), and refuses mixed widths."""
+    rng = np.random.default_rng(6)
+    bms = [rng.uniform(0, 5, (n, 16)) for n in (40, 41, 39, 41)]
+    got = viterbi_metrics(bms)
+    want = [viterbi(b, traceback=False)[1] for b in bms]
+    np.testing.assert_array_equal(got, want)
+    assert viterbi_metrics([]).size == 0
+    with pytest.raises(ValueError, match="one 2S"):
+        viterbi_metrics([bms[0], rng.uniform(0, 5, (40, 8))])
+
+
+def test_timing_search_picks_the_loop_s_candidate():
+    """The batched, cached timing search chooses the candidate a plain loop over build_trellis and
+    viterbi chooses, frame after frame (the cached trellises are reused from the second frame)."""
+    rng = np.random.default_rng(7)
+    eq = MlseEqualizer()
+    for esr in (1.7, 4.7, 6.7, 4.7):
+        e = esr * P
+        for _ in range(3):
+            roi = synth(esr, 60, rng, snr_db=8)[0]
+            y = roi.pixels.mean(axis=1).astype(float)
+            v = np.ones(y.size, bool)
+            g, o = eq._moment_affine(y, v, e, P, None)
+            cands = -2 * P * (np.arange(eq.config.n_phase) + 0.5) / eq.config.n_phase
+            metrics = [viterbi(branch_metrics(y, build_trellis(y.size, e, P, float(c)), g, o, v), traceback=False)[1]
+                       for c in cands]
+            assert eq._coarse_phase(y, v, e, P, g, o) == pytest.approx(float(cands[int(np.argmin(metrics))]))
 
 
 def test_equalized_follows_the_target_convention():

@@ -45,7 +45,7 @@ def split(signal: np.ndarray, starts: np.ndarray, length: int = 256) -> np.ndarr
         pad = np.full((length - rows,) + signal.shape[1:], signal.mean(), dtype=signal.dtype)
         signal = np.concatenate([signal, pad])
     idx = starts[:, None] + np.arange(length)[None, :]
-    return signal[idx]
+    return np.take(signal, idx, axis=0)  # signal[idx], without fancy indexing's overhead
 
 
 def merge(outputs: np.ndarray, starts: np.ndarray, n_rows: int, weights: np.ndarray) -> np.ndarray:

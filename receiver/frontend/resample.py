@@ -100,7 +100,7 @@ def apply(x: np.ndarray, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=np.float32)
     w = w.astype(np.float32)
     if idx.ndim == 2:  # one signal
-        g = x[idx]  # (n_out, k[, M])
+        g = np.take(x, idx, axis=0)  # (n_out, k[, M]); x[idx] gives the same, 3x slower
         return np.einsum("ok...,ok->o...", g, w) if g.ndim == 3 else (g * w).sum(axis=-1)
     b = np.arange(x.shape[0])[:, None, None]
     g = x[b, idx]  # (B, n_out, k[, M])
@@ -156,12 +156,18 @@ class RowResampler:
 
     def back_mask(self, ok: np.ndarray) -> np.ndarray:
         """A canonical-grid validity mask (length,) on the ROI rows: valid where every tap with weight is."""
+        ok = np.asarray(ok, bool)
+        if ok.all():  # the usual case: every sample valid, so every row is
+            return np.ones(self.n_rows, bool)
         idx, w = self._back
-        good = np.asarray(ok, bool)[idx] | (w <= 0)
+        good = ok[idx] | (w <= 0)
         return good.all(axis=-1)
 
     def forward_mask(self, valid: np.ndarray) -> np.ndarray:
         """An ROI validity mask (n_rows,) on the canonical grid, the same rule."""
+        valid = np.asarray(valid, bool)
+        if valid.all():
+            return np.ones(self.length, bool)
         idx, w = self._fwd
-        good = np.asarray(valid, bool)[idx] | (w <= 0)
+        good = valid[idx] | (w <= 0)
         return good.all(axis=-1)

@@ -17,6 +17,7 @@ from receiver.io.capture import open_capture
 from receiver.io.cameras.v4l2 import V4l2Camera
 from receiver.pipeline import FrameDecoder
 from receiver.service.config import resolve
+from receiver.phy.link import LinkParams
 from receiver.service.daemon import Daemon, default_camera_factory
 
 import picamera2_standin  # tests/picamera2_standin.py: the picamera2 STAND-IN
@@ -62,8 +63,9 @@ def standin(monkeypatch, events):
 
 def test_the_model_is_loaded_and_run_once_before_the_camera_starts(standin, events):
     """``occ-rx --camera picamera2`` with the default (auto) equalizer: the ONNX session exists and
-    has run once before picamera2's start(); no session is opened once frames come."""
-    s = resolve({"camera": "picamera2", "stats_interval": 0.0, "stdout": False})
+    has run once before picamera2's start(); no session is opened once frames come.  At 312 us,
+    where the shipped table has networks among auto's choices (at 444 us only mlse is validated)."""
+    s = resolve({"camera": "picamera2", "stats_interval": 0.0, "stdout": False, "exposure_us": 312.0})
     d = Daemon(s, sinks=[])
 
     def stopper():  # 5 frames through the real backend and decoder, then stop
@@ -128,9 +130,9 @@ def test_a_scene_that_differs_after_start_rebuilds_the_decoder(tmp_path):
 
 
 def test_the_warm_up_changes_no_packet_and_leaves_nothing_to_load(tmp_path, events):
-    """A real capture (4 frames, 25 dB, 16 packets in the truth) decoded with auto, warmed up and
-    not: the same packets, the same equalizer; after the warm-up the frames open no session."""
-    cap = open_capture(make_capture(tmp_path / "cap"))
+    """A real capture (4 frames, 25 dB, 312 us) decoded with auto, warmed up and not: the same
+    packets, the same equalizer; after the warm-up the frames open no session."""
+    cap = open_capture(make_capture(tmp_path / "cap", link=LinkParams(exposure_us=312.0)))
     frames = list(cap)
 
     def decode(warm: bool):
@@ -143,7 +145,7 @@ def test_the_warm_up_changes_no_packet_and_leaves_nothing_to_load(tmp_path, even
 
     names, after_warm, warm_packets, warm_eq = decode(True)
     _, cold_events, cold_packets, cold_eq = decode(False)
-    assert "mlse" in names and "cae1d-lite-int8" in names  # auto's choices at this ESR, the fallback too
+    assert "mlse" in names and "cae1d-lite-int8" in names and "cae" in names  # auto's choices here, mlse too
     assert "session" not in after_warm and "session" in cold_events
     assert warm_packets == cold_packets and len(warm_packets) >= 12
     assert warm_eq == cold_eq and set(warm_eq) <= set(names)

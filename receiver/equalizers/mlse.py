@@ -175,7 +175,7 @@ class Trellis:
         if kept is not None and kept[0] == key:
             return kept[1]
         sq = np.square(self.local_w @ self.hyp_chips)  # (rows, 2**K)
-        if key is not None:
+        if valid is not None and key is not None:
             sq[~valid] = 0.0
         cs = np.concatenate([np.zeros((1, sq.shape[1])), np.cumsum(sq, axis=0)])
         out = cs[self.bit_slices[1:]] - cs[self.bit_slices[:-1]]

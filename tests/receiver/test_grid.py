@@ -114,3 +114,27 @@ def test_report_says_when_its_cells_come_from_several_runs(tmp_path):
     text = (out / "README.md").read_text()
     assert "the cells come from several runs" in text and "not recorded per cell: 1 cell." in text
     assert f"{cells[0]['cpu']}, {cells[0]['date']}: 2 cells" in text
+
+
+def test_merging_cell_files_keeps_the_newer_cell_and_drops_auto(tmp_path):
+    """scripts/merge_grid_cells.py (docs/auto.md, Session 7): a later file's cell of the same
+    (camera, exposure, SNR, method) replaces the earlier one, others are kept, auto's are dropped."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    def cell(method, snr, bits, errors):
+        return {"camera": "imx219-1080p", "exposure_us": 435.0, "snr_db": snr, "method": method,
+                "bits": bits, "errors": errors}
+
+    old, new, out = tmp_path / "old.jsonl", tmp_path / "new.jsonl", tmp_path / "out.jsonl"
+    old.write_text("".join(json.dumps(c) + "\n" for c in (
+        cell("cae", 20.0, 1602, 0), cell("cae", 15.0, 1620, 0), cell("auto", 20.0, 1602, 0))))
+    new.write_text(json.dumps(cell("cae", 20.0, 8046, 18)) + "\n")
+    script = Path(__file__).resolve().parents[2] / "scripts" / "merge_grid_cells.py"
+    r = subprocess.run([sys.executable, str(script), str(old), str(new), str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    got = {(c["method"], c["snr_db"]): c for c in map(json.loads, out.read_text().splitlines())}
+    assert set(got) == {("cae", 20.0), ("cae", 15.0)}
+    assert got[("cae", 20.0)]["bits"] == 8046 and got[("cae", 20.0)]["errors"] == 18
+    assert subprocess.run([sys.executable, str(script), str(out)], capture_output=True).returncode != 0  # usage

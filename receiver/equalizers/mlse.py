@@ -177,8 +177,7 @@ class Trellis:
         sq = np.square(self.local_w @ self.hyp_chips)  # (rows, 2**K)
         if valid is not None and key is not None:
             sq[~valid] = 0.0
-        cs = np.concatenate([np.zeros((1, sq.shape[1])), np.cumsum(sq, axis=0)])
-        out = cs[self.bit_slices[1:]] - cs[self.bit_slices[:-1]]
+        out = _bit_sums(sq, self.bit_slices)
         object.__setattr__(self, "_square_sums", (key, out))
         return out
 
@@ -313,7 +312,8 @@ def viterbi_metrics(bms: list[np.ndarray]) -> np.ndarray:
 
 def _bcjr_minima(bm: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Max-log BCJR's forward/backward pass: per bit, the smallest total metric of a path through a
-    0 and through a 1, and the minimum path metric (the sum of the forward renormalisations)."""
+    0 and through a 1, and the minimum path metric (the sum of the forward renormalisations).
+    No bits: empty arrays and 0."""
     n, two_s = bm.shape
     s = two_s // 2
     h = np.arange(two_s)
@@ -341,8 +341,6 @@ def max_log_bcjr(bm: np.ndarray, noise_var: float, llr_clip: float = 40.0) -> tu
     ``bm`` are sums of squared residuals; the log-likelihood of a branch is
     ``-bm / (2 noise_var)``.
     """
-    if bm.shape[0] == 0:
-        return np.zeros(0), np.zeros(0, dtype=np.uint8), 0.0
     m0, m1, metric = _bcjr_minima(bm)
     return _llr(m0, m1, noise_var, llr_clip), (m1 < m0).astype(np.uint8), metric
 
@@ -420,6 +418,7 @@ class MlseEqualizer:
         self.config = config or MlseConfig()
         self.channel = channel
         self.calibrator = calibrator
+        self._trellises: dict[tuple, Trellis] = {}  # the timing search's candidates, per link and ROI height
 
     # -- public -------------------------------------------------------------
     def equalize(self, roi: RoiSignal) -> Equalized:
@@ -511,12 +510,8 @@ class MlseEqualizer:
                 bm = branch_metrics(y, tr, g, o, v)
         # the noise variance comes from the minimum path metric, which BCJR's forward pass gives too
         # (a separate Viterbi pass for it cost a tenth of the detector)
-        if bm.shape[0]:
-            m0, m1, metric = _bcjr_minima(bm)
-            bits = (m1 < m0).astype(np.uint8)
-        else:
-            m0 = m1 = np.zeros(0)
-            bits, metric = np.zeros(0, dtype=np.uint8), 0.0
+        m0, m1, metric = _bcjr_minima(bm)
+        bits = (m1 < m0).astype(np.uint8)
         if channel.noise_std is not None:
             noise_var = float(channel.noise_std) ** 2
         else:
@@ -546,7 +541,7 @@ class MlseEqualizer:
     def _coarse_trellis(self, n_rows: int, e: float, p: float, c: float) -> Trellis:
         """The trellis of one timing candidate: the same for every frame of a link, so kept."""
         key = (n_rows, e, p, c, self.config.max_memory_bits)
-        cache = self.__dict__.setdefault("_trellises", {})
+        cache = self._trellises
         tr = cache.get(key)
         if tr is None:
             if len(cache) >= 4 * max(self.config.n_phase, 1):  # another link or ROI height: start again

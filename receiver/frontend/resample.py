@@ -156,18 +156,16 @@ class RowResampler:
 
     def back_mask(self, ok: np.ndarray) -> np.ndarray:
         """A canonical-grid validity mask (length,) on the ROI rows: valid where every tap with weight is."""
-        ok = np.asarray(ok, bool)
-        if ok.all():  # the usual case: every sample valid, so every row is
-            return np.ones(self.n_rows, bool)
-        idx, w = self._back
-        good = ok[idx] | (w <= 0)
-        return good.all(axis=-1)
+        return _mask_through(ok, *self._back)
 
     def forward_mask(self, valid: np.ndarray) -> np.ndarray:
         """An ROI validity mask (n_rows,) on the canonical grid, the same rule."""
-        valid = np.asarray(valid, bool)
-        if valid.all():
-            return np.ones(self.length, bool)
-        idx, w = self._fwd
-        good = valid[idx] | (w <= 0)
-        return good.all(axis=-1)
+        return _mask_through(valid, *self._fwd)
+
+
+def _mask_through(mask: np.ndarray, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """A validity mask resampled with taps ``(idx, w)``: valid where every tap with weight is."""
+    mask = np.asarray(mask, bool)
+    if mask.all():  # the usual case: every sample valid, so every output is
+        return np.ones(idx.shape[0], bool)
+    return (mask[idx] | (w <= 0)).all(axis=-1)

@@ -43,13 +43,18 @@ def session(model: bytes) -> ort.InferenceSession:
     return ort.InferenceSession(model, o, providers=["CPUExecutionProvider"])
 
 
-def optimized_ops(model: bytes) -> Counter:
+def optimized(model: bytes, name: str = "film_fold_optimized.onnx"):
+    """The graph as onnxruntime's extended optimizer leaves it (portable ops, no NCHWc)."""
     o = ort.SessionOptions()
-    o.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED  # portable ops, no NCHWc
-    o.optimized_model_filepath = str(Path("/tmp") / "film_fold_optimized.onnx")
+    o.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
+    o.optimized_model_filepath = str(Path("/tmp") / name)
     o.log_severity_level = 3
     ort.InferenceSession(model, o, providers=["CPUExecutionProvider"])
-    return Counter(n.op_type for n in onnx.load(o.optimized_model_filepath).graph.node)
+    return onnx.load(o.optimized_model_filepath)
+
+
+def optimized_ops(model: bytes) -> Counter:
+    return Counter(n.op_type for n in optimized(model).graph.node)
 
 
 def quantized(folded: bytes, x: np.ndarray) -> bytes:
@@ -81,13 +86,8 @@ def quantized(folded: bytes, x: np.ndarray) -> bytes:
 
 
 def float_convs(model: bytes) -> list[str]:
-    """Convolutions that onnxruntime's full optimizer leaves in float in a quantised graph."""
-    o = ort.SessionOptions()
-    o.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
-    o.optimized_model_filepath = str(Path("/tmp") / "film_fold_int8.onnx")
-    o.log_severity_level = 3
-    ort.InferenceSession(model, o, providers=["CPUExecutionProvider"])
-    return [n.name for n in onnx.load(o.optimized_model_filepath).graph.node if n.op_type == "Conv"]
+    """Convolutions that onnxruntime's optimizer leaves in float in a quantised graph."""
+    return [n.name for n in optimized(model, "film_fold_int8.onnx").graph.node if n.op_type == "Conv"]
 
 
 def main() -> int:

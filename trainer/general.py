@@ -104,6 +104,38 @@ def evaluate(model: torch.nn.Module, x: np.ndarray, y: np.ndarray, mask: np.ndar
     return se / tot, err / tot
 
 
+def onnx_start(path: str | Path, arch: gnets.GeneralConfig) -> dict:
+    """A warm start from a shipped model: its ONNX initializers as a state dict, checked to give the
+    same output as the ONNX graph (onnxruntime) on random windows before it is used."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import numpy_helper
+
+    graph = onnx.load(str(path)).graph
+    weights = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in graph.initializer}
+    for node in graph.node:  # the exporter names equal tensors once and aliases the rest
+        if node.op_type == "Identity" and node.input[0] in weights:
+            weights[node.output[0]] = weights[node.input[0]]
+    model = gnets.GeneralCAE(arch)
+    want = model.state_dict()
+    misfit = [k for k, v in want.items() if k not in weights or tuple(weights[k].shape) != tuple(v.shape)]
+    if misfit:
+        raise SystemExit(f"{path}: not of this architecture ({len(misfit)} of its weights missing or of "
+                         f"another shape: {misfit[:3]} ...)")
+    model.load_state_dict({k: weights[k] for k in want})
+    x = np.random.default_rng(0).standard_normal((4, 2, gdata.ROWS, gdata.COLS)).astype(np.float32)
+    x[:, 1] = 0.8
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    ref = sess.run(None, {sess.get_inputs()[0].name: x})[0]
+    model.eval()
+    with torch.no_grad():
+        got = model(torch.from_numpy(x)).numpy()
+    if not np.allclose(got, ref, atol=1e-4):
+        raise SystemExit(f"{path}: its weights in this architecture do not reproduce its output "
+                         f"(max difference {float(np.abs(got - ref).max()):.3g})")
+    return {"arch": arch.to_dict(), "model": model.state_dict(), "best_epoch": -1}
+
+
 def _save(path: Path, state: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
@@ -121,14 +153,16 @@ def train(cfg: GeneralTrainConfig, checkpoint: str | Path | None = None, resume:
     arch = gnets.GeneralConfig.from_dict(cfg.arch)
     model = gnets.GeneralCAE(arch)
     if cfg.init_from:
-        src = torch.load(cfg.init_from, map_location="cpu", weights_only=False)
+        src = (onnx_start(cfg.init_from, arch) if str(cfg.init_from).endswith(".onnx")
+               else torch.load(cfg.init_from, map_location="cpu", weights_only=False))
         base = {k: v for k, v in arch.to_dict().items() if k not in ("chain_dilations", "chain_width")}
         if src.get("arch") not in (arch.to_dict(), base):
             raise SystemExit(f"{cfg.init_from}: checkpoint is of another architecture ({src.get('arch')})")
         missing, unexpected = model.load_state_dict(src.get("best_state") or src["model"], strict=False)
         if unexpected or any(not k.startswith("chain.") for k in missing):
             raise SystemExit(f"{cfg.init_from}: weights do not fit ({missing} missing, {unexpected} unexpected)")
-        log(f"[general] weights from {cfg.init_from} (its best epoch {src.get('best_epoch', -1) + 1})"
+        log(f"[general] weights from {cfg.init_from} "
+            + ("(a shipped model)" if src.get("best_epoch", -1) < 0 else f"(its best epoch {src['best_epoch'] + 1})")
             + (f"; the chain block {list(arch.chain_dilations)} starts as the identity" if missing else ""))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ckpt = Path(checkpoint) if checkpoint else None
@@ -550,8 +584,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="training camera-domain SNR in dB, uniform (default %(default)s)")
     t.add_argument("--esr-jitter", type=float, default=r0.esr_jitter,
                    help="declared ESR off by up to this fraction on half the windows (default %(default)s)")
+    t.add_argument("--column-blur", type=float, default=r0.column_blur, metavar="SHARE",
+                   help="share of windows with column-correlated noise (a demosaic's; default %(default)s)")
     t.add_argument("--name", default="cae-general", help="the card's name (a band of the family: cae-general-high)")
-    t.add_argument("--init-from", default=None, help="start from this checkpoint's best weights (same architecture)")
+    t.add_argument("--init-from", default=None,
+                   help="start from this checkpoint's best weights, or a shipped model's (.onnx), same architecture")
     t.add_argument("--chip-waiver", default=None,
                    help="why the exported model ships although its chip check is below the bar (in the card)")
     t.add_argument("--log", default=None, help="append the log to this file too")
@@ -599,7 +636,8 @@ def main(argv: list[str] | None = None) -> int:
                                  max_epochs=a.max_epochs, max_minutes=a.max_minutes, anneal_minutes=a.anneal_minutes,
                                  threads=a.threads, seed=a.seed, name=a.name, init_from=a.init_from,
                                  ranges=gdata.SceneRanges(esr=tuple(a.esr), rows_per_chip=tuple(a.rows_per_chip),
-                                                          snr_db=tuple(a.snr), esr_jitter=a.esr_jitter).to_dict())
+                                                          snr_db=tuple(a.snr), esr_jitter=a.esr_jitter,
+                                                          column_blur=a.column_blur).to_dict())
         for what, (lo, hi) in (("--esr", a.esr), ("--rows-per-chip", a.rows_per_chip), ("--snr", a.snr)):
             if not lo < hi or (what != "--snr" and lo <= 0):
                 p.error(f"{what} {lo:g} {hi:g}: need 0 < LO < HI" if what != "--snr" else f"{what}: need LO < HI")

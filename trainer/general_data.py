@@ -7,7 +7,7 @@ background (DC) level, a residual vertical fall-off, column gains.  Times are in
 
 pseudo-random bits -> Manchester chips (``receiver.phy.manchester`` convention) -> each row's
 exposure integral at the true row grid (``receiver.phy.exposure.integrate_rows``) -> scene
-(gain, DC, fall-off) -> AWGN -> the receiver's row resampling to the canonical 5 rows per chip
+(gain, DC, fall-off) -> AWGN (for ``column_blur`` of the windows correlated across columns) -> the receiver's row resampling to the canonical 5 rows per chip
 (``receiver.frontend.resample``) -> 256-row window z-scored (``receiver.equalizers.windows``) ->
 windows crossing a source's edge (``trainer.data.edge_augment``, loss masked on the dark rows).
 The conditioning plane holds ``log10`` of the declared ESR, which for ``jitter_share`` of the
@@ -46,6 +46,12 @@ class SceneRanges:
     edge_fraction: float = 0.4
     max_dark_rows: int = 60
     canonical: float = resample.CANONICAL_ROWS_PER_CHIP
+    # share of windows whose noise is correlated across neighbouring columns, as a demosaic, an ISP
+    # denoiser or JPEG leave it: a [a, 1 - 2a, a] blur along the columns (a uniform in 0..max_column_blur,
+    # edges replicated, so each row's column sum and hence the effective SNR the receiver reads stay
+    # what the sampled SNR says; receiver.frontend.snr)
+    column_blur: float = 0.0
+    max_column_blur: float = 0.25
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
@@ -65,6 +71,16 @@ def manchester_chips(bits: np.ndarray) -> np.ndarray:
     from receiver.phy import manchester
 
     return manchester.encode(bits.reshape(-1, bits.shape[-1])).reshape(*bits.shape[:-1], 2 * bits.shape[-1])
+
+
+def blur_columns(noise: np.ndarray, rng: np.random.Generator, share: float, max_a: float) -> np.ndarray:
+    """(n, rows, cols) noise -> the same with ``share`` of the windows blurred [a, 1 - 2a, a] along the
+    columns (a uniform in 0..``max_a``, edge columns replicated: every row keeps its column sum)."""
+    n = len(noise)
+    a = np.where(rng.random(n) < share, rng.uniform(0.0, max_a, size=n), 0.0).astype(np.float32)[:, None, None]
+    left = np.concatenate([noise[:, :, :1], noise[:, :, :-1]], axis=2)
+    right = np.concatenate([noise[:, :, 1:], noise[:, :, -1:]], axis=2)
+    return (1 - 2 * a) * noise + a * (left + right)
 
 
 def generate(ranges: SceneRanges, n: int, seed: int = 0, return_meta: bool = False):
@@ -94,6 +110,8 @@ def generate(ranges: SceneRanges, n: int, seed: int = 0, return_meta: bool = Fal
     sigma = np.sqrt(np.mean(clean**2, axis=(1, 2)) / 10 ** (snr / 10)).astype(np.float32)
     img = rng.standard_normal(clean.shape, dtype=np.float32)
     img *= sigma[:, None, None]
+    if ranges.column_blur > 0:  # its own stream: the windows of column_blur = 0 stay as they were
+        img = blur_columns(img, np.random.default_rng([seed, 0xB1]), ranges.column_blur, ranges.max_column_blur)
     img += clean
 
     # the receiver's resampling to the canonical grid, from a random fractional start row

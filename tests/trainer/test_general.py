@@ -216,3 +216,48 @@ def test_export_records_where_the_layout_came_from(tmp_path):
     assert card["architecture_search"] == record
     assert general.main(["export", str(ckpt), str(tmp_path / "t.onnx")]) == 0
     assert "architecture_search" not in json.loads((tmp_path / "t.json").read_text())
+
+
+def test_column_blur_correlates_neighbouring_columns_and_keeps_the_effective_snr():
+    # a demosaic-like [a, 1 - 2a, a] blur of the noise: neighbours correlate, each row's column sum (what
+    # the receiver's effective SNR reads, receiver.frontend.snr) is kept exactly, and the default
+    # (column_blur = 0) draws the very windows it drew before the option existed
+    rng = np.random.default_rng(1)
+    noise = rng.standard_normal((400, 64, 16)).astype(np.float32)
+    out = gdata.blur_columns(noise, np.random.default_rng(2), share=1.0, max_a=0.25)
+    np.testing.assert_allclose(out.sum(axis=2), noise.sum(axis=2), atol=1e-4)
+    inner = out[:, :, 2:14]
+    rho = np.mean(inner[:, :, 1:] * inner[:, :, :-1]) / np.mean(inner * inner)
+    # E[rho] over a ~ U(0, 0.25) is about 0.31; independent noise gives 0
+    assert 0.2 < rho < 0.4
+    assert np.abs(np.mean(noise[:, :, 1:] * noise[:, :, :-1])) < 0.02
+    half = gdata.blur_columns(noise, np.random.default_rng(2), share=0.5, max_a=0.25)
+    changed = np.abs(half - noise).max(axis=(1, 2)) > 0
+    assert 0.4 < changed.mean() < 0.6
+    plain = gdata.generate(gdata.SceneRanges(edge_fraction=0.0), 8, seed=5)[0]
+    again = gdata.generate(gdata.SceneRanges(edge_fraction=0.0, column_blur=0.0), 8, seed=5)[0]
+    blurred = gdata.generate(gdata.SceneRanges(edge_fraction=0.0, column_blur=1.0), 8, seed=5)[0]
+    np.testing.assert_array_equal(plain, again)
+    assert np.abs(blurred[:, 0] - plain[:, 0]).max() > 0.05
+    # the rows' column means (the signal the equalizer follows) keep their shape: only the z-score's scale
+    # moves (the window's spread drops with the per-pixel noise); the noise's texture is what changes
+    for a, b in zip(blurred[:, 0].mean(axis=2), plain[:, 0].mean(axis=2)):
+        assert np.corrcoef(a, b)[0, 1] > 0.999
+
+
+def test_a_shipped_model_is_a_warm_start(tmp_path):
+    # --init-from MODEL.onnx: the ONNX initializers (aliases included) become the start weights, checked
+    # against the graph's own output; a model of another layout is refused by name
+    torch.manual_seed(5)
+    cfg = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4,
+                              chain_dilations=(20, 30), chain_width=4)
+    res = general.train(_tiny_cfg(max_epochs=1, arch=cfg.to_dict()), None, log=lambda s: None)
+    out = tmp_path / "m.onnx"
+    general.export(res, out, "python -m trainer.general train ...")
+    start = general.train(_tiny_cfg(max_epochs=0, arch=cfg.to_dict(), init_from=str(out)), None,
+                          log=lambda s: None)
+    for k, v in res.model.state_dict().items():
+        torch.testing.assert_close(start.model.state_dict()[k], v)
+    other = gnets.GeneralConfig(filters=(8, 8, 16), kernels=(5, 5, 3), out_kernel=3, film_hidden=4)
+    with pytest.raises(SystemExit, match="m.onnx"):
+        general.onnx_start(out, other)

@@ -15,6 +15,11 @@ fused into the convolutions), statically quantised as the shipped int8 models ar
 7-bit weights, int8 activations, MinMax on random windows: for timing only), and names the
 convolutions that onnxruntime still runs in float.
 
+``--against REV`` adds a row: the constant-ESR copy of the same model file as it was at git revision
+REV, timed in the same turns.  ``--against 61604d5`` measures the side-by-side layout of the exported
+graph (``trainer.nets.general.SideBySide``, since session 8) against the one-window-per-batch-entry
+layout before it: same weights, the same output within float rounding.
+
 Needs the receiver's ``test`` extra (onnx, to list the optimized graph's operators); no torch.
 """
 
@@ -22,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import subprocess
 import time
 from collections import Counter
 from pathlib import Path
@@ -97,6 +103,8 @@ def main() -> int:
     p.add_argument("--windows", type=int, default=5, help="windows a call (a 1080-row frame at 5 rows a chip: 5)")
     p.add_argument("--runs", type=int, default=300)
     p.add_argument("--int8", action="store_true", help="also time a static int8 copy of the constant-ESR graph")
+    p.add_argument("--against", metavar="REV", default=None,
+                   help="also time the constant-ESR copy of the model file as it was at this git revision")
     a = p.parse_args()
     shipped = Path(a.model).read_bytes()
     folded = fold_constant_esr(shipped, float(np.float32(np.log10(a.esr))))
@@ -112,6 +120,13 @@ def main() -> int:
         q = quantized(folded, x)
         rows.append(("int8", session(q)))
         times["int8"] = []
+    if a.against:
+        rel = Path(a.model).resolve().relative_to(ROOT).as_posix()
+        old = subprocess.run(["git", "-C", str(ROOT), "show", f"{a.against}:{rel}"], check=True,
+                             capture_output=True).stdout
+        before = session(fold_constant_esr(old, float(np.float32(np.log10(a.esr)))))
+        rows.append((f"at {a.against}", before))
+        times[f"at {a.against}"] = []
     for _ in range(a.runs):  # in turns, so that load changes hit both alike
         for label, s in rows:
             t0 = time.perf_counter()
@@ -124,6 +139,10 @@ def main() -> int:
     for k, v in med.items():
         print(f"  {k:13s} median {v:.3f} ms a call")
     print(f"  ratio: {med['shipped'] / med['constant ESR']:.2f}x")
+    if a.against:
+        yb = rows[-1][1].run(None, {name: x})[0]
+        print(f"  constant ESR at {a.against} / now: {med[f'at {a.against}'] / med['constant ESR']:.2f}x the time "
+              f"(max |difference| {float(np.abs(yb - y1).max()):.2e})")
     if a.int8:
         yq = rows[2][1].run(None, {name: x})[0]
         print(f"  int8 / constant ESR: {med['int8'] / med['constant ESR']:.2f}x the time "

@@ -116,6 +116,8 @@ def onnx_start(path: str | Path, arch: gnets.GeneralConfig) -> dict:
     for node in graph.node:  # the exporter names equal tensors once and aliases the rest
         if node.op_type == "Identity" and node.input[0] in weights:
             weights[node.output[0]] = weights[node.input[0]]
+    # models exported side by side (trainer.nets.general.SideBySide) name the network's weights net.*
+    weights.update({k[len("net."):]: v for k, v in list(weights.items()) if k.startswith("net.")})
     model = gnets.GeneralCAE(arch)
     want = model.state_dict()
     misfit = [k for k, v in want.items() if k not in weights or tuple(weights[k].shape) != tuple(v.shape)]
@@ -390,6 +392,7 @@ def export(res: GeneralResult, out: str | Path, reproduce: str, validated: dict 
 
     out = Path(out)
     card = make_card(res, reproduce, validated, extra)
+    card["graph_layout"] = GRAPH_LAYOUT
     meta = {
         "format": card["format"], "exposure_us": card["scene"]["exposure_us"],
         "row_period_us": card["scene"]["row_period_us"], "symbol_us": card["scene"]["symbol_us"],
@@ -408,6 +411,53 @@ def export(res: GeneralResult, out: str | Path, reproduce: str, validated: dict 
     _export.export_onnx(res.model, out, meta)  # the embedded card carries the check too
     _export.write_card(card, out.with_suffix(".json"))
     return card
+
+
+GRAPH_LAYOUT = ("windows side by side after the first convolution (trainer.nets.general.SideBySide): the "
+                "same function as the trained network, one onnxruntime call per layer for all of a frame's windows")
+
+
+def relayout(path: str | Path, windows: int = 5, seed: int = 0) -> float:
+    """Export a shipped general model again in this trainer's graph layout (:data:`GRAPH_LAYOUT`), with the
+    same weights and metadata; its card (file and embedded copy) records the layout.  Refuses, leaving the
+    file as it was, unless onnxruntime gives the same output as before (atol 1e-5) on ``windows`` random
+    windows at three ESRs.  Returns the largest difference."""
+    import onnx
+    import onnxruntime as ort
+
+    from . import export as _export
+
+    path = Path(path)
+    card_path = path.with_suffix(".json")
+    proto = onnx.load(str(path))
+    meta = {m.key: m.value for m in proto.metadata_props}
+    if "general" not in meta:
+        raise SystemExit(f"{path}: not a scene-general model (no 'general' in its metadata)")
+    card = json.loads(card_path.read_text())
+    arch = gnets.GeneralConfig.from_dict(card["architecture"])
+    model = gnets.GeneralCAE(arch)
+    model.load_state_dict(onnx_start(path, arch)["model"])
+    embedded = json.loads(meta["card"])
+    embedded["graph_layout"] = card["graph_layout"] = GRAPH_LAYOUT
+    meta["card"] = json.dumps(embedded, sort_keys=True)
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal((3 * windows, 2, gdata.ROWS, gdata.COLS)).astype(np.float32)
+    x[:, 1] = np.repeat(np.log10([1.0, 4.0, 8.0]), windows)[:, None, None]
+
+    def outputs(model_path: Path) -> np.ndarray:
+        sess = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+        return np.concatenate([sess.run(None, {"input": x[i : i + windows]})[0] for i in range(0, len(x), windows)])
+
+    before = outputs(path)
+    tmp = path.with_name(path.stem + ".relayout.onnx")
+    _export.export_onnx(model, tmp, meta)
+    diff = float(np.abs(outputs(tmp) - before).max())
+    if not diff <= 1e-5:
+        tmp.unlink()
+        raise SystemExit(f"{path}: the new layout's output differs by {diff:.3g}; the model is left as it was")
+    os.replace(tmp, path)
+    _export.write_card(card, card_path)
+    return diff
 
 
 # -- int8 ------------------------------------------------------------------------
@@ -614,6 +664,9 @@ def main(argv: list[str] | None = None) -> int:
     q = sub.add_parser("quantize", help="static int8 version of an exported general model")
     q.add_argument("src")
     q.add_argument("dst")
+    r = sub.add_parser("relayout", help="export shipped general models again in the current graph layout "
+                                         "(same weights and card; checked to give the same output)")
+    r.add_argument("models", nargs="+")
     e = sub.add_parser("export", help="export a checkpoint's best weights")
     e.add_argument("checkpoint")
     e.add_argument("out")
@@ -668,6 +721,10 @@ def main(argv: list[str] | None = None) -> int:
             log(f"[hpo] best val mse {b.value:.5f} (trial {b.number}): {b.params} {b.user_attrs}")
             c = cheapest_near_best(st)
             log(f"[hpo] cheapest within 2 % of it: trial {c.number}, val mse {c.value:.5f}: {c.params} {c.user_attrs}")
+        return 0
+    if a.cmd == "relayout":
+        for m in a.models:
+            print(f"{m}: re-exported, {GRAPH_LAYOUT.split(' (')[0]}; largest output change {relayout(m):.2g}")
         return 0
     if a.cmd == "quantize":
         card = quantize(a.src, a.dst)

@@ -261,3 +261,62 @@ def test_a_shipped_model_is_a_warm_start(tmp_path):
     other = gnets.GeneralConfig(filters=(8, 8, 16), kernels=(5, 5, 3), out_kernel=3, film_hidden=4)
     with pytest.raises(SystemExit, match="m.onnx"):
         general.onnx_start(out, other)
+
+
+def test_the_exported_graph_lays_the_windows_side_by_side_and_relayout_keeps_the_function(tmp_path):
+    # the export runs the network with the windows along the width after the first convolution
+    # (trainer.nets.general.SideBySide): the same output for any number of windows, torch and onnxruntime;
+    # relayout turns a model exported the plain way (as before session 8) into that graph, card and all
+    import onnx
+    import warnings
+
+    torch.manual_seed(7)
+    cfg = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4,
+                              chain_dilations=(20,), chain_width=4)
+    net = gnets.GeneralCAE(cfg).eval()
+    with torch.no_grad():  # a FiLM and a chain that do something
+        for p in list(net.film.parameters()) + list(net.chain.parameters()):
+            torch.nn.init.normal_(p, std=0.3)
+    x = torch.from_numpy(gdata.generate(gdata.SceneRanges(), 7, seed=3)[0])
+    with torch.no_grad():
+        for n in (1, 3, 7):
+            torch.testing.assert_close(net.run(x[:n], side_by_side=True), net(x[:n]), atol=1e-6, rtol=0)
+    res = general.GeneralResult(net, _tiny_cfg(arch=cfg.to_dict()), [{"epoch": 0, "train_loss": 0.1, "val_loss": 0.1,
+                                "val_row_error": 0.1, "lr": 1e-3, "seconds": 1}], 0.1, 0, 1.0, "test")
+    new = tmp_path / "new.onnx"
+    card = general.export(res, new, "python -m trainer.general train ...")
+    assert card["graph_layout"] == general.GRAPH_LAYOUT
+    def transposes(path) -> int:
+        return sum(n.op_type == "Transpose" for n in onnx.load(str(path)).graph.node)
+
+    n_side = transposes(new)
+    m = models.load_onnx(new)
+    with torch.no_grad():
+        want = net(x).numpy()
+    for n in (1, 5, 7):
+        np.testing.assert_allclose(m.run(x[:n].numpy()), want[:n], atol=1e-5)
+    # a model in the old layout: plain export of the network itself, the same metadata
+    old = tmp_path / "old.onnx"
+    proto = onnx.load(str(new))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(net, (x[:2],), str(old), input_names=["input"], output_names=["output"],
+                          dynamic_axes={"input": {0: "batch"}, "output": {0: "batch"}}, opset_version=17, dynamo=False)
+    plain = onnx.load(str(old))
+    assert transposes(old) < n_side  # the side-by-side graph transposes the windows and the FiLM terms
+    plain.metadata_props.extend(proto.metadata_props)
+    onnx.save(plain, str(old))
+    saved = json.loads(new.with_suffix(".json").read_text())
+    del saved["graph_layout"]
+    old.with_suffix(".json").write_text(json.dumps(saved))
+    assert general.relayout(old) <= 1e-5
+    assert transposes(old) == n_side
+    assert json.loads(old.with_suffix(".json").read_text())["graph_layout"] == general.GRAPH_LAYOUT
+    relaid = models.load_onnx(old)
+    assert relaid.info.card["graph_layout"] == general.GRAPH_LAYOUT  # the embedded card too
+    np.testing.assert_allclose(relaid.run(x.numpy()), want, atol=1e-5)
+    with pytest.raises(SystemExit, match="not a scene-general model"):
+        bare = onnx.load(str(old))
+        del bare.metadata_props[:]
+        onnx.save(bare, str(tmp_path / "bare.onnx"))
+        general.relayout(tmp_path / "bare.onnx")

@@ -105,28 +105,51 @@ class GeneralCAE(nn.Module):
             self.film = None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.run(x)
+
+    def run(self, x: torch.Tensor, side_by_side: bool = False) -> torch.Tensor:
+        """(N, 2, 256, 16) -> (N, 1, 256, 1).  ``side_by_side``: after the first convolution has made
+        each window one column, lay the N windows next to each other along the width, (1, C, 256, N),
+        so that every later convolution is one call over all of them (the exported graph's layout,
+        :class:`SideBySide`); the function is the same."""
         h = x[:, :1]
-        mods: list[tuple[torch.Tensor, torch.Tensor]] = []
-        if self.film is not None:
-            c = x[:, 1:2].mean(dim=(2, 3))  # (N, 1): log10(ESR)
-            p = self.film(c)
-            o = 0
-            for ch in self.channels:
-                g = p[:, o : o + ch, None, None]
-                b = p[:, o + ch : o + 2 * ch, None, None]
-                mods.append((g, b))
-                o += 2 * ch
+        p = self.film(x[:, 1:2].mean(dim=(2, 3))) if self.film is not None else None  # (N, 1): log10(ESR)
         convs = list(self.enc) + list(self.dec)
+        o = 0
         for i, conv in enumerate(convs):
             h = conv(h)
-            if mods:
-                g, b = mods[i]
+            if p is not None:
+                ch = self.channels[i]
+                g, b = p[:, o : o + ch], p[:, o + ch : o + 2 * ch]
+                o += 2 * ch
+                if side_by_side and i > 0:  # (N, ch) -> (1, ch, 1, N)
+                    g, b = g.transpose(0, 1).reshape(1, ch, 1, -1), b.transpose(0, 1).reshape(1, ch, 1, -1)
+                else:
+                    g, b = g[:, :, None, None], b[:, :, None, None]
                 h = h * (1.0 + g) + b
             h = torch.relu(h)
+            if i == 0 and side_by_side:  # (N, C, 256, 1) -> (1, C, 256, N), as a 2D transpose: onnxruntime
+                # runs that several times faster than the 4D permutation (3, 1, 2, 0) that says the same
+                h = h.reshape(h.shape[0], -1).t().reshape(1, h.shape[1], h.shape[2], -1)
             if i == 0 and len(self.chain):
                 h = h + sum(branch(h) for branch in self.chain)
             h = self.pool(h) if i < len(self.enc) else self.up(h)  # encoder: 2x1 pooling; decoder: 2x1 upsampling
-        return torch.sigmoid(self.head(h))
+        y = torch.sigmoid(self.head(h))
+        return y.permute(3, 1, 2, 0) if side_by_side else y
+
+
+class SideBySide(nn.Module):
+    """What is exported: :meth:`GeneralCAE.run` with the windows side by side after the first
+    convolution.  Same input and output as the network; onnxruntime runs its row convolutions as one
+    call over a frame's windows instead of one per window, 1.4-1.9x faster on this project's VM
+    (``benchmarks/film_fold.py --layouts``)."""
+
+    def __init__(self, net: GeneralCAE):
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net.run(x, side_by_side=True)
 
 
 def macs_per_window(cfg: GeneralConfig) -> int:
@@ -170,7 +193,8 @@ class GeneralFamily(Family):
                          "not by occ-train")
 
     def export_graph(self, model: nn.Module) -> tuple[nn.Module, torch.Tensor, dict]:
-        return model, torch.zeros(2, PLANES, *WINDOW), {"input": {0: "batch"}, "output": {0: "batch"}}
+        assert isinstance(model, GeneralCAE)
+        return SideBySide(model).eval(), torch.zeros(2, PLANES, *WINDOW), {"input": {0: "batch"}, "output": {0: "batch"}}
 
 
 FAMILY = GeneralFamily()

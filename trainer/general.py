@@ -460,6 +460,30 @@ def relayout(path: str | Path, windows: int = 5, seed: int = 0) -> float:
     return diff
 
 
+def annotate(path: str | Path, key: str, text: str) -> None:
+    """Set ``key`` of a shipped model's card to ``text``, in its JSON file and in the copy embedded in the
+    ONNX metadata alike; the graph and weights are not touched.  For what was learnt about a model after
+    its export (a re-measured validity, a waiver's figures), with the date in the text."""
+    import onnx
+
+    from . import export as _export
+
+    path = Path(path)
+    card_path = path.with_suffix(".json")
+    proto = onnx.load(str(path))
+    entries = {m.key: m for m in proto.metadata_props}
+    if "card" not in entries:
+        raise SystemExit(f"{path}: has no embedded card (not a model this trainer exported)")
+    embedded = json.loads(entries["card"].value)
+    card = json.loads(card_path.read_text())
+    embedded[key] = card[key] = text
+    entries["card"].value = json.dumps(embedded, sort_keys=True)
+    tmp = path.with_name(path.stem + ".annotate.onnx")
+    onnx.save(proto, str(tmp))
+    os.replace(tmp, path)
+    _export.write_card(card, card_path)
+
+
 # -- int8 ------------------------------------------------------------------------
 def quantize(src: str | Path, dst: str | Path, n_calib: int = 512, seed: int = 2024) -> dict:
     """Static int8 (QDQ, per-channel weights; ``trainer.quantize``) of a general model, calibrated on windows
@@ -667,6 +691,10 @@ def main(argv: list[str] | None = None) -> int:
     r = sub.add_parser("relayout", help="export shipped general models again in the current graph layout "
                                          "(same weights and card; checked to give the same output)")
     r.add_argument("models", nargs="+")
+    n = sub.add_parser("annotate", help="set one key of a shipped model's card (file and embedded copy)")
+    n.add_argument("model")
+    n.add_argument("key")
+    n.add_argument("text")
     e = sub.add_parser("export", help="export a checkpoint's best weights")
     e.add_argument("checkpoint")
     e.add_argument("out")
@@ -725,6 +753,10 @@ def main(argv: list[str] | None = None) -> int:
     if a.cmd == "relayout":
         for m in a.models:
             print(f"{m}: re-exported, {GRAPH_LAYOUT.split(' (')[0]}; largest output change {relayout(m):.2g}")
+        return 0
+    if a.cmd == "annotate":
+        annotate(a.model, a.key, a.text)
+        print(f"{a.model}: card key {a.key!r} set")
         return 0
     if a.cmd == "quantize":
         card = quantize(a.src, a.dst)

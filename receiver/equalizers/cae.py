@@ -32,6 +32,7 @@ class CaeEqualizer:
         self.windows = windows
         self._layout_key: int | None = None
         self._layout_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._plan: tuple[np.ndarray, np.ndarray] | None = None  # the layout's merge, all windows used
 
     @property
     def info(self):
@@ -43,6 +44,7 @@ class CaeEqualizer:
         if cache is None or self._layout_key != n:
             starts = win.window_starts(n, WINDOW_ROWS, count=self.windows)
             cache = self._layout_cache = (starts, win.window_weights(starts, n, WINDOW_ROWS))
+            self._plan = win.merge_plan(starts, n, cache[1])
             self._layout_key = n
         return cache
 
@@ -84,7 +86,10 @@ class CaeEqualizer:
                 if good:
                     covered[s : s + WINDOW_ROWS] = True
             valid &= covered
-        values = win.merge(out, starts, n, weights if every else weights * ok[:, None])
+        if every and self._plan is not None:
+            values = win.merge_planned(out, self._plan, n)
+        else:
+            values = win.merge(out, starts, n, weights * ok[:, None])
         bad = ~np.isfinite(values)
         if bad.any():
             warnings.append(f"the model returned {int(bad.sum())} non-finite values; those rows are ignored")

@@ -9,7 +9,7 @@ session creation and fuses the scale and shift into the convolutions (its Conv-M
 fusions): the network then costs what an unconditioned one does (``benchmarks/film_fold.py``).
 
 The edit is made here on the model's bytes, with the ``protobuf`` runtime that onnxruntime itself
-depends on and a four-message subset of ``onnx.proto``'s schema (fields this module does not name
+depends on and a five-message subset of ``onnx.proto``'s schema (fields this module does not name
 are carried through untouched), so the receiver needs no ``onnx`` package.  ``fold_constant_esr``
 returns the edited bytes, or raises :class:`FoldError` saying why the graph is not one it can edit;
 the caller checks the folded session against the shipped one before using it
@@ -54,8 +54,10 @@ def _classes() -> dict[str, type]:
                             ("name", 8, F.TYPE_STRING, opt, ""), ("raw_data", 9, F.TYPE_BYTES, opt, "")])
     message("NodeProto", [("input", 1, F.TYPE_STRING, rep, ""), ("output", 2, F.TYPE_STRING, rep, ""),
                           ("name", 3, F.TYPE_STRING, opt, ""), ("op_type", 4, F.TYPE_STRING, opt, "")])
+    message("ValueInfoProto", [("name", 1, F.TYPE_STRING, opt, "")])
     message("GraphProto", [("node", 1, F.TYPE_MESSAGE, rep, "NodeProto"),
-                           ("initializer", 5, F.TYPE_MESSAGE, rep, "TensorProto")])
+                           ("initializer", 5, F.TYPE_MESSAGE, rep, "TensorProto"),
+                           ("output", 12, F.TYPE_MESSAGE, rep, "ValueInfoProto")])
     message("ModelProto", [("graph", 7, F.TYPE_MESSAGE, opt, "GraphProto")])
     pool = descriptor_pool.DescriptorPool()
     pool.Add(fdp)
@@ -73,6 +75,18 @@ def _classes() -> dict[str, type]:
             return factory.GetPrototype(pool.FindMessageTypeByName(f"occ_rx_onnx_subset.{name}"))
     _CLASSES = {n: get(n) for n in ("ModelProto", "TensorProto")}
     return _CLASSES
+
+
+def _drop_dead_nodes(graph) -> None:
+    """Remove the nodes none of whose outputs is read (by a node or as a graph output), repeatedly."""
+    outputs = {o.name for o in graph.output}
+    while True:
+        used = {i for n in graph.node for i in n.input} | outputs
+        dead = [k for k, n in enumerate(graph.node) if not any(o in used for o in n.output)]
+        if not dead:
+            return
+        for k in reversed(dead):
+            del graph.node[k]
 
 
 def fold_constant_esr(model_bytes: bytes, log10_esr: float) -> bytes:
@@ -94,6 +108,7 @@ def fold_constant_esr(model_bytes: bytes, log10_esr: float) -> bytes:
         raise FoldError(f"the ReduceMean has {len(node.output)} outputs, expected 1")
     out = node.output[0]
     del model.graph.node[nodes[0]]
+    _drop_dead_nodes(model.graph)  # the slice that fed it: onnxruntime would still copy the plane
     t = classes["TensorProto"](name=out, data_type=_FLOAT, raw_data=struct.pack("<f", float(log10_esr)))
     t.dims.extend([1, 1])
     model.graph.initializer.append(t)

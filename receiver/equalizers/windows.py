@@ -59,6 +59,21 @@ def merge(outputs: np.ndarray, starts: np.ndarray, n_rows: int, weights: np.ndar
     return (total / np.maximum(wsum, 1e-12))[:n_rows]
 
 
+def merge_plan(starts: np.ndarray, n_rows: int, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What :func:`merge` computes for one layout, once: every window sample's row and its weight
+    divided by the weights summed at that row.  Then :func:`merge_planned` is one weighted count."""
+    length = weights.shape[1]
+    rows = starts[:, None] + np.arange(length)[None, :]
+    wsum = np.bincount(rows.ravel(), weights=weights.ravel(), minlength=max(n_rows, length))
+    return rows.ravel(), (weights / np.maximum(wsum[rows], 1e-12)).ravel()
+
+
+def merge_planned(outputs: np.ndarray, plan: tuple[np.ndarray, np.ndarray], n_rows: int) -> np.ndarray:
+    """:func:`merge` of (n_windows, length) outputs with the plan of their layout (:func:`merge_plan`)."""
+    rows, w = plan
+    return np.bincount(rows, weights=outputs.ravel() * w, minlength=n_rows)[:n_rows]
+
+
 def _standardized(x: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(z-scored float32 windows, their means, their standard deviations), each statistic taken once."""
     x = np.asarray(x, dtype=np.float32)

@@ -96,6 +96,19 @@ def test_one_pass_zscore_matches_the_two_pass_definition():
     assert np.array_equal(z, ref.astype(np.float32)) and ok.tolist() == [True, True, False, True, True]
 
 
+@pytest.mark.parametrize("n_rows", [200, 256, 700, 1036, 1656])
+def test_planned_merge_is_the_cross_fade(n_rows):
+    # the CAE's merge of a layout's windows as one weighted count (cached per ROI height) gives the
+    # loop's cross-fade: every row the weighted mean of the windows over it, the ROI's ends unfaded
+    starts = win.window_starts(n_rows, 256)
+    weights = win.window_weights(starts, n_rows, 256)
+    out = RNG.random((len(starts), 256)).astype(np.float32)
+    ref = win.merge(out, starts, n_rows, weights)
+    got = win.merge_planned(out, win.merge_plan(starts, n_rows, weights), n_rows)
+    assert got.shape == (n_rows,)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+
+
 def reference_retime(dec: D.PacketDecoder, v, start, soft):
     """Every shifted packet waveform rendered row by row, correlated with the signal; the first best shift."""
     cfg, n = dec.config, dec.link.rows_per_chip

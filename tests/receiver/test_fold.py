@@ -77,6 +77,12 @@ def test_onnxruntime_folds_the_film_out_of_the_edited_graph(tmp_path):
     assert folded["Mul"] < shipped["Mul"] and sum(folded.values()) < sum(shipped.values())
     # the convolutions stay, fused with what followed them: the scale and shift went into their weights
     assert folded["Conv"] + folded["FusedConv"] == shipped["Conv"] + shipped["FusedConv"]
+    # nothing reads the ESR plane any more, so its slice is gone too: only the window plane is cut out
+    # of the input (onnxruntime would otherwise copy both planes, as one Split)
+    edited = onnx.load_from_string(fold_constant_esr(data, 0.6))
+    assert shipped["Split"] >= 1 and folded["Split"] == 0  # (with the slice left in, the planes stay one Split)
+    read = {i for n in edited.graph.node for i in n.input} | {o.name for o in edited.graph.output}
+    assert all(any(o in read for o in n.output) for n in edited.graph.node)
 
 
 def test_a_graph_without_the_esr_plane_is_refused_by_name():

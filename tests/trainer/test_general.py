@@ -320,3 +320,25 @@ def test_the_exported_graph_lays_the_windows_side_by_side_and_relayout_keeps_the
         del bare.metadata_props[:]
         onnx.save(bare, str(tmp_path / "bare.onnx"))
         general.relayout(tmp_path / "bare.onnx")
+
+
+def test_annotate_sets_a_card_key_in_the_file_and_the_embedded_copy_only(tmp_path):
+    import onnx
+
+    torch.manual_seed(2)
+    cfg = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4)
+    res = general.train(_tiny_cfg(max_epochs=1, arch=cfg.to_dict()), None, log=lambda s: None)
+    out = tmp_path / "m.onnx"
+    general.export(res, out, "python -m trainer.general train ...")
+    graph_before = onnx.load(str(out)).graph.SerializeToString()
+    general.annotate(out, "chip_check_waiver_update", "2026-12-21: re-measured")
+    assert json.loads(out.with_suffix(".json").read_text())["chip_check_waiver_update"] == "2026-12-21: re-measured"
+    m = models.load_onnx(out)
+    assert m.info.card["chip_check_waiver_update"] == "2026-12-21: re-measured"
+    assert onnx.load(str(out)).graph.SerializeToString() == graph_before  # weights and graph untouched
+    bare = onnx.load(str(out))
+    del bare.metadata_props[:]
+    onnx.save(bare, str(tmp_path / "bare.onnx"))
+    (tmp_path / "bare.json").write_text("{}")
+    with pytest.raises(SystemExit, match="no embedded card"):
+        general.annotate(tmp_path / "bare.onnx", "k", "v")

@@ -118,6 +118,8 @@ def onnx_start(path: str | Path, arch: gnets.GeneralConfig) -> dict:
             weights[node.output[0]] = weights[node.input[0]]
     # models exported side by side (trainer.nets.general.SideBySide) name the network's weights net.*
     weights.update({k[len("net."):]: v for k, v in list(weights.items()) if k.startswith("net.")})
+    if "first_weight" in weights:  # ... with their first convolution's weights columns-as-channels
+        weights["enc.0.1.weight"] = weights["first_weight"].permute(0, 3, 2, 1).contiguous()
     model = gnets.GeneralCAE(arch)
     want = model.state_dict()
     misfit = [k for k, v in want.items() if k not in weights or tuple(weights[k].shape) != tuple(v.shape)]
@@ -413,8 +415,9 @@ def export(res: GeneralResult, out: str | Path, reproduce: str, validated: dict 
     return card
 
 
-GRAPH_LAYOUT = ("windows side by side after the first convolution (trainer.nets.general.SideBySide): the "
-                "same function as the trained network, one onnxruntime call per layer for all of a frame's windows")
+GRAPH_LAYOUT = ("windows side by side, columns as the first convolution's channels "
+                "(trainer.nets.general.SideBySide): the same function as the trained network, one onnxruntime "
+                "call per layer for all of a frame's windows")
 
 
 def relayout(path: str | Path, windows: int = 5, seed: int = 0) -> float:

@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from .base import WINDOW, Family, conv_same, count_params
 
@@ -107,49 +108,64 @@ class GeneralCAE(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.run(x)
 
-    def run(self, x: torch.Tensor, side_by_side: bool = False) -> torch.Tensor:
-        """(N, 2, 256, 16) -> (N, 1, 256, 1).  ``side_by_side``: after the first convolution has made
-        each window one column, lay the N windows next to each other along the width, (1, C, 256, N),
-        so that every later convolution is one call over all of them (the exported graph's layout,
-        :class:`SideBySide`); the function is the same."""
-        h = x[:, :1]
+    def run(self, x: torch.Tensor, side_by_side: bool = False,
+            first_weight: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, 2, 256, 16) -> (N, 1, 256, 1).  ``side_by_side``: the N windows lie next to each other along
+        the width, (1, C, 256, N), so that every convolution is one call over all of them (the exported
+        graph's layout, :class:`SideBySide`); the function is the same.  There the 16 columns are the
+        first convolution's input channels: its (k x 16) kernel, 'valid' across the columns, is the
+        same sum as a (k x 1) kernel over 16 channels."""
+        rows, cols = WINDOW
         p = self.film(x[:, 1:2].mean(dim=(2, 3))) if self.film is not None else None  # (N, 1): log10(ESR)
+        if side_by_side:  # (N, 1, 256, 16) -> (1, 16, 256, N) by 2D transposes (onnxruntime runs those
+            # several times faster than the one 4D permutation that says the same)
+            # (every shape a constant, so the graph computes none at run time)
+            h = x[:, :1].reshape(-1, rows, cols).transpose(1, 2).reshape(-1, rows * cols).t().reshape(1, cols, rows, -1)
+        else:
+            h = x[:, :1]
         convs = list(self.enc) + list(self.dec)
         o = 0
         for i, conv in enumerate(convs):
-            h = conv(h)
+            if side_by_side and i == 0:
+                pad, c = conv[0], conv[1]
+                w = c.weight.permute(0, 3, 2, 1) if first_weight is None else first_weight  # (f, 1, k, 16) -> (f, 16, k, 1)
+                h = F.conv2d(pad(h), w, c.bias)
+            else:
+                h = conv(h)
             if p is not None:
                 ch = self.channels[i]
                 g, b = p[:, o : o + ch], p[:, o + ch : o + 2 * ch]
                 o += 2 * ch
-                if side_by_side and i > 0:  # (N, ch) -> (1, ch, 1, N)
+                if side_by_side:  # (N, ch) -> (1, ch, 1, N)
                     g, b = g.transpose(0, 1).reshape(1, ch, 1, -1), b.transpose(0, 1).reshape(1, ch, 1, -1)
                 else:
                     g, b = g[:, :, None, None], b[:, :, None, None]
                 h = h * (1.0 + g) + b
             h = torch.relu(h)
-            if i == 0 and side_by_side:  # (N, C, 256, 1) -> (1, C, 256, N), as a 2D transpose: onnxruntime
-                # runs that several times faster than the 4D permutation (3, 1, 2, 0) that says the same
-                h = h.reshape(h.shape[0], -1).t().reshape(1, h.shape[1], h.shape[2], -1)
             if i == 0 and len(self.chain):
                 h = h + sum(branch(h) for branch in self.chain)
             h = self.pool(h) if i < len(self.enc) else self.up(h)  # encoder: 2x1 pooling; decoder: 2x1 upsampling
         y = torch.sigmoid(self.head(h))
-        return y.permute(3, 1, 2, 0) if side_by_side else y
+        if side_by_side:  # (1, 1, 256, N) -> (N, 1, 256, 1)
+            return y.reshape(rows, -1).t().reshape(-1, 1, rows, 1)
+        return y
 
 
 class SideBySide(nn.Module):
-    """What is exported: :meth:`GeneralCAE.run` with the windows side by side after the first
-    convolution.  Same input and output as the network; onnxruntime runs its row convolutions as one
-    call over a frame's windows instead of one per window, 1.4-1.9x faster on this project's VM
-    (``benchmarks/film_fold.py --layouts``)."""
+    """What is exported: :meth:`GeneralCAE.run` with the windows side by side.  Same input and output as
+    the network; onnxruntime runs each convolution as one call over a frame's windows instead of one
+    per window, and the first one as a GEMM-friendly 16-channel convolution: 1.8-2.2x faster on this
+    project's VM (``benchmarks/film_fold.py --against 61604d5``)."""
 
     def __init__(self, net: GeneralCAE):
         super().__init__()
         self.net = net
+        # the first convolution's weights with the columns as channels, under a name of their own, so
+        # that the exported file holds them as they are used (``trainer.general.onnx_start`` reads them back)
+        self.register_buffer("first_weight", net.enc[0][1].weight.detach().permute(0, 3, 2, 1).contiguous())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net.run(x, side_by_side=True)
+        return self.net.run(x, side_by_side=True, first_weight=self.first_weight)
 
 
 def macs_per_window(cfg: GeneralConfig) -> int:

@@ -6,8 +6,8 @@ period, i.e. ESR x rows per chip), ``snr_hold_db``: the lowest SNR from which it
 1e-3 with no wrong packet published (``null``: never, up to 30 dB).  A scene is *validated* for an
 equalizer when the measured points around it (the two grid ESRs bracketing the scene's ESR, at the
 measured row periods bracketing its rows per chip, or the point itself) all hold at an SNR at least
-``MARGIN_DB`` below the scene's measured SNR.  Of the validated equalizers the cheapest (the table's
-ms per frame) is chosen; where none is validated, ``mlse`` (the reference) is used and the log says
+``MARGIN_DB`` below the scene's measured SNR.  Of the validated equalizers the threshold (no network)
+is chosen where it holds, else the cheapest (the table's ms per frame); where none is validated, ``mlse`` (the reference) is used and the log says
 that the scene lies outside every validated range.
 """
 
@@ -25,6 +25,7 @@ STAY_DB = 0.5  # hysteresis: the current choice is kept while within this much b
 ESR_GAP = 0.4  # bracketing grid points further apart than this (in ESR) do not validate between them
 RPC_TOL = 0.03  # rows per chip within 3 % of a measured row period count as that row period
 FALLBACK = "mlse"
+NO_MODEL = "none"  # the threshold: tried first (ValidationTable.methods)
 TABLE_NAME = "validation.json"
 
 
@@ -94,8 +95,11 @@ class ValidationTable:
 
     @property
     def methods(self) -> list[str]:
-        """Equalizers in the table, cheapest first."""
-        return sorted(self.points, key=lambda m: (self.cost[m], m))
+        """Equalizers in the table, cheapest first; the threshold (``none``, no network) before all of them,
+        whatever its measured cost: a frame it decodes runs nothing a network's path does not run too, so
+        a network timed as cheap as it (the decoding's share varies with the signal) is timing noise, and
+        where the threshold holds no network is needed."""
+        return sorted(self.points, key=lambda m: (m != NO_MODEL, self.cost[m], m))
 
     # -- the rule -------------------------------------------------------------
     def needed_snr(self, method: str, esr: float, rows_per_chip: float) -> tuple[float | None, str]:

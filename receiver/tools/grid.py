@@ -245,7 +245,9 @@ def git_commit() -> str:
 
 
 def make_table(cells: list[dict], argv: list[str], min_bits: int) -> dict:
-    """The validation table (``validation.json``'s content) of the measured cells."""
+    """The validation table (``validation.json``'s content) of the measured cells (``auto``'s own cells,
+    which check the table, are neither a row of it nor counted in its card)."""
+    cells = [c for c in cells if c["method"] != "auto"]
     return {
         "format": FORMAT,
         "card": {

@@ -108,7 +108,9 @@ def write_report(out: Path, cells: list[dict], table: dict) -> Path:
          f"- command: `{card['command']}`; commit {card['commit']}; {card['date']}",
          f"- machine: {card['machine']}",
          f"- cells: {card['cells']}, at least {card['min_bits_per_cell']:,} data bits each "
-         f"(target {card['bits_per_cell_target']:,})"]
+         f"(target {card['bits_per_cell_target']:,})"
+         + (f"; and {n_auto:,} cells of `auto` itself, which check the table"
+            if (n_auto := sum(c["method"] == "auto" for c in cells)) else "")]
     runs = Counter((c.get("cpu") or "earlier runs, not recorded per cell", c.get("date") or "") for c in cells)
     several = len(runs) > 1
     if several:

@@ -57,6 +57,27 @@ def test_cheapest_validated_on_both_sides_of_each_boundary():
     assert not c.validated and "rows per chip" in c.reason
 
 
+def test_the_threshold_comes_first_where_it_holds_whatever_its_timing():
+    # a network timed as cheap as the threshold (or cheaper, within the timing's noise) is not chosen
+    # where the threshold holds; elsewhere the costs order the networks as before
+    esrs = [1.0 + 0.25 * k for k in range(25)]
+
+    def pts(rule):
+        return [{"esr": e, "rows_per_chip": 5.0, "snr_hold_db": rule(e)} for e in esrs]
+
+    data = {"format": "occ-validation/1", "card": {"how": "synthetic"}, "methods": {
+        "none": {"ms_per_frame": 1.82, "points": pts(lambda e: 10.0 if e <= 2.0 else None)},
+        "cae1d-lite-int8": {"ms_per_frame": 1.81, "points": pts(lambda e: 12.0)},
+        "cae": {"ms_per_frame": 2.5, "points": pts(lambda e: 9.0)},
+        "mlse": {"ms_per_frame": 8.0, "points": pts(lambda e: 8.0)},
+    }}
+    t = ValidationTable(data, "synthetic")
+    assert t.methods == ["none", "cae1d-lite-int8", "cae", "mlse"]
+    assert t.choose(link(1.5), 20).name == "none"
+    assert t.choose(link(3.0), 20).name == "cae1d-lite-int8"  # none does not hold there
+    assert t.choose(link(3.0), 12.5).name == "cae"  # nor lite at 12.5 dB (needs 13)
+
+
 def test_hysteresis_keeps_the_current_choice_just_below_the_margin():
     t = synthetic()
     snr = 15 + MARGIN_DB - STAY_DB / 2

@@ -93,10 +93,11 @@ def test_retime_puts_every_methods_cost_on_one_footing(tmp_path):
             c["ms_per_frame"] = 1e4
     (out / "cells.jsonl").write_text("".join(json.dumps(c) + "\n" for c in cells))
     assert occ_rx(args + ["--report-only"]) == 0
-    assert ValidationTable.load(out / "validation.json").methods[0] == "mlse"  # the stale cost decides
+    stale = ValidationTable.load(out / "validation.json").cost
+    assert stale["none"] > stale["mlse"]  # the stale cost is what the table would rank by
     assert occ_rx(args + ["--report-only", "--retime", "6"]) == 0
     table = ValidationTable.load(out / "validation.json")
-    assert table.methods[0] == "none"  # the threshold is cheaper than the trellis on the same frames
+    assert table.cost["none"] < table.cost["mlse"]  # the threshold is cheaper than the trellis on the same frames
     assert "in one run" in table.card["ms_per_frame"]
 
 
@@ -138,3 +139,18 @@ def test_merging_cell_files_keeps_the_newer_cell_and_drops_auto(tmp_path):
     assert set(got) == {("cae", 20.0), ("cae", 15.0)}
     assert got[("cae", 20.0)]["bits"] == 8046 and got[("cae", 20.0)]["errors"] == 18
     assert subprocess.run([sys.executable, str(script), str(out)], capture_output=True).returncode != 0  # usage
+
+
+def test_the_tables_card_counts_only_the_cells_it_is_made_of():
+    # auto's cells check the table: they are neither a row of it nor in its card's cell count or bit floor
+    from receiver.tools.grid import make_table
+
+    def cell(method, snr, bits):
+        return {"method": method, "camera": "imx219-1080p", "exposure_us": 161.0, "row_period_us": 18.9,
+                "esr": 1.7, "rows_per_chip": 5.0, "snr_db": snr, "ber": 0.0, "bits": bits, "false_packets": 0,
+                "errors": 0, "ms_per_frame": 2.0}
+
+    cells = [cell("none", 20.0, 1700), cell("none", 25.0, 1800), cell("auto", 20.0, 900)]
+    table = make_table(cells, ["--report-only"], 1600)
+    assert table["card"]["cells"] == 2 and table["card"]["min_bits_per_cell"] == 1700
+    assert sorted(table["methods"]) == ["none"]

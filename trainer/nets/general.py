@@ -117,9 +117,8 @@ class GeneralCAE(nn.Module):
         same sum as a (k x 1) kernel over 16 channels."""
         rows, cols = WINDOW
         p = self.film(x[:, 1:2].mean(dim=(2, 3))) if self.film is not None else None  # (N, 1): log10(ESR)
-        if side_by_side:  # (N, 1, 256, 16) -> (1, 16, 256, N) by 2D transposes (onnxruntime runs those
-            # several times faster than the one 4D permutation that says the same)
-            # (every shape a constant, so the graph computes none at run time)
+        if side_by_side:  # (N, 1, 256, 16) -> (1, 16, 256, N) by 2D transposes, every shape a constant:
+            # onnxruntime runs those several times faster than the one 4D permutation that says the same
             h = x[:, :1].reshape(-1, rows, cols).transpose(1, 2).reshape(-1, rows * cols).t().reshape(1, cols, rows, -1)
         else:
             h = x[:, :1]
@@ -154,7 +153,7 @@ class GeneralCAE(nn.Module):
 class SideBySide(nn.Module):
     """What is exported: :meth:`GeneralCAE.run` with the windows side by side.  Same input and output as
     the network; onnxruntime runs each convolution as one call over a frame's windows instead of one
-    per window, and the first one as a GEMM-friendly 16-channel convolution: 1.8-2.2x faster on this
+    per window, and the first one as a GEMM-friendly 16-channel convolution: 1.8-1.9x faster on this
     project's VM (``benchmarks/film_fold.py --against 61604d5``)."""
 
     def __init__(self, net: GeneralCAE):

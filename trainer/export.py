@@ -173,14 +173,22 @@ def load_onnx_weights(path: str | Path) -> nn.Module:
     if not arch or card.get("topology") not in nets.TOPOLOGIES:
         raise ValueError(f"{path}: no architecture of a known topology in its card; not exported by trainer.export")
     model = nets.build(card["topology"], arch)
-    prefix = nets.family_of(model).onnx_prefix
-    weights = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in proto.graph.initializer}
-    state = {}
-    for name in model.state_dict():
-        key = prefix + name
-        if key not in weights:
-            raise ValueError(f"{path}: weight {key} not found in the ONNX graph")
-        state[name] = weights[key]
+    return load_weights_into(model, proto, path)
+
+
+def load_weights_into(model: nn.Module, proto, path: str | Path = "model") -> nn.Module:
+    """``model`` with the weights of the ONNX graph ``proto`` that this trainer exported from a network of
+    the same layout (its family maps the graph's names; tensors the exporter aliased are followed)."""
+    tensors = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in proto.graph.initializer}
+    for node in proto.graph.node:  # the exporter stores equal tensors once and aliases the rest
+        if node.op_type == "Identity" and node.input[0] in tensors:
+            tensors[node.output[0]] = tensors[node.input[0]]
+    want = model.state_dict()
+    state = nets.family_of(model).weights_from_onnx(tensors, list(want))
+    misfit = [n for n in want if n not in state or tuple(state[n].shape) != tuple(want[n].shape)]
+    if misfit:
+        raise ValueError(f"{path}: not of this layout: {len(misfit)} weights not found in the ONNX graph or of "
+                         f"another shape ({misfit[:3]} ...)")
     model.load_state_dict(state)
     return model
 

@@ -109,24 +109,14 @@ def onnx_start(path: str | Path, arch: gnets.GeneralConfig) -> dict:
     same output as the ONNX graph (onnxruntime) on random windows before it is used."""
     import onnx
     import onnxruntime as ort
-    from onnx import numpy_helper
 
-    graph = onnx.load(str(path)).graph
-    weights = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in graph.initializer}
-    for node in graph.node:  # the exporter names equal tensors once and aliases the rest
-        if node.op_type == "Identity" and node.input[0] in weights:
-            weights[node.output[0]] = weights[node.input[0]]
-    # models exported side by side (trainer.nets.general.SideBySide) name the network's weights net.*
-    weights.update({k[len("net."):]: v for k, v in list(weights.items()) if k.startswith("net.")})
-    if "first_weight" in weights:  # ... with their first convolution's weights columns-as-channels
-        weights["enc.0.1.weight"] = weights["first_weight"].permute(0, 3, 2, 1).contiguous()
+    from .export import load_weights_into
+
     model = gnets.GeneralCAE(arch)
-    want = model.state_dict()
-    misfit = [k for k, v in want.items() if k not in weights or tuple(weights[k].shape) != tuple(v.shape)]
-    if misfit:
-        raise SystemExit(f"{path}: not of this architecture ({len(misfit)} of its weights missing or of "
-                         f"another shape: {misfit[:3]} ...)")
-    model.load_state_dict({k: weights[k] for k in want})
+    try:
+        load_weights_into(model, onnx.load(str(path)), path)
+    except ValueError as e:
+        raise SystemExit(f"{e} (architecture {arch.to_dict()})") from None
     x = np.random.default_rng(0).standard_normal((4, 2, gdata.ROWS, gdata.COLS)).astype(np.float32)
     x[:, 1] = 0.8
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])

@@ -61,6 +61,11 @@ class Family:
     same_rows: ClassVar[bool] = True  # inputs and targets have the same rows (edge augmentation applies)
     onnx_prefix: ClassVar[str] = ""  # prefix of the weights' names in the exported graph
 
+    def weights_from_onnx(self, tensors: dict[str, torch.Tensor], names: list[str]) -> dict[str, torch.Tensor]:
+        """The state dict (``names``) from the exported graph's tensors (initializers and their aliases);
+        missing names are left out, for the caller to report."""
+        return {n: tensors[self.onnx_prefix + n] for n in names if self.onnx_prefix + n in tensors}
+
     def build(self, cfg: Any) -> nn.Module:
         return self.module_type(cfg)
 

@@ -207,6 +207,16 @@ class GeneralFamily(Family):
         raise ValueError("cae-general is trained by python -m trainer.general (its own scene-general generator), "
                          "not by occ-train")
 
+    onnx_prefix = "net."  # what SideBySide exports
+
+    def weights_from_onnx(self, tensors: dict[str, torch.Tensor], names: list[str]) -> dict[str, torch.Tensor]:
+        tensors = dict(tensors)
+        if "first_weight" in tensors:  # SideBySide's copy of the first convolution's, columns as channels
+            tensors[self.onnx_prefix + "enc.0.1.weight"] = tensors["first_weight"].permute(0, 3, 2, 1).contiguous()
+        found = super().weights_from_onnx(tensors, names)
+        # a model exported before SideBySide (2026-12-21) names its weights as the network does
+        return found if len(found) == len(names) else {n: tensors[n] for n in names if n in tensors}
+
     def export_graph(self, model: nn.Module) -> tuple[nn.Module, torch.Tensor, dict]:
         assert isinstance(model, GeneralCAE)
         return SideBySide(model).eval(), torch.zeros(2, PLANES, *WINDOW), {"input": {0: "batch"}, "output": {0: "batch"}}

@@ -127,7 +127,7 @@ def onnx_start(path: str | Path, arch: gnets.GeneralConfig) -> dict:
     if not np.allclose(got, ref, atol=1e-4):
         raise SystemExit(f"{path}: its weights in this architecture do not reproduce its output "
                          f"(max difference {float(np.abs(got - ref).max()):.3g})")
-    return {"arch": arch.to_dict(), "model": model.state_dict(), "best_epoch": -1}
+    return {"arch": arch.to_dict(), "model": model.state_dict()}
 
 
 def _save(path: Path, state: dict) -> None:
@@ -147,7 +147,8 @@ def train(cfg: GeneralTrainConfig, checkpoint: str | Path | None = None, resume:
     arch = gnets.GeneralConfig.from_dict(cfg.arch)
     model = gnets.GeneralCAE(arch)
     if cfg.init_from:
-        src = (onnx_start(cfg.init_from, arch) if str(cfg.init_from).endswith(".onnx")
+        shipped = str(cfg.init_from).endswith(".onnx")
+        src = (onnx_start(cfg.init_from, arch) if shipped
                else torch.load(cfg.init_from, map_location="cpu", weights_only=False))
         base = {k: v for k, v in arch.to_dict().items() if k not in ("chain_dilations", "chain_width")}
         if src.get("arch") not in (arch.to_dict(), base):
@@ -156,7 +157,7 @@ def train(cfg: GeneralTrainConfig, checkpoint: str | Path | None = None, resume:
         if unexpected or any(not k.startswith("chain.") for k in missing):
             raise SystemExit(f"{cfg.init_from}: weights do not fit ({missing} missing, {unexpected} unexpected)")
         log(f"[general] weights from {cfg.init_from} "
-            + ("(a shipped model)" if src.get("best_epoch", -1) < 0 else f"(its best epoch {src['best_epoch'] + 1})")
+            + ("(a shipped model)" if shipped else f"(its best epoch {src.get('best_epoch', -1) + 1})")
             + (f"; the chain block {list(arch.chain_dilations)} starts as the identity" if missing else ""))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ckpt = Path(checkpoint) if checkpoint else None
@@ -421,18 +422,12 @@ def relayout(path: str | Path, windows: int = 5, seed: int = 0) -> float:
     from . import export as _export
 
     path = Path(path)
-    card_path = path.with_suffix(".json")
-    proto = onnx.load(str(path))
-    meta = {m.key: m.value for m in proto.metadata_props}
+    meta = {m.key: m.value for m in onnx.load(str(path)).metadata_props}
     if "general" not in meta:
         raise SystemExit(f"{path}: not a scene-general model (no 'general' in its metadata)")
-    card = json.loads(card_path.read_text())
-    arch = gnets.GeneralConfig.from_dict(card["architecture"])
+    arch = gnets.GeneralConfig.from_dict(json.loads(path.with_suffix(".json").read_text())["architecture"])
     model = gnets.GeneralCAE(arch)
     model.load_state_dict(onnx_start(path, arch)["model"])
-    embedded = json.loads(meta["card"])
-    embedded["graph_layout"] = card["graph_layout"] = GRAPH_LAYOUT
-    meta["card"] = json.dumps(embedded, sort_keys=True)
     rng = np.random.default_rng(seed)
     x = rng.standard_normal((3 * windows, 2, gdata.ROWS, gdata.COLS)).astype(np.float32)
     x[:, 1] = np.repeat(np.log10([1.0, 4.0, 8.0]), windows)[:, None, None]
@@ -449,7 +444,7 @@ def relayout(path: str | Path, windows: int = 5, seed: int = 0) -> float:
         tmp.unlink()
         raise SystemExit(f"{path}: the new layout's output differs by {diff:.3g}; the model is left as it was")
     os.replace(tmp, path)
-    _export.write_card(card, card_path)
+    annotate(path, "graph_layout", GRAPH_LAYOUT)
     return diff
 
 

@@ -7,8 +7,8 @@ background (DC) level, a residual vertical fall-off, column gains.  Times are in
 
 pseudo-random bits -> Manchester chips (``receiver.phy.manchester`` convention) -> each row's
 exposure integral at the true row grid (``receiver.phy.exposure.integrate_rows``) -> scene
-(gain, DC, fall-off) -> AWGN (for ``column_blur`` of the windows correlated across columns) -> the receiver's row resampling to the canonical 5 rows per chip
-(``receiver.frontend.resample``) -> 256-row window z-scored (``receiver.equalizers.windows``) ->
+(gain, DC, fall-off) -> AWGN (for ``column_blur`` of the windows correlated across columns) ->
+the receiver's row resampling to the canonical 5 rows per chip (``receiver.frontend.resample``) -> 256-row window z-scored (``receiver.equalizers.windows``) ->
 windows crossing a source's edge (``trainer.data.edge_augment``, loss masked on the dark rows).
 The conditioning plane holds ``log10`` of the declared ESR, which for ``jitter_share`` of the
 windows is off from the true one by up to ``esr_jitter`` (a wrong declared exposure).

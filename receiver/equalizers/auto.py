@@ -7,8 +7,8 @@ period, i.e. ESR x rows per chip), ``snr_hold_db``: the lowest SNR from which it
 equalizer when the measured points around it (the two grid ESRs bracketing the scene's ESR, at the
 measured row periods bracketing its rows per chip, or the point itself) all hold at an SNR at least
 ``MARGIN_DB`` below the scene's measured SNR.  Of the validated equalizers the threshold (no network)
-is chosen where it holds, else the cheapest (the table's ms per frame); where none is validated, ``mlse`` (the reference) is used and the log says
-that the scene lies outside every validated range.
+is chosen where it holds, else the cheapest (the table's ms per frame); where none is validated,
+``mlse`` (the reference) is used and the log says that the scene lies outside every validated range.
 """
 
 from __future__ import annotations

@@ -31,20 +31,20 @@ class CaeEqualizer:
         self.model = model
         self.windows = windows
         self._layout_key: int | None = None
-        self._layout_cache: tuple[np.ndarray, np.ndarray] | None = None
-        self._plan: tuple[np.ndarray, np.ndarray] | None = None  # the layout's merge, all windows used
+        # window starts, merge weights and the merge's plan when every window is used
+        self._layout_cache: tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]] | None = None
 
     @property
     def info(self):
         return self.model.info
 
-    def _layout(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def _layout(self, n: int) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
         """Window starts and merge weights for an ROI of ``n`` rows (kept: ROIs rarely change height)."""
         cache = self._layout_cache
         if cache is None or self._layout_key != n:
             starts = win.window_starts(n, WINDOW_ROWS, count=self.windows)
-            cache = self._layout_cache = (starts, win.window_weights(starts, n, WINDOW_ROWS))
-            self._plan = win.merge_plan(starts, n, cache[1])
+            weights = win.window_weights(starts, n, WINDOW_ROWS)
+            cache = self._layout_cache = (starts, weights, win.merge_plan(starts, n, weights))
             self._layout_key = n
         return cache
 
@@ -60,7 +60,7 @@ class CaeEqualizer:
     def _equalize_rows(self, pixels: np.ndarray, valid: np.ndarray, roi: RoiSignal) -> Equalized:
         """Windows over ``pixels`` (n, 16), the model, the cross-faded merge: one level per row of ``pixels``."""
         n = pixels.shape[0]
-        starts, weights = self._layout(n)
+        starts, weights, plan = self._layout(n)
         segs = win.split(pixels, starts, WINDOW_ROWS)  # (k, 256, 16)
         z, ok = win.zscore_windows(segs)
         warnings: list[str] = []
@@ -86,8 +86,8 @@ class CaeEqualizer:
                 if good:
                     covered[s : s + WINDOW_ROWS] = True
             valid &= covered
-        if every and self._plan is not None:
-            values = win.merge_planned(out, self._plan, n)
+        if every:
+            values = win.merge_planned(out, plan, n)
         else:
             values = win.merge(out, starts, n, weights * ok[:, None])
         bad = ~np.isfinite(values)

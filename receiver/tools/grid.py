@@ -204,14 +204,13 @@ def search(point: Point, method: str, store: FrameStore, cache: Cache, *, start=
 
 
 def summarize(cells: list[dict]) -> dict:
-    """The validation table: per method and point, the SNR thresholds and the 20 dB figures."""
+    """The validation table: per method and point, the SNR thresholds and the 20 dB figures (of the cells
+    given: :func:`make_table` leaves ``auto``'s out)."""
     by: dict[tuple, list[dict]] = {}
     for c in cells:
         by.setdefault((c["method"], c["camera"], c["exposure_us"]), []).append(c)
     methods: dict[str, dict] = {}
     for (m, cam, exp), cs in sorted(by.items()):
-        if m == "auto":  # auto's own cells check the table; they are not a candidate of it
-            continue
         at20 = next((c for c in cs if c["snr_db"] == 20.0), None)
         entry = methods.setdefault(m, {"points": [], "ms_per_frame": []})
         entry["points"].append({

@@ -103,14 +103,14 @@ def write_report(out: Path, cells: list[dict], table: dict) -> Path:
     methods = sorted({c["method"] for c in cells}, key=lambda m: (order.index(m) if m in order else 9, m))
     by = {(c["camera"], c["exposure_us"], c["snr_db"], c["method"]): c for c in cells}
     card = table["card"]
+    n_auto = sum(c["method"] == "auto" for c in cells)
     L = ["# occ-rx validate: BER over exposure x row period x SNR\n",
          f"{card['how']}\n",
          f"- command: `{card['command']}`; commit {card['commit']}; {card['date']}",
          f"- machine: {card['machine']}",
          f"- cells: {card['cells']}, at least {card['min_bits_per_cell']:,} data bits each "
          f"(target {card['bits_per_cell_target']:,})"
-         + (f"; and {n_auto:,} cells of `auto` itself, which check the table"
-            if (n_auto := sum(c["method"] == "auto" for c in cells)) else "")]
+         + (f"; and {n_auto:,} cells of `auto` itself, which check the table" if n_auto else "")]
     runs = Counter((c.get("cpu") or "earlier runs, not recorded per cell", c.get("date") or "") for c in cells)
     several = len(runs) > 1
     if several:

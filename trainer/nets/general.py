@@ -160,7 +160,8 @@ class SideBySide(nn.Module):
         super().__init__()
         self.net = net
         # the first convolution's weights with the columns as channels, under a name of their own, so
-        # that the exported file holds them as they are used (``trainer.general.onnx_start`` reads them back)
+        # that the exported file holds them as they are used (:meth:`GeneralFamily.weights_from_onnx` reads
+        # them back)
         self.register_buffer("first_weight", net.enc[0][1].weight.detach().permute(0, 3, 2, 1).contiguous())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

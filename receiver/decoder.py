@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from receiver.phy import exposure, manchester
@@ -58,17 +59,23 @@ def _render(chips: np.ndarray, start: float, rows_per_chip: float, n_rows: int) 
     return exposure.sample_levels(chips, start, rows_per_chip, np.arange(n_rows, dtype=np.float64))
 
 
-def _pearson_at_all_lags(x: np.ndarray, tpl: np.ndarray, sums: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+def _centred(tpl: np.ndarray) -> tuple[np.ndarray, float]:
+    """A template less its mean, and that difference's norm (what the correlation divides by)."""
+    t = tpl - tpl.mean()
+    return t, float(np.sqrt(t @ t))
+
+
+def _pearson_at_all_lags(x: np.ndarray, tpl: np.ndarray, sums: tuple[np.ndarray, np.ndarray] | None = None,
+                         centred: tuple[np.ndarray, float] | None = None) -> np.ndarray:
     """Pearson correlation of ``tpl`` with every window of ``x`` (valid lags).
 
     ``sums``: the running sums of ``x`` and ``x**2`` (:func:`_running_sums`), shared
-    between the templates of one signal.
+    between the templates of one signal; ``centred``: :func:`_centred` of ``tpl``, made once.
     """
     n = tpl.size
     if x.size < n:
         return np.zeros(0)
-    t = tpl - tpl.mean()
-    tn = float(np.sqrt(t @ t))
+    t, tn = centred if centred is not None else _centred(tpl)
     c = np.correlate(x, t, mode="valid")
     cs, cs2 = sums if sums is not None else _running_sums(x)
     s = cs[n:] - cs[:-n]
@@ -83,21 +90,29 @@ def _pearson_at_all_lags(x: np.ndarray, tpl: np.ndarray, sums: tuple[np.ndarray,
 
 
 def _running_sums(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    cs = np.empty(x.size + 1)
-    cs2 = np.empty(x.size + 1)
-    cs[0] = cs2[0] = 0.0
-    np.cumsum(x, out=cs[1:])
-    np.cumsum(x * x, out=cs2[1:])
-    return cs, cs2
+    cs = np.empty((2, x.size + 1))
+    cs[:, 0] = 0.0
+    np.multiply(x, x, out=cs[1, 1:])
+    cs[0, 1:] = x
+    np.cumsum(cs[:, 1:], axis=1, out=cs[:, 1:])
+    return cs[0], cs[1]
+
+
+def _steps(v: np.ndarray) -> np.ndarray:
+    """``v[i + 1] - v[i]`` at every row, 0 at the last: the slope the linear interpolation reads between rows."""
+    step = np.empty_like(v)
+    np.subtract(v[1:], v[:-1], out=step[:-1])
+    step[-1] = 0.0
+    return step
 
 
 def _local_maxima(r: np.ndarray, threshold: float, radius: int) -> np.ndarray:
     """Lags where ``r`` reaches ``threshold`` and is the largest within ``radius`` either side."""
-    above = np.flatnonzero(r >= threshold)
-    if above.size == 0:
-        return above
-    near = np.clip(above[:, None] + np.arange(-radius, radius + 1)[None, :], 0, r.size - 1)
-    return above[r[above] >= r[near].max(axis=1)]
+    if r.size == 0:
+        return np.zeros(0, np.intp)
+    # the largest value within radius either side (rows past the ends do not count): OpenCV's running max
+    peak = cv2.dilate(r.reshape(1, -1), np.ones((1, 2 * radius + 1), np.uint8)).reshape(-1)
+    return np.flatnonzero((r >= threshold) & (r >= peak))
 
 
 class PacketDecoder:
@@ -113,6 +128,7 @@ class PacketDecoder:
             (_render(chips, 0.0, n_rows, int(np.ceil(len(chips) * n_rows))), lead)
             for chips, lead in ((self._sync_chips, 2 * len(framing.trailer) * n_rows), (self._header_chips, 0.0))
         ]
+        self._centred = [_centred(tpl) for tpl, _ in self._templates]
         # the payload's line bits: the header and trailer are known, their hard decisions are checked
         # but a weak one (e.g. the trailer at the source's lower edge) does not veto the packet
         h = len(framing.header)
@@ -121,10 +137,19 @@ class PacketDecoder:
         f = self.config.sample_fraction
         self._offsets = np.linspace(0.5 - f / 2, 0.5 + f / 2, 5)  # sample points within a chip, in chips
         self._chip_grid = np.arange(framing.chips)[:, None] + self._offsets[None, :]  # (chips, 5), in chips
+        self._chip_rows = self._chip_grid * n  # the same points in rows after the packet's start
         self._sample_weights = np.full(self._offsets.size, 1.0 / self._offsets.size)
         self._header_true = framing.header_bits.astype(bool)
         self._trailer_true = framing.trailer_bits.astype(bool)
         self._stuffed = framing.stuffed_positions
+        # the known line bits' values (the payload's are not known: masked out) and the stuffed bits'
+        # line positions with those of the bits before them, for the checks of :meth:`_decode_batch`
+        self._expected = np.zeros(framing.line_bits, dtype=bool)
+        self._expected[:h] = self._header_true
+        self._expected[h + framing.payload_bits :] = self._trailer_true
+        self._known = np.ones(framing.line_bits, dtype=bool)
+        self._known[self._payload] = False
+        self._stuffed_line = h + self._stuffed
         self._data_mask = np.ones(framing.payload_bits, dtype=bool)
         self._data_mask[self._stuffed] = False
         self._header_u8 = framing.header_bits.astype(np.uint8)
@@ -132,6 +157,9 @@ class PacketDecoder:
         self._bit_rows = 2 * n * np.arange(framing.line_bits)  # first row of each line bit, after the start
         # timing offsets tried when a candidate fails at its peak: 0.1 to 0.3 chip either way
         self._nudges = np.array([0.0] + [sgn * k * 0.1 * n for k in (1, 2, 3) for sgn in (1, -1)])
+        cfg = self.config
+        self._shifts = np.arange(-cfg.retime_span, cfg.retime_span + 1e-9, cfg.retime_step)  # re-timing's trials
+        self._chip_edges = n * np.arange(framing.chips + 1)  # a packet's chip edges, in rows after its start
 
     # -- pieces ------------------------------------------------------------
     def _candidates(self, v: np.ndarray, lo: float = -np.inf, hi: float = np.inf,
@@ -158,7 +186,8 @@ class PacketDecoder:
             if b < a:
                 continue
             seg = slice(a, b + tpl.size)
-            r = _pearson_at_all_lags(v[seg], tpl, (cs[a : b + tpl.size + 1], cs2[a : b + tpl.size + 1]))
+            r = _pearson_at_all_lags(v[seg], tpl, (cs[a : b + tpl.size + 1], cs2[a : b + tpl.size + 1]),
+                                     self._centred[j])
             starts = _local_maxima(r, self.config.sync_threshold, radius) + (a + lead)
             peaks.append(starts[(starts >= lo) & (starts <= last)])
         if not peaks:
@@ -171,22 +200,23 @@ class PacketDecoder:
         pts = starts[:, None] + self._chip_grid.ravel()[None, :] * self.link.rows_per_chip
         return np.clip(np.round(pts).astype(int), 0, n_rows - 1)
 
-    def _soft_bits(self, v: np.ndarray, starts: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    def _soft_bits(self, v: np.ndarray, starts: np.ndarray, rows: np.ndarray,
+                   step: np.ndarray | None = None) -> np.ndarray:
         """(K, bits) second chip - first chip, each chip the mean of its sample points.
 
-        The signal is read between rows by linear interpolation (``np.interp`` on the
-        row grid, clamped at the ends), written out: the rows are a unit grid, so no
-        search is needed, and ``np.interp`` costs about 20x more on these points.
+        ``rows``: the chips' sample points in rows after a packet's start (a slice of
+        ``_chip_rows``); ``step``: :func:`_steps` of ``v`` when the caller has it.  The
+        signal is read between rows by linear interpolation (``np.interp`` on the row grid,
+        clamped at the ends), written out: the rows are a unit grid, so no search is
+        needed, and ``np.interp`` costs about 20x more on these points.
         """
-        pts = starts[:, None, None] + grid[None] * self.link.rows_per_chip
-        np.clip(pts, 0.0, v.size - 1, out=pts)
+        pts = starts[:, None, None] + rows[None]
+        np.maximum(pts, 0.0, out=pts)
+        np.minimum(pts, v.size - 1, out=pts)
         i = pts.astype(np.intp)
         pts -= i  # the fraction of a row past row i
-        step = np.empty_like(v)
-        step[:-1] = v[1:] - v[:-1]
-        step[-1] = 0.0
-        pts *= step[i]
-        pts += v[i]
+        pts *= np.take(_steps(v) if step is None else step, i)
+        pts += np.take(v, i)
         chips = pts @ self._sample_weights  # the mean of each chip's sample points (a reduction numpy does slowly)
         return chips[:, 1::2] - chips[:, 0::2]
 
@@ -204,19 +234,21 @@ class PacketDecoder:
         if starts.size == 0:
             return False
         n, e = self.link.rows_per_chip, self.config.edge_rows
-        return bool(starts.min() < lit[0] + e or starts.max() + self._bit_rows[n_bits - 1] > lit[1] - e - 2 * n)
+        return bool(np.minimum.reduce(starts) < lit[0] + e
+                    or np.maximum.reduce(starts) + self._bit_rows[n_bits - 1] > lit[1] - e - 2 * n)
 
-    def _header_fails(self, v: np.ndarray, trial: np.ndarray, lit) -> np.ndarray:
+    def _header_fails(self, v: np.ndarray, trial: np.ndarray, lit, step: np.ndarray | None = None) -> np.ndarray:
         """Failed header checks of packets starting at ``trial`` (any shape), from the header's chips only."""
         starts = trial.reshape(-1)
         h = len(self.framing.header)
-        bad = (self._soft_bits(v, starts, self._chip_grid[: 2 * h]) > 0) != self._header_true
+        bad = (self._soft_bits(v, starts, self._chip_rows[: 2 * h], step) > 0) != self._header_true
         if lit is not None and self._may_be_near_edge(starts, h, lit):
             bad &= ~self._near_edge(starts, h, lit)
-        return bad.sum(axis=1).reshape(trial.shape)
+        return np.count_nonzero(bad, axis=1).reshape(trial.shape)
 
     def _decode_batch(
-        self, v: np.ndarray, starts: np.ndarray, lit: tuple[float, float] | None = None
+        self, v: np.ndarray, starts: np.ndarray, lit: tuple[float, float] | None = None,
+        step: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Failed checks (K,) and soft line bits (K, line_bits) of packets starting at each of ``starts``.
 
@@ -228,20 +260,18 @@ class PacketDecoder:
         """
         fr = self.framing
         starts = np.asarray(starts, dtype=np.float64).reshape(-1)
-        soft = self._soft_bits(v, starts, self._chip_grid)
+        soft = self._soft_bits(v, starts, self._chip_rows, step)
         bits = soft > 0
-        h, p = len(fr.header), fr.payload_bits
-        known = np.zeros(bits.shape, dtype=bool)
-        known[:, :h] = bits[:, :h] != self._header_true
-        known[:, h + p :] = bits[:, h + p :] != self._trailer_true
+        known = bits != self._expected
+        known &= self._known
         if lit is not None and self._may_be_near_edge(starts, fr.line_bits, lit):
             known &= ~self._near_edge(starts, fr.line_bits, lit)
-        pos = self._stuffed
-        payload = bits[:, h : h + p]
-        stuffed_bad = payload[:, pos] == payload[:, pos - 1]
-        return known.sum(axis=1) + stuffed_bad.sum(axis=1), soft
+        pos = self._stuffed_line
+        stuffed_bad = np.take(bits, pos, axis=1) == np.take(bits, pos - 1, axis=1)
+        return np.count_nonzero(known, axis=1) + np.count_nonzero(stuffed_bad, axis=1), soft
 
-    def _doubts(self, v: np.ndarray, starts: np.ndarray, soft: np.ndarray, lit) -> np.ndarray:
+    def _doubts(self, v: np.ndarray, starts: np.ndarray, soft: np.ndarray, lit,
+                step: np.ndarray | None = None) -> np.ndarray:
         """(K,) known bits of passing packets that only passed by doubt: header/trailer bits forgiven
         near the source's edge, and the previous packet's trailer (packets follow back to back) read
         wrong where it lies wholly in view."""
@@ -259,12 +289,12 @@ class PacketDecoder:
             lo = 0.0 if lit is None else float(lit[0]) + self.config.edge_rows
             seen = (prev + self._offsets[0] * n >= max(lo, 0.0)) & (starts + self._offsets[-1] * n <= v.size - 1)
             if seen.any():
-                before = self._soft_bits(v, prev[seen], self._chip_grid[: 2 * t]) > 0
+                before = self._soft_bits(v, prev[seen], self._chip_rows[: 2 * t], step) > 0
                 doubts[seen] += (before != self._trailer_true).sum(axis=1)
         return doubts
 
     def _passing(self, fails: np.ndarray, soft: np.ndarray) -> np.ndarray:
-        margin = np.abs(soft[..., self._payload]).min(axis=-1)
+        margin = np.minimum.reduce(np.abs(soft[..., self._payload]), axis=-1)
         return (fails <= self.config.max_violations) & (margin >= self.config.min_bit_margin)
 
     def _data(self, soft: np.ndarray) -> np.ndarray:
@@ -290,22 +320,28 @@ class PacketDecoder:
         chips = self._packet_chips(soft)
         lo = int(max(0, np.floor(start - cfg.retime_span - 1)))
         hi = int(min(v.size, np.ceil(start + len(chips) * n + cfg.retime_span + 1)))
-        seg = v[lo:hi] - v[lo:hi].mean()
+        seg = v[lo:hi]
         size = seg.size
-        run = np.concatenate([[0.0], np.cumsum(seg)])  # run[r] = seg[:r].sum()
-        shifts = np.arange(-cfg.retime_span, cfg.retime_span + 1e-9, cfg.retime_step)
+        seg = seg - np.add.reduce(seg) / size
+        run = np.empty(size + 1)
+        run[0] = 0.0
+        np.cumsum(seg, out=run[1:])  # run[r] = seg[:r].sum()
+        shifts = self._shifts
         # the first row of each chip (and the row after the last) at every shift, within the segment
-        edges = (start + shifts - lo)[:, None] + n * np.arange(len(chips) + 1)[None, :]
-        first = np.clip(np.ceil(edges), 0, size).astype(np.int64)  # (shifts, chips + 1)
+        edges = (start + shifts - lo)[:, None] + self._chip_edges[None, :]
+        np.ceil(edges, out=edges)
+        np.maximum(edges, 0, out=edges)
+        np.minimum(edges, size, out=edges)
+        first = edges.astype(np.int64)  # (shifts, chips + 1)
         rows = (first[:, 1:] - first[:, :-1]).astype(np.float64)  # rows of each chip inside the segment
-        ends = run[first]
+        ends = np.take(run, first)
         dot = (ends[:, 1:] - ends[:, :-1]) @ chips
         total = rows @ chips  # chips are 0 or 1: the template's sum and its sum of squares
         energy = total - total * total / size  # |template - its mean|^2
         den = np.sqrt(np.maximum(energy, 0.0) * float(seg @ seg))
         r = np.where(den > 0, dot / np.maximum(den, 1e-300), -1.0)
         # shifts that move no chip edge across a row give the same correlation: the first of them wins
-        best = int(np.flatnonzero(r >= r.max() - 1e-12)[0])
+        best = int(np.argmax(r >= np.maximum.reduce(r) - 1e-12))
         return float(start + shifts[best])
 
     # -- the stage ---------------------------------------------------------
@@ -320,9 +356,11 @@ class PacketDecoder:
         """Packets in one equalized ROI; ``lit``: the source's rows within it, if known."""
         v = np.asarray(eq.values, dtype=np.float64)
         valid = np.asarray(eq.valid, dtype=bool) & np.isfinite(v)
-        if not valid.any():
-            return DecodeResult()
-        v = np.where(valid, v, 0.5)
+        every_row = bool(valid.all())
+        if not every_row:
+            if not valid.any():
+                return DecodeResult()
+            v = np.where(valid, v, 0.5)
         n = self.link.rows_per_chip
         span = self.framing.chips * n
         res = DecodeResult()
@@ -339,7 +377,7 @@ class PacketDecoder:
         if not everywhere:
             top = float(lit[0]) if lit is not None else 0.0
         cands = self._candidates(v, -first_pt, v.size - 1 - last_pt, top)  # straddling the ROI's edge: not guessed
-        if not valid.all() and cands.size:
+        if not every_row and cands.size:
             # a chip would be read from rows the equalizer marked unusable
             rows = self._sample_rows_batch(cands, v.size)
             cands = cands[valid[rows].all(axis=1)]
@@ -350,10 +388,11 @@ class PacketDecoder:
         # or two off); the first offset that passes wins.  The header alone is checked first: a
         # trial whose header fails cannot pass, and most chance sync peaks fail there.  The rest is
         # decoded in full, the sync peaks first, the offsets only for candidates that failed there.
+        step = _steps(v)
         trial = cands[:, None] + self._nudges[None, :]
         ok = inside(trial)
         if not self.config.exhaustive:
-            ok &= self._header_fails(v, trial, lit) <= self.config.max_violations
+            ok &= self._header_fails(v, trial, lit, step) <= self.config.max_violations
         soft = np.zeros(trial.shape + (self.framing.line_bits,))
         passed = np.zeros(trial.shape, dtype=bool)
         for cols in (slice(0, 1), slice(1, None)):
@@ -361,7 +400,7 @@ class PacketDecoder:
             if not todo.any():
                 continue
             sub_trial, sub_soft, sub_pass = trial[:, cols], soft[:, cols], passed[:, cols]
-            fails, sub_soft[todo] = self._decode_batch(v, sub_trial[todo], lit)
+            fails, sub_soft[todo] = self._decode_batch(v, sub_trial[todo], lit, step)
             sub_pass[todo] = self._passing(fails, sub_soft[todo])
         found = passed.any(axis=1)
         res.rejected = int((~found).sum())
@@ -373,7 +412,7 @@ class PacketDecoder:
         # falls near the edge: a sharp equalizer (mlse) gives both |soft| = 1 (issue 12).
         idx = np.flatnonzero(found)
         strength = np.abs(soft[idx, first[idx]]).mean(axis=1)
-        doubts = self._doubts(v, trial[idx, first[idx]], soft[idx, first[idx]], lit) if idx.size > 1 else np.zeros(idx.size)
+        doubts = self._doubts(v, trial[idx, first[idx]], soft[idx, first[idx]], lit, step) if idx.size > 1 else np.zeros(idx.size)
         picks = sorted(zip((-doubts).tolist(), strength.tolist(), idx.tolist()), reverse=True)
         chosen: list[int] = []
         for _, _, k in picks:
@@ -381,15 +420,19 @@ class PacketDecoder:
                 chosen.append(k)
             else:
                 res.rejected += 1
+        # re-time each on its whole decoded packet; keep the new start only if it still passes, no worse
+        # (the packets that moved are decoded again in one batch)
+        starts = [float(trial[k, first[k]]) for k in chosen]
+        softs = [soft[k, first[k]] for k in chosen]
+        moved = [(j, s1) for j, s1 in enumerate(self._retime(v, st, sf) for st, sf in zip(starts, softs))
+                 if s1 != starts[j] and inside(s1)]
+        if moved:
+            f1, sf1 = self._decode_batch(v, np.array([s1 for _, s1 in moved]), lit, step)
+            for (j, s1), ok1, sf in zip(moved, self._passing(f1, sf1), sf1):
+                if ok1 and np.mean(np.abs(sf)) >= np.mean(np.abs(softs[j])) - 1e-9:
+                    starts[j], softs[j] = s1, sf
         accepted: list[tuple[float, Packet]] = []
-        for k in chosen:
-            start, sf = float(trial[k, first[k]]), soft[k, first[k]]
-            # re-time on the whole decoded packet; keep it only if it still passes, no worse
-            s1 = self._retime(v, start, sf)
-            if s1 != start and inside(s1):
-                f1, sf1 = self._decode_batch(v, np.array([s1]), lit)
-                if self._passing(f1, sf1)[0] and np.mean(np.abs(sf1[0])) >= np.mean(np.abs(sf)) - 1e-9:
-                    start, sf = s1, sf1[0]
+        for start, sf in zip(starts, softs):
             data = self._data(sf)
             row = row0 + start
             accepted.append((start, Packet(
@@ -398,7 +441,7 @@ class PacketDecoder:
                 data_bits=bits_to_str(data),
                 data_hex=bits_to_hex(data),
                 timestamp_ns=timestamp_ns,
-                score=float(np.clip(np.mean(np.abs(sf)), 0.0, 1.0)),
+                score=min(max(float(np.mean(np.abs(sf))), 0.0), 1.0),
                 row_exact=float(row),
             )))
         accepted.sort(key=lambda t: t[0])

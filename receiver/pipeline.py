@@ -235,8 +235,16 @@ class FrameDecoder:
 
 class _AutoState:
     """``auto``'s per-scene choice (and, for a named equalizer, the check that it is used where it was
-    validated): the SNR measured on every frame (smoothed), the choice re-made when the link or the
-    SNR moves, logged when it changes; a named equalizer outside its validated range is a warning."""
+    validated): the SNR measured every ``SNR_EVERY`` frames and smoothed, the choice re-made when the
+    link or the SNR moves, logged when it changes; a named equalizer outside its validated range is a
+    warning."""
+
+    # The SNR is read from every SNR_EVERY-th frame (and from each frame until a first reading), and
+    # smoothed with a memory of SNR_MEMORY per frame: a reading k frames after the last one weighs
+    # 1 - SNR_MEMORY**k, so the smoothing follows a changed scene as fast as a reading of every frame
+    # would.  Reading one frame in four costs a quarter of the estimate (docs/speed.md).
+    SNR_EVERY = 4
+    SNR_MEMORY = 0.8
 
     def __init__(self, owner: "FrameDecoder", validation, models_dir):
         from receiver.equalizers.auto import ValidationError, ValidationTable
@@ -255,6 +263,7 @@ class _AutoState:
                     raise
                 log.debug("%s", e)
         self.snr: float | None = None
+        self._since_snr = 0  # frames since the last SNR reading
         self.current: str | None = None
         self._key: tuple[LinkParams, float | None] | None = None
         self._warned: set = set()
@@ -262,9 +271,14 @@ class _AutoState:
     def _measure(self, roi) -> float | None:
         from receiver.frontend.snr import estimate_snr_db
 
+        self._since_snr += 1
+        if self.snr is not None and self._since_snr < self.SNR_EVERY:
+            return self.snr
         s = estimate_snr_db(roi)
         if s is not None:
-            self.snr = s if self.snr is None else 0.8 * self.snr + 0.2 * s
+            keep = self.SNR_MEMORY ** self._since_snr
+            self.snr = s if self.snr is None else keep * self.snr + (1.0 - keep) * s
+            self._since_snr = 0
         return self.snr
 
     def equalizer(self, roi, link: LinkParams) -> tuple[str, float | None]:

@@ -81,7 +81,7 @@ def noise_estimate(roi: RoiSignal) -> NoiseEstimate | None:
     if not valid.all():
         x = x[valid]
     c = np.ones(x.shape[0]) @ x  # column sums: finite unless some pixel is not
-    if not np.all(np.isfinite(c)):  # rare: drop the rows that hold a NaN or inf
+    if not math.isfinite(float(np.add.reduce(c))):  # rare: drop the rows that hold a NaN or inf
         x = x[np.all(np.isfinite(x), axis=1)]
         c = np.ones(x.shape[0]) @ x
     n, m = x.shape
@@ -97,12 +97,12 @@ def noise_estimate(roi: RoiSignal) -> NoiseEstimate | None:
     idx, w = _lag_taps(m)
     lag = list((d.ravel()[idx] * w).sum(axis=1) / 2.0)  # sigma^2 (1 - rho(k)), k = 1 .. min(7, m - 1)
     if m > FAR_LAGS[0]:
-        far = range(FAR_LAGS[0], min(FAR_LAGS[1], m))
-        sigma2 = float(np.average([lag[k - 1] for k in far], weights=[m - k for k in far]))
+        far = range(FAR_LAGS[0], min(FAR_LAGS[1], m))  # their mean, weighted by the pairs at each lag
+        sigma2 = sum(lag[k - 1] * (m - k) for k in far) / sum(m - k for k in far)
         near = range(1, FAR_LAGS[0])
     else:  # too few columns to tell correlated noise: neighbours taken as independent
         sigma2, near = lag[0], range(1, 1)
-    power = float(np.trace(g)) / (n * m) - sigma2
+    power = float(np.add.reduce(diag)) / (n * m) - sigma2
     if not (sigma2 > 0 and power > 0 and math.isfinite(sigma2) and math.isfinite(power)):
         return None
     rho = tuple(1.0 - lag[k - 1] / sigma2 for k in near)

@@ -28,7 +28,8 @@ def _bits_from_str(text: str, what: str) -> np.ndarray:
 
 
 def bits_to_str(bits: np.ndarray) -> str:
-    return "".join("1" if b else "0" for b in np.asarray(bits).ravel())
+    """Bits (any true value is 1) as a string of 0 and 1."""
+    return ((np.asarray(bits).ravel() != 0).astype(np.uint8) + ord("0")).tobytes().decode("ascii")
 
 
 def bits_to_hex(bits: np.ndarray) -> str:

@@ -25,12 +25,21 @@ from receiver.types import SceneInfo
 RNG = np.random.default_rng(8)
 
 
-def test_running_median5_is_the_sliding_median_exactly():
+@pytest.mark.parametrize("dtype", [np.float64, np.float32], ids=["selection-network", "opencv"])
+def test_running_medians_are_the_sliding_median_exactly(dtype):
+    """float32 rows (the ROI's) go through OpenCV's median filter, others through the selection network:
+    both the sliding median of np.median, ties and edges included, on 400 rows each, 2 to 1,100 long."""
     for trial in range(400):
-        n = int(RNG.integers(7, 80))
-        x = RNG.integers(0, 4, n).astype(float) if trial % 2 else RNG.standard_normal(n)  # ties and none
-        ref = np.median(sliding_window_view(np.pad(x, 2, mode="edge"), 5), axis=1)
-        assert np.array_equal(P.running_median5(x), ref)
+        n = int(RNG.integers(2, 80)) if trial % 5 else int(RNG.integers(80, 1100))
+        x = (RNG.integers(0, 4, n) if trial % 2 else RNG.standard_normal(n)).astype(dtype)  # ties and none
+        for k, f in ((5, P.running_median5), (3, P.running_median3)):
+            ref = np.median(sliding_window_view(np.pad(x, k // 2, mode="edge"), k), axis=1).astype(dtype)
+            got = f(x)
+            assert got.dtype == dtype and np.array_equal(got, ref), (k, n)
+    if dtype == np.float32:  # a row holding NaN is not OpenCV's: the network's result, NaN where numpy has it
+        x = RNG.standard_normal(50).astype(dtype)
+        x[20] = np.nan
+        assert P._opencv_median(x, 5) is None
 
 
 def test_percentiles_match_numpy():

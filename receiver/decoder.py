@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -98,6 +99,11 @@ def _running_sums(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return cs[0], cs[1]
 
 
+def _mean_abs(x: np.ndarray) -> float:
+    """``float(np.mean(np.abs(x)))`` of a 1-D array, the same value, without numpy's Python-level wrapper."""
+    return float(np.add.reduce(np.abs(x)) / x.size)
+
+
 def _steps(v: np.ndarray) -> np.ndarray:
     """``v[i + 1] - v[i]`` at every row, 0 at the last: the slope the linear interpolation reads between rows."""
     step = np.empty_like(v)
@@ -111,8 +117,13 @@ def _local_maxima(r: np.ndarray, threshold: float, radius: int) -> np.ndarray:
     if r.size == 0:
         return np.zeros(0, np.intp)
     # the largest value within radius either side (rows past the ends do not count): OpenCV's running max
-    peak = cv2.dilate(r.reshape(1, -1), np.ones((1, 2 * radius + 1), np.uint8)).reshape(-1)
+    peak = cv2.dilate(r.reshape(1, -1), _max_kernel(radius)).reshape(-1)
     return np.flatnonzero((r >= threshold) & (r >= peak))
+
+
+@functools.lru_cache(maxsize=8)
+def _max_kernel(radius: int) -> np.ndarray:
+    return np.ones((1, 2 * radius + 1), np.uint8)
 
 
 class PacketDecoder:
@@ -244,7 +255,7 @@ class PacketDecoder:
         bad = (self._soft_bits(v, starts, self._chip_rows[: 2 * h], step) > 0) != self._header_true
         if lit is not None and self._may_be_near_edge(starts, h, lit):
             bad &= ~self._near_edge(starts, h, lit)
-        return np.count_nonzero(bad, axis=1).reshape(trial.shape)
+        return np.add.reduce(bad, axis=1).reshape(trial.shape)
 
     def _decode_batch(
         self, v: np.ndarray, starts: np.ndarray, lit: tuple[float, float] | None = None,
@@ -268,7 +279,7 @@ class PacketDecoder:
             known &= ~self._near_edge(starts, fr.line_bits, lit)
         pos = self._stuffed_line
         stuffed_bad = np.take(bits, pos, axis=1) == np.take(bits, pos - 1, axis=1)
-        return np.count_nonzero(known, axis=1) + np.count_nonzero(stuffed_bad, axis=1), soft
+        return np.add.reduce(known, axis=1) + np.add.reduce(stuffed_bad, axis=1), soft
 
     def _doubts(self, v: np.ndarray, starts: np.ndarray, soft: np.ndarray, lit,
                 step: np.ndarray | None = None) -> np.ndarray:
@@ -411,7 +422,7 @@ class PacketDecoder:
         # from itself shifted by a bit where the header is followed by ones and the shifted trailer
         # falls near the edge: a sharp equalizer (mlse) gives both |soft| = 1 (issue 12).
         idx = np.flatnonzero(found)
-        strength = np.abs(soft[idx, first[idx]]).mean(axis=1)
+        strength = np.add.reduce(np.abs(soft[idx, first[idx]]), axis=1) / soft.shape[-1]  # the mean |soft bit|
         doubts = self._doubts(v, trial[idx, first[idx]], soft[idx, first[idx]], lit, step) if idx.size > 1 else np.zeros(idx.size)
         picks = sorted(zip((-doubts).tolist(), strength.tolist(), idx.tolist()), reverse=True)
         chosen: list[int] = []
@@ -429,7 +440,7 @@ class PacketDecoder:
         if moved:
             f1, sf1 = self._decode_batch(v, np.array([s1 for _, s1 in moved]), lit, step)
             for (j, s1), ok1, sf in zip(moved, self._passing(f1, sf1), sf1):
-                if ok1 and np.mean(np.abs(sf)) >= np.mean(np.abs(softs[j])) - 1e-9:
+                if ok1 and _mean_abs(sf) >= _mean_abs(softs[j]) - 1e-9:
                     starts[j], softs[j] = s1, sf
         accepted: list[tuple[float, Packet]] = []
         for start, sf in zip(starts, softs):
@@ -441,7 +452,7 @@ class PacketDecoder:
                 data_bits=bits_to_str(data),
                 data_hex=bits_to_hex(data),
                 timestamp_ns=timestamp_ns,
-                score=min(max(float(np.mean(np.abs(sf))), 0.0), 1.0),
+                score=min(max(_mean_abs(sf), 0.0), 1.0),
                 row_exact=float(row),
             )))
         accepted.sort(key=lambda t: t[0])

@@ -357,7 +357,8 @@ class OnnxModel:
                              f"{WINDOW[1]}), got {x.shape}")
         if x.shape[0] == 0:
             return np.zeros_like(x)
-        if not np.isfinite(x).all():
+        # any NaN or inf makes the sum non-finite (a finite sum is the cheap proof; overflow checks each)
+        if not math.isfinite(float(np.add.reduce(x, axis=None))) and not np.isfinite(x).all():
             raise ValueError(f"{self.info.path.name}: input holds NaN or inf")
         if standardize:
             x = x.copy()

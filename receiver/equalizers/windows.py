@@ -78,9 +78,14 @@ def _standardized(x: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray, np
     """(z-scored float32 windows, their means, their standard deviations), each statistic taken once."""
     x = np.asarray(x, dtype=np.float32)
     axes = tuple(range(1, x.ndim))
-    mean = x.mean(axis=axes, keepdims=True)
+    count = np.float32(x[0].size if len(x) else 1)
+    # np.mean's own steps (a float32 sum, divided by the count), without its Python-level wrapper
+    mean = np.add.reduce(x, axis=axes, keepdims=True)
+    mean /= count
     d = x - mean
-    std = np.sqrt(np.mean(np.square(d), axis=axes, keepdims=True))
+    std = np.add.reduce(np.square(d), axis=axes, keepdims=True)
+    std /= count
+    np.sqrt(std, out=std)
     d /= np.maximum(std, eps)
     return d, mean, std
 

@@ -21,6 +21,7 @@ Only the ROI columns of a frame are ever converted to float at full height.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -195,13 +196,12 @@ def percentiles(x: np.ndarray, qs) -> list[float]:
     x = np.asarray(x, dtype=np.float64).ravel()
     n = x.size
     pos = [(n - 1) * float(q) / 100.0 for q in qs]
-    idx = sorted({int(np.floor(p)) for p in pos} | {min(n - 1, int(np.floor(p)) + 1) for p in pos})
-    part = np.partition(x, idx)
+    low = [math.floor(p) for p in pos]
+    part = np.partition(x, sorted(set(low) | {min(n - 1, i + 1) for i in low}))
     out = []
-    for p in pos:
-        i = int(np.floor(p))
-        j = min(n - 1, i + 1)
-        out.append(float(part[i] + (p - i) * (part[j] - part[i])))
+    for p, i in zip(pos, low):
+        a, b = float(part[i]), float(part[min(n - 1, i + 1)])
+        out.append(a + (p - i) * (b - a))
     return out
 
 
@@ -279,10 +279,14 @@ def repair_outlier_rows(pixels: np.ndarray, k: float = 8.0, level: np.ndarray | 
         return np.zeros(0, dtype=int)
     med = running_median5(level) if rows_per_chip >= 3 else running_median3(level)
     dev = level - med
+    size = np.abs(dev)
+    big = np.abs(med)
     # the 90th percentile of |dev|: robust to a few spikes, and not zero where the
     # running median equals most rows (monotone stretches of a smooth signal)
-    scale = percentiles(np.abs(dev), [90])[0] / 1.645 + 1e-6 * max(float(np.abs(med).max()), 1e-12)
-    bad = np.flatnonzero(np.abs(dev) > k * scale + 0.05 * np.abs(med))
+    scale = percentiles(size, [90])[0] / 1.645 + 1e-6 * max(float(np.maximum.reduce(big)), 1e-12)
+    big *= 0.05
+    big += k * scale
+    bad = np.flatnonzero(size > big)
     if bad.size > max(3, n // 50):  # many "outliers": that is the signal, not defects
         return np.zeros(0, dtype=int)
     if rows_per_chip < 3 and bad.size > 1:

@@ -142,6 +142,16 @@ class RowResampler:
         self._fwd = taps(self.n_rows, np.arange(self.length) * self.ratio, self.ratio)
         self._back = taps(self.length, np.arange(self.n_rows) / self.ratio, 1.0)
 
+    @property
+    def forward_taps(self) -> tuple[np.ndarray, np.ndarray]:
+        """(length, k) ROI rows and weights giving each canonical sample (read-only use)."""
+        return self._fwd
+
+    @property
+    def back_taps(self) -> tuple[np.ndarray, np.ndarray]:
+        """(n_rows, k) canonical samples and weights giving each ROI row's level (read-only use)."""
+        return self._back
+
     def forward(self, x: np.ndarray) -> np.ndarray:
         """(n_rows[, M]) -> (length[, M])."""
         if np.asarray(x).shape[0] != self.n_rows:

@@ -257,3 +257,33 @@ def test_auto_on_a_demosaiced_scene_chooses_by_the_noise_the_equalizers_see():
     score = score_packets(truth, got)
     assert used == {"mlse"} and snr < 15.0, (used, snr)
     assert score.bits >= 1600 and score.ber <= 1e-3 and score.false_packets == 0, score.describe()
+
+
+def test_the_snr_is_read_every_fourth_frame_and_follows_a_step_as_before(tmp_path, monkeypatch):
+    """auto reads the SNR from every SNR_EVERY-th frame (until a first reading, from every frame); each reading
+    k frames after the last weighs 1 - 0.8**k, so after a 25 -> 6 dB step the smoothed value is as close to
+    6 dB after 16 frames as a reading of every frame would have been (within 1 dB); between readings it holds."""
+    from receiver.frontend import snr as snr_mod
+    from receiver.pipeline import FrameDecoder, _AutoState
+    from receiver.tools.simulate import simulate_frames
+
+    calls = []
+    real = snr_mod.estimate_snr_db
+    monkeypatch.setattr(snr_mod, "estimate_snr_db", lambda roi: calls.append(1) or real(roi))
+    table = _table_file(tmp_path)
+    high, low = _scene(120.0, 25.0), _scene(120.0, 6.0, seed=3)
+
+    def run(every):
+        monkeypatch.setattr(_AutoState, "SNR_EVERY", every)
+        dec = FrameDecoder(high.scene(), equalizer="auto", validation=table)
+        calls.clear()
+        trace = [dec.decode(f).snr_db for f, _ in simulate_frames(high, 8)]
+        n_high = len(calls)
+        trace += [dec.decode(f).snr_db for f, _ in simulate_frames(low, 16)]
+        return trace, n_high, len(calls)
+
+    every4, read4, total4 = run(4)
+    every1, read1, total1 = run(1)
+    assert (read1, total1) == (8, 24) and (read4, total4) == (2, 6)  # frames 1, 5 | 9, 13, 17, 21
+    assert every4[9] == every4[10] == every4[11] == every4[8] != every4[7]  # read at frame 9, held to 12
+    assert every4[-1] < 8.0 and abs(every4[-1] - every1[-1]) < 1.0, (every4[-8:], every1[-8:])

@@ -85,6 +85,30 @@ def test_equalized_keeps_one_level_per_roi_row_at_every_row_period():
         assert eq.resampler(900, link.rows_per_chip).length == pytest.approx(899 * 5 / link.rows_per_chip + 1, abs=1)
 
 
+@pytest.mark.parametrize("ts,exposure_us", [(18.904, 435.0), (13.36, 300.0), (29.0, 250.0), (15.17, 620.0)])
+def test_the_composed_windows_equal_resampling_splitting_and_merging_step_by_step(ts, exposure_us):
+    """The equalizer reads its windows straight from the ROI rows and maps the outputs straight back
+    (receiver.equalizers.general.FusedPlan): the same chip levels as resampling, splitting, the cross-fade
+    and resampling back one after another, to float32 rounding, at four row periods (3.3-7.1 rows a chip)."""
+    cfg = SimConfig(link=LinkParams(row_period_us=ts, exposure_us=exposure_us), snr_db=15.0, seed=2).keep_columns(64)
+    fd = FrameDecoder(cfg.scene(), equalizer="cae")
+    for frame, _ in simulate_frames(cfg, 2):
+        roi = fd.preprocessor.process(frame).roi
+        eq, _ = fd.equalizer_for(cfg.link)
+        fused = eq.equalize(roi)
+        rs = eq.resampler(roi.rows, roi.link.rows_per_chip)
+        assert eq.fused_plan(rs) is not None
+        eq._fused = (rs, None)  # no plan: the step-by-step path
+        plain = eq.equalize(roi)
+        eq._fused = None
+        assert fused.values.dtype == plain.values.dtype == np.float32
+        assert np.array_equal(fused.valid, plain.valid)
+        np.testing.assert_allclose(fused.values, plain.values, rtol=0, atol=5e-7)
+    # an ROI shorter than one window has no plan and takes the padded step-by-step path
+    short = eq.resampler(120, cfg.link.rows_per_chip)
+    assert eq.fused_plan(short) is None
+
+
 def test_a_scene_outside_the_validated_range_is_logged(caplog):
     fam = _family()
     v_hi = max(m.general["validated"]["esr"][1] for m in fam)

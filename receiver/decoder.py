@@ -396,9 +396,9 @@ class PacketDecoder:
         if not cands.size:
             return res
         # every candidate at its sync peak and at small timing offsets (a noisy peak can sit a row
-        # or two off); the first offset that passes wins.  The header alone is checked first: a
-        # trial whose header fails cannot pass, and most chance sync peaks fail there.  The rest is
-        # decoded in full, the sync peaks first, the offsets only for candidates that failed there.
+        # or two off); the sync peak wins if it passes, else the first offset that does.  The header
+        # alone is checked first: a trial whose header fails cannot pass, and most chance sync peaks
+        # fail there.  The rest is decoded in full.
         step = _steps(v)
         trial = cands[:, None] + self._nudges[None, :]
         ok = inside(trial)
@@ -406,13 +406,10 @@ class PacketDecoder:
             ok &= self._header_fails(v, trial, lit, step) <= self.config.max_violations
         soft = np.zeros(trial.shape + (self.framing.line_bits,))
         passed = np.zeros(trial.shape, dtype=bool)
-        for cols in (slice(0, 1), slice(1, None)):
-            todo = ok[:, cols] & ~passed.any(axis=1, keepdims=True)
-            if not todo.any():
-                continue
-            sub_trial, sub_soft, sub_pass = trial[:, cols], soft[:, cols], passed[:, cols]
-            fails, sub_soft[todo] = self._decode_batch(v, sub_trial[todo], lit, step)
-            sub_pass[todo] = self._passing(fails, sub_soft[todo])
+        if ok.any():  # the trials whose header passed, in one batch (few: most chance peaks fail there)
+            fails, sub = self._decode_batch(v, trial[ok], lit, step)
+            soft[ok] = sub
+            passed[ok] = self._passing(fails, sub)
         found = passed.any(axis=1)
         res.rejected = int((~found).sum())
         first = passed.argmax(axis=1)

@@ -174,7 +174,7 @@ class PacketDecoder:
 
     # -- pieces ------------------------------------------------------------
     def _candidates(self, v: np.ndarray, lo: float = -np.inf, hi: float = np.inf,
-                    top: float | None = None) -> np.ndarray:
+                    top: float | None = None, sums: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Fractional rows in [lo, hi] where a header's first chip may begin.
 
         The header alone also serves where the trailer before it is out of view (dark
@@ -184,7 +184,7 @@ class PacketDecoder:
         packet that could not lie wholly in the ROI costs nothing.
         """
         radius = max(1, int(self.link.rows_per_chip))
-        cs, cs2 = _running_sums(v)
+        cs, cs2 = _running_sums(v) if sums is None else sums
         # the header alone serves only where the trailer may be out of view: starts up to this row
         head_hi = np.inf if top is None else top + self._templates[0][1] + 2 * self.link.rows_per_chip
         peaks = []
@@ -314,46 +314,61 @@ class PacketDecoder:
 
     def _packet_chips(self, soft: np.ndarray) -> np.ndarray:
         """Chips of the packet whose data ``soft`` holds: known header and trailer, payload re-stuffed
-        (``framing.packet_chips(self._data(soft))``, without the round trip through the data bits)."""
-        payload = (soft[self._payload] > 0).astype(np.uint8)
-        payload[self._stuffed] = 1 - payload[self._stuffed - 1]
-        return manchester.encode(np.concatenate([self._header_u8, payload, self._trailer_u8])).astype(np.float64)
+        (``framing.packet_chips(self._data(soft))``, without the round trip through the data bits).
+        ``soft``: one packet's soft line bits (bits,) or several (P, bits); chips (chips,) or (P, chips)."""
+        soft2 = soft.reshape(-1, soft.shape[-1])
+        bits = np.empty(soft2.shape, np.uint8)
+        h = len(self._header_u8)
+        bits[:, :h] = self._header_u8
+        bits[:, self._payload.stop :] = self._trailer_u8
+        payload = bits[:, self._payload]
+        np.greater(soft2[:, self._payload], 0, out=payload, casting="unsafe")
+        payload[:, self._stuffed] = 1 - payload[:, self._stuffed - 1]
+        chips = manchester.encode(bits).reshape(len(bits), -1).astype(np.float64)
+        return chips.reshape(soft.shape[:-1] + (chips.shape[-1],))
 
     def _retime(self, v: np.ndarray, start: float, soft: np.ndarray) -> float:
-        """Sub-row start of a decoded packet: best correlation of its whole waveform with the signal.
+        """Sub-row start of one decoded packet (:meth:`_retime_batch` of one)."""
+        return float(self._retime_batch(v, np.array([float(start)]), soft[None])[0])
 
-        The waveform is piecewise constant (one level per chip, 0 outside the packet), so its
-        inner product with the signal at each trial shift is a sum, over chips, of the signal's
-        running sum at the chips' first rows: no (shifts x rows) template is ever built.
+    def _retime_batch(self, v: np.ndarray, starts: np.ndarray, soft: np.ndarray,
+                      sums: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """Sub-row starts of decoded packets (P,): each the best correlation of its whole waveform with the signal.
+
+        Each packet is correlated over its own segment of the signal (its span and ``retime_span`` rows
+        either side), less the segment's mean, at every trial shift.  The waveform is piecewise
+        constant (one level per chip, 0 outside the packet), so its inner product with the segment
+        is a sum, over chips, of the signal's running sum (``sums``: :func:`_running_sums` of ``v``)
+        at the chips' first rows, less the segment's mean times the rows the chips cover; the
+        segment's energy comes from the running sum of squares.  No (shifts x rows) template and no
+        segment is ever built, and all packets go in one batch.
         """
         cfg = self.config
         n = self.link.rows_per_chip
-        chips = self._packet_chips(soft)
-        lo = int(max(0, np.floor(start - cfg.retime_span - 1)))
-        hi = int(min(v.size, np.ceil(start + len(chips) * n + cfg.retime_span + 1)))
-        seg = v[lo:hi]
-        size = seg.size
-        seg = seg - np.add.reduce(seg) / size
-        run = np.empty(size + 1)
-        run[0] = 0.0
-        np.cumsum(seg, out=run[1:])  # run[r] = seg[:r].sum()
-        shifts = self._shifts
-        # the first row of each chip (and the row after the last) at every shift, within the segment
-        edges = (start + shifts - lo)[:, None] + self._chip_edges[None, :]
+        cs, cs2 = _running_sums(v) if sums is None else sums
+        chips = self._packet_chips(soft)[:, :, None]  # (P, C, 1)
+        lo = np.maximum(0, np.floor(starts - cfg.retime_span - 1)).astype(np.int64)
+        hi = np.minimum(v.size, np.ceil(starts + chips.shape[1] * n + cfg.retime_span + 1)).astype(np.int64)
+        size = (hi - lo).astype(np.float64)[:, None]
+        mean = (np.take(cs, hi) - np.take(cs, lo))[:, None] / size
+        power = (np.take(cs2, hi) - np.take(cs2, lo))[:, None] - size * mean * mean  # |segment - its mean|^2
+        # the first row of each chip (and the row after the last) at every shift, within each segment
+        edges = ((starts[:, None] + self._shifts[None, :]) - lo[:, None])[:, :, None] + self._chip_edges[None, None, :]
         np.ceil(edges, out=edges)
         np.maximum(edges, 0, out=edges)
-        np.minimum(edges, size, out=edges)
-        first = edges.astype(np.int64)  # (shifts, chips + 1)
-        rows = (first[:, 1:] - first[:, :-1]).astype(np.float64)  # rows of each chip inside the segment
-        ends = np.take(run, first)
-        dot = (ends[:, 1:] - ends[:, :-1]) @ chips
-        total = rows @ chips  # chips are 0 or 1: the template's sum and its sum of squares
+        np.minimum(edges, size[:, :, None], out=edges)
+        first = edges.astype(np.int64)  # (P, shifts, chips + 1), in rows after the segment's start
+        rows = (first[:, :, 1:] - first[:, :, :-1]).astype(np.float64)  # rows of each chip inside the segment
+        total = (rows @ chips)[:, :, 0]  # chips are 0 or 1: the template's sum and its sum of squares
+        first += lo[:, None, None]
+        ends = np.take(cs, first)
+        dot = ((ends[:, :, 1:] - ends[:, :, :-1]) @ chips)[:, :, 0] - mean * total
         energy = total - total * total / size  # |template - its mean|^2
-        den = np.sqrt(np.maximum(energy, 0.0) * float(seg @ seg))
+        den = np.sqrt(np.maximum(energy, 0.0) * np.maximum(power, 0.0))
         r = np.where(den > 0, dot / np.maximum(den, 1e-300), -1.0)
         # shifts that move no chip edge across a row give the same correlation: the first of them wins
-        best = int(np.argmax(r >= np.maximum.reduce(r) - 1e-12))
-        return float(start + shifts[best])
+        best = np.argmax(r >= np.maximum.reduce(r, axis=1)[:, None] - 1e-12, axis=1)
+        return starts + self._shifts[best]
 
     # -- the stage ---------------------------------------------------------
     def decode(
@@ -387,7 +402,8 @@ class PacketDecoder:
             everywhere = eq.sync_on_header_alone
         if not everywhere:
             top = float(lit[0]) if lit is not None else 0.0
-        cands = self._candidates(v, -first_pt, v.size - 1 - last_pt, top)  # straddling the ROI's edge: not guessed
+        sums = _running_sums(v)
+        cands = self._candidates(v, -first_pt, v.size - 1 - last_pt, top, sums)  # straddling the ROI's edge: not guessed
         if not every_row and cands.size:
             # a chip would be read from rows the equalizer marked unusable
             rows = self._sample_rows_batch(cands, v.size)
@@ -432,8 +448,8 @@ class PacketDecoder:
         # (the packets that moved are decoded again in one batch)
         starts = [float(trial[k, first[k]]) for k in chosen]
         softs = [soft[k, first[k]] for k in chosen]
-        moved = [(j, s1) for j, s1 in enumerate(self._retime(v, st, sf) for st, sf in zip(starts, softs))
-                 if s1 != starts[j] and inside(s1)]
+        retimed = self._retime_batch(v, np.array(starts), np.array(softs), sums).tolist() if chosen else []
+        moved = [(j, s1) for j, s1 in enumerate(retimed) if s1 != starts[j] and inside(s1)]
         if moved:
             f1, sf1 = self._decode_batch(v, np.array([s1 for _, s1 in moved]), lit, step)
             for (j, s1), ok1, sf in zip(moved, self._passing(f1, sf1), sf1):

@@ -149,6 +149,21 @@ def test_retime_by_running_sums_matches_rendered_templates(symbol_us):
         assert got == ref or abs(r[k] - r.max()) < 1e-12
 
 
+def test_retime_of_many_packets_in_one_batch_is_each_packets_own():
+    """Packets re-timed together (different starts, segments clipped at either end of the signal) get the
+    starts each gets alone, on 50 random signals of 2-9 packets."""
+    fr = Framing()
+    dec = D.PacketDecoder(LinkParams(exposure_us=444.0), fr)
+    span = fr.chips * dec.link.rows_per_chip
+    for t in range(50):
+        v = RNG.random(int(3 * span))
+        k = int(RNG.integers(2, 10))
+        starts = np.concatenate([[0.3, v.size - span - 0.2], RNG.uniform(0, v.size - span, k - 2)])
+        soft = RNG.standard_normal((k, fr.line_bits))
+        got = dec._retime_batch(v, starts, soft)
+        assert got.tolist() == [dec._retime(v, float(s), sf) for s, sf in zip(starts, soft)]
+
+
 @pytest.mark.parametrize("fr", [Framing(), Framing(header="1111", data_bits=40, stuff_every=4, trailer="01")],
                          ids=["paper", "other"])
 def test_packet_data_and_chips_read_from_soft_bits_match_the_framing(fr):

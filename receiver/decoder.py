@@ -226,8 +226,8 @@ class PacketDecoder:
         np.minimum(pts, v.size - 1, out=pts)
         i = pts.astype(np.intp)
         pts -= i  # the fraction of a row past row i
-        pts *= np.take(_steps(v) if step is None else step, i)
-        pts += np.take(v, i)
+        pts *= (_steps(v) if step is None else step).take(i)
+        pts += v.take(i)
         chips = pts @ self._sample_weights  # the mean of each chip's sample points (a reduction numpy does slowly)
         return chips[:, 1::2] - chips[:, 0::2]
 
@@ -278,7 +278,7 @@ class PacketDecoder:
         if lit is not None and self._may_be_near_edge(starts, fr.line_bits, lit):
             known &= ~self._near_edge(starts, fr.line_bits, lit)
         pos = self._stuffed_line
-        stuffed_bad = np.take(bits, pos, axis=1) == np.take(bits, pos - 1, axis=1)
+        stuffed_bad = bits.take(pos, axis=1) == bits.take(pos - 1, axis=1)
         return np.add.reduce(known, axis=1) + np.add.reduce(stuffed_bad, axis=1), soft
 
     def _doubts(self, v: np.ndarray, starts: np.ndarray, soft: np.ndarray, lit,
@@ -350,8 +350,8 @@ class PacketDecoder:
         lo = np.maximum(0, np.floor(starts - cfg.retime_span - 1)).astype(np.int64)
         hi = np.minimum(v.size, np.ceil(starts + chips.shape[1] * n + cfg.retime_span + 1)).astype(np.int64)
         size = (hi - lo).astype(np.float64)[:, None]
-        mean = (np.take(cs, hi) - np.take(cs, lo))[:, None] / size
-        power = (np.take(cs2, hi) - np.take(cs2, lo))[:, None] - size * mean * mean  # |segment - its mean|^2
+        mean = (cs.take(hi) - cs.take(lo))[:, None] / size
+        power = (cs2.take(hi) - cs2.take(lo))[:, None] - size * mean * mean  # |segment - its mean|^2
         # the first row of each chip (and the row after the last) at every shift, within each segment
         edges = ((starts[:, None] + self._shifts[None, :]) - lo[:, None])[:, :, None] + self._chip_edges[None, None, :]
         np.ceil(edges, out=edges)
@@ -361,7 +361,7 @@ class PacketDecoder:
         rows = (first[:, :, 1:] - first[:, :, :-1]).astype(np.float64)  # rows of each chip inside the segment
         total = (rows @ chips)[:, :, 0]  # chips are 0 or 1: the template's sum and its sum of squares
         first += lo[:, None, None]
-        ends = np.take(cs, first)
+        ends = cs.take(first)
         dot = ((ends[:, :, 1:] - ends[:, :, :-1]) @ chips)[:, :, 0] - mean * total
         energy = total - total * total / size  # |template - its mean|^2
         den = np.sqrt(np.maximum(energy, 0.0) * np.maximum(power, 0.0))

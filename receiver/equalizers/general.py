@@ -59,17 +59,17 @@ class FusedPlan:
 
     def windows(self, pixels: np.ndarray) -> np.ndarray:
         """(n_rows, 16) ROI -> (k, 256, 16) windows of its canonical resampling."""
-        out = np.take(pixels, self.fwd_idx[0], axis=0)
+        out = pixels.take(self.fwd_idx[0], axis=0)
         out *= self.fwd_w[0]
         for idx, w in zip(self.fwd_idx[1:], self.fwd_w[1:]):
-            part = np.take(pixels, idx, axis=0)
+            part = pixels.take(idx, axis=0)
             part *= w
             out += part
         return out.reshape(self.n_windows, WINDOW_ROWS, -1)
 
     def back(self, out: np.ndarray) -> np.ndarray:
         """(k, 256) window outputs -> (n_rows,) cross-faded levels on the ROI rows, float32."""
-        g = np.take(out.reshape(-1), self.back_src).astype(np.float64)
+        g = out.reshape(-1).take(self.back_src).astype(np.float64)
         return np.einsum("ij,ij->i", g, self.back_w).astype(np.float32)
 
 

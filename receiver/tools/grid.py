@@ -243,6 +243,19 @@ def git_commit() -> str:
         return "?"
 
 
+def keep_card_notes(installed: dict, table: dict) -> list[str]:
+    """Carry the installed table's card notes (keys this tool does not write: a hand-written note on how
+    some cells were measured, the list of ``--update`` runs) into ``table``'s card; the keys kept.
+
+    Only for a table re-made from the same cells (``--report-only``): a new grid would make such notes
+    stale, and an ``--update`` run merges into the installed card anyway."""
+    card = table["card"]
+    kept = [k for k in installed.get("card", {}) if k not in card]
+    for k in kept:
+        card[k] = installed["card"][k]
+    return kept
+
+
 def make_table(cells: list[dict], argv: list[str], min_bits: int) -> dict:
     """The validation table (``validation.json``'s content) of the measured cells (``auto``'s own cells,
     which check the table, are neither a row of it nor counted in its card)."""
@@ -387,7 +400,12 @@ def main(argv: list[str] | None = None) -> int:
     (out / "validation.json").write_text(json.dumps(table, indent=1) + "\n")  # once, with the timings it ships
     write_report(out, cells, table)
     if a.install:
-        dest.write_text(json.dumps(merged if merged is not None else table, indent=1) + "\n")
+        shipped = merged if merged is not None else table
+        if merged is None and a.report_only and dest.is_file():
+            kept = keep_card_notes(json.loads(dest.read_text()), shipped)
+            if kept and progress:
+                progress(f"kept the installed card's notes on the same cells: {', '.join(kept)}")
+        dest.write_text(json.dumps(shipped, indent=1) + "\n")
         if progress:
             progress(f"installed {dest}")
     return 0

@@ -101,6 +101,25 @@ def test_retime_puts_every_methods_cost_on_one_footing(tmp_path):
     assert "in one run" in table.card["ms_per_frame"]
 
 
+def test_a_report_only_install_keeps_the_installed_cards_notes(tmp_path, monkeypatch):
+    """A table re-made from the same cells (--report-only --install) keeps the notes a person or an
+    --update run wrote into the installed card; a run that measures replaces the card whole."""
+    models_dir = tmp_path / "models"
+    models_dir.mkdir()
+    monkeypatch.setenv("OCC_RX_MODELS", str(models_dir))
+    out = tmp_path / "grid"
+    args, _ = _small_grid(out)
+    assert occ_rx(args + ["--report-only", "--install"]) == 0
+    dest = models_dir / "validation.json"
+    table = json.loads(dest.read_text())
+    table["card"]["cells_of_8000_bits"] = "a note on how some cells were measured"
+    dest.write_text(json.dumps(table))
+    assert occ_rx(args + ["--report-only", "--install"]) == 0
+    assert json.loads(dest.read_text())["card"]["cells_of_8000_bits"] == "a note on how some cells were measured"
+    assert occ_rx(args + ["--snr", "25", "--install"]) == 0  # measures: a new card
+    assert "cells_of_8000_bits" not in json.loads(dest.read_text())["card"]
+
+
 def test_report_says_when_its_cells_come_from_several_runs(tmp_path):
     # cells measured on other machines or days have ms that do not compare with this run's: the report says so
     out = tmp_path / "grid"

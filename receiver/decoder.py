@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -114,11 +115,12 @@ def _steps(v: np.ndarray) -> np.ndarray:
 
 def _local_maxima(r: np.ndarray, threshold: float, radius: int) -> np.ndarray:
     """Lags where ``r`` reaches ``threshold`` and is the largest within ``radius`` either side."""
-    if r.size == 0:
+    above = r >= threshold
+    if not above.any():  # often so for the header alone, whose few lags lie at the source's top
         return np.zeros(0, np.intp)
     # the largest value within radius either side (rows past the ends do not count): OpenCV's running max
     peak = cv2.dilate(r.reshape(1, -1), _max_kernel(radius)).reshape(-1)
-    return np.flatnonzero((r >= threshold) & (r >= peak))
+    return np.flatnonzero(above & (r >= peak))
 
 
 @functools.lru_cache(maxsize=8)
@@ -200,9 +202,10 @@ class PacketDecoder:
             r = _pearson_at_all_lags(v[seg], tpl, (cs[a : b + tpl.size + 1], cs2[a : b + tpl.size + 1]),
                                      self._centred[j])
             starts = _local_maxima(r, self.config.sync_threshold, radius) + (a + lead)
-            peaks.append(starts[(starts >= lo) & (starts <= last)])
-        if not peaks:
-            return np.zeros(0)
+            if starts.size:
+                peaks.append(starts[(starts >= lo) & (starts <= last)])
+        if len(peaks) < 2:  # one template's peaks are already in order, each once
+            return peaks[0] if peaks else np.zeros(0)
         c = np.sort(np.concatenate(peaks))
         return c[np.concatenate(([True], c[1:] != c[:-1]))] if c.size > 1 else c
 
@@ -381,9 +384,11 @@ class PacketDecoder:
     ) -> DecodeResult:
         """Packets in one equalized ROI; ``lit``: the source's rows within it, if known."""
         v = np.asarray(eq.values, dtype=np.float64)
-        valid = np.asarray(eq.valid, dtype=bool) & np.isfinite(v)
-        every_row = bool(valid.all())
+        valid = np.asarray(eq.valid, dtype=bool)
+        # one sum proves every value finite (NaN or inf would make it so); the flags, one pass
+        every_row = bool(valid.all()) and math.isfinite(float(np.add.reduce(v)))
         if not every_row:
+            valid = valid & np.isfinite(v)
             if not valid.any():
                 return DecodeResult()
             v = np.where(valid, v, 0.5)

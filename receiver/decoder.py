@@ -92,12 +92,12 @@ def _pearson_at_all_lags(x: np.ndarray, tpl: np.ndarray, sums: tuple[np.ndarray,
 
 
 def _running_sums(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    cs = np.empty((2, x.size + 1))
-    cs[:, 0] = 0.0
-    np.multiply(x, x, out=cs[1, 1:])
-    cs[0, 1:] = x
-    np.cumsum(cs[:, 1:], axis=1, out=cs[:, 1:])
-    return cs[0], cs[1]
+    cs = np.empty(x.size + 1)
+    cs2 = np.empty(x.size + 1)
+    cs[0] = cs2[0] = 0.0
+    np.cumsum(x, out=cs[1:])
+    np.cumsum(x * x, out=cs2[1:])
+    return cs, cs2
 
 
 def _mean_abs(x: np.ndarray) -> float:

@@ -9,7 +9,8 @@
 # $AARCH64_ROOT (default /tmp/occ-arm64) and reused.  Raspberry Pi OS's python3-picamera2 is not
 # in Debian's archive: the check installs what it brings that matters here, apt's python3-numpy,
 # and the receiver's tests use the picamera2 stand-in as on any machine without a Pi camera.
-# TESTS=... runs those test files instead of all of tests/receiver (a shorter check); JOBS=N runs
+# TESTS=... runs those test files instead of all of tests/receiver (a shorter check); SYSFS=0 does
+# not mount /sys in the root (see the mount below); JOBS=N runs
 # N test files at a time (default 2, one pytest each); COMPARE=0
 # leaves out the onnxruntime comparison (about a minute under emulation; it runs as the queue's last job
 # and fails the check above onnx_outputs' tolerance, 1e-4).  The check fails when a
@@ -52,7 +53,11 @@ for suite in $SUITES; do
   # this machine's CA bundle, for a network whose proxy re-signs TLS (pip then trusts what the host trusts)
   cp /etc/ssl/certs/ca-certificates.crt "$root/etc/ssl/certs/host-ca-certificates.crt"
   mountpoint -q "$root/proc" || mount -t proc proc "$root/proc"
-  mountpoint -q "$root/sys" || mount -t sysfs sysfs "$root/sys"  # onnxruntime's cpuinfo reads it
+  # onnxruntime's cpuinfo reads /sys.  SYSFS=0 leaves it out.  On 2026-12-23 this VM's host kernel
+  # (6.18) and qemu 7.2 made every `import onnxruntime` segfault in cpuinfo's start-up when /sys
+  # was there.  Without it onnxruntime warns (cpuinfo_initialize failed) and runs its generic
+  # kernels; the output comparison below still holds it to 1e-4.
+  if [ "${SYSFS:-1}" = 1 ]; then mountpoint -q "$root/sys" || mount -t sysfs sysfs "$root/sys"; fi
   mountpoint -q "$root/dev" || mount --rbind /dev "$root/dev"
   rm -rf "$root/tmp/occ-rx" && mkdir -p "$root/tmp/occ-rx"
   (cd "$SRC" && git ls-files -co --exclude-standard | tar -cf - -T -) | tar -xf - -C "$root/tmp/occ-rx"

@@ -53,10 +53,11 @@ for suite in $SUITES; do
   # this machine's CA bundle, for a network whose proxy re-signs TLS (pip then trusts what the host trusts)
   cp /etc/ssl/certs/ca-certificates.crt "$root/etc/ssl/certs/host-ca-certificates.crt"
   mountpoint -q "$root/proc" || mount -t proc proc "$root/proc"
-  # onnxruntime's cpuinfo reads /sys.  SYSFS=0 leaves it out.  On 2026-12-23 this VM's host kernel
-  # (6.18) and qemu 7.2 made every `import onnxruntime` segfault in cpuinfo's start-up when /sys
-  # was there.  Without it onnxruntime warns (cpuinfo_initialize failed) and runs its generic
-  # kernels; the output comparison below still holds it to 1e-4.
+  # onnxruntime's cpuinfo reads /sys.  SYSFS=0 leaves it out, for a host that has only Debian 12's
+  # qemu 7.2 (docs/pi.md asks for bookworm-backports' 10.0.2).  On 2026-12-23, with 7.2 on this
+  # VM, every `import onnxruntime` segfaulted in cpuinfo's start-up when /sys was there.  Without
+  # it onnxruntime warns (cpuinfo_initialize failed) and runs its generic kernels; the output
+  # comparison below still holds it to 1e-4.
   if [ "${SYSFS:-1}" = 1 ]; then mountpoint -q "$root/sys" || mount -t sysfs sysfs "$root/sys"; fi
   mountpoint -q "$root/dev" || mount --rbind /dev "$root/dev"
   rm -rf "$root/tmp/occ-rx" && mkdir -p "$root/tmp/occ-rx"

@@ -89,7 +89,9 @@ def test_equalized_keeps_one_level_per_roi_row_at_every_row_period():
 def test_the_composed_windows_equal_resampling_splitting_and_merging_step_by_step(ts, exposure_us):
     """The equalizer reads its windows straight from the ROI rows and maps the outputs straight back
     (receiver.equalizers.general.FusedPlan): the same chip levels as resampling, splitting, the cross-fade
-    and resampling back one after another, to float32 rounding, at four row periods (3.3-7.1 rows a chip)."""
+    and resampling back one after another, to float32 rounding (the windows differ in their last bits, which
+    the network carries to at most 1.3e-6 on emulated aarch64; 5e-6 here), at four row periods (3.3-7.1 rows a
+    chip)."""
     cfg = SimConfig(link=LinkParams(row_period_us=ts, exposure_us=exposure_us), snr_db=15.0, seed=2).keep_columns(64)
     fd = FrameDecoder(cfg.scene(), equalizer="cae")
     for frame, _ in simulate_frames(cfg, 2):
@@ -103,7 +105,7 @@ def test_the_composed_windows_equal_resampling_splitting_and_merging_step_by_ste
         eq._fused = None
         assert fused.values.dtype == plain.values.dtype == np.float32
         assert np.array_equal(fused.valid, plain.valid)
-        np.testing.assert_allclose(fused.values, plain.values, rtol=0, atol=5e-7)
+        np.testing.assert_allclose(fused.values, plain.values, rtol=0, atol=5e-6)
     # an ROI shorter than one window has no plan and takes the padded step-by-step path
     short = eq.resampler(120, cfg.link.rows_per_chip)
     assert eq.fused_plan(short) is None

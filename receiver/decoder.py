@@ -18,7 +18,6 @@
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -28,7 +27,7 @@ from receiver.phy import exposure, manchester
 from receiver.equalizers.base import Equalized
 from receiver.phy.framing import Framing, bits_to_hex, bits_to_str
 from receiver.phy.link import LinkParams
-from receiver.types import Packet
+from receiver.types import Packet, proven_finite
 
 
 @dataclass
@@ -385,8 +384,7 @@ class PacketDecoder:
         """Packets in one equalized ROI; ``lit``: the source's rows within it, if known."""
         v = np.asarray(eq.values, dtype=np.float64)
         valid = np.asarray(eq.valid, dtype=bool)
-        # one sum proves every value finite (NaN or inf would make it so); the flags, one pass
-        every_row = bool(valid.all()) and math.isfinite(float(np.add.reduce(v)))
+        every_row = bool(valid.all()) and proven_finite(v)
         if not every_row:
             valid = valid & np.isfinite(v)
             if not valid.any():

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time as _time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -45,6 +46,13 @@ class Frame:
     timestamp_ns: int | None = None
     exposure_us: float | None = None  # what the camera reported for this frame, if anything
     source: str = ""  # file name or camera name, for messages
+
+
+def proven_finite(x: np.ndarray) -> bool:
+    """True when one sum proves every value of ``x`` finite: a NaN or an inf anywhere makes the sum NaN
+    or inf.  False is not proof of the opposite (finite values may overflow the sum): check each then.
+    One pass without a temporary, where ``np.isfinite(x).all()`` makes a boolean array first."""
+    return math.isfinite(float(np.add.reduce(x, axis=None)))
 
 
 LINE_CLASSES = ("packet", "message", "stats")  # the ``class`` of each kind of line the receiver writes

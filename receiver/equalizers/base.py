@@ -27,6 +27,16 @@ class Equalized:
     sync_on_header_alone: bool = True
 
 
+def finite_levels(values: np.ndarray, warnings: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """A model's chip levels with every NaN or inf replaced by 0.5, and where they were (those rows are
+    not to be decoded); a warning says how many.  No non-finite value ever reaches a decision."""
+    bad = ~np.isfinite(values)
+    if bad.any():
+        warnings.append(f"the model returned {int(bad.sum())} non-finite values; those rows are ignored")
+        values = np.where(bad, 0.5, values)
+    return values, bad
+
+
 @runtime_checkable
 class Equalizer(Protocol):
     name: str

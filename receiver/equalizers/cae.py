@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from receiver.equalizers import windows as win
-from receiver.equalizers.base import Equalized
+from receiver.equalizers.base import Equalized, finite_levels
 from receiver.types import RoiSignal
 
 WINDOW_ROWS = 256
@@ -90,11 +90,8 @@ class CaeEqualizer:
             values = win.merge_planned(out, plan, n)
         else:
             values = win.merge(out, starts, n, weights * ok[:, None])
-        bad = ~np.isfinite(values)
-        if bad.any():
-            warnings.append(f"the model returned {int(bad.sum())} non-finite values; those rows are ignored")
-            values = np.where(bad, 0.5, values)
-            valid &= ~bad
+        values, bad = finite_levels(values, warnings)
+        valid &= ~bad
         # a CAE restores the trailer before each header: sync needs the header alone only at the
         # source's top edge (measured on the reference scenes, docs/speed.md)
         return Equalized(values=values.astype(np.float32), valid=valid, warnings=warnings, sync_on_header_alone=False)

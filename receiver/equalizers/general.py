@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from receiver.equalizers import windows as win
-from receiver.equalizers.base import Equalized
+from receiver.equalizers.base import Equalized, finite_levels
 from receiver.equalizers.cae import WINDOW_COLS, WINDOW_ROWS, CaeEqualizer
 from receiver.frontend.resample import RowResampler
 from receiver.types import RoiSignal
@@ -35,13 +35,14 @@ class FusedPlan:
     in a third of the numpy calls.  Used when the ROI holds at least one window and every window is used.
     """
 
-    def __init__(self, rs: RowResampler, starts: np.ndarray, weights: np.ndarray):
+    def __init__(self, rs: RowResampler, starts: np.ndarray, plan: tuple[np.ndarray, np.ndarray]):
         fidx, fw = rs.forward_taps  # (length, T) ROI rows and weights of each canonical sample
         pos = (starts[:, None] + np.arange(WINDOW_ROWS)[None, :]).ravel()  # canonical sample of each window sample
         self.fwd_idx = [np.ascontiguousarray(fidx[pos, t]) for t in range(fidx.shape[1])]
         self.fwd_w = [np.ascontiguousarray(fw[pos, t].astype(np.float32)[:, None]) for t in range(fidx.shape[1])]
-        # the cross-fade: canonical sample c = the sum over window samples s at c of out[s] * plan weight
-        rows, mw = win.merge_plan(starts, rs.length, weights)
+        # the cross-fade (the layout's win.merge_plan): canonical sample c = the sum over window samples s
+        # at c of out[s] * plan weight
+        rows, mw = plan
         order = np.argsort(rows, kind="stable")
         rows, src, mw = rows[order], order, mw[order]
         count = np.bincount(rows, minlength=rs.length)
@@ -102,8 +103,8 @@ class GeneralCaeEqualizer(CaeEqualizer):
         if self._fused is None or self._fused[0] is not rs:
             plan = None
             if rs.length >= WINDOW_ROWS:
-                starts, weights, _ = self._layout(rs.length)
-                plan = FusedPlan(rs, starts, weights)
+                starts, _, merge = self._layout(rs.length)
+                plan = FusedPlan(rs, starts, merge)
             self._fused = (rs, plan)
         return self._fused[1]
 
@@ -116,14 +117,11 @@ class GeneralCaeEqualizer(CaeEqualizer):
             z, ok = win.zscore_windows(plan.windows(np.asarray(roi.pixels, dtype=np.float32)))
             if ok.all():
                 y = self.model.run(self._inputs(z, roi))  # (k, 1, 256, 1 or 16)
-                values = plan.back(y[:, 0, :, 0] if y.shape[3] == 1 else y[:, 0].mean(axis=2))
-                good = np.isfinite(values)
                 warnings: list[str] = []
-                if not good.all():
-                    warnings.append(f"the model returned non-finite values for {int((~good).sum())} rows; "
-                                    "those rows are ignored")
-                    values = np.where(good, values, np.float32(0.5))
-                return Equalized(values=values, valid=good, warnings=warnings, sync_on_header_alone=False)
+                values, bad = finite_levels(plan.back(y[:, 0, :, 0] if y.shape[3] == 1 else y[:, 0].mean(axis=2)),
+                                            warnings)
+                return Equalized(values=values.astype(np.float32, copy=False), valid=~bad, warnings=warnings,
+                                 sync_on_header_alone=False)
         pixels = rs.forward(roi.pixels)
         valid = rs.forward_mask(roi.valid)
         eq = self._equalize_rows(pixels, valid, roi)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from receiver.equalizers.base import Equalized
+from receiver.equalizers.base import Equalized, finite_levels
 
 from receiver.types import RoiSignal
 
@@ -45,8 +45,5 @@ class MlpEqualizer:
         col = z.mean(axis=1).astype(np.float32)[None, None, :]  # (1, 1, rows)
         out = self.model.run(col)[0, 0].astype(np.float64)
         warnings: list[str] = []
-        bad = ~np.isfinite(out)
-        if bad.any():
-            warnings.append(f"the model returned {int(bad.sum())} non-finite values; those rows are ignored")
-            out = np.where(bad, 0.5, out)
+        out, bad = finite_levels(out, warnings)
         return Equalized(values=out.astype(np.float32), valid=use & ~bad, warnings=warnings)

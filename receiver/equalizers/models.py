@@ -27,6 +27,7 @@ import numpy as np
 from receiver.equalizers import DEFAULT_CAE
 from receiver.equalizers.windows import zscore
 from receiver.phy.link import LinkParams
+from receiver.types import proven_finite
 
 WINDOW = (256, 16)
 GENERAL_PLANES = 2  # the scene-general CAE's input: the resampled window and a constant log10(ESR) plane
@@ -357,8 +358,7 @@ class OnnxModel:
                              f"{WINDOW[1]}), got {x.shape}")
         if x.shape[0] == 0:
             return np.zeros_like(x)
-        # any NaN or inf makes the sum non-finite (a finite sum is the cheap proof; overflow checks each)
-        if not math.isfinite(float(np.add.reduce(x, axis=None))) and not np.isfinite(x).all():
+        if not proven_finite(x) and not np.isfinite(x).all():
             raise ValueError(f"{self.info.path.name}: input holds NaN or inf")
         if standardize:
             x = x.copy()

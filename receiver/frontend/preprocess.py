@@ -30,7 +30,7 @@ import numpy as np
 from receiver.types import RoiSignal
 from receiver.phy.gamma import check_gamma, decode_gamma
 from receiver.phy.link import LinkParams
-from receiver.types import Frame, SceneInfo
+from receiver.types import Frame, SceneInfo, proven_finite
 
 CHANNELS = {"red": 0, "green": 1, "blue": 2}
 
@@ -212,7 +212,7 @@ def _opencv_median(x: np.ndarray, k: int) -> np.ndarray | None:
     for it), each k x k window holds its k values k times each, so their median is theirs.
     10x faster than the selection network below on a 1,036-row ROI.
     """
-    if x.dtype != np.float32 or x.ndim != 1 or x.size < 2 or not np.isfinite(np.add.reduce(x)):
+    if x.dtype != np.float32 or x.ndim != 1 or x.size < 2 or not proven_finite(x):
         return None
     return cv2.medianBlur(np.ascontiguousarray(x).reshape(1, -1), k).reshape(-1)
 

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from receiver.types import RoiSignal
+from receiver.types import RoiSignal, proven_finite
 
 
 # Columns [lo, hi) apart are taken as having uncorrelated noise, and the per-pixel noise variance is
@@ -81,7 +81,7 @@ def noise_estimate(roi: RoiSignal) -> NoiseEstimate | None:
     if not valid.all():
         x = x[valid]
     c = np.ones(x.shape[0]) @ x  # column sums: finite unless some pixel is not
-    if not math.isfinite(float(np.add.reduce(c))):  # rare: drop the rows that hold a NaN or inf
+    if not proven_finite(c):  # rare: drop the rows that hold a NaN or inf
         x = x[np.all(np.isfinite(x), axis=1)]
         c = np.ones(x.shape[0]) @ x
     n, m = x.shape

@@ -222,3 +222,28 @@ def test_a_cae_on_a_manchester_null_says_so_and_names_the_way_out(caplog):
     with caplog.at_level(logging.WARNING, logger="occ-rx.pipeline"):
         dec = FrameDecoder(SceneInfo(link=LinkParams(exposure_us=640.0)), equalizer="cae")
     assert "Manchester" not in (dec.model_warning or "")
+
+
+def test_non_finite_model_output_never_reaches_a_decision():
+    """If the network returns NaN or inf for some window rows (a broken model file, say), the fused path
+    marks the ROI rows that read them invalid, sets them to 0.5 and says so; the rest is unchanged."""
+    m = models.load_onnx(_member_for(312.0 / 94.5).path)
+
+    class Poisoned:  # the shipped model, with NaN and inf written into one window's output
+        info = m.info
+
+        def run(self, x):
+            y = m.run(x).copy()
+            y[1, 0, 100:110, 0] = np.nan
+            y[1, 0, 110, 0] = np.inf
+            return y
+
+    link = LinkParams(exposure_us=312.0)
+    roi = RoiSignal(pixels=np.random.default_rng(3).random((900, 16)).astype(np.float32), row0=0, link=link)
+    clean = GeneralCaeEqualizer(m).equalize(roi)
+    out = GeneralCaeEqualizer(Poisoned()).equalize(roi)
+    assert np.isfinite(out.values).all() and out.values.dtype == np.float32
+    bad = ~out.valid
+    assert 0 < bad.sum() <= 20 and (out.values[bad] == 0.5).all()
+    assert np.array_equal(out.values[~bad], clean.values[~bad])
+    assert any("non-finite values; those rows are ignored" in w for w in out.warnings)

@@ -312,6 +312,9 @@ def repair_outlier_rows(pixels: np.ndarray, k: float = 8.0, level: np.ndarray | 
 
 # -- 4-5: lit rows and fall-off --------------------------------------------
 
+SOFT_EDGE_KEEP = 0.8  # a lit row keeps at least this share of its fall-off profile's light (trim_soft_edges)
+
+
 def find_lit_rows(
     level: np.ndarray, rows_per_chip: float, min_contrast: float, box_chips: float = 8.0
 ) -> tuple[int, int] | None:
@@ -350,6 +353,34 @@ def find_lit_rows(
     return (a, b) if b - a > 2 * box else None
 
 
+def trim_soft_edges(light: np.ndarray, profile: np.ndarray, lit: tuple[int, int], row0: int,
+                    rows_per_chip: float, esr: float, keep: float | None = None,
+                    reach_chips: float = 2.0) -> tuple[int, int]:
+    """``lit`` less the rows at each end where the source's light has not reached ``keep`` of its
+    fall-off profile: the roll-off of a soft edge (a diffuser's rim, a defocused lamp).
+
+    ``light``: the ROI's per-row light averaged over frames, less the background; ``profile``: its
+    fall-off fit (:func:`falloff_profile`), which is smooth and cannot follow a roll-off a few rows
+    wide; ``row0``: the frame row of ``light[0]``; ``lit``: frame rows.  Those rows would reach the
+    equalizers scaled wrongly (a row at half light reads as a row of mostly dark chips), and ``mlse``,
+    whose channel has no such rows, then decides the last bits of a packet that ends there wrongly
+    (benchmarks/other_camera.py).  Left out of the lit rows, their chips are still seen by the lit rows
+    whose windows reach them.  Only with an exposure of at least one bit (ESR >= 2): a row then
+    integrates whole Manchester bits, so its level averaged over frames is the source's light, not the
+    data; a shorter exposure's rows are too data-dependent to tell a roll-off by one row.  At most
+    ``reach_chips`` chips come off each end; a hard edge (occ-sim's) loses nothing.
+    """
+    if esr < 2.0 or lit[1] - lit[0] < 4 * reach_chips * rows_per_chip:
+        return lit
+    keep = SOFT_EDGE_KEEP if keep is None else keep
+    reach = int(np.ceil(reach_chips * rows_per_chip))
+    lo, hi = lit[0] - row0, lit[1] - row0
+    q = light / profile
+    top = np.flatnonzero(q[lo : lo + reach] >= keep)
+    bottom = np.flatnonzero(q[max(lo, hi - reach) : hi][::-1] >= keep)
+    return (lit[0] + (int(top[0]) if top.size else reach), lit[1] - (int(bottom[0]) if bottom.size else reach))
+
+
 @functools.lru_cache(maxsize=16)
 def _polyfit_operator(n: int, box: int, deg: int) -> tuple[np.ndarray, np.ndarray, slice]:
     """(V, P, core): ``V @ (P @ y[core])`` is the least-squares polynomial of degree ``deg`` fitted
@@ -365,15 +396,39 @@ def _polyfit_operator(n: int, box: int, deg: int) -> tuple[np.ndarray, np.ndarra
     return vander, pinv, core
 
 
-def falloff_profile(level: np.ndarray, rows_per_chip: float, degree: int) -> np.ndarray:
-    """Smooth per-row light level (polynomial fit of the 8-chip mean), strictly positive."""
+def falloff_profile(level: np.ndarray, rows_per_chip: float, degree: int,
+                    lit: tuple[int, int] | None = None) -> np.ndarray:
+    """Smooth per-row light level (polynomial fit of the 8-chip mean), strictly positive.
+
+    ``lit``: fit to these rows of ``level`` only (a source's rows less its soft edges,
+    :func:`trim_soft_edges`), their 8-chip mean taken over them alone; without it the fit takes the
+    middle of ``level``, whose 8-chip mean near the ends mixes in the dark rows around the source.
+    """
     box = max(3, int(round(8 * rows_per_chip)))
-    sm = _box(level, box)
-    deg = int(min(degree, max(0, len(level) // (4 * box))))
-    vander, pinv, core = _polyfit_operator(len(level), box, deg)
-    fit = vander @ (pinv @ sm[core])
+    n = len(level)
+    if lit is not None and lit[1] - lit[0] > 2 * box:
+        lo, hi = max(0, int(lit[0])), min(n, int(lit[1]))
+        deg = int(min(degree, max(0, (hi - lo) // (4 * box))))
+        vander, pinv = _polyfit_over(n, lo, hi, deg)
+        fit = vander @ (pinv @ _box(level[lo:hi], box))
+    else:
+        sm = _box(level, box)
+        deg = int(min(degree, max(0, n // (4 * box))))
+        vander, pinv, core = _polyfit_operator(n, box, deg)
+        fit = vander @ (pinv @ sm[core])
     floor = 0.2 * max(float(np.max(fit)), 1e-6)
     return np.maximum(fit, floor)
+
+
+@functools.lru_cache(maxsize=16)
+def _polyfit_over(n: int, lo: int, hi: int, deg: int) -> tuple[np.ndarray, np.ndarray]:
+    """(V, P): ``V @ (P @ y)`` is the least-squares polynomial of degree ``deg`` fitted to ``y`` on rows
+    ``lo:hi`` (x from -1 to 1 over the ``n`` rows), evaluated at every row."""
+    vander = np.polynomial.polynomial.polyvander(np.linspace(-1.0, 1.0, n), deg)
+    pinv = np.linalg.pinv(vander[lo:hi])
+    vander.setflags(write=False)
+    pinv.setflags(write=False)
+    return vander, pinv
 
 
 # -- the stage ---------------------------------------------------------------
@@ -393,7 +448,7 @@ class Preprocessor:
         self._level_frames = 0
         self._level_key: tuple | None = None
         self._level_complete = False  # self._level holds a finite value for every row
-        self._geometry: tuple | None = None  # (col0, lit, bg, profile) last fitted
+        self._geometry: tuple | None = None  # (col0, lit, bg, profile, lit less soft edges) last fitted
         self._geometry_age = 0
 
     def _average_level(self, level: np.ndarray, col0: int, complete: bool = False) -> tuple[np.ndarray, int]:
@@ -485,7 +540,7 @@ class Preprocessor:
                  and not bad_rows.any())
         if reuse:
             assert geo is not None
-            _, lit, bg, profile = geo
+            _, lit, bg, profile, _ = geo
             ref = _mean(avg[lit[0] : lit[1]]) - bg
             if _mean(level[lit[0] : lit[1]]) - bg < 0.5 * ref:
                 reuse = False  # the source dimmed or went dark: fit again
@@ -519,10 +574,19 @@ class Preprocessor:
             bg = percentiles(avg[np.isfinite(avg)], [1])[0] if np.isfinite(avg).any() else 0.0
             bg = min(bg, 0.9 * float(np.min(lvl))) if lvl.size else bg
             profile = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree)
-            self._geometry, self._geometry_age = (col0, lit, bg, profile), 0
+            # the rows the equalizers and the decoder treat as lit: a soft edge's roll-off left out, and
+            # the fall-off then fitted to those rows alone (the roll-off had bent it by several per cent)
+            sharp = trim_soft_edges(lvl - bg, profile, lit, a, link.rows_per_chip, link.esr) if n_avg >= 4 else lit
+            if sharp != lit:
+                profile = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree,
+                                          lit=(sharp[0] - a, sharp[1] - a))
+            self._geometry, self._geometry_age = (col0, lit, bg, profile, sharp), 0
+        else:
+            assert geo is not None
+            sharp = geo[4]
         comp = roi_pixels - np.float32(bg)
         comp /= profile.astype(np.float32)[:, None]
         if not valid.all():
             comp[~valid] = 1.0
-        roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=(lit[0] - a, lit[1] - a))
+        roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=(sharp[0] - a, sharp[1] - a))
         return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated)

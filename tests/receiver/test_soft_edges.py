@@ -1,0 +1,103 @@
+"""A source with soft edges (a diffuser's rim, a defocused lamp): its roll-off rows are not lit rows.
+
+The fall-off fit is a smooth polynomial; it cannot follow a roll-off a few rows wide, so those rows
+reach the equalizers scaled wrongly.  ``mlse`` then decided the last bits of packets ending near the
+source's lower edge wrongly and published them (benchmarks/other_camera.py, a camera model that is
+not occ-sim: IMX219, 718 µs, 20 dB).  ``trim_soft_edges`` leaves the roll-off out of the lit rows.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks.other_camera import OtherCamera
+from receiver.frontend.preprocess import SOFT_EDGE_KEEP, falloff_profile, trim_soft_edges
+from receiver.io.capture import open_capture
+from receiver.phy.framing import Framing
+from receiver.phy.sensors import SENSORS
+from receiver.pipeline import FrameDecoder
+from receiver.tools.scoring import score_packets
+
+N = 400
+ROWS_PER_CHIP = 5.0
+
+
+def _plateau(soft_rows: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Light over N rows lit from 20 to 380 (a gentle fall-off), with logistic edges ``soft_rows`` wide
+    (None: hard edges), and the smooth profile a fit would give (the fall-off without the edges)."""
+    r = np.arange(N, dtype=float)
+    profile = 1.0 - 0.3 * ((r - 200) / 200) ** 2
+    if soft_rows is None:
+        edge = ((r >= 20) & (r < 380)).astype(float)
+    else:
+        s = soft_rows / 4.4
+        edge = 1 / (1 + np.exp(-(r - 20) / s)) / (1 + np.exp((r - 380) / s))
+    return profile * edge, profile
+
+
+def test_the_roll_off_of_a_soft_edge_is_left_out():
+    light, profile = _plateau(6.0)
+    lit = (14, 386)  # what find_lit_rows takes: every row above 30 % of the interior
+    a, b = trim_soft_edges(light, profile, lit, 0, ROWS_PER_CHIP, esr=7.6)
+    q = light / profile
+    assert q[a] >= SOFT_EDGE_KEEP and q[a - 1] < SOFT_EDGE_KEEP
+    assert q[b - 1] >= SOFT_EDGE_KEEP and q[b] < SOFT_EDGE_KEEP
+    assert 14 < a < 26 and 374 < b < 386
+
+
+def test_frame_rows_are_kept_apart_from_roi_rows():
+    light, profile = _plateau(6.0)
+    a0, b0 = trim_soft_edges(light, profile, (14, 386), 0, ROWS_PER_CHIP, esr=7.6)
+    # the same ROI starting at frame row 100: the same rows, 100 further down
+    assert trim_soft_edges(light, profile, (114, 486), 100, ROWS_PER_CHIP, esr=7.6) == (a0 + 100, b0 + 100)
+
+
+def test_a_hard_edge_loses_no_row():
+    light, profile = _plateau(None)
+    assert trim_soft_edges(light, profile, (20, 380), 0, ROWS_PER_CHIP, esr=7.6) == (20, 380)
+
+
+def test_no_more_than_two_chips_come_off_an_edge():
+    light, profile = _plateau(60.0)  # a very soft edge: the roll-off is 12 chips wide
+    a, b = trim_soft_edges(light, profile, (14, 386), 0, ROWS_PER_CHIP, esr=7.6)
+    assert (a, b) == (14 + 10, 386 - 10)
+
+
+def test_the_fall_off_fitted_to_the_trimmed_rows_follows_the_source():
+    """Fitted over the whole ROI, the 8-chip mean near its ends mixes in the dark rows and the roll-off,
+    and bends the fit; fitted to the trimmed lit rows it stays within 1 % of the true fall-off there."""
+    light, profile = _plateau(6.0)
+    roi = np.concatenate([np.zeros(10), light, np.zeros(10)])  # the ROI: two chips of dark rows either side
+    true = np.concatenate([profile[:1].repeat(10), profile, profile[-1:].repeat(10)])
+    lit = trim_soft_edges(roi, falloff_profile(roi, ROWS_PER_CHIP, 4), (24, 396), 0, ROWS_PER_CHIP, 7.6)
+    rows = slice(*lit)
+    whole = falloff_profile(roi, ROWS_PER_CHIP, 4)
+    trimmed = falloff_profile(roi, ROWS_PER_CHIP, 4, lit=lit)
+    assert np.abs(trimmed[rows] / true[rows] - 1).max() < 0.01
+    assert np.abs(whole[rows] / true[rows] - 1).max() > 0.02
+
+
+@pytest.mark.parametrize("esr", [0.9, 1.5, 1.99])
+def test_exposures_shorter_than_a_bit_are_left_alone(esr):
+    """A row then integrates part of a bit: its level, even averaged over frames, follows the data."""
+    light, profile = _plateau(6.0)
+    assert trim_soft_edges(light, profile, (14, 386), 0, ROWS_PER_CHIP, esr=esr) == (14, 386)
+
+
+def test_a_soft_edged_source_on_another_camera_model_publishes_no_wrong_packet(tmp_path):
+    """60 frames (2,376 data bits) from benchmarks/other_camera.py at IMX219, 718 µs (ESR 7.6), 20 dB:
+    before the trim, one packet ending 20 rows above the lower edge was lost (BER 3.8e-3)."""
+    mode = SENSORS["imx219-1080p"]
+    cam = OtherCamera(mode.row_period_us, 710.0, mode.exposure_step_us, 20.0, Framing(data_bits=18), seed=9)
+    cam.write(tmp_path, 60, "imx219-1080p")
+    cap = open_capture(tmp_path)
+    dec = FrameDecoder(cap.scene, equalizer="auto", calibrate_every=30)
+    packets = [p.to_dict() for fr in cap for p in dec.decode(fr).packets]
+    truth = json.loads((tmp_path / "truth.json").read_text())
+    score = score_packets(truth["packets"], packets, 10.0, set(truth["payloads"]))
+    assert score.bits >= 2300
+    assert score.false_packets == 0 and score.packet_errors == 0
+    assert score.ber <= 1e-3, score.describe()

@@ -47,6 +47,13 @@ __all__ = ["CalibrationEstimate", "TimingFit", "ExposureCalibrator", "fit_timing
 
 _TINY = 1e-12
 SCAN_STEP = 0.05  # relative exposure step of the first frame's scan
+# The scan keeps only exposures whose fit has the LED's "off" level above -OFF_LEVEL_FLOOR x the signal's
+# mean.  An exposure at a Manchester null (whole bits) leaves the model almost no swing; the fit then
+# explains the rows with a gain several times too large and an "off" level far below zero (negative
+# light), and its path metric can beat the true exposure's (benchmarks/other_camera.py: true 785 us,
+# declared 628 us, the scan chose 565 us, a 3-bit null, with "off" at -1.5x the mean; the true one had
+# -0.17x).
+OFF_LEVEL_FLOOR = 0.5
 
 
 @dataclass(frozen=True)
@@ -214,15 +221,21 @@ def _scan_exposure(det: MlseEqualizer, y, v, e, p, search) -> float:
     # 5 % steps: the Gauss-Newton fit that follows converges from 10-20 % off, so the best grid point
     # (at most 2.5 % off) is a safe start; 2.5 % steps cost twice the Viterbi passes for nothing
     grid = e * (1.0 + np.arange(-search, search + 1e-9, SCAN_STEP))
-    best, best_e = float("inf"), e
+    level = abs(float(np.mean(ys[vs]))) if vs.any() else 0.0
+    best, best_e = float("inf"), e  # the best physical hypothesis
+    any_best, any_e = float("inf"), e  # the best of all, if none is physical
     for ek in grid:
         try:
             res = det.detect_signal(ys, Channel(float(ek), p), vs)
         except ValueError:  # too long a memory for the detector
             continue
-        if res.bits.size and res.path_metric < best:
+        if not res.bits.size:
+            continue
+        if res.path_metric < any_best:
+            any_best, any_e = res.path_metric, float(ek)
+        if res.offset >= -OFF_LEVEL_FLOOR * level and res.path_metric < best:
             best, best_e = res.path_metric, float(ek)
-    return best_e
+    return best_e if math.isfinite(best) else any_e
 
 
 # --------------------------------------------------------------------------------------

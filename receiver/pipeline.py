@@ -192,6 +192,10 @@ class FrameDecoder:
             # round so that a slowly moving estimate does not make a new decoder every frame
             e = round(est.exposure_us * 2) / 2
             sym = round(est.symbol_us, 3)
+            if manchester_null(e / link.symbol_us) is not None:
+                # whole bits: the fitted chip period comes out 0.1-0.4 % long there (docs/other_camera.md,
+                # on occ-sim too), 1-4 rows of drift over a frame, far more than a transmitter clock's error
+                sym = link.symbol_us
             if abs(e - link.exposure_us) > 0.01 * link.exposure_us or abs(sym / link.symbol_us - 1) > 2e-4:
                 link = LinkParams(link.row_period_us, e, sym)
         return link, est.to_dict()

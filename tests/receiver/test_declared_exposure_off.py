@@ -122,3 +122,23 @@ def test_the_first_scan_does_not_settle_on_a_manchester_null(tmp_path):
     assert s.bits >= 500
     assert abs(res.exposure_us / 785.0 - 1) < 0.01, res.calibration
     assert s.ber <= 1e-3 and s.false_packets == 0, f"{s.describe()}, missed {s.missed}"
+
+
+def test_at_a_manchester_null_the_declared_chip_time_is_kept():
+    """At whole bits (here 40 rows = 756.14 µs = 4 bits on the IMX219 row period) the fitted chip period
+    comes out 0.1-0.4 % long: 1-4 rows of drift over a frame, which costs packets at the frame's foot.
+    The calibrated exposure is still used, the chip time stays the declared one; off the null both are."""
+    from receiver.pipeline import FrameDecoder
+
+    def links_used(exposure_us, tx_ppm=0.0):
+        cfg = SimConfig(link=LinkParams(exposure_us=exposure_us), framing=Framing(data_bits=18), snr_db=20.0,
+                        source_rows=(0.05, 0.95), seed=3, tx_ppm=tx_ppm).keep_columns(32)
+        dec = FrameDecoder(cfg.scene(), equalizer="mlse", calibrate_every=30)
+        results = [dec.decode(f) for f, _ in simulate_frames(cfg, 4)]
+        return results[-1], set(dec._decoders)
+
+    res, links = links_used(756.14)
+    assert res.calibration["frames"] >= 1 and abs(res.calibration["symbol_us"] / 94.5 - 1) > 2e-4  # the fit's own
+    assert {lk.symbol_us for lk in links} == {94.5}
+    res, links = links_used(470.0, tx_ppm=-2000.0)  # ESR 5: off the null, a slow transmitter is followed
+    assert any(abs(lk.symbol_us / (94.5 * 1.002) - 1) < 5e-4 for lk in links), [lk.symbol_us for lk in links]

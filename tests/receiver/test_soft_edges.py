@@ -101,3 +101,22 @@ def test_a_soft_edged_source_on_another_camera_model_publishes_no_wrong_packet(t
     assert score.bits >= 2300
     assert score.false_packets == 0 and score.packet_errors == 0
     assert score.ber <= 1e-3, score.describe()
+
+
+def test_a_soft_edged_source_at_the_four_bit_null_loses_no_packet(tmp_path):
+    """IMX219, 760 µs requested, 756.1 µs (40 rows, 4 whole bits: ESR 8.0, where rows see only differences
+    of bits 4 apart), 20 dB, 60 frames (2,430 data bits), the same camera model.  There the calibration's
+    chip period came out 0.09 % long; decoding with it drifted a row over the frame and lost a packet at its
+    foot.  At a Manchester null the declared chip time is now kept (receiver.pipeline)."""
+    mode = SENSORS["imx219-1080p"]
+    cam = OtherCamera(mode.row_period_us, 760.0, mode.exposure_step_us, 20.0, Framing(data_bits=18), seed=18)
+    assert round(cam.exp / mode.row_period_us) == 40
+    cam.write(tmp_path, 60, "imx219-1080p")
+    cap = open_capture(tmp_path)
+    dec = FrameDecoder(cap.scene, equalizer="auto", calibrate_every=30)
+    packets = [p.to_dict() for fr in cap for p in dec.decode(fr).packets]
+    truth = json.loads((tmp_path / "truth.json").read_text())
+    score = score_packets(truth["packets"], packets, 10.0, set(truth["payloads"]))
+    assert score.bits >= 2400
+    assert score.false_packets == 0 and score.packet_errors == 0
+    assert score.ber <= 1e-3, f"{score.describe()}, missed {score.missed}"

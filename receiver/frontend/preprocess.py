@@ -354,7 +354,7 @@ def find_lit_rows(
 
 
 def trim_soft_edges(light: np.ndarray, profile: np.ndarray, lit: tuple[int, int], row0: int,
-                    rows_per_chip: float, esr: float, keep: float | None = None,
+                    rows_per_chip: float, esr: float, keep: float = SOFT_EDGE_KEEP,
                     reach_chips: float = 2.0) -> tuple[int, int]:
     """``lit`` less the rows at each end where the source's light has not reached ``keep`` of its
     fall-off profile: the roll-off of a soft edge (a diffuser's rim, a defocused lamp).
@@ -372,28 +372,12 @@ def trim_soft_edges(light: np.ndarray, profile: np.ndarray, lit: tuple[int, int]
     """
     if esr < 2.0 or lit[1] - lit[0] < 4 * reach_chips * rows_per_chip:
         return lit
-    keep = SOFT_EDGE_KEEP if keep is None else keep
     reach = int(np.ceil(reach_chips * rows_per_chip))
     lo, hi = lit[0] - row0, lit[1] - row0
     q = light / profile
     top = np.flatnonzero(q[lo : lo + reach] >= keep)
     bottom = np.flatnonzero(q[max(lo, hi - reach) : hi][::-1] >= keep)
     return (lit[0] + (int(top[0]) if top.size else reach), lit[1] - (int(bottom[0]) if bottom.size else reach))
-
-
-@functools.lru_cache(maxsize=16)
-def _polyfit_operator(n: int, box: int, deg: int) -> tuple[np.ndarray, np.ndarray, slice]:
-    """(V, P, core): ``V @ (P @ y[core])`` is the least-squares polynomial of degree ``deg`` fitted
-    to ``y[core]`` (x from -1 to 1 over the ``n`` rows), evaluated at every row.  Fixed per ROI
-    height, so cached."""
-    x = np.linspace(-1.0, 1.0, n)
-    # ignore the ramps at the ends, where the box average mixes in dark rows
-    core = slice(box // 2, n - box // 2) if n > 2 * box else slice(None)
-    vander = np.polynomial.polynomial.polyvander(x, deg)
-    pinv = np.linalg.pinv(vander[core])
-    vander.setflags(write=False)
-    pinv.setflags(write=False)
-    return vander, pinv, core
 
 
 def falloff_profile(level: np.ndarray, rows_per_chip: float, degree: int,
@@ -412,10 +396,11 @@ def falloff_profile(level: np.ndarray, rows_per_chip: float, degree: int,
         vander, pinv = _polyfit_over(n, lo, hi, deg)
         fit = vander @ (pinv @ _box(level[lo:hi], box))
     else:
-        sm = _box(level, box)
+        # ignore the ramps at the ends, where the box average mixes in dark rows
+        lo, hi = (box // 2, n - box // 2) if n > 2 * box else (0, n)
         deg = int(min(degree, max(0, n // (4 * box))))
-        vander, pinv, core = _polyfit_operator(n, box, deg)
-        fit = vander @ (pinv @ sm[core])
+        vander, pinv = _polyfit_over(n, lo, hi, deg)
+        fit = vander @ (pinv @ _box(level, box)[lo:hi])
     floor = 0.2 * max(float(np.max(fit)), 1e-6)
     return np.maximum(fit, floor)
 
@@ -423,7 +408,8 @@ def falloff_profile(level: np.ndarray, rows_per_chip: float, degree: int,
 @functools.lru_cache(maxsize=16)
 def _polyfit_over(n: int, lo: int, hi: int, deg: int) -> tuple[np.ndarray, np.ndarray]:
     """(V, P): ``V @ (P @ y)`` is the least-squares polynomial of degree ``deg`` fitted to ``y`` on rows
-    ``lo:hi`` (x from -1 to 1 over the ``n`` rows), evaluated at every row."""
+    ``lo:hi`` (x from -1 to 1 over the ``n`` rows), evaluated at every row.  Fixed per ROI height and
+    lit rows, so cached."""
     vander = np.polynomial.polynomial.polyvander(np.linspace(-1.0, 1.0, n), deg)
     pinv = np.linalg.pinv(vander[lo:hi])
     vander.setflags(write=False)

@@ -87,17 +87,23 @@ def test_exposures_shorter_than_a_bit_are_left_alone(esr):
     assert trim_soft_edges(light, profile, (14, 386), 0, ROWS_PER_CHIP, esr=esr) == (14, 386)
 
 
-def test_a_soft_edged_source_on_another_camera_model_publishes_no_wrong_packet(tmp_path):
-    """60 frames (2,376 data bits) from benchmarks/other_camera.py at IMX219, 718 µs (ESR 7.6), 20 dB:
-    before the trim, one packet ending 20 rows above the lower edge was lost (BER 3.8e-3)."""
+def _decode_other_camera(tmp_path, exposure_us: float, seed: int):
+    """A 60-frame capture of benchmarks/other_camera.py at the IMX219's timing, 20 dB, 18-bit packets,
+    decoded by the default path (auto, self-calibration every 30 frames) and scored; and the camera."""
     mode = SENSORS["imx219-1080p"]
-    cam = OtherCamera(mode.row_period_us, 710.0, mode.exposure_step_us, 20.0, Framing(data_bits=18), seed=9)
+    cam = OtherCamera(mode.row_period_us, exposure_us, mode.exposure_step_us, 20.0, Framing(data_bits=18), seed=seed)
     cam.write(tmp_path, 60, "imx219-1080p")
     cap = open_capture(tmp_path)
     dec = FrameDecoder(cap.scene, equalizer="auto", calibrate_every=30)
     packets = [p.to_dict() for fr in cap for p in dec.decode(fr).packets]
     truth = json.loads((tmp_path / "truth.json").read_text())
-    score = score_packets(truth["packets"], packets, 10.0, set(truth["payloads"]))
+    return score_packets(truth["packets"], packets, 10.0, set(truth["payloads"])), cam
+
+
+def test_a_soft_edged_source_on_another_camera_model_publishes_no_wrong_packet(tmp_path):
+    """60 frames (2,376 data bits) from benchmarks/other_camera.py at IMX219, 718 µs (ESR 7.6), 20 dB:
+    before the trim, one packet ending 20 rows above the lower edge was lost (BER 3.8e-3)."""
+    score, _ = _decode_other_camera(tmp_path, 710.0, seed=9)
     assert score.bits >= 2300
     assert score.false_packets == 0 and score.packet_errors == 0
     assert score.ber <= 1e-3, score.describe()
@@ -108,15 +114,8 @@ def test_a_soft_edged_source_at_the_four_bit_null_loses_no_packet(tmp_path):
     of bits 4 apart), 20 dB, 60 frames (2,430 data bits), the same camera model.  There the calibration's
     chip period came out 0.09 % long; decoding with it drifted a row over the frame and lost a packet at its
     foot.  At a Manchester null the declared chip time is now kept (receiver.pipeline)."""
-    mode = SENSORS["imx219-1080p"]
-    cam = OtherCamera(mode.row_period_us, 760.0, mode.exposure_step_us, 20.0, Framing(data_bits=18), seed=18)
-    assert round(cam.exp / mode.row_period_us) == 40
-    cam.write(tmp_path, 60, "imx219-1080p")
-    cap = open_capture(tmp_path)
-    dec = FrameDecoder(cap.scene, equalizer="auto", calibrate_every=30)
-    packets = [p.to_dict() for fr in cap for p in dec.decode(fr).packets]
-    truth = json.loads((tmp_path / "truth.json").read_text())
-    score = score_packets(truth["packets"], packets, 10.0, set(truth["payloads"]))
+    score, cam = _decode_other_camera(tmp_path, 760.0, seed=18)
+    assert round(cam.exp / SENSORS["imx219-1080p"].row_period_us) == 40
     assert score.bits >= 2400
     assert score.false_packets == 0 and score.packet_errors == 0
     assert score.ber <= 1e-3, f"{score.describe()}, missed {score.missed}"

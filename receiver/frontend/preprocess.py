@@ -359,16 +359,18 @@ def trim_soft_edges(light: np.ndarray, profile: np.ndarray, lit: tuple[int, int]
     """``lit`` less the rows at each end where the source's light has not reached ``keep`` of its
     fall-off profile: the roll-off of a soft edge (a diffuser's rim, a defocused lamp).
 
-    ``light``: the ROI's per-row light averaged over frames, less the background; ``profile``: its
-    fall-off fit (:func:`falloff_profile`), which is smooth and cannot follow a roll-off a few rows
+    ``light``: the ROI's per-row light (averaged over the frames seen so far; the first frame's alone
+    at first), less the background; ``profile``: its fall-off fit to the lit rows
+    (:func:`falloff_profile` with ``lit``), which is smooth and cannot follow a roll-off a few rows
     wide; ``row0``: the frame row of ``light[0]``; ``lit``: frame rows.  Those rows would reach the
     equalizers scaled wrongly (a row at half light reads as a row of mostly dark chips), and ``mlse``,
     whose channel has no such rows, then decides the last bits of a packet that ends there wrongly
     (benchmarks/other_camera.py).  Left out of the lit rows, their chips are still seen by the lit rows
     whose windows reach them.  Only with an exposure of at least one bit (ESR >= 2): a row then
-    integrates whole Manchester bits, so its level averaged over frames is the source's light, not the
-    data; a shorter exposure's rows are too data-dependent to tell a roll-off by one row.  At most
-    ``reach_chips`` chips come off each end; a hard edge (occ-sim's) loses nothing.
+    integrates whole Manchester bits, so its level (averaged over frames, and mostly even in one frame)
+    is the source's light, not the data; a shorter exposure's rows are too data-dependent to tell a
+    roll-off by one row.  At most ``reach_chips`` chips come off each end; a hard edge (occ-sim's)
+    loses nothing once the level is averaged, and at most those chips in the first frames.
     """
     if esr < 2.0 or lit[1] - lit[0] < 4 * reach_chips * rows_per_chip:
         return lit
@@ -560,9 +562,12 @@ class Preprocessor:
             bg = percentiles(avg[np.isfinite(avg)], [1])[0] if np.isfinite(avg).any() else 0.0
             bg = min(bg, 0.9 * float(np.min(lvl))) if lvl.size else bg
             profile = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree)
-            # the rows the equalizers and the decoder treat as lit: a soft edge's roll-off left out, and
-            # the fall-off then fitted to those rows alone (the roll-off had bent it by several per cent)
-            sharp = trim_soft_edges(lvl - bg, profile, lit, a, link.rows_per_chip, link.esr) if n_avg >= 4 else lit
+            # the rows the equalizers and the decoder treat as lit: a soft edge's roll-off left out, told
+            # from a fall-off fitted to the lit rows alone (the whole ROI's fit bends towards the dark rows
+            # beside the source and hides a roll-off), from the first frame on (the first calibration
+            # reads the first frames); the fall-off is then fitted to the trimmed rows
+            lit_fit = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree, lit=(lit[0] - a, lit[1] - a))
+            sharp = trim_soft_edges(lvl - bg, lit_fit, lit, a, link.rows_per_chip, link.esr)
             if sharp != lit:
                 profile = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree,
                                           lit=(sharp[0] - a, sharp[1] - a))

@@ -119,3 +119,32 @@ def test_a_soft_edged_source_at_the_four_bit_null_loses_no_packet(tmp_path):
     assert score.bits >= 2400
     assert score.false_packets == 0 and score.packet_errors == 0
     assert score.ber <= 1e-3, f"{score.describe()}, missed {score.missed}"
+
+
+def test_the_roll_off_is_left_out_from_the_first_frame_on(tmp_path):
+    """The first calibration reads the first frames, so the roll-off must be out of the lit rows before
+    the level has been averaged over 4 frames: told from the first frame's level against a fall-off
+    fitted to the lit rows alone.  Frame 0 of the other camera model (soft edges about 6 rows wide)."""
+    from receiver.frontend.preprocess import Preprocessor
+
+    mode = SENSORS["imx219-1080p"]
+    cam = OtherCamera(mode.row_period_us, 610.0, mode.exposure_step_us, 20.0, Framing(data_bits=18), seed=3)
+    cam.write(tmp_path, 1, "imx219-1080p")
+    cap = open_capture(tmp_path)
+    res = Preprocessor(cap.scene).process(next(iter(cap)))
+    assert res.roi is not None and res.lit is not None
+    pad = int(np.ceil(2 * cap.scene.link.rows_per_chip))
+    found = (res.lit[0] + pad, res.lit[1] - pad)  # the lit rows as found, before the trim
+    lit = (res.roi.row0 + res.roi.lit[0], res.roi.row0 + res.roi.lit[1])
+    assert found[0] < lit[0] <= found[0] + 2 * pad and found[1] - 2 * pad <= lit[1] < found[1], (found, lit)
+
+
+def test_a_soft_edged_source_at_the_four_bit_null_loses_no_packet_in_its_first_frames(tmp_path):
+    """IMX219, 756.1 µs (ESR 8.0), 20 dB, 60 frames (2,394 data bits), another seed of the same camera model.
+    With the roll-off trimmed only once the level was averaged over 4 frames, and told from the whole
+    ROI's fall-off fit, a packet of frame 5 was lost and a false one published at the source's edge."""
+    score, cam = _decode_other_camera(tmp_path, 760.0, seed=10018)
+    assert round(cam.exp / SENSORS["imx219-1080p"].row_period_us) == 40
+    assert score.bits >= 2350
+    assert score.false_packets == 0 and score.packet_errors == 0
+    assert score.missed == 0 and score.ber <= 1e-3, f"{score.describe()}, missed {score.missed}"

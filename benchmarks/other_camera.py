@@ -20,8 +20,8 @@ The camera, per capture:
   frames start every 1/30 s, so the time after the last row is blind.  The declared exposure is the
   true one rounded to whole exposure steps, as picamera2 reports it; the row period is the camera
   table's (``receiver.phy.sensors``).
-- **Scene.** A diffuser spanning 5-95 % of the rows and 180 columns, with soft edges (a 6-pixel
-  logistic roll-off) and a radial fall-off to 70 % at its corners, over a textured background
+- **Scene.** A diffuser spanning 5-95 % of the rows (``--source-rows``) and 180 columns, with soft
+  edges (a logistic roll-off, 6 pixels from 10 to 90 %: ``--edge-px``) and a radial fall-off to 70 % at its corners, over a textured background
   (smooth random pattern, 2-8 % of the LED's peak).  A white LED on an RGGB Bayer mosaic: the red
   and blue sites see 55 % and 70 % of what the green ones do.
 - **Sensor.** Electrons: optical crosstalk of 4 % of a pixel's light to each of its four
@@ -71,8 +71,11 @@ class OtherCamera:
     def __init__(self, row_period_us: float, exposure_us: float, exposure_step_us: float, snr_db: float,
                  framing: Framing, seed: int, height: int = 1080, ppm: float = 40.0, led_tau_us: float = 2.0,
                  extinction: float = 0.06, crosstalk: float = 0.04, mosaic: bool = True,
-                 declared_off: float | None = None, texture: float = 0.06):
+                 declared_off: float | None = None, texture: float = 0.06,
+                 source_rows: tuple[float, float] = (0.05, 0.95), edge_px: float = 6.0):
         self.ts = row_period_us
+        self.source_rows = source_rows  # the diffuser's top and bottom, shares of the frame's height
+        self.edge_px = edge_px  # its edges' roll-off, 10 % to 90 %, in pixels (0: hard edges)
         # the sensor integrates whole exposure steps, and reports that (picamera2); ``declared_off``: the
         # declared exposure is instead the requested one times (1 + declared_off), the true one unrounded
         steps = max(exposure_step_us, round(exposure_us / exposure_step_us) * exposure_step_us)
@@ -101,15 +104,17 @@ class OtherCamera:
         h, w = self.h, WIDTH
         rows = np.arange(h)[:, None]
         cols = np.arange(w)[None, :]
-        top, bottom = 0.05 * h, 0.95 * h
+        top, bottom = self.source_rows[0] * h, self.source_rows[1] * h
         left, right = (w - 120) / 2 - 30, (w + 120) / 2 + 30  # 180 columns, centred in the crop
-        soft = 6.0 / 4.4  # logistic scale: 10 % to 90 % over about 6 pixels
+        soft = self.edge_px / 4.4  # logistic scale: 10 % to 90 % over edge_px pixels
 
         def edge(x, a, b):
+            if soft <= 0:
+                return ((x >= a) & (x < b)).astype(np.float64)
             return 1.0 / (1.0 + np.exp(-(x - a) / soft)) / (1.0 + np.exp((x - b) / soft))
 
         cover = edge(rows, top, bottom) * edge(cols, left, right)
-        u = (rows - h / 2) / (h * 0.45)
+        u = (rows - (top + bottom) / 2) / max((bottom - top) / 2, 1.0)
         v = (cols - w / 2) / 90.0
         self.source = cover * (1.0 - 0.15 * (u * u + v * v))  # 70 % at the corners
         noise = self.rng.standard_normal((h // 24 + 2, w // 24 + 2))
@@ -187,7 +192,8 @@ class OtherCamera:
 
     # -- truth ---------------------------------------------------------------------------------
     def lit_rows(self) -> tuple[float, float]:
-        return 0.05 * self.h + 3, 0.95 * self.h - 3
+        margin = max(3.0, self.edge_px / 2)  # rows that hold at least about 90 % of the light
+        return self.source_rows[0] * self.h + margin, self.source_rows[1] * self.h - margin
 
     def truth(self, k: int) -> list[dict]:
         """Packets wholly inside frame ``k``'s lit rows (docs/spec.md section 2)."""
@@ -259,10 +265,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--texture", type=float, default=0.06,
                     help="the background's texture: its range over the frame, a share of the LED's peak")
     ap.add_argument("--led-tau-us", type=float, default=2.0, help="the LED's rise and fall time constant")
+    ap.add_argument("--ppm", type=float, default=40.0, help="the transmitter's clock runs fast by this much")
+    ap.add_argument("--extinction", type=float, default=0.06, help="the LED's light when off, a share of on")
+    ap.add_argument("--source-rows", default="0.05,0.95",
+                    help="the diffuser's top and bottom, shares of the frame's height")
+    ap.add_argument("--edge-px", type=float, default=6.0,
+                    help="the diffuser's edges' roll-off, 10 %% to 90 %%, in pixels (0: hard edges)")
     ap.add_argument("--equalizer", help="pass --equalizer to occ-rx (default: its own, auto)")
     ap.add_argument("--json", type=Path, help="write the results here")
     a = ap.parse_args(argv)
     framing = Framing(data_bits=a.data_bits)
+    source_rows = tuple(float(x) for x in a.source_rows.split(","))
+    if len(source_rows) != 2 or not 0.0 <= source_rows[0] < source_rows[1] <= 1.0:
+        ap.error(f"--source-rows wants TOP,BOTTOM with 0 <= TOP < BOTTOM <= 1, got {a.source_rows!r}")
     root = a.out or Path(tempfile.mkdtemp(prefix="other-camera-"))
     print(f"# {platform.machine()} {platform.system()}, {os.cpu_count()} CPUs, python {platform.python_version()}; "
           f"{a.frames} frames a capture, {a.snr:g} dB, {a.data_bits}-bit packets; captures in {root}", flush=True)
@@ -274,7 +289,8 @@ def main(argv: list[str] | None = None) -> int:
         oc = OtherCamera(mode.row_period_us, exp, mode.exposure_step_us, a.snr, framing,
                          seed=a.seed + 100 * ci + ei + 10_000 * si, height=1080, crosstalk=a.crosstalk,
                          mosaic=not a.no_mosaic, declared_off=a.declared_off, texture=a.texture,
-                         led_tau_us=a.led_tau_us)
+                         led_tau_us=a.led_tau_us, ppm=a.ppm, extinction=a.extinction,
+                         source_rows=source_rows, edge_px=a.edge_px)
         d = root / f"{cam}_{int(exp)}us_s{si}"
         oc.write(d, a.frames, cam)
         out, secs, log = decode(d, ["--equalizer", a.equalizer] if a.equalizer else [])

@@ -1,8 +1,11 @@
 """What the exposure self-calibration costs per frame (issue 12, item 4), against no calibration in
-the same run: whole 1920x1080 occ-sim frames, the plain equalizer (so that the difference is the
-calibration), every decoder fed the same frame in turn.
+the same run: whole 1920x1080 occ-sim frames, every decoder fed the same frame in turn.  The default
+equalizer is the default path's, ``auto`` (``mlse`` at this scene, declared or true): its output
+depends on the exposure, so the cost includes the frames a calibrated exposure is on trial
+(``receiver.pipeline.CalibrationGate``: decoded with both exposures).  ``--equalizer none`` isolates
+the measurement itself (the threshold reads no exposure, so no measured one ever pays).
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/calibration_cost.py [--frames 90]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/calibration_cost.py [--frames 90] [--equalizer auto]
 
 Prints the mean ms per frame (wall, and this thread's CPU time, the steadier figure on a shared machine) of each schedule, the amortised cost (mean minus the baseline's), the
 first frame's cost (the exposure scan) and the estimate each schedule ended with; docs/auto.md quotes it.
@@ -27,12 +30,13 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--frames", type=int, default=90)
     p.add_argument("--schedules", type=int, nargs="+", default=[0, 1, 10, 30])
+    p.add_argument("--equalizer", default="auto", help="the equalizer of every decoder (default: auto)")
     a = p.parse_args()
     logging.getLogger("occ-rx").setLevel(logging.ERROR)
     cfg = SimConfig(link=LinkParams(exposure_us=444.0), declared_exposure_us=355.2, snr_db=20.0,
                     source_rows=(0.05, 0.95), seed=21)
     sim = Simulator(cfg)
-    decs = {n: FrameDecoder(cfg.scene(), equalizer="none", calibrate_every=n) for n in a.schedules}
+    decs = {n: FrameDecoder(cfg.scene(), equalizer=a.equalizer, calibrate_every=n) for n in a.schedules}
     times: dict[int, list[float]] = {n: [] for n in a.schedules}
     cpu: dict[int, list[float]] = {n: [] for n in a.schedules}
     last = {}
@@ -47,7 +51,8 @@ def main() -> None:
             last[n] = res.exposure_us
     base = float(np.mean(times[a.schedules[0]])) * 1e3
     base_cpu = float(np.mean(cpu[a.schedules[0]])) * 1e3
-    print(f"whole frames 1920x1080, true exposure 444 us declared 355.2 us (-20 %), 20 dB, {a.frames} frames; "
+    print(f"whole frames 1920x1080, true exposure 444 us declared 355.2 us (-20 %), 20 dB, {a.frames} frames, "
+          f"equalizer {a.equalizer}; "
           f"{platform.machine()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}, "
           f"CPU {time.process_time() - cpu0:.0f} s")
     for n in a.schedules:

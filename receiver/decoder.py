@@ -54,6 +54,10 @@ class DecodeResult:
     candidates: int = 0
     rejected: int = 0
 
+    def score(self) -> float:
+        """The packets' scores summed: how many packets, and how clearly each decoded."""
+        return float(sum(p.score for p in self.packets))
+
 
 def _render(chips: np.ndarray, start: float, rows_per_chip: float, n_rows: int) -> np.ndarray:
     """Chip levels at rows 0..n_rows-1 for chips starting at row ``start`` (the equalizer convention)."""

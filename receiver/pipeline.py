@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from receiver.decoder import DecodeConfig, PacketDecoder
+from receiver.decoder import DecodeConfig, DecodeResult, PacketDecoder
 from receiver.equalizers import Equalizer, make_equalizer, model_topology, models
 from receiver.equalizers.calibration import BackgroundCalibration, ExposureCalibrator
 from receiver.phy.exposure import manchester_null, off_null_exposures
@@ -94,6 +94,7 @@ class FrameDecoder:
         self.calibrate_every = max(0, int(calibrate_every))
         self._calibrator: ExposureCalibrator | BackgroundCalibration | None = None
         self.calibrate_in_background = bool(calibrate_in_background)
+        self._gate = CalibrationGate()
         # auto's choice (or, for a named equalizer, the check that it runs where it was validated)
         self._auto = _AutoState(self, validation, models_dir) if self.equalizer is None else None
         if self.equalizer_name != "auto":
@@ -201,6 +202,21 @@ class FrameDecoder:
         return link, est.to_dict()
 
     # -- one frame ------------------------------------------------------------
+    def _equalize_and_decode(self, pre, link: LinkParams, frame: Frame, quiet: bool = False):
+        """auto's choice for ``link`` (``quiet``: without measuring the SNR again or logging a change),
+        the equalizer run over the ROI with that timing, and the packets decoded from it."""
+        pre.roi.link = link
+        snr = None
+        if self._auto is not None:
+            name, snr = self._auto.peek(link) if quiet else self._auto.equalizer(pre.roi, link)
+        else:
+            name = self.equalizer_name
+        equalizer, path = self.equalizer_for(link, name)
+        eq = equalizer.equalize(pre.roi)
+        t = time.perf_counter()
+        dec = self._decoder_for(link).decode(eq, pre.roi.row0, frame.index, frame.timestamp_ns, lit=pre.roi.lit)
+        return _Decoded(link, name, path, snr, eq.warnings, dec, time.perf_counter() - t)
+
     def decode(self, frame: Frame) -> FrameResult:
         t0 = time.perf_counter()
         link = self.link_for(frame)
@@ -210,31 +226,153 @@ class FrameDecoder:
         if pre.roi is None:
             result.timings_ms = {"preprocess": 1e3 * (t1 - t0)}
             return result
+        proposal = None
         if self.calibrate_every:
-            link, result.calibration = self._calibrated(pre.roi, link)
-            pre.roi.link = link
-            result.exposure_us = link.exposure_us
-        if self._auto is not None:
-            name, result.snr_db = self._auto.equalizer(pre.roi, link)
-        else:
-            name = self.equalizer_name
-        equalizer, path = self.equalizer_for(link, name)
-        result.model = path.name if path else None
-        result.equalizer = name
-        eq = equalizer.equalize(pre.roi)
-        t2 = time.perf_counter()
-        result.warnings += eq.warnings
-        dec = self._decoder_for(link).decode(eq, pre.roi.row0, frame.index, frame.timestamp_ns, lit=pre.roi.lit)
+            measured, result.calibration = self._calibrated(pre.roi, link)
+            link, proposal = self._gate.links(link, measured)
+        out = self._equalize_and_decode(pre, link, frame)
+        result.snr_db = out.snr
+        decode_s = out.decode_s
+        if proposal is not None:  # the calibration's link has not yet shown that it pays: both decode
+            alt = self._equalize_and_decode(pre, proposal, frame, quiet=True)
+            decode_s += alt.decode_s
+            mine, theirs = out.result.score(), alt.result.score()
+            verdict = self._gate.record(mine, theirs)
+            if verdict:
+                log.info("%s", verdict)
+            # this frame's packets: those of the link whose packets scored more (on a tie, the link in use now)
+            if theirs > mine or (theirs == mine and self._gate.in_use is proposal):
+                out = alt
+            pre.roi.link = out.link
         t3 = time.perf_counter()
-        result.packets = dec.packets
-        result.candidates = dec.candidates
-        result.rejected = dec.rejected
-        result.timings_ms = {
+        result.exposure_us = out.link.exposure_us
+        result.model = out.path.name if out.path else None
+        result.equalizer = out.name
+        result.warnings += out.warnings
+        result.packets = out.result.packets
+        result.candidates = out.result.candidates
+        result.rejected = out.result.rejected
+        result.timings_ms = {  # a frame that compares two timings counts both runs
             "preprocess": 1e3 * (t1 - t0),
-            "equalize": 1e3 * (t2 - t1),
-            "decode": 1e3 * (t3 - t2),
+            "equalize": 1e3 * (t3 - t1 - decode_s),
+            "decode": 1e3 * decode_s,
         }
         return result
+
+
+@dataclass
+class _Decoded:
+    link: LinkParams
+    name: str
+    path: Path | None
+    snr: float | None
+    warnings: list[str]
+    result: DecodeResult
+    decode_s: float  # the decoding stage's share of the time
+
+
+class CalibrationGate:
+    """Self-calibration where it pays: a calibrated link replaces the link in use only after it has
+    decoded more, and surer, packets than that link from the same frames, or, where the packets cannot
+    tell them apart, when it is far from it.
+
+    The timing fit is a model of the rows; near a Manchester null, or on a source a few hundred rows
+    tall, that model has little swing to fit, and it can come out several per cent off while it looks
+    sure of itself (docs/other_camera.md: 584 us for a true and declared 789 us, with a chip period
+    2.9 % long).  A decoded packet is evidence that does not share the fit's model: it passes the
+    header, stuffing and trailer checks or it does not, and its score (the mean |soft bit|) says how
+    clearly.  So while a calibrated link (the proposal) is on trial, each frame is decoded with both
+    links and each link's packet scores are summed.  The trial ends when one sum leads by ``LEAD``;
+    after ``MIN_FRAMES`` frames with packets seen, when one leads by ``MARGIN``.  Where they stay
+    within ``MARGIN`` for ``TIE_FRAMES`` frames, or no packet shows in ``MAX_FRAMES`` frames, the
+    packets do not care which: the proposal is adopted if its exposure is more than ``FAR`` from the
+    link in use (a declared figure that is plainly wrong, e.g. a UVC camera's 100 us steps) and not
+    used if it is within it (a fit a few per cent off near a null is likelier than a declared figure a
+    few per cent off).  A proposal within ``CLOSE`` of the link that last won a trial needs no new one;
+    a rejected proposal is not tried again until the calibration moves ``CLOSE`` away from it; a
+    declared exposure that moves by more than ``CLOSE`` starts over.  The cost: a trial's frames are
+    equalized and decoded twice (the first frames, and those after a measurement that moves the link).
+    """
+
+    MIN_FRAMES = 3
+    TIE_FRAMES = 8
+    MAX_FRAMES = 30
+    LEAD = 1.5  # packets' worth of score
+    MARGIN = 0.5
+    FAR = 0.05  # relative exposure
+    CLOSE = 0.01  # relative exposure
+    CLOSE_SYMBOL = 1e-3  # relative symbol time: 0.16 chip over a 1,000-row frame at 6 rows a chip
+
+    def __init__(self) -> None:
+        self._reset(None)
+
+    def _reset(self, declared: LinkParams | None) -> None:
+        self.declared: LinkParams | None = declared
+        self.in_use: LinkParams | None = declared
+        self.verified: LinkParams | None = declared  # the link that last won a trial (or the declared one)
+        self.proposal: LinkParams | None = None
+        self.rejected: LinkParams | None = None
+        self.frames = 0
+        self.score_in_use = self.score_proposal = 0.0
+
+    @classmethod
+    def close(cls, a: LinkParams, b: LinkParams | None) -> bool:
+        return (b is not None and a.row_period_us == b.row_period_us
+                and abs(a.exposure_us / b.exposure_us - 1.0) <= cls.CLOSE
+                and abs(a.symbol_us / b.symbol_us - 1.0) <= cls.CLOSE_SYMBOL)
+
+    def links(self, declared: LinkParams, measured: LinkParams) -> tuple[LinkParams, LinkParams | None]:
+        """(the link to decode this frame with, a proposal to decode it with as well, or None)."""
+        if declared != self.declared:
+            if self.declared is not None and self.close(declared, self.declared) and self.in_use != self.declared:
+                self.declared = declared  # the metadata's exposure jitters: a calibrated link in use stays
+            else:
+                self._reset(declared)
+        in_use = self.in_use if self.in_use is not None else declared
+        if measured == in_use:
+            return in_use, None
+        if self.close(measured, self.verified):  # a refinement of a link that has paid: taken as it is
+            self.in_use, self.proposal = measured, None
+            return measured, None
+        if self.close(measured, self.rejected):
+            return in_use, None
+        if not self.close(measured, self.proposal):  # a new trial
+            self.frames = 0
+            self.score_in_use = self.score_proposal = 0.0
+        self.proposal = measured
+        return in_use, measured
+
+    def record(self, in_use: float, proposal: float) -> str | None:
+        """The summed packet scores of the link in use and of the proposal on one frame; returns a
+        verdict to log, once one is reached."""
+        assert self.proposal is not None and self.in_use is not None
+        self.frames += 1
+        self.score_in_use += in_use
+        self.score_proposal += proposal
+        a, b, n = self.score_in_use, self.score_proposal, self.frames
+        seen = a + b > 0
+        far = abs(self.proposal.exposure_us / self.in_use.exposure_us - 1.0) > self.FAR
+        if b - a >= self.LEAD or (seen and n >= self.MIN_FRAMES and b - a > self.MARGIN):
+            why = f"its packet scores {b:.1f} against {a:.1f} in {n} frames"
+        elif a - b >= self.LEAD or (seen and n >= self.MIN_FRAMES and a - b > self.MARGIN):
+            return self._reject(f"its packet scores {b:.1f} against {a:.1f} with", n)
+        elif (seen and n >= self.TIE_FRAMES) or n >= self.MAX_FRAMES:
+            evidence = f"packet scores {b:.1f} against {a:.1f}" if seen else "no packet either way"
+            if not far:
+                return self._reject(f"{evidence}, and it is within {self.FAR:.0%} of", n)
+            why = f"{evidence} in {n} frames, and it is more than {self.FAR:.0%} away"
+        else:
+            return None
+        old, self.in_use = self.in_use, self.proposal
+        self.verified, self.proposal = self.in_use, None
+        return (f"calibration: decoding with exposure {self.in_use.exposure_us:g} us, chip "
+                f"{self.in_use.symbol_us:g} us (was {old.exposure_us:g} us, {old.symbol_us:g} us): {why}")
+
+    def _reject(self, why: str, n: int) -> str:
+        assert self.proposal is not None and self.in_use is not None
+        self.rejected, self.proposal = self.proposal, None
+        return (f"calibration: measured exposure {self.rejected.exposure_us:g} us, chip {self.rejected.symbol_us:g} us "
+                f"not used: {why} {self.in_use.exposure_us:g} us, {self.in_use.symbol_us:g} us in {n} frames")
 
 
 class _AutoState:
@@ -284,6 +422,14 @@ class _AutoState:
             self.snr = s if self.snr is None else keep * self.snr + (1.0 - keep) * s
             self._since_snr = 0
         return self.snr
+
+    def peek(self, link: LinkParams) -> tuple[str, float | None]:
+        """What :meth:`equalizer` would choose for ``link`` at the SNR last measured, without measuring,
+        logging or changing the choice in use (a frame decoded a second time, with a trial timing)."""
+        name = self.owner.equalizer_name
+        if self.table is None or name != "auto":
+            return name, self.snr
+        return self.table.choose(link, self.snr, current=self.current).name, self.snr
 
     def equalizer(self, roi, link: LinkParams) -> tuple[str, float | None]:
         name = self.owner.equalizer_name

@@ -129,7 +129,8 @@ OPTIONS: tuple[Option, ...] = (
     Option("max-violations", int, 0, "header, stuffed-bit and trailer checks a published packet may fail",
            DECODE, metavar="N", range=(0, 64)),
     Option("calibrate-every", int, 30, "measure the true exposure and chip time from the first 3 frames, "
-           "then every N-th, and decode with the tracked estimate (0: off, trust the declared figures)",
+           "then every N-th, and decode with the tracked estimate once it decodes better than the declared "
+           "figures on the same frames (0: off, trust the declared figures)",
            DECODE, metavar="N",
            range=(0, 100000)),
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",

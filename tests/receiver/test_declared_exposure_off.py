@@ -49,8 +49,9 @@ def test_background_calibration_never_holds_a_frame_and_converges_like_the_synch
     cfg = SimConfig(link=LinkParams(exposure_us=true_us), declared_exposure_us=355.2, framing=Framing(data_bits=18),
                     snr_db=20.0, source_rows=(0.05, 0.95), seed=7).keep_columns(32)
     frames = [f for f, _ in simulate_frames(cfg, 12)]
-    sync = FrameDecoder(cfg.scene(), equalizer="none", calibrate_every=30)
-    bg = FrameDecoder(cfg.scene(), equalizer="none", calibrate_every=30, calibrate_in_background=True)
+    # mlse: an equalizer that reads the exposure, so that the measured one pays (pipeline.CalibrationGate)
+    sync = FrameDecoder(cfg.scene(), equalizer="mlse", calibrate_every=30)
+    bg = FrameDecoder(cfg.scene(), equalizer="mlse", calibrate_every=30, calibrate_in_background=True)
     first_sync, first_bg = sync.decode(frames[0]), bg.decode(frames[0])
     assert first_sync.calibration["frames"] == 1  # the synchronous one measured frame 0 before decoding it
     assert first_bg.calibration["frames"] == 0 and first_bg.exposure_us == 355.2  # the live one did not wait

@@ -476,5 +476,30 @@ class PacketDecoder:
                 row_exact=float(row),
             )))
         accepted.sort(key=lambda t: t[0])
-        res.packets = [p for _, p in accepted]
+        kept = self._on_one_train(accepted)
+        res.rejected += len(accepted) - len(kept)
+        res.packets = [p for _, p in kept]
         return res
+
+    def _on_one_train(self, accepted: list[tuple[float, Packet]]) -> list[tuple[float, Packet]]:
+        """The packets of one ROI that lie on one train: packets follow each other back to back
+        (docs/spec.md, section 1), so every two starts differ by a whole number of packet lengths.
+
+        A packet more than half a bit off the train the most packets agree on is a decode shifted by
+        some bits, or a chance pass, and is dropped (benchmarks/other_camera.py, OV5647 562 µs: a
+        packet two bits late with wrong data, its trailer forgiven at the source's edge, beside four
+        on the train; correct packets lay within 0.24 bit of it in 29,132).  The tolerance grows by
+        0.2 % of the distance between two packets, for a chip time that is slightly off.  Of two
+        packets off each other's train, the surer one stays."""
+        if len(accepted) < 2:
+            return accepted
+        length = self.framing.chips * self.link.rows_per_chip
+        bit = 2 * self.link.rows_per_chip
+        starts = np.array([s for s, _ in accepted])
+        gap = starts[:, None] - starts[None, :]
+        off = np.abs((gap + length / 2) % length - length / 2)
+        together = off <= bit / 2 + 2e-3 * np.abs(gap)
+        scores = np.array([p.score for _, p in accepted])
+        support = together.sum(axis=1) + (together @ scores) / (len(accepted) + 1.0)  # count, then score
+        best = int(np.argmax(support))
+        return [a for a, on in zip(accepted, together[best]) if on]

@@ -328,7 +328,8 @@ class CalibrationGate:
                 self.declared = declared  # the metadata's exposure jitters: a calibrated link in use stays
             else:
                 self._reset(declared)
-        in_use = self.in_use if self.in_use is not None else declared
+        in_use = self.in_use
+        assert in_use is not None  # set by _reset from the declared link
         if measured == in_use:
             return in_use, None
         if self.close(measured, self.verified):  # a refinement of a link that has paid: taken as it is

@@ -9,18 +9,14 @@ still be measured away (tests/receiver/test_declared_exposure_off.py).
 
 from __future__ import annotations
 
-import json
 import logging
 
 import pytest
 
-from benchmarks.other_camera import OtherCamera
-from receiver.io.capture import open_capture
-from receiver.phy.framing import Framing
 from receiver.phy.link import LinkParams
-from receiver.phy.sensors import SENSORS
-from receiver.pipeline import CalibrationGate, FrameDecoder
-from receiver.tools.scoring import score_packets
+from receiver.pipeline import CalibrationGate
+
+from other_camera_support import decode_other_camera
 
 DECLARED = LinkParams(exposure_us=444.0)
 
@@ -107,24 +103,13 @@ def test_a_chip_time_off_by_more_than_a_part_in_a_thousand_is_a_trial():
     assert g.links(DECLARED, m2) == (m2, None)
 
 
-def _other_camera(tmp_path, camera: str, exposure_us: float, seed: int, frames: int = 40, **scene):
-    mode = SENSORS[camera]
-    cam = OtherCamera(mode.row_period_us, exposure_us, mode.exposure_step_us, 20.0, Framing(data_bits=18),
-                      seed=seed, **scene)
-    cam.write(tmp_path, frames, camera)
-    cap = open_capture(tmp_path)
-    dec = FrameDecoder(cap.scene, equalizer="auto", calibrate_every=30)
-    packets = [p.to_dict() for fr in cap for p in dec.decode(fr).packets]
-    truth = json.loads((tmp_path / "truth.json").read_text())
-    return score_packets(truth["packets"], packets, 10.0, set(truth["payloads"])), cam
-
-
 def test_a_small_source_near_the_four_bit_null_keeps_its_declared_exposure(tmp_path, caplog):
     """IMX477, 788.7 µs declared and true (ESR 8.35), a source over 35-75 % of the rows, 40 frames, 20 dB:
     5 packets wholly in view (90 data bits).  The first frame's fit said 584 µs and a chip period 2.9 %
     long, at a confidence of 0.94; decoded with that, all 5 packets were lost."""
     caplog.set_level(logging.INFO, logger="occ-rx")
-    score, cam = _other_camera(tmp_path, "imx477-2028x1080", 785.0, seed=133, source_rows=(0.35, 0.75))
+    score, cam, _ = decode_other_camera(tmp_path, "imx477-2028x1080", 785.0, seed=133, frames=40,
+                                        source_rows=(0.35, 0.75))
     assert abs(cam.exp - 788.667) < 0.01 and score.bits == 90
     assert score.missed == 0 and score.false_packets == 0 and score.errors == 0, score.describe()
     assert any("not used" in r.getMessage() for r in caplog.records)
@@ -135,6 +120,6 @@ def test_a_dim_off_level_near_the_four_bit_null_keeps_its_declared_exposure(tmp_
     """An LED whose "off" is 25 % of "on", at 794 µs (IMX219, ESR 8.4) and 789 µs (IMX477, ESR 8.35), 40
     frames, 20 dB.  The calibration drifted 1-3 % low over the first frames, and that cost 1-2 packets
     (9-18 errors); the declared exposure decodes every packet."""
-    score, _ = _other_camera(tmp_path, camera, 785.0, seed=seed, extinction=0.25)
+    score, _, _ = decode_other_camera(tmp_path, camera, 785.0, seed=seed, frames=40, extinction=0.25)
     assert score.bits == bits
     assert score.missed == 0 and score.false_packets == 0 and score.errors == 0, score.describe()

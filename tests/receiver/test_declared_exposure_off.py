@@ -101,25 +101,12 @@ def test_the_first_scan_does_not_settle_on_a_manchester_null(tmp_path):
     bits).  The scan's path metric preferred 565 µs, a 3-bit null, whose fit needs an LED "off" level of
     -1.5x the signal's mean; calibrated there the default path lost every packet.  The scan now keeps only
     physical hypotheses."""
-    import json
+    from other_camera_support import decode_other_camera
 
-    from benchmarks.other_camera import OtherCamera
-    from receiver.io.capture import open_capture
-    from receiver.phy.sensors import SENSORS
-
-    mode = SENSORS["imx477-2028x1080"]
-    cam = OtherCamera(mode.row_period_us, 785.0, mode.exposure_step_us, 20.0, Framing(data_bits=18), seed=119,
-                      declared_off=-0.2)
-    cam.write(tmp_path, 20, "imx477-2028x1080")
-    cap = open_capture(tmp_path)
     settings, _ = load_settings({"replay": str(tmp_path)}, None, env={})
-    dec = default_decoder_factory(cap.scene, settings)
-    got = []
-    for frame in cap:
-        res = dec.decode(frame)
-        got += [p.to_dict() for p in res.packets]
-    truth = json.loads((tmp_path / "truth.json").read_text())
-    s = score_packets(truth["packets"], got, 10.0, set(truth["payloads"]))
+    s, _, res = decode_other_camera(tmp_path, "imx477-2028x1080", 785.0, seed=119, frames=20,
+                                    decoder=lambda scene: default_decoder_factory(scene, settings),
+                                    declared_off=-0.2)
     assert s.bits >= 500
     assert abs(res.exposure_us / 785.0 - 1) < 0.01, res.calibration
     assert s.ber <= 1e-3 and s.false_packets == 0, f"{s.describe()}, missed {s.missed}"

@@ -4,17 +4,12 @@ decode shifted by some bits, or a chance pass, and must not be published (``Pack
 
 from __future__ import annotations
 
-import json
-
-from benchmarks.other_camera import OtherCamera
 from receiver.decoder import PacketDecoder
-from receiver.io.capture import open_capture
 from receiver.phy.framing import Framing
 from receiver.phy.link import LinkParams
-from receiver.phy.sensors import SENSORS
-from receiver.pipeline import FrameDecoder
-from receiver.tools.scoring import score_packets
 from receiver.types import Packet
+
+from other_camera_support import decode_other_camera
 
 FRAMING = Framing(data_bits=18)
 LINK = LinkParams(row_period_us=29.58, exposure_us=562.0)  # OV5647: 3.19 rows a chip
@@ -59,14 +54,7 @@ def test_the_other_camera_at_the_three_bit_null_of_an_ov5647_publishes_no_wrong_
     """benchmarks/other_camera.py at the OV5647's 1080p timing (29.58 µs rows, 3.19 rows a chip), 562.1 µs
     (ESR 5.95), 20 dB, 40 frames, 2,916 data bits.  Two packets off the train were published: one two
     bits late with wrong data (its trailer forgiven at the source's lower edge), one a chance pass."""
-    mode = SENSORS["ov5647-1080p"]
-    cam = OtherCamera(mode.row_period_us, 560.0, mode.exposure_step_us, 20.0, FRAMING, seed=28)
-    cam.write(tmp_path, 40, "ov5647-1080p")
-    cap = open_capture(tmp_path)
-    dec = FrameDecoder(cap.scene, equalizer="auto", calibrate_every=30)
-    packets = [p.to_dict() for fr in cap for p in dec.decode(fr).packets]
-    truth = json.loads((tmp_path / "truth.json").read_text())
-    s = score_packets(truth["packets"], packets, 10.0, set(truth["payloads"]))
+    s, _, _ = decode_other_camera(tmp_path, "ov5647-1080p", 560.0, seed=28, frames=40, framing=FRAMING)
     assert s.bits == 2_916
     assert s.false_packets == 0 and s.packet_errors == 0, s.describe()
     assert s.missed <= 1, s.describe()  # the packet the shifted decode stood for is still not found

@@ -8,18 +8,15 @@ not occ-sim: IMX219, 718 µs, 20 dB).  ``trim_soft_edges`` leaves the roll-off o
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
+from other_camera_support import decode_other_camera
 
 from benchmarks.other_camera import OtherCamera
 from receiver.frontend.preprocess import SOFT_EDGE_KEEP, falloff_profile, trim_soft_edges
 from receiver.io.capture import open_capture
 from receiver.phy.framing import Framing
 from receiver.phy.sensors import SENSORS
-from receiver.pipeline import FrameDecoder
-from receiver.tools.scoring import score_packets
 
 N = 400
 ROWS_PER_CHIP = 5.0
@@ -90,14 +87,8 @@ def test_exposures_shorter_than_a_bit_are_left_alone(esr):
 def _decode_other_camera(tmp_path, exposure_us: float, seed: int):
     """A 60-frame capture of benchmarks/other_camera.py at the IMX219's timing, 20 dB, 18-bit packets,
     decoded by the default path (auto, self-calibration every 30 frames) and scored; and the camera."""
-    mode = SENSORS["imx219-1080p"]
-    cam = OtherCamera(mode.row_period_us, exposure_us, mode.exposure_step_us, 20.0, Framing(data_bits=18), seed=seed)
-    cam.write(tmp_path, 60, "imx219-1080p")
-    cap = open_capture(tmp_path)
-    dec = FrameDecoder(cap.scene, equalizer="auto", calibrate_every=30)
-    packets = [p.to_dict() for fr in cap for p in dec.decode(fr).packets]
-    truth = json.loads((tmp_path / "truth.json").read_text())
-    return score_packets(truth["packets"], packets, 10.0, set(truth["payloads"])), cam
+    score, cam, _ = decode_other_camera(tmp_path, "imx219-1080p", exposure_us, seed, frames=60)
+    return score, cam
 
 
 def test_a_soft_edged_source_on_another_camera_model_publishes_no_wrong_packet(tmp_path):

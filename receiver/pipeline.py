@@ -19,6 +19,7 @@ from receiver.equalizers.calibration import BackgroundCalibration, ExposureCalib
 from receiver.phy.exposure import manchester_null, off_null_exposures
 from receiver.phy.link import LinkParams
 from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
+from receiver.second_look import SecondLook, split_name
 from receiver.types import Frame, Packet, RoiSignal, SceneInfo
 
 log = logging.getLogger("occ-rx.pipeline")
@@ -95,6 +96,8 @@ class FrameDecoder:
         self._calibrator: ExposureCalibrator | BackgroundCalibration | None = None
         self.calibrate_in_background = bool(calibrate_in_background)
         self._gate = CalibrationGate()
+        self.second_look = SecondLook()  # for a two-equalizer name (cae+mlse): its counts
+        self._second: dict[str, Equalizer] = {}
         # auto's choice (or, for a named equalizer, the check that it runs where it was validated)
         self._auto = _AutoState(self, validation, models_dir) if self.equalizer is None else None
         if self.equalizer_name != "auto":
@@ -106,7 +109,7 @@ class FrameDecoder:
         model file it runs, if any; ``name``: another equalizer than the decoder's own (auto's choice)."""
         if self.equalizer is not None:
             return self.equalizer, None
-        name = name or self.equalizer_name
+        name = split_name(name or self.equalizer_name)[0]  # cae+mlse: the CAE here, mlse in the second look
         topology = model_topology(name)
         if topology is None:
             if name not in self._equalizers:
@@ -214,7 +217,14 @@ class FrameDecoder:
         equalizer, path = self.equalizer_for(link, name)
         eq = equalizer.equalize(pre.roi)
         t = time.perf_counter()
-        dec = self._decoder_for(link).decode(eq, pre.roi.row0, frame.index, frame.timestamp_ns, lit=pre.roi.lit)
+        decoder = self._decoder_for(link)
+        dec = decoder.decode(eq, pre.roi.row0, frame.index, frame.timestamp_ns, lit=pre.roi.lit)
+        second = split_name(name)[1]
+        if second is not None:  # the rows of the packets the train shows missing, once more with `second`
+            if second not in self._second:
+                self._second[second] = make_equalizer(second)
+            dec = self.second_look.fill(pre.roi, dec, self._second[second], decoder, frame.index, frame.timestamp_ns)
+        # (the second look's time, equalizing included, counts as decoding)
         return _Decoded(link, name, path, snr, eq.warnings, dec, time.perf_counter() - t)
 
     def decode(self, frame: Frame) -> FrameResult:

@@ -30,6 +30,9 @@ EQUALIZERS: dict[str, tuple[str, str | None]] = {
     "mlp": ("the 1-D MLP baseline of Younus et al.", "mlp"),
     "none": ("no equalization: standardise and threshold", None),
     "mlse": ("Viterbi sequence detection over the known exposure filter", None),
+    # two equalizers: the CAE over the whole ROI, mlse only over the rows of the packets the CAE's packet
+    # train shows missing (receiver/second_look.py)
+    "cae+mlse": ("cae, then mlse over only the rows where the packet train shows a packet cae lost", DEFAULT_CAE),
     # not an equalizer itself: per scene the cheapest of the above that models/validation.json shows
     # holding at the scene's ESR, rows per chip and measured SNR (receiver/equalizers/auto.py)
     "auto": ("per scene, the cheapest equalizer validated there (models/validation.json), else mlse", None),
@@ -45,6 +48,7 @@ def model_topology(name: str) -> str | None:
 def make_equalizer(name: str, model=None, **options) -> Equalizer:
     """An equalizer by name; ``model`` is the loaded ONNX model for model-based ones."""
     topology = model_topology(name)
+    name = name.split("+")[0]  # a two-equalizer name: the pipeline runs the second (receiver/second_look.py)
     if topology is not None:
         if model is None:
             raise ValueError(f"equalizer {name!r} needs a {topology} model")

@@ -98,8 +98,14 @@ class ValidationTable:
         """Equalizers in the table, cheapest first; the threshold (``none``, no network) before all of them,
         whatever its measured cost: a frame it decodes runs nothing a network's path does not run too, so
         a network timed as cheap as it (the decoding's share varies with the signal) is timing noise, and
-        where the threshold holds no network is needed."""
-        return sorted(self.points, key=lambda m: (m != NO_MODEL, self.cost[m], m))
+        where the threshold holds no network is needed.  A second look (``cae+mlse``) comes after its first
+        equalizer whatever their timed costs: it runs that equalizer on every frame and more on some."""
+
+        def cost(m: str) -> float:
+            first = m.split("+")[0]
+            return max(self.cost[m], self.cost.get(first, -math.inf)) if first != m else self.cost[m]
+
+        return sorted(self.points, key=lambda m: (m != NO_MODEL, cost(m), "+" in m, m))
 
     # -- the rule -------------------------------------------------------------
     def needed_snr(self, method: str, esr: float, rows_per_chip: float) -> tuple[float | None, str]:

@@ -1,0 +1,176 @@
+"""A second look, with a stronger equalizer, at the rows where a packet is missing from the train.
+
+Packets follow each other back to back (docs/spec.md, section 1), so the packets one equalizer decoded
+in an ROI say where every other packet of that ROI starts: at whole packet lengths from them.  A slot
+of that train that lies wholly within the source's lit rows and holds no decoded packet is a packet
+the first equalizer lost.  :class:`SecondLook` runs a second equalizer (``mlse``, the reference) over
+those rows only, with enough rows either side for its exposure filter and timing fit, and keeps what
+it decodes on the train.
+
+So the cheap equalizer runs on every frame and the expensive one only where the cheap one was seen to
+fail: a CAE that loses one packet in a few hundred costs a few per cent more on average, not the
+reference's price on every frame (``--equalizer cae+mlse``; docs/decoding.md, "A second look").
+A frame in which the first equalizer decoded nothing has no train of its own.  If one of the few frames
+before it had packets (a transmitting scene that lost one frame's packets; a lit source that sends
+nothing is not looked at again and again), that frame's train is carried over by the time between the
+two frames' timestamps, and the slots it puts wholly within the lit rows are looked at; without
+timestamps, the whole lit rows are, where they are long enough to hold a whole packet at any phase.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from receiver.decoder import DecodeResult, PacketDecoder
+from receiver.equalizers.base import Equalizer
+from receiver.types import RoiSignal
+
+#: equalizer names ``<first>+<second>``: the first runs on the whole ROI, the second on the missing slots
+SEPARATOR = "+"
+
+
+def split_name(name: str) -> tuple[str, str | None]:
+    """``"cae+mlse"`` -> ``("cae", "mlse")``; a plain name -> ``(name, None)``."""
+    first, sep, second = name.partition(SEPARATOR)
+    return first, (second or None) if sep else None
+
+
+@dataclass
+class Slots:
+    """The train's slots of one ROI that should hold a packet and do not (ROI rows of their starts)."""
+
+    missing: list[float]
+    expected: int  # slots wholly within the lit rows
+
+
+def missing_slots(starts: list[float], length: float, bit: float, lit: tuple[float, float]) -> Slots:
+    """Train slots (ROI rows) wholly inside ``lit`` with no packet start within half a bit of them.
+
+    ``starts``: the decoded packets' starts (ROI rows, one train); ``length``: a packet's length in rows;
+    each slot is predicted from its nearest decoded packet, so a chip time slightly off drifts no more
+    than it does between two neighbouring packets."""
+    if not starts or length <= 0:
+        return Slots([], 0)
+    s = np.sort(np.asarray(starts, dtype=np.float64))
+    lo, hi = float(lit[0]), float(lit[1]) - length
+    if hi < lo:
+        return Slots([], 0)
+    k_lo = int(np.ceil((lo - s[0]) / length - 1e-9))
+    k_hi = int(np.floor((hi - s[0]) / length + 1e-9))
+    missing, expected = [], 0
+    for k in range(k_lo, k_hi + 1):
+        guess = s[0] + k * length
+        near = s[int(np.argmin(np.abs(s - guess)))]
+        slot = near + round((guess - near) / length) * length
+        if not lo - 1e-6 <= slot <= hi + 1e-6:
+            continue
+        expected += 1
+        if np.min(np.abs(s - slot)) > bit / 2 + 2e-3 * abs(slot - near):
+            missing.append(float(slot))
+    return Slots(missing, expected)
+
+
+def segments(slots: list[float], length: float, pad: float, n_rows: int) -> list[tuple[int, int]]:
+    """ROI row ranges [a, b) covering each slot and ``pad`` rows either side, overlapping ones merged."""
+    out: list[tuple[int, int]] = []
+    for s in sorted(slots):
+        a, b = max(0, int(np.floor(s - pad))), min(n_rows, int(np.ceil(s + length + pad)))
+        if out and a <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], b))
+        else:
+            out.append((a, b))
+    return out
+
+
+class SecondLook:
+    """Fills the missing slots of an ROI's packet train with a second equalizer's packets.
+
+    ``pad_bits``: rows either side of a slot, in bits, on top of the exposure's own length (the rows
+    whose windows reach into the slot): context for the second equalizer's gain, offset and timing fit.
+    """
+
+    #: a frame with no packet from the first equalizer gets a look over all its lit rows only if one of
+    #: this many frames before it had packets
+    RECENT_FRAMES = 4
+
+    def __init__(self, pad_bits: float = 3.0):
+        self.pad_bits = float(pad_bits)
+        self.looks = 0  # segments looked at again
+        self.rows = 0  # rows looked at again
+        self.found = 0  # packets the second look added
+        self._since_packets = self.RECENT_FRAMES  # frames since the last one with packets
+        self._train: tuple[int, float] | None = None  # (timestamp_ns, a packet's start in frame rows), last seen
+
+    @staticmethod
+    def _start(p) -> float:
+        return float(p.row_exact if p.row_exact is not None else p.row)
+
+    def _predicted(self, roi: RoiSignal, length: float, lit: tuple[float, float],
+                   timestamp_ns: int | None) -> list[float] | None:
+        """For a frame without packets: the train's slots wholly in the lit rows (ROI rows), carried over from
+        the last frame with packets by the time between the two frames (the rows run on at one per row
+        period, the packets at one per packet length); None where that cannot be told (no timestamps)."""
+        if self._train is None or timestamp_ns is None:
+            return None
+        ts0, start0 = self._train
+        rows_on = (timestamp_ns - ts0) * 1e-3 / roi.link.row_period_us
+        phase = (start0 - rows_on - roi.row0) % length
+        k0 = int(np.ceil((lit[0] - phase) / length))
+        return [phase + k * length for k in range(k0, k0 + 64) if lit[0] <= phase + k * length <= lit[1] - length]
+
+    def fill(self, roi: RoiSignal, first: DecodeResult, equalizer: Equalizer, decoder: PacketDecoder,
+             frame_index: int, timestamp_ns: int | None = None) -> DecodeResult:
+        link = roi.link
+        n = link.rows_per_chip
+        length, bit = decoder.framing.chips * n, 2 * n
+        lit = roi.lit if roi.lit is not None else (0, roi.rows)
+        pad = link.exposure_us / link.row_period_us + self.pad_bits * bit
+        if not first.packets:
+            recent = self._since_packets < self.RECENT_FRAMES
+            self._since_packets += 1
+            if not recent:
+                return first
+            slots = self._predicted(roi, length, lit, timestamp_ns)
+            if slots is None:  # no train to carry over: the whole lit rows, if they must hold a whole packet
+                if lit[1] - lit[0] < 2 * length:
+                    return first
+                slots = [float(s) for s in np.arange(lit[0], lit[1] - length + 1e-9, bit / 2)]
+            if not slots:  # no whole packet in view in this frame: nothing was lost
+                return first
+            tolerance = pad  # a carried-over train is good to a few rows; the decoder's checks stand
+        else:
+            self._since_packets = 0
+            best = max(first.packets, key=lambda p: p.score)
+            if timestamp_ns is not None:
+                self._train = (timestamp_ns, self._start(best))
+            starts = [self._start(p) - roi.row0 for p in first.packets]
+            slots = missing_slots(starts, length, bit, lit).missing
+            if not slots:
+                return first
+            tolerance = bit / 2
+        packets = list(first.packets)
+        out = DecodeResult(packets, first.candidates, first.rejected)
+        for a, b in segments(slots, length, pad, roi.rows):
+            sub = RoiSignal(roi.pixels[a:b], row0=roi.row0 + a, link=link, valid=roi.valid[a:b],
+                            lit=(max(0, int(lit[0]) - a), min(b - a, int(lit[1]) - a)))
+            self.looks += 1
+            self.rows += b - a
+            eq = equalizer.equalize(sub)
+            got = decoder.decode(eq, sub.row0, frame_index, timestamp_ns, lit=sub.lit)
+            out.candidates += got.candidates
+            out.rejected += got.rejected
+            for p in got.packets:
+                start = self._start(p) - roi.row0
+                on_slot = any(abs(start - s) <= tolerance for s in slots if a <= s < b)
+                taken = any(abs(self._start(q) - roi.row0 - start) < length / 2 for q in packets)
+                if on_slot and not taken:
+                    packets.append(replace(p))
+                    self.found += 1
+                else:
+                    out.rejected += 1
+        packets.sort(key=self._start)
+        if packets and not first.packets and timestamp_ns is not None:
+            self._train = (timestamp_ns, self._start(max(packets, key=lambda p: p.score)))
+        return out

@@ -1,0 +1,147 @@
+"""``cae+mlse`` (receiver/second_look.py): the CAE over the whole ROI, then mlse over only the rows where the
+ROI's packet train shows a packet missing.  Packets follow each other back to back (docs/spec.md,
+section 1), so the decoded packets say where the others start."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from receiver.decoder import DecodeResult
+from receiver.equalizers import make_equalizer, model_topology
+from receiver.phy.framing import Framing
+from receiver.phy.link import LinkParams
+from receiver.pipeline import FrameDecoder
+from receiver.second_look import SecondLook, missing_slots, segments, split_name
+from receiver.tools.grid import FrameStore, Point, row_periods
+from receiver.tools.scoring import score_packets
+from receiver.types import Packet, RoiSignal
+
+FRAMING = Framing(data_bits=18)
+LINK = LinkParams(exposure_us=285.0)  # IMX219 1080p, 5 rows a chip
+LENGTH = FRAMING.chips * LINK.rows_per_chip
+BIT = 2 * LINK.rows_per_chip
+
+
+def test_names():
+    assert split_name("cae+mlse") == ("cae", "mlse") and split_name("mlse") == ("mlse", None)
+    assert model_topology("cae+mlse") == model_topology("cae")
+
+
+def test_the_slots_without_a_packet_are_the_ones_missing():
+    lit = (10.0, 982.0)
+    train = [50.6 + k * LENGTH for k in range(4)]  # three whole packets fit; the fourth runs past the lit rows
+    got = missing_slots([train[1]], LENGTH, BIT, lit)
+    assert got.expected == 3 and np.allclose(got.missing, [train[0], train[2]])
+    assert missing_slots(train[:3], LENGTH, BIT, lit).missing == []
+    # a packet a third of a bit off its slot is that slot's packet, not a missing one
+    assert missing_slots([train[0] + BIT / 3, train[1], train[2]], LENGTH, BIT, lit).missing == []
+    assert missing_slots([], LENGTH, BIT, lit).missing == []
+
+
+def test_slots_follow_a_chip_time_slightly_off_from_their_nearest_packet():
+    lit = (0.0, 2000.0)
+    long = LENGTH * 1.003  # the true chip time 0.3 % longer than the link's
+    train = [5.0 + k * long for k in range(6)]
+    got = missing_slots(train[:2] + train[3:], LENGTH, BIT, lit)
+    assert len(got.missing) == 1 and abs(got.missing[0] - train[2]) < BIT / 4
+
+
+def test_segments_pad_and_merge():
+    assert segments([100.0], 300.0, 40.0, 1000) == [(60, 440)]
+    assert segments([100.0, 400.0], 300.0, 40.0, 1000) == [(60, 740)]  # touching: one segment
+    assert segments([10.0, 900.0], 50.0, 40.0, 1000) == [(0, 100), (860, 990)]
+
+
+def _frames(camera: str, exposure_us: float, snr_db: float):
+    rp = row_periods([camera])[camera]
+    return FrameStore(Point(exposure_us, rp, camera), 8000).get(snr_db)
+
+
+def _run(method: str, frames, cfg):
+    dec = FrameDecoder(cfg.scene(), equalizer=method)
+    truth, got = [], []
+    for frame, tr in frames:
+        truth += tr
+        got += [p.to_dict() for p in dec.decode(frame).packets]
+    return score_packets(truth, got), dec
+
+
+@pytest.mark.parametrize("camera, exposure_us", [("imx219-1080p", 285.0), ("imx219-1080p", 485.0)])
+def test_the_packets_cae_loses_are_found_by_the_second_look(camera, exposure_us):
+    """occ-rx validate's scenes at 25 dB (8,064 data bits, 200 frames, 448 packets): the CAE alone loses
+    one and two packets there (BER 1.1e-3 and 2.2e-3, above the 1e-3 the validation table asks for);
+    mlse over those packets' rows finds them, and the second look runs on a few frames only."""
+    frames, cfg = _frames(camera, exposure_us, 25.0)
+    alone, _ = _run("cae", frames, cfg)
+    both, dec = _run("cae+mlse", frames, cfg)
+    assert alone.bits == both.bits == 8_064
+    assert alone.missed >= 1, alone.describe()
+    assert both.missed == 0 and both.errors == 0 and both.false_packets == 0, both.describe()
+    assert 1 <= dec.second_look.looks <= 10 and dec.second_look.found == alone.missed
+
+
+def test_a_frame_without_packets_is_looked_at_whole_only_while_the_scene_sends():
+    link = LinkParams(exposure_us=210.0)
+    rows = 700  # a packet is 300 rows: a packet at row 20 leaves one whole slot, at 320
+    roi = RoiSignal(np.full((rows, 16), 0.5, np.float32), row0=0, link=link, lit=(0, rows))
+    calls = []
+
+    class Counting:
+        name = "counting"
+
+        def equalize(self, sub):
+            calls.append(sub.rows)
+            return make_equalizer("none").equalize(sub)
+
+    from receiver.decoder import PacketDecoder
+
+    dec = PacketDecoder(link, FRAMING)
+    look = SecondLook()
+    empty = DecodeResult()
+    assert look.fill(roi, empty, Counting(), dec, 0) is empty and calls == []  # never a packet: no look
+    one = DecodeResult([Packet(frame=1, row=20, data_bits="0" * 18, data_hex="000000", score=1.0, row_exact=20.0)])
+    look.fill(roi, one, Counting(), dec, 1)  # a packet: the train's other slot in the lit rows is looked at
+    assert len(calls) == 1
+    calls.clear()
+    for k in range(SecondLook.RECENT_FRAMES):  # frames without packets right after: whole lit rows
+        look.fill(roi, empty, Counting(), dec, 2 + k)
+    assert calls == [rows] * SecondLook.RECENT_FRAMES
+    look.fill(roi, empty, Counting(), dec, 9)  # and then no more
+    assert len(calls) == SecondLook.RECENT_FRAMES
+
+
+def test_a_frame_without_packets_carries_the_last_train_over_by_its_timestamp():
+    """The rows run on at one per row period between frames, the packets at one per packet length: the
+    last frame's train says where this frame's packets lie, and a frame that holds no whole packet (a
+    packet 300 rows long, 500 lit rows) is not looked at."""
+    link = LinkParams(exposure_us=210.0)  # 18.904 us rows, 300-row packets
+    from receiver.decoder import PacketDecoder
+
+    dec = PacketDecoder(link, FRAMING)
+    calls = []
+
+    class Counting:
+        name = "counting"
+
+        def equalize(self, sub):
+            calls.append((sub.row0, sub.rows))
+            return make_equalizer("none").equalize(sub)
+
+    def roi(rows):
+        return RoiSignal(np.full((rows, 16), 0.5, np.float32), row0=0, link=link, lit=(0, rows))
+
+    look = SecondLook()
+    one = DecodeResult([Packet(frame=0, row=20, data_bits="0" * 18, data_hex="000000", score=1.0, row_exact=20.0)])
+    look.fill(roi(320), one, Counting(), dec, 0, timestamp_ns=0)  # no other whole slot in 320 rows
+    assert calls == []
+    ns_per_row = link.row_period_us * 1e3
+    look.fill(roi(700), DecodeResult(), Counting(), dec, 1, timestamp_ns=int(round(150 * ns_per_row)))
+    # 150 rows on: the train's phase is (20 - 150) mod 300 = 170; slot 170 (to 470) is in view, 470 is not
+    assert len(calls) == 1
+    a, rows = calls[0]
+    pad = link.exposure_us / link.row_period_us + 3 * 2 * link.rows_per_chip
+    assert a == pytest.approx(170 - pad, abs=1.5) and a + rows == pytest.approx(470 + pad, abs=1.5)
+    calls.clear()
+    look.fill(roi(500), DecodeResult(), Counting(), dec, 2, timestamp_ns=int(round(70 * ns_per_row)))
+    assert calls == []  # phase (20 - 70) mod 300 = 250: 250 to 550 runs past the 500 lit rows, -50 starts before

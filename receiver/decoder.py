@@ -476,12 +476,13 @@ class PacketDecoder:
                 row_exact=float(row),
             )))
         accepted.sort(key=lambda t: t[0])
-        kept = self._on_one_train(accepted)
+        kept = self._on_one_train(accepted, eq.train_tolerance_bits)
         res.rejected += len(accepted) - len(kept)
         res.packets = [p for _, p in kept]
         return res
 
-    def _on_one_train(self, accepted: list[tuple[float, Packet]]) -> list[tuple[float, Packet]]:
+    def _on_one_train(self, accepted: list[tuple[float, Packet]],
+                      tolerance_bits: float = 0.5) -> list[tuple[float, Packet]]:
         """The packets of one ROI that lie on one train: packets follow each other back to back
         (docs/spec.md, section 1), so every two starts differ by a whole number of packet lengths.
 
@@ -490,7 +491,8 @@ class PacketDecoder:
         packet two bits late with wrong data, its trailer forgiven at the source's edge, beside four
         on the train; correct packets lay within 0.24 bit of it in 29,132).  The tolerance grows by
         0.2 % of the distance between two packets, for a chip time that is slightly off.  Of two
-        packets off each other's train, the surer one stays."""
+        packets off each other's train, the surer one stays.  ``tolerance_bits``: the equalizer's
+        (:attr:`Equalized.train_tolerance_bits`; the plain threshold places starts less sharply)."""
         if len(accepted) < 2:
             return accepted
         length = self.framing.chips * self.link.rows_per_chip
@@ -498,7 +500,7 @@ class PacketDecoder:
         starts = np.array([s for s, _ in accepted])
         gap = starts[:, None] - starts[None, :]
         off = np.abs((gap + length / 2) % length - length / 2)
-        together = off <= bit / 2 + 2e-3 * np.abs(gap)
+        together = off <= tolerance_bits * bit + 2e-3 * np.abs(gap)
         scores = np.array([p.score for _, p in accepted])
         support = together.sum(axis=1) + (together @ scores) / (len(accepted) + 1.0)  # count, then score
         best = int(np.argmax(support))

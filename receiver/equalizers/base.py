@@ -25,6 +25,10 @@ class Equalized:
     # whether sync should also look for the header alone away from the source's edges: needed where
     # the output smears the trailer's two chips into the header (no or weak equalization)
     sync_on_header_alone: bool = True
+    # how far, in bits, a correctly decoded packet's start may lie off the ROI's packet train (the
+    # decoder's train check, docs/decoding.md step 5): half a bit where the output's chip edges are sharp
+    # (the CAEs and mlse: pairs of correct packets within 0.1 bit of each other's train)
+    train_tolerance_bits: float = 0.5
 
 
 def finite_levels(values: np.ndarray, warnings: list[str]) -> tuple[np.ndarray, np.ndarray]:

@@ -15,6 +15,9 @@ from receiver.equalizers.base import Equalized
 from receiver.types import RoiSignal
 
 
+TRAIN_TOLERANCE_BITS = 0.95
+
+
 class PlainEqualizer:
     name = "none"
 
@@ -43,4 +46,9 @@ class PlainEqualizer:
         shift = 0.5 * roi.link.exposure_rows
         rows = np.arange(n, dtype=np.float64)
         values = np.interp(rows - shift, rows, merged)  # the first rows repeat the edge value
-        return Equalized(values=values.astype(np.float32), valid=valid, warnings=warnings)
+        # a threshold on the smeared rows places a packet's start only to within about +-0.43 bit at ESR
+        # 2.5 (occ-rx validate's scenes: two correct packets of one ROI up to 0.86 bit off each other's
+        # train), so the decoder's train check allows nearly a bit: it still drops decodes shifted by
+        # whole bits
+        return Equalized(values=values.astype(np.float32), valid=valid, warnings=warnings,
+                         train_tolerance_bits=TRAIN_TOLERANCE_BITS)

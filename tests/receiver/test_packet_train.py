@@ -58,3 +58,32 @@ def test_the_other_camera_at_the_three_bit_null_of_an_ov5647_publishes_no_wrong_
     assert s.bits == 2_916
     assert s.false_packets == 0 and s.packet_errors == 0, s.describe()
     assert s.missed <= 1, s.describe()  # the packet the shifted decode stood for is still not found
+
+
+def test_the_plain_thresholds_packets_are_kept_on_a_train_they_place_less_sharply():
+    """``none`` places a packet's start only to within about +-0.43 bit at ESR 2.5 (the rows are smeared
+    over 2.5 chips): on occ-rx validate's IMX219 235 µs scene at 20 dB (40 frames, 1,620 data bits) two
+    correct packets of one ROI lay up to 0.86 bit off each other's train, and the half-bit check dropped
+    one of them in 26 of 90 packets (BER 0.14).  The threshold's Equalized allows nearly a bit."""
+    from receiver.equalizers.plain import TRAIN_TOLERANCE_BITS
+    from receiver.pipeline import FrameDecoder
+    from receiver.tools.grid import FrameStore, Point, row_periods
+    from receiver.tools.scoring import score_packets
+
+    assert 0.86 < TRAIN_TOLERANCE_BITS < 1.0  # a decode shifted by a whole bit is still off the train
+    rp = row_periods(["imx219-1080p"])["imx219-1080p"]
+    frames, cfg = FrameStore(Point(235.0, rp, "imx219-1080p"), 1600).get(20.0)
+    dec = FrameDecoder(cfg.scene(), equalizer="none")
+    truth, got = [], []
+    for frame, tr in frames:
+        truth += tr
+        got += [p.to_dict() for p in dec.decode(frame).packets]
+    s = score_packets(truth, got)
+    assert s.bits == 1_620
+    assert s.missed == 0 and s.errors == 0 and s.false_packets == 0, s.describe()
+    # the sharp equalizers keep the half-bit check
+    dec2 = PacketDecoder(LINK, FRAMING)
+    bit = 2 * LINK.rows_per_chip
+    train = [57.0, 57.0 + FRAMING.chips * LINK.rows_per_chip + 0.8 * bit]
+    assert _kept(dec2, train) == train[:1]
+    assert [s for s, _ in dec2._on_one_train(_packets(train), TRAIN_TOLERANCE_BITS)] == train

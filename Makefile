@@ -65,7 +65,7 @@ FAST_CARDS := models/cae1d_444us.json $(filter-out models/cae1d_444us.json,$(wil
 models: $(STAMP)
 	$(BIN)/python -m trainer.make_models
 	$(BIN)/python -m trainer.reproduce $(FAST_CARDS)
-	$(BIN)/python -m trainer.reproduce models/cae-general.json models/cae-general-mid.json models/cae-general-high.json
+	$(BIN)/python -m trainer.reproduce models/cae-general-low.json models/cae-general-mid.json models/cae-general-high.json
 
 bench: $(STAMP)
 	$(BIN)/occ-eval --grid reduced --out build/bench

@@ -10,9 +10,14 @@ after every epoch (atomic) and ``--resume`` continues from it exactly (the data 
 depend only on the seed and ``e``).
 
     python -m trainer.general train --checkpoint build/general/cae-general.pt --resume \
-        --max-minutes 60 --out models/cae-general.onnx
+        --max-minutes 60 --out build/general/cae-general.onnx
     python -m trainer.general hpo --storage sqlite:///build/hpo/general.db --trials 30
-    python -m trainer.general export build/general/cae-general.pt models/cae-general.onnx
+    python -m trainer.general export build/general/cae-general.pt build/general/cae-general.onnx
+
+The shipped family (``models/cae-general-low``, ``-mid``, ``-high``: one ESR band each) is made by the
+``reproduce`` commands of their cards (``make models``); a model exported into ``models/`` joins the
+family the receiver chooses from (``receiver.equalizers.models.choose_general``), so the default
+export goes to ``build/``.
 
 The architecture search is Optuna's Hyperband over the column-combining layout (3 or 4
 stages, filters and row kernels per stage, head kernel, learning rate); the resource is the
@@ -41,7 +46,7 @@ from . import general_data as gdata
 from .nets import general as gnets
 
 DEFAULT_CKPT = "build/general/cae-general.pt"
-DEFAULT_OUT = "models/cae-general.onnx"
+DEFAULT_OUT = "build/general/cae-general.onnx"  # models/ holds the shipped family only
 DEFAULT_STORAGE = "sqlite:///build/hpo/general.db"
 
 

@@ -268,7 +268,7 @@ def make_table(cells: list[dict], argv: list[str], min_bits: int) -> dict:
                    "FrameDecoder; BER per SPEC section 1 (a missed packet counts half its bits). "
                    "snr_fec_db: SNR at which the BER reaches the FEC limit 3.8e-3 (log-interpolated between "
                    "the last failing and first passing measured SNR, 1 dB apart); snr_hold_db: lowest measured "
-                   "SNR from which every measured SNR up has BER <= 1e-3 and no wrong packet; null: not reached "
+                   "SNR from which every measured SNR up has BER <= 1e-3 and no wrong packet (neither a false packet nor a packet with a wrong bit); null: not reached "
                    "up to 30 dB. ms_per_frame: median decode time of one 1080 x 48 frame, this machine.",
             "command": "occ-rx validate " + " ".join(argv),
             "machine": machine_line(),

@@ -15,8 +15,19 @@ def passes(cell: dict, limit: float = FEC_LIMIT) -> bool:
         limit > HOLD_BER or cell["false_packets"] == 0)
 
 
+def wrong_bits(cell: dict) -> float:
+    """Bit errors in the packets that were published (a missed packet's half bits left out): a packet
+    matched to its truth packet but with wrong bits is a wrong packet published too."""
+    if cell.get("errors") is None:
+        return 0.0  # a cell that counts no errors (only its BER) cannot tell
+    per_packet = cell["bits"] / cell["packets"] if cell.get("packets") else 0.0
+    return max(0.0, float(cell["errors"]) - 0.5 * per_packet * cell.get("missed", 0))
+
+
 def holds(cell: dict) -> bool:
-    return passes(cell, HOLD_BER) and cell["false_packets"] == 0
+    """BER <= 1e-3 and no wrong packet published: neither a false packet nor a packet with a wrong bit
+    (since 2026-12-24; the cells of a CAE at ESR 7 had published packets with wrong bits at 6e-4)."""
+    return passes(cell, HOLD_BER) and cell["false_packets"] == 0 and wrong_bits(cell) < 0.25
 
 
 def threshold(cells: list[dict], ok) -> float | None:

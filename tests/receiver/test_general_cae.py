@@ -247,3 +247,15 @@ def test_non_finite_model_output_never_reaches_a_decision():
     assert 0 < bad.sum() <= 20 and (out.values[bad] == 0.5).all()
     assert np.array_equal(out.values[~bad], clean.values[~bad])
     assert any("non-finite values; those rows are ignored" in w for w in out.warnings)
+
+
+@pytest.mark.parametrize("exposure_us, stem", [
+    (50.0, "cae-general-low"), (210.0, "cae-general-low"), (260.0, "cae-general-low"),  # ESR 0.53-2.75
+    (285.0, "cae-general-mid"), (460.0, "cae-general-mid"),  # ESR 3.02-4.87
+    (485.0, "cae-general-high"), (785.0, "cae-general-high"), (1000.0, "cae-general-high"),  # ESR 5.13-10.6
+])
+def test_the_shipped_family_serves_each_band_with_its_member(exposure_us, stem):
+    """The shipped members and their trained bands: -low (ESR 0.4-3.4, the searched layout since session
+    11) below ESR 2.8, where -mid's band starts; -high from 5.11 up, to the 1,000 us the issue asks for."""
+    info, _ = models.choose_model(LinkParams(exposure_us=exposure_us), topology="cae-general")
+    assert info.path.stem == stem

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from receiver.equalizers.auto import ValidationTable
 from receiver.service.cli import main as occ_rx
-from receiver.tools.grid_report import fec_crossing, threshold, holds
+from receiver.tools.grid_report import HOLD_BER, fec_crossing, holds, passes, threshold, wrong_bits
 
 
 def _small_grid(out) -> tuple[list[str], list[dict]]:
@@ -31,6 +33,18 @@ def test_validate_writes_cells_table_and_report_and_resumes(tmp_path):
 
 def _cell(snr, ber, false=0):
     return {"snr_db": snr, "ber": ber, "bits": 2000, "false_packets": false}
+
+
+def test_a_packet_with_a_wrong_bit_is_a_wrong_packet_published():
+    """BER 6.2e-4 (5 wrong bits in 8,064) passes 1e-3, but a packet with wrong bits was published: it does
+    not hold (cae+mlse at ESR 7 on occ-rx validate's IMX219 scene).  A missed packet's half bits are
+    not wrong bits: 2 missed 18-bit packets and nothing else hold at 18 / 40,000."""
+    wrong = {"snr_db": 20, "ber": 5 / 8064, "bits": 8064, "false_packets": 0, "errors": 5.0, "packets": 448,
+             "missed": 0}
+    assert passes(wrong, HOLD_BER) and not holds(wrong)
+    missed = {"snr_db": 20, "ber": 18 / 40000, "bits": 40000, "false_packets": 0, "errors": 18.0,
+              "packets": 40000 // 18, "missed": 2}
+    assert wrong_bits(missed) == pytest.approx(0.0, abs=0.01) and holds(missed)
 
 
 def test_thresholds_and_the_fec_crossing():

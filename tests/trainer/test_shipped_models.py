@@ -55,16 +55,17 @@ def test_shipped_model_decides_chips_at_high_snr(name):
 
 @pytest.mark.parametrize("name", GENERAL)
 def test_the_scene_general_model_is_shipped_with_its_card(name):
-    assert "cae-general" in GENERAL and all(g.startswith("cae-general") for g in GENERAL)
+    assert {"cae-general-low", "cae-general-mid", "cae-general-high"} <= set(GENERAL)
+    assert all(g.startswith("cae-general-") for g in GENERAL)
     m = models.load_onnx(MODELS / f"{name}.onnx")
     card = json.loads((MODELS / f"{name}.json").read_text())
-    # the family's members (cae-general, cae-general-mid, ...) share the topology the receiver asks for
+    # the family's members (cae-general-low, -mid, -high) share the topology the receiver asks for
     assert m.info.topology == card["topology"] == ("cae-general-int8" if name.endswith("-int8") else "cae-general")
     assert card["name"] == name
     assert m.info.general["validated"]["esr"] == tuple(card["general"]["validated"]["esr"])
     assert m.info.params == card["params"] and m.info.val_loss == pytest.approx(card["val_loss"])
     for key in ("data", "training", "reproduce", "chip_check"):
-        assert key in card, f"card of cae-general lacks {key}"
+        assert key in card, f"card of {name} lacks {key}"
     t = card["training"]
     assert t["machine"] and t["seconds"] > 0 and t["stopped"]
     assert len(t["validation_curve"]) == t["epochs_run"] >= 1

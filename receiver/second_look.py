@@ -7,8 +7,11 @@ the first equalizer lost.  :class:`SecondLook` runs a second equalizer (``mlse``
 those rows only, with enough rows either side for its exposure filter and timing fit, and keeps what
 it decodes on the train.
 
+A packet the first equalizer decoded with a low score (its mean |soft bit| below ``DOUBT_SCORE``) is read
+again the same way, and the second equalizer's reading, where it finds one on that slot, replaces it.
+
 So the cheap equalizer runs on every frame and the expensive one only where the cheap one was seen to
-fail: a CAE that loses one packet in a few hundred costs a few per cent more on average, not the
+fail or to doubt: a CAE that loses one packet in a few hundred costs a few per cent more on average, not the
 reference's price on every frame (``--equalizer cae+mlse``; docs/decoding.md, "A second look").
 A frame in which the first equalizer decoded nothing has no train of its own.  If one of the few frames
 before it had packets (a transmitting scene that lost one frame's packets; a lit source that sends
@@ -19,6 +22,7 @@ timestamps, the whole lit rows are, where they are long enough to hold a whole p
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -53,22 +57,22 @@ def missing_slots(starts: list[float], length: float, bit: float, lit: tuple[flo
     than it does between two neighbouring packets."""
     if not starts or length <= 0:
         return Slots([], 0)
-    s = np.sort(np.asarray(starts, dtype=np.float64))
+    s = sorted(float(x) for x in starts)  # a few packets an ROI: plain floats, not numpy calls
     lo, hi = float(lit[0]), float(lit[1]) - length
     if hi < lo:
         return Slots([], 0)
-    k_lo = int(np.ceil((lo - s[0]) / length - 1e-9))
-    k_hi = int(np.floor((hi - s[0]) / length + 1e-9))
+    k_lo = math.ceil((lo - s[0]) / length - 1e-9)
+    k_hi = math.floor((hi - s[0]) / length + 1e-9)
     missing, expected = [], 0
     for k in range(k_lo, k_hi + 1):
         guess = s[0] + k * length
-        near = s[int(np.argmin(np.abs(s - guess)))]
+        near = min(s, key=lambda x: abs(x - guess))
         slot = near + round((guess - near) / length) * length
         if not lo - 1e-6 <= slot <= hi + 1e-6:
             continue
         expected += 1
-        if np.min(np.abs(s - slot)) > bit / 2 + 2e-3 * abs(slot - near):
-            missing.append(float(slot))
+        if min(abs(x - slot) for x in s) > bit / 2 + 2e-3 * abs(slot - near):
+            missing.append(slot)
     return Slots(missing, expected)
 
 
@@ -94,12 +98,17 @@ class SecondLook:
     #: a frame with no packet from the first equalizer gets a look over all its lit rows only if one of
     #: this many frames before it had packets
     RECENT_FRAMES = 4
+    #: a first equalizer's packet scoring below this (its mean |soft bit|) is read again by the second: on
+    #: the other camera model (docs/other_camera.md) the CAE's packets with wrong bits scored 0.39-0.99,
+    #: most below 0.9, where 1.6 % of its right ones did
+    DOUBT_SCORE = 0.9
 
     def __init__(self, pad_bits: float = 3.0):
         self.pad_bits = float(pad_bits)
         self.looks = 0  # segments looked at again
         self.rows = 0  # rows looked at again
         self.found = 0  # packets the second look added
+        self.replaced = 0  # doubtful packets whose data the second look read otherwise
         self._since_packets = self.RECENT_FRAMES  # frames since the last one with packets
         self._train: tuple[int, float] | None = None  # (timestamp_ns, a packet's start in frame rows), last seen
 
@@ -147,10 +156,13 @@ class SecondLook:
                 self._train = (timestamp_ns, self._start(best))
             starts = [self._start(p) - roi.row0 for p in first.packets]
             slots = missing_slots(starts, length, bit, lit).missing
+            doubtful = [p for p in first.packets if p.score < self.DOUBT_SCORE]
+            slots += [self._start(p) - roi.row0 for p in doubtful]
             if not slots:
                 return first
             tolerance = bit / 2
         packets = list(first.packets)
+        doubts = {id(p) for p in first.packets if p.score < self.DOUBT_SCORE}
         out = DecodeResult(packets, first.candidates, first.rejected)
         for a, b in segments(slots, length, pad, roi.rows):
             sub = RoiSignal(roi.pixels[a:b], row0=roi.row0 + a, link=link, valid=roi.valid[a:b],
@@ -164,8 +176,13 @@ class SecondLook:
             for p in got.packets:
                 start = self._start(p) - roi.row0
                 on_slot = any(abs(start - s) <= tolerance for s in slots if a <= s < b)
-                taken = any(abs(self._start(q) - roi.row0 - start) < length / 2 for q in packets)
-                if on_slot and not taken:
+                near = [q for q in packets if abs(self._start(q) - roi.row0 - start) < length / 2]
+                doubted = [q for q in near if id(q) in doubts and abs(self._start(q) - roi.row0 - start) <= tolerance]
+                if on_slot and doubted:  # the reference's reading of a packet the first equalizer was unsure of
+                    packets.remove(doubted[0])
+                    packets.append(replace(p))
+                    self.replaced += int(p.data_bits != doubted[0].data_bits)
+                elif on_slot and not near:
                     packets.append(replace(p))
                     self.found += 1
                 else:

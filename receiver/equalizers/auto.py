@@ -98,14 +98,17 @@ class ValidationTable:
         """Equalizers in the table, cheapest first; the threshold (``none``, no network) before all of them,
         whatever its measured cost: a frame it decodes runs nothing a network's path does not run too, so
         a network timed as cheap as it (the decoding's share varies with the signal) is timing noise, and
-        where the threshold holds no network is needed.  A second look (``cae+mlse``) comes after its first
-        equalizer whatever their timed costs: it runs that equalizer on every frame and more on some."""
+        where the threshold holds no network is needed.  A second look (``cae+mlse``) is ranked at its first
+        equalizer's cost and just before it: it runs that equalizer on every frame and the reference only
+        over the rows of a packet the first lost or doubted, so where both hold it costs the same on frames
+        the first decodes whole, and it is the safer of the two on a camera the table did not measure
+        (docs/other_camera.md, finding 8)."""
 
         def cost(m: str) -> float:
             first = m.split("+")[0]
-            return max(self.cost[m], self.cost.get(first, -math.inf)) if first != m else self.cost[m]
+            return self.cost.get(first, self.cost[m]) if first != m else self.cost[m]
 
-        return sorted(self.points, key=lambda m: (m != NO_MODEL, cost(m), "+" in m, m))
+        return sorted(self.points, key=lambda m: (m != NO_MODEL, cost(m), "+" not in m, m))
 
     # -- the rule -------------------------------------------------------------
     def needed_snr(self, method: str, esr: float, rows_per_chip: float) -> tuple[float | None, str]:

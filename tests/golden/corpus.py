@@ -60,6 +60,9 @@ CASES: tuple[Case, ...] = (
     Case("eq_mlse", "the Viterbi detector at the paper's exposure", _sim(444.0, 15.0, 12), args=("--equalizer", "mlse")),
     Case("eq_cae_general", "the scene-general CAE (--equalizer cae) at an ESR it is validated for",
          _sim(161.0, 15.0, 28), args=("--equalizer", "cae")),
+    Case("eq_cae_mlse", "the CAE, then mlse over the packet train's empty slots (--equalizer cae+mlse), near the "
+         "three-bit null, where the second look finds a packet the CAE lost", _sim(560.0, 15.0, 30),
+         args=("--equalizer", "cae+mlse")),
     Case("eq_cae1d_lite_int8", "the per-exposure column CAE that was the default before auto",
          _sim(444.0, 15.0, 29), args=("--equalizer", "cae1d-lite-int8")),
     Case("eq_cae_default", "the default equalizer (auto: the cheapest validated at the scene), on RGB frames",

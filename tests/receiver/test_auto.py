@@ -78,6 +78,30 @@ def test_the_threshold_comes_first_where_it_holds_whatever_its_timing():
     assert t.choose(link(3.0), 12.5).name == "cae"  # nor lite at 12.5 dB (needs 13)
 
 
+def test_a_second_look_goes_just_before_its_first_equalizer_whatever_their_timings():
+    """cae+mlse runs cae on every frame and mlse only over a lost or doubted packet's rows: ranked at cae's
+    cost, just before it, so that where both hold the safer one runs; where only cae holds, cae does."""
+    esrs = [1.0 + 0.25 * k for k in range(25)]
+
+    def pts(rule):
+        return [{"esr": e, "rows_per_chip": 5.0, "snr_hold_db": rule(e)} for e in esrs]
+
+    for timed in (0.80, 0.90):  # the second look timed a little cheaper, or dearer, than cae alone
+        data = {"format": "occ-validation/1", "card": {"how": "synthetic"}, "methods": {
+            "none": {"ms_per_frame": 0.6, "points": pts(lambda e: 10.0 if e <= 2.0 else None)},
+            "cae1d-lite-int8": {"ms_per_frame": 0.55, "points": pts(lambda e: None)},
+            "cae": {"ms_per_frame": 0.85, "points": pts(lambda e: 9.0)},
+            "cae+mlse": {"ms_per_frame": timed, "points": pts(lambda e: 7.0 if e <= 5.0 else None)},
+            "mlse": {"ms_per_frame": 4.1, "points": pts(lambda e: 6.0)},
+        }}
+        t = ValidationTable(data, "synthetic")
+        assert t.methods == ["none", "cae1d-lite-int8", "cae+mlse", "cae", "mlse"]
+        assert t.choose(link(3.0), 20).name == "cae+mlse"
+        assert t.choose(link(6.0), 20).name == "cae"  # the second look is not validated there
+        assert t.choose(link(3.0), 9.5).name == "cae+mlse"  # cae needs 10 dB
+        assert t.choose(link(6.0), 9.5).name == "mlse"
+
+
 def test_hysteresis_keeps_the_current_choice_just_below_the_margin():
     t = synthetic()
     snr = 15 + MARGIN_DB - STAY_DB / 2

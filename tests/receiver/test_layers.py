@@ -15,7 +15,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 
-# receiver: phy at the bottom, then types, frontend, equalizers, decoder, pipeline and the message layer;
+# receiver: phy at the bottom, then types, frontend, equalizers, decoder, the second look, pipeline and the
+# message layer;
 # io beside the chain (it may use phy and types only); the transmitter (tx) above them; tools and
 # service on top, neither importing the other.
 RECEIVER_LAYERS = {
@@ -26,11 +27,12 @@ RECEIVER_LAYERS = {
     "receiver.frontend": 3,
     "receiver.equalizers": 4,
     "receiver.decoder": 5,
-    "receiver.pipeline": 6,
+    "receiver.second_look": 6,  # a second equalizer over the packet train's empty slots: on the decoder
+    "receiver.pipeline": 7,
     "receiver.messages": 6,  # the message layer: after decoding, before the sinks (imports phy only)
-    "receiver.tx": 7,  # occ-tx: built on phy and messages; occ-sim (tools) reads its waveforms
-    "receiver.tools": 8,
-    "receiver.service": 8,
+    "receiver.tx": 8,  # occ-tx: built on phy and messages; occ-sim (tools) reads its waveforms
+    "receiver.tools": 9,
+    "receiver.service": 9,
 }
 IO_MAY_IMPORT = {"receiver", "receiver.phy", "receiver.types", "receiver.io"}
 

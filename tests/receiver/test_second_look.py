@@ -145,3 +145,54 @@ def test_a_frame_without_packets_carries_the_last_train_over_by_its_timestamp():
     calls.clear()
     look.fill(roi(500), DecodeResult(), Counting(), dec, 2, timestamp_ns=int(round(70 * ns_per_row)))
     assert calls == []  # phase (20 - 70) mod 300 = 250: 250 to 550 runs past the 500 lit rows, -50 starts before
+
+
+def test_a_doubtful_packet_is_read_again_and_the_second_reading_wins():
+    """A first-look packet scoring below DOUBT_SCORE (the CAE's packets with wrong bits on the other camera
+    model scored mostly below 0.9) has its slot read by the second equalizer, whose packet there replaces
+    it; a sure packet is never looked at again."""
+    link = LinkParams(exposure_us=210.0)
+    from receiver.decoder import PacketDecoder
+
+    dec = PacketDecoder(link, FRAMING)
+    rows = 320
+
+    class Reader:  # stands in for mlse: its packets are those the decoder finds in its output
+        name = "reader"
+
+        def __init__(self):
+            self.calls = []
+
+        def equalize(self, sub):
+            self.calls.append((sub.row0, sub.rows))
+            return make_equalizer("none").equalize(sub)
+
+    roi = RoiSignal(np.full((rows, 16), 0.5, np.float32), row0=0, link=link, lit=(0, rows))
+    sure = Packet(frame=0, row=10, data_bits="0" * 18, data_hex="000000", score=0.99, row_exact=10.0)
+    reader = Reader()
+    out = SecondLook().fill(roi, DecodeResult([sure]), reader, dec, 0)
+    assert reader.calls == [] and out.packets == [sure]
+    unsure = Packet(frame=0, row=10, data_bits="1" * 18, data_hex="03ffff", score=0.7, row_exact=10.0)
+    reader = Reader()
+    look = SecondLook()
+    # a flat ROI decodes to nothing: the doubtful packet is kept (the reference could not read it either)
+    out = look.fill(roi, DecodeResult([unsure]), reader, dec, 0)
+    assert len(reader.calls) == 1 and out.packets == [unsure] and look.replaced == 0
+
+
+def test_on_the_other_camera_the_cae_packets_it_doubts_are_read_again(tmp_path):
+    """benchmarks/other_camera.py (a camera model that is not occ-sim), IMX219 1080p at 470 µs (ESR 5.0), 20 dB,
+    60 frames, 2,412 data bits: the CAE (-mid) alone published 3 packets with wrong bits, scoring 0.65-0.81;
+    the second look reads those slots with mlse, and publishes no packet with a wrong bit."""
+    from other_camera_support import decode_other_camera
+
+    from receiver.pipeline import FrameDecoder as FD
+
+    def run(method):
+        return decode_other_camera(tmp_path / method, "imx219-1080p", 470.0, seed=10_013, frames=60,
+                                   decoder=lambda scene: FD(scene, equalizer=method, calibrate_every=30))[0]
+
+    alone, both = run("cae"), run("cae+mlse")
+    assert alone.bits == both.bits == 2_412
+    assert alone.packet_errors >= 1, alone.describe()
+    assert both.packet_errors == 0 and both.false_packets == 0 and both.missed <= alone.missed, both.describe()

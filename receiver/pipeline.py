@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 
 from receiver.decoder import DecodeConfig, DecodeResult, PacketDecoder
-from receiver.equalizers import Equalizer, make_equalizer, model_topology, models
+from receiver.equalizers import Equalizer, make_equalizer, model_topology, models, split_name
 from receiver.equalizers.calibration import BackgroundCalibration, ExposureCalibrator
 from receiver.phy.exposure import manchester_null, off_null_exposures
 from receiver.phy.link import LinkParams
 from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
-from receiver.second_look import SecondLook, split_name
+from receiver.second_look import SecondLook
 from receiver.types import Frame, Packet, RoiSignal, SceneInfo
 
 log = logging.getLogger("occ-rx.pipeline")

@@ -31,15 +31,6 @@ from receiver.decoder import DecodeResult, PacketDecoder
 from receiver.equalizers.base import Equalizer
 from receiver.types import RoiSignal
 
-#: equalizer names ``<first>+<second>``: the first runs on the whole ROI, the second on the missing slots
-SEPARATOR = "+"
-
-
-def split_name(name: str) -> tuple[str, str | None]:
-    """``"cae+mlse"`` -> ``("cae", "mlse")``; a plain name -> ``(name, None)``."""
-    first, sep, second = name.partition(SEPARATOR)
-    return first, (second or None) if sep else None
-
 
 @dataclass
 class Slots:
@@ -136,6 +127,7 @@ class SecondLook:
         length, bit = decoder.framing.chips * n, 2 * n
         lit = roi.lit if roi.lit is not None else (0, roi.rows)
         pad = link.exposure_us / link.row_period_us + self.pad_bits * bit
+        doubtful = [p for p in first.packets if p.score < self.DOUBT_SCORE]
         if not first.packets:
             recent = self._since_packets < self.RECENT_FRAMES
             self._since_packets += 1
@@ -156,13 +148,12 @@ class SecondLook:
                 self._train = (timestamp_ns, self._start(best))
             starts = [self._start(p) - roi.row0 for p in first.packets]
             slots = missing_slots(starts, length, bit, lit).missing
-            doubtful = [p for p in first.packets if p.score < self.DOUBT_SCORE]
             slots += [self._start(p) - roi.row0 for p in doubtful]
             if not slots:
                 return first
             tolerance = bit / 2
         packets = list(first.packets)
-        doubts = {id(p) for p in first.packets if p.score < self.DOUBT_SCORE}
+        doubts = {id(p) for p in doubtful}
         out = DecodeResult(packets, first.candidates, first.rejected)
         for a, b in segments(slots, length, pad, roi.rows):
             sub = RoiSignal(roi.pixels[a:b], row0=roi.row0 + a, link=link, valid=roi.valid[a:b],

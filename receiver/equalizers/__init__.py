@@ -39,6 +39,17 @@ EQUALIZERS: dict[str, tuple[str, str | None]] = {
 }
 
 
+#: equalizer names ``<first>+<second>`` (``cae+mlse``): the first runs on the whole ROI, the second on the rows
+#: of the packets it lost or doubted (receiver/second_look.py, which the pipeline runs)
+SEPARATOR = "+"
+
+
+def split_name(name: str) -> tuple[str, str | None]:
+    """``"cae+mlse"`` -> ``("cae", "mlse")``; a plain name -> ``(name, None)``."""
+    first, sep, second = name.partition(SEPARATOR)
+    return first, (second or None) if sep else None
+
+
 def model_topology(name: str) -> str | None:
     if name not in EQUALIZERS:
         raise ValueError(f"unknown equalizer {name!r}; choose one of {', '.join(EQUALIZERS)}")
@@ -48,7 +59,6 @@ def model_topology(name: str) -> str | None:
 def make_equalizer(name: str, model=None, **options) -> Equalizer:
     """An equalizer by name; ``model`` is the loaded ONNX model for model-based ones."""
     topology = model_topology(name)
-    name = name.split("+")[0]  # a two-equalizer name: the pipeline runs the second (receiver/second_look.py)
     if topology is not None:
         if model is None:
             raise ValueError(f"equalizer {name!r} needs a {topology} model")
@@ -76,4 +86,5 @@ def make_equalizer(name: str, model=None, **options) -> Equalizer:
     raise AssertionError(name)
 
 
-__all__ = ["DEFAULT_CAE", "EQUALIZERS", "Equalized", "Equalizer", "RoiSignal", "make_equalizer", "model_topology"]
+__all__ = ["DEFAULT_CAE", "EQUALIZERS", "Equalized", "Equalizer", "RoiSignal", "make_equalizer", "model_topology",
+           "split_name"]

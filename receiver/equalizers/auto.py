@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from receiver.equalizers import split_name
 from receiver.phy.link import LinkParams
 
 MARGIN_DB = 1.0  # the measured SNR must exceed the validated threshold by this much
@@ -104,11 +105,11 @@ class ValidationTable:
         the first decodes whole, and it is the safer of the two on a camera the table did not measure
         (docs/other_camera.md, finding 8)."""
 
-        def cost(m: str) -> float:
-            first = m.split("+")[0]
-            return self.cost.get(first, self.cost[m]) if first != m else self.cost[m]
+        def key(m: str) -> tuple:
+            first, second = split_name(m)
+            return (m != NO_MODEL, self.cost.get(first, self.cost[m]), second is None, m)
 
-        return sorted(self.points, key=lambda m: (m != NO_MODEL, cost(m), "+" not in m, m))
+        return sorted(self.points, key=key)
 
     # -- the rule -------------------------------------------------------------
     def needed_snr(self, method: str, esr: float, rows_per_chip: float) -> tuple[float | None, str]:

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from receiver.decoder import DecodeResult
-from receiver.equalizers import make_equalizer, model_topology
+from receiver.equalizers import make_equalizer, model_topology, split_name
 from receiver.phy.framing import Framing
 from receiver.phy.link import LinkParams
 from receiver.pipeline import FrameDecoder
-from receiver.second_look import SecondLook, missing_slots, segments, split_name
+from receiver.second_look import SecondLook, missing_slots, segments
 from receiver.tools.grid import FrameStore, Point, row_periods
 from receiver.tools.scoring import score_packets
 from receiver.types import Packet, RoiSignal

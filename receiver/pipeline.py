@@ -86,6 +86,7 @@ class FrameDecoder:
         self.models_dir = models_dir
         self.decode_config = decode_config or DecodeConfig()
         self.preprocessor = Preprocessor(scene, preprocess_config)
+        self._ambient_on = False  # the preprocessor takes a static pattern out of the frames (logged as it changes)
         self.equalizer_options = equalizer_options or {}
         self._equalizers: dict[object, Equalizer] = {}
         self._chosen: dict[tuple[LinkParams, str], Path] = {}  # the model chosen for each link timing seen
@@ -227,11 +228,28 @@ class FrameDecoder:
         # (the second look's time, equalizing included, counts as decoding)
         return _Decoded(link, name, path, snr, eq.warnings, dec, time.perf_counter() - t)
 
+    PRIME_FRAMES = 16  # frames a stream's start is held for, to fill the ambient pattern's average (prime)
+
+    def prime(self, frames: list[Frame]) -> int:
+        """Fill the preprocessor's ambient-pattern average from a stream's first frames before they are
+        decoded (receiver/frontend/ambient.py): their own decoding then has the pattern to take out.
+        Decoding is unchanged otherwise.  Returns the frames averaged."""
+        return self.preprocessor.prime(frames, [self.link_for(f) for f in frames])
+
     def decode(self, frame: Frame) -> FrameResult:
         t0 = time.perf_counter()
         link = self.link_for(frame)
         pre = self.preprocessor.process(frame, link)
         t1 = time.perf_counter()
+        ambient = pre.ambient is not None and pre.ambient.offset is not None
+        if ambient != self._ambient_on:
+            self._ambient_on = ambient
+            if ambient:
+                assert pre.ambient is not None
+                log.info("a static pattern over the source (%.0f times the power of its average's noise over %d "
+                         "frames) is taken out of each frame", pre.ambient.ratio, pre.ambient.frames)
+            elif pre.roi is not None:
+                log.info("no static pattern over the source stands out any more: frames are used as they are")
         result = FrameResult(warnings=list(pre.warnings), col0=pre.col0, lit=pre.lit, exposure_us=link.exposure_us)
         if pre.roi is None:
             result.timings_ms = {"preprocess": 1e3 * (t1 - t0)}

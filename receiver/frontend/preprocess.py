@@ -13,13 +13,17 @@ Steps, each a small function:
 4. find the lit rows in those columns (the source's image), to sub-chip
    precision at both edges;
 5. compensate the vertical fall-off of the source's light by dividing by a
-   smooth (polynomial) fit of the local mean level.
+   smooth (polynomial) fit of the local mean level;
+6. take out a static pattern over the source (ambient light on the diffuser),
+   measured over the frames before this one, where it stands out of that
+   average's noise (``receiver.frontend.ambient``).
 
 Only the ROI columns of a frame are ever converted to float at full height.
 """
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 from dataclasses import dataclass, field
@@ -27,6 +31,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from receiver.frontend.ambient import AmbientConfig, AmbientCorrection, AmbientPattern
 from receiver.types import RoiSignal
 from receiver.phy.gamma import check_gamma, decode_gamma
 from receiver.phy.link import LinkParams
@@ -52,6 +57,7 @@ class PreprocessConfig:
     # (sooner when the source dims or goes dark in a frame); 8 frames = 0.27 s at 30 fps
     saturation_level: float = 0.995
     column_offset: int | None = None  # force the ROI's first column (skips the search)
+    ambient: AmbientConfig = field(default_factory=AmbientConfig)  # a static pattern over the source
 
 
 @dataclass
@@ -63,6 +69,7 @@ class PreprocessResult:
     # rolls warnings up by kind, so a text must not change from frame to frame for the same kind)
     warnings: list[str] = field(default_factory=list)
     modulated: bool = False
+    ambient: AmbientCorrection | None = None  # the static pattern taken out of this frame's ROI, if any
 
 
 # -- 1-2: plane and linearisation -----------------------------------------
@@ -140,13 +147,20 @@ def _box(x: np.ndarray, n: int, axis: int = 0) -> np.ndarray:
     return (take(hi) - take(lo)) / (hi - lo).reshape(shape)
 
 
+# While an ambient pattern is taken out, a modulated ROI keeps its columns while their modulation is this
+# share of the best band's: on a wide source the best band wanders with the noise and the pattern's own
+# gradients, and a move restarts the pattern's average (the frames after it would go uncorrected)
+STAY_MODULATED = 0.8
+
+
 def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float,
-                 prefer: int | None = None) -> tuple[int, bool, float]:
+                 prefer: int | None = None, stay: float | None = None) -> tuple[int, bool, float]:
     """First column of the best ``width``-column band in a column-subsampled linear plane.
 
     ``lin`` holds every ``stride``-th column of the frame.  Returns the band's first
     frame column, whether a modulated source was found, and its significance.
-    ``prefer``: the first column in use.  When no band is significantly modulated
+    ``prefer``: the first column in use.  ``stay``: a modulated band in use is kept while its modulation
+    is this share of the best band's (None: the best band is taken).  When no band is significantly modulated
     (the brightness fallback), it is kept (returned as is) while its band is nearly
     as bright as the brightest (90 % above the median), so noise does not move the
     ROI around on a wide source (each move restarts the ROI's averaged light profile).
@@ -167,6 +181,9 @@ def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float,
     best = int(np.argmax(m))  # the strongest common modulation; z says whether it is real
     p = None if prefer is None else prefer // stride
     if z[best] >= modulation_z:
+        if stay is not None and p is not None and 0 <= p < m.size and z[p] >= modulation_z and m[p] >= stay * m[best]:
+            assert prefer is not None
+            return int(prefer), True, float(z[p])
         return best * stride, True, float(z[best])
     bright = _box(lin.mean(axis=0), band, axis=0)
     top = int(np.argmax(bright))
@@ -438,6 +455,9 @@ class Preprocessor:
         self._level_complete = False  # self._level holds a finite value for every row
         self._geometry: tuple | None = None  # (col0, lit, bg, profile, lit less soft edges) last fitted
         self._geometry_age = 0
+        self.ambient = AmbientPattern(self.config.ambient)
+        self._primed: set[int] = set()  # frames already in the ambient average (prime)
+        self._ambient_last: tuple[tuple, AmbientCorrection] | None = None  # the last frame's correction
 
     def _average_level(self, level: np.ndarray, col0: int, complete: bool = False) -> tuple[np.ndarray, int]:
         """The source's light profile averaged over recent frames (data and noise average out).
@@ -461,6 +481,36 @@ class Preprocessor:
         self._level_complete = bool(np.isfinite(self._level).all())
         return self._level, self._level_frames
 
+    def prime(self, frames: list[Frame], links: list[LinkParams] | None = None) -> int:
+        """Fill the ambient pattern's average from ``frames`` before they are processed (the daemon holds a
+        stream's first frames for this: without it, the first frames of a scene with a strong pattern have
+        no average to take out), and the light profile's average.  The frames go through a copy of this
+        preprocessor, and only where a pattern stood out in them are those averages kept (else nothing
+        changes); when the frames are processed afterwards the ambient average does not count them again.
+        Returns the frames the ambient average took (0: nothing kept)."""
+        if not self.config.ambient.enabled or not frames:
+            return 0
+        probe = copy.deepcopy(self)
+        added: list[int] = []  # the frames in the probe's average (it starts again if the ROI jumps)
+        for k, frame in enumerate(frames):
+            before = probe.ambient.frames_seen
+            probe.process(frame, links[k] if links else None)
+            now = probe.ambient.frames_seen
+            if now == before + 1:
+                added.append(frame.index)
+            elif now < before:
+                added = [frame.index] if now == 1 else []
+        if not probe.ambient.acting:  # no pattern in the held frames: they decode as they would have
+            return 0
+        self.ambient = probe.ambient
+        self._primed = set(added)
+        # the light profile's average too: the first frames' lit rows and fall-off then come from the
+        # held frames' average, as later frames' do, not from one frame's level (which the ambient
+        # pattern would be measured against)
+        self._level, self._level_frames, self._level_key = probe._level, probe._level_frames, probe._level_key
+        self._level_complete = probe._level_complete
+        return len(added)
+
     def _search_columns(self, plane: np.ndarray, prefer: int | None = None) -> tuple[int, bool]:
         cfg = self.config
         m = cfg.columns
@@ -471,7 +521,8 @@ class Preprocessor:
             coarse = np.nan_to_num(coarse)
         if prefer is not None and not 0 <= prefer <= w - m:
             prefer = None
-        c0, modulated, _ = find_columns(coarse, m, stride, cfg.modulation_z, prefer)
+        c0, modulated, _ = find_columns(coarse, m, stride, cfg.modulation_z, prefer,
+                                        STAY_MODULATED if self.ambient.acting else None)
         if prefer is not None and c0 == prefer:
             return c0, modulated  # the columns in use are still (nearly) the best: stay
         lo = max(0, c0 - 2 * stride)
@@ -577,7 +628,24 @@ class Preprocessor:
             sharp = geo[4]
         comp = roi_pixels - np.float32(bg)
         comp /= profile.astype(np.float32)[:, None]
+        # a static pattern over the source, from the frames before this one (ambient.py)
+        trimmed = (sharp[0] - a, sharp[1] - a)
+        again = self._ambient_last is not None and self._ambient_last[0] == (frame.index, col0, a, comp.shape)
+        if again:  # the same frame once more (a caller that runs the stages twice): the same correction,
+            assert self._ambient_last is not None  # and the frame is not averaged twice
+            amb = self._ambient_last[1]
+        else:
+            amb = self.ambient.correction(h, col0, a, trimmed, bg, profile)
+            self._ambient_last = ((frame.index, col0, a, comp.shape), amb)
+        if amb.offset is not None:
+            comp -= amb.offset[:, None]
+        if frame.index in self._primed:
+            self._primed.discard(frame.index)
+        elif not again:
+            self.ambient.update(np.where(bad_rows, np.nan, level) if bad_rows.any() else level, col0,
+                                complete=not bad_rows.any())
         if not valid.all():
             comp[~valid] = 1.0
         roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=(sharp[0] - a, sharp[1] - a))
-        return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated)
+        return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated,
+                                ambient=amb)

@@ -134,6 +134,9 @@ OPTIONS: tuple[Option, ...] = (
            "figures on the same frames (0: off, trust the declared figures)",
            DECODE, metavar="N",
            range=(0, 100000)),
+    Option("prime-frames", int, 16, "a stream's first N frames are held and measured for a static ambient "
+           "pattern over the source before they are decoded, in order (a start-up delay of N frames; 0: off)",
+           DECODE, metavar="N", range=(0, 256)),
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",
            OUTPUT, metavar="PORT"),
     Option("baud", int, 115200, "serial line speed", OUTPUT, range=(50, 4000000)),

@@ -194,6 +194,21 @@ class Daemon:
             recorder.write(frame, scene, result.col0, result.calibration)
             self.stats.time("record", (time.perf_counter() - t3) * 1e3)
 
+    def _release(self, decoder: Decoder, held: list[Frame], recorder: Recorder | None, scene: SceneInfo) -> int:
+        """Prime the decoder with the held first frames of a stream, then decode them in order; returns the
+        index after the last."""
+        try:
+            n = decoder.prime(held)  # type: ignore[attr-defined]
+            log.debug("primed the ambient-pattern average with %d of the first %d frames", n, len(held))
+        except Exception as e:  # priming is an aid: without it the frames decode as they would have
+            self.warnings.warn(f"priming the decoder failed: {type(e).__name__}: {e}",
+                               where=f"frames {held[0].index}-{held[-1].index}", level=logging.WARNING)
+        for frame in held:
+            self._handle(decoder, frame, recorder, scene)
+            if self._ready_sent:  # the held frames are the main loop's work: its watchdog goes on
+                self.notifier.watchdog()
+        return held[-1].index + 1
+
     def _report(self) -> None:
         rolled = self.warnings.roll_up()
         if rolled:
@@ -288,6 +303,10 @@ class Daemon:
         last_report = time.monotonic()
         next_index: int | None = None  # the frame after the last one handled (where a reload resumes)
         streaming = False
+        # a stream's first frames are held and given to the decoder to prime (its ambient-pattern average),
+        # then decoded in order: a start-up delay of that many frames, nothing reordered or lost
+        held: list[Frame] = []
+        holding = callable(getattr(decoder, "prime", None)) and int(getattr(decoder, "PRIME_FRAMES", 0)) > 0
         try:
             while True:
                 if self._stop.is_set():
@@ -300,6 +319,10 @@ class Daemon:
                 except queue.Empty:
                     item = None
                 if isinstance(item, End):
+                    if held and holding:  # a stream shorter than the hold: its frames, then its counts
+                        holding = False
+                        next_index = self._release(decoder, held, recorder, camera.scene)
+                        self.notifier.status(format_status(self.stats, self.sink_info(), self.stats.window()))
                     if item.error:
                         log.error("%s", item.error)
                         exit_code = EXIT_FAILURE if item.fatal else EXIT_CONFIG
@@ -312,8 +335,14 @@ class Daemon:
                                  "chip %.1f us (ESR %.2f)", camera.name, scene.width, scene.height,
                                  scene.link.exposure_us, scene.link.row_period_us, scene.link.symbol_us,
                                  scene.link.esr)
-                    self._handle(decoder, item, recorder, camera.scene)
-                    next_index = item.index + 1
+                    if holding:
+                        held.append(item)
+                        if len(held) >= int(getattr(decoder, "PRIME_FRAMES", 0)):
+                            holding = False
+                            next_index = self._release(decoder, held, recorder, camera.scene)
+                    else:
+                        self._handle(decoder, item, recorder, camera.scene)
+                        next_index = item.index + 1
                 elif capture.busy.stalled(s.stall_timeout):
                     exit_code = self._unstick(capture)
                     break
@@ -323,6 +352,8 @@ class Daemon:
                     last_report = time.monotonic()
                     self._report()
         finally:
+            if held and holding:  # the stream ended (or stops) while its first frames were held: decode them
+                next_index = self._release(decoder, held, recorder, camera.scene)
             capture.stop.set()
             # join first, so that no frame is queued after the count below (a thread known stuck gets no 5 s more)
             joined = capture.join(0.5 if exit_code == EXIT_FAILURE else 5.0)

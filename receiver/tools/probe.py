@@ -71,9 +71,11 @@ class ProbeResult:
 # ----------------------------------------------------------------------------- measuring
 def band_signal(frames, scene) -> tuple[list[np.ndarray], list[np.ndarray], int, tuple[int, int]]:
     """The per-row signal of the source's columns in each frame (the preprocessing's ROI, linear light)."""
-    from receiver.frontend.preprocess import Preprocessor
+    from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
 
-    pre = Preprocessor(scene)
+    # the probe's square wave repeats within a few frames: no ambient pattern is taken out of it
+    config = PreprocessConfig()
+    pre = Preprocessor(scene, replace(config, ambient=replace(config.ambient, enabled=False)))
     ys, valids, results = [], [], []
     last = None
     for f in frames:

@@ -18,11 +18,12 @@ from receiver.types import SceneInfo
 
 def decode_other_camera(tmp_path: Path, camera: str, exposure_us: float, seed: int, frames: int,
                         decoder: Callable[[SceneInfo], FrameDecoder] | None = None, snr_db: float = 20.0,
-                        framing: Framing | None = None, **scene) -> tuple[Score, OtherCamera, FrameResult]:
+                        framing: Framing | None = None, from_frame: int = 0,
+                        **scene) -> tuple[Score, OtherCamera, FrameResult]:
     """Render ``frames`` frames of the camera table entry ``camera`` at ``exposure_us`` into ``tmp_path``
     (``scene``: OtherCamera's scene options), decode them with ``decoder(scene)`` (default: the default
-    path, ``auto`` with self-calibration every 30 frames) and score them; also the camera and the last
-    frame's result."""
+    path, ``auto`` with self-calibration every 30 frames) and score them (the frames from ``from_frame``
+    on); also the camera and the last frame's result."""
     mode = SENSORS[camera]
     cam = OtherCamera(mode.row_period_us, exposure_us, mode.exposure_step_us, snr_db,
                       framing or Framing(data_bits=18), seed=seed, **scene)
@@ -34,4 +35,6 @@ def decode_other_camera(tmp_path: Path, camera: str, exposure_us: float, seed: i
         res = dec.decode(fr)
         packets += [p.to_dict() for p in res.packets]
     truth = json.loads((tmp_path / "truth.json").read_text())
-    return score_packets(truth["packets"], packets, 10.0, set(truth["payloads"])), cam, res
+    want = [t for t in truth["packets"] if t["frame"] >= from_frame]
+    got = [p for p in packets if p["frame"] >= from_frame]
+    return score_packets(want, got, 10.0, set(truth["payloads"])), cam, res

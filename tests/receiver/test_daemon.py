@@ -114,7 +114,8 @@ def test_replay_notifies_systemd(tmp_path, monkeypatch, notify_socket):
     assert main(["--replay", str(cap), "--stats-interval", "0.001", "--no-stdout"]) == 0
     msgs = _messages(sock, "STOPPING=1")
     assert msgs[0].startswith("READY=1\nSTATUS=streaming")
-    assert msgs.count("WATCHDOG=1") == 2
+    # a ping per turn of the main loop and per frame decoded (the first frames are held, then decoded)
+    assert msgs.count("WATCHDOG=1") >= 2
     status = [m for m in msgs if m.startswith("STATUS=")]
     assert status and "packets" in status[-1] and "frames 2/2" in status[-1]
     assert msgs[-1] == "STOPPING=1"
@@ -154,7 +155,9 @@ def test_sigterm_finishes_the_frame_flushes_and_exits_0(tmp_path, notify_socket)
 
 def test_sighup_reloads_the_config(tmp_path, notify_socket):
     path, sock = notify_socket
-    cap = make_capture(tmp_path / "cap", n_frames=4, fps=2.0)
+    # 10 frames at 2 fps: frames left for the third session (each session holds its first frames, and a
+    # reload decodes them before it restarts the source after them)
+    cap = make_capture(tmp_path / "cap", n_frames=10, fps=2.0)
     conf = tmp_path / "occ-rx.toml"
     conf.write_text(f'replay = "{cap}"\npace = true\nequalizer = "none"\n')
     p = _start(["--config", str(conf), "--no-stdout"], {"NOTIFY_SOCKET": path}, tmp_path)

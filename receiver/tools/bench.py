@@ -142,6 +142,19 @@ def _macs_for(model_path: Path | None, topology: str | None, windows: float | No
         return None
 
 
+def bench_preprocess_config():
+    """The default preprocessing, but with the ambient pattern's gate held shut: the bench decodes the same
+    few frames over and over, and their data, averaged over those repeats, is a pattern that does not move
+    (no real scene repeats its frames).  Its measurement and running average still run every frame, so
+    their cost is in the figures."""
+    from dataclasses import replace
+
+    from receiver.frontend.preprocess import PreprocessConfig
+
+    cfg = PreprocessConfig()
+    return replace(cfg, ambient=replace(cfg.ambient, ratio=float("inf"), keep_ratio=float("inf")))
+
+
 class _Row:
     """One row of the table: a FrameDecoder and what its frames measured."""
 
@@ -151,8 +164,10 @@ class _Row:
 
         self.equalizer, self.model_arg, self.models_dir = equalizer, model, models_dir
         self.count = (decoder_kwargs or {}).get("equalizer_options", {}).get("windows")
+        kwargs = dict(decoder_kwargs or {})
+        kwargs.setdefault("preprocess_config", bench_preprocess_config())
         self.dec = FrameDecoder(scene, equalizer=equalizer, threads=threads, models_dir=models_dir, model=model,
-                                **(decoder_kwargs or {}))
+                                **kwargs)
         self.res = SpeedResult(label or equalizer, threads, n_frames)
         self.windows: list[int] = []
         self.rows: list[int] = []

@@ -41,7 +41,7 @@ class AmbientConfig:
     min_frames: int = 4  # frames averaged before a correction may act
     ratio: float = 2.5  # the pattern's power over the average's noise power, over the lit rows, to act
     keep_ratio: float = 1.5  # once acting, it goes on while the ratio stays above this (no flapping)
-    max_shift: int = 4  # the ROI's columns may move this far and keep the average
+    max_shift: int = 8  # the ROI's columns may move this far (half its 16) and keep the average
     # the pattern's power at most this many times the rows' variance over frames: data that does not move
     # between frames (a waveform locked to the frame rate) would look like a pattern, and has no such variance
     max_power_share: float = 4.0
@@ -76,8 +76,9 @@ class AmbientPattern:
         self._w1 = 0.0  # sum of the frames' weights
         self._w2 = 0.0  # sum of their squares
         self._col0: int | None = None
-        self._cached: tuple[tuple, AmbientCorrection] | None = None
-        self._measured_at = 0  # frames_seen when the cached correction was measured
+        # the last measurement: the pattern in linear light per frame row (None: not taken out), what was found
+        self._stored: tuple[np.ndarray | None, AmbientCorrection] | None = None
+        self._measured_at = 0  # frames_seen when it was measured
         self.acting = False  # the last correction acted (the gate is open)
         self.frames_seen = 0  # frames added since the average last started
 
@@ -91,35 +92,40 @@ class AmbientPattern:
         """The offset to take out of the compensated ROI ``(pixels - bg) / profile`` of frame rows
         ``row0 .. row0 + len(profile)``, from the frames before this one; ``lit`` in ROI rows.  The pattern is
         what the fall-off ``profile`` (the preprocessor's fit to the light averaged over frames) leaves of
-        the average.  Measured again
-        every ``refresh`` frames (every frame while the average is young), or sooner when the ROI, its lit
-        rows or its fall-off change."""
+        the average.  It is measured again every ``refresh`` frames (every frame while the average is
+        young) and kept in between in linear light per frame row, so a fall-off fitted again or a ROI
+        that moves by a few rows only divides it anew."""
         cfg = self.config
         if not cfg.enabled or not self._keep(height, col0):
             self.acting = False
             return NONE
-        key = (height, col0, row0, lit, bg, id(profile), profile.size)
         # a young average improves fast: measured every frame up to 16, then every n/8 frames up to refresh
         every = max(1, min(cfg.refresh, self.frames_seen // 8))
-        if self._cached is not None and self._cached[0] == key and self.frames_seen - self._measured_at < every:
-            return self._cached[1]
-        c = self._measure(row0, lit, bg, profile)
-        self.acting = c.offset is not None
-        self._cached, self._measured_at = ((key, c) if c.frames >= cfg.min_frames else None), self.frames_seen
-        return c
+        if self._stored is None or self.frames_seen - self._measured_at >= every:
+            self._stored = self._measure(row0, lit, bg, profile)
+            self._measured_at = self.frames_seen
+            self.acting = self._stored[0] is not None
+        pattern, c = self._stored
+        if pattern is None:
+            return c
+        offset = pattern[row0 : row0 + profile.size] / profile
+        return AmbientCorrection(offset.astype(np.float32, copy=False), c.ratio, c.frames)
 
-    def _measure(self, row0: int, lit: tuple[int, int], bg: float, profile: np.ndarray) -> AmbientCorrection:
+    def _measure(self, row0: int, lit: tuple[int, int], bg: float,
+                 profile: np.ndarray) -> tuple[np.ndarray | None, AmbientCorrection]:
+        """The pattern in linear light per frame row (None: not taken out), and what was found."""
         cfg = self.config
         assert self._s1 is not None and self._s2 is not None
         rows = profile.size
         lo, hi = max(0, lit[0]), min(rows, lit[1])
         frames = self.frames_seen
         if hi - lo < 8 or frames < cfg.min_frames or self._w1 <= 0:
-            return AmbientCorrection(None, 0.0, frames)
+            return None, AmbientCorrection(None, 0.0, frames)
         w1, w2 = self._w1, self._w2
         n = hi - lo
         mean = self._s1[row0 + lo : row0 + hi] * (1.0 / w1)
-        inv = 1.0 / profile[lo:hi].astype(np.float64)
+        prof = profile[lo:hi].astype(np.float64)
+        inv = 1.0 / prof
         level = (mean - bg) * inv
         pattern = level - float(np.add.reduce(level)) / n
         power = float(np.dot(pattern, pattern)) / n
@@ -132,14 +138,14 @@ class AmbientPattern:
         var_of_mean = spread * w2 / (w1 * w1)
         ratio = power / var_of_mean if var_of_mean > 0 else (float("inf") if power > 0 else 0.0)
         if not ratio >= (cfg.keep_ratio if self.acting else cfg.ratio) or not math.isfinite(power):
-            return AmbientCorrection(None, ratio, frames)
+            return None, AmbientCorrection(None, ratio, frames)
         if power > cfg.max_power_share * spread:  # the "pattern" does not move: it is the data
-            return AmbientCorrection(None, ratio, frames, static=True)
+            return None, AmbientCorrection(None, ratio, frames, static=True)
         # the measured pattern is the true one plus the average's noise: taking out (1 - 1/ratio) of it
         # leaves the least error (a Wiener weight: the pattern's share of the measured power)
-        offset = np.zeros(rows, dtype=np.float32)
-        offset[lo:hi] = (1.0 - 1.0 / ratio) * pattern
-        return AmbientCorrection(offset, ratio, frames)
+        lin = np.zeros(self._s1.size)
+        lin[row0 + lo : row0 + hi] = (1.0 - 1.0 / ratio) * pattern * prof
+        return lin, AmbientCorrection(None, ratio, frames)
 
     def update(self, level: np.ndarray, col0: int, complete: bool = False) -> None:
         """Add one frame's per-row level (frame rows, linear light; NaN where a row is unusable, which then

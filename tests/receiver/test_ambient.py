@@ -41,7 +41,7 @@ def test_a_static_pattern_is_found_and_taken_out():
     res = _run(AmbientPattern(), 40, 0.12)
     assert all(c.offset is None for c, _ in res[:4])  # fewer than min_frames averaged: nothing acts
     c, want = res[-1]
-    assert c.offset is not None and c.ratio > 10 and c.frames == 39
+    assert c.offset is not None and c.ratio > 10 and 35 <= c.frames <= 39  # measured at most 4 frames ago
     lo, hi = LIT
     want = want[lo:hi] - want[lo:hi].mean()
     err = c.offset[lo:hi] - want
@@ -82,15 +82,22 @@ def test_a_correction_is_measured_again_after_refresh_frames():
     for level, _, _ in frames[11:32]:
         amb.update(level, 100)
     first = amb.correction(H, 100, 0, LIT, 0.0, profile)
+    assert first.frames == 32
     amb.update(frames[32][0], 100)
-    assert amb.correction(H, 100, 0, LIT, 0.0, profile) is first  # within refresh frames: the same
-    assert amb.correction(H, 100, 0, LIT, 0.0, profile) is first  # (asked twice for one frame, too)
+    again = amb.correction(H, 100, 0, LIT, 0.0, profile)  # within refresh frames: the same measurement
+    assert again.frames == 32 and np.array_equal(again.offset, first.offset)
     amb.update(frames[33][0], 100)
-    assert amb.correction(H, 100, 0, LIT, 0.0, profile) is first
+    assert amb.correction(H, 100, 0, LIT, 0.0, profile).frames == 32
     amb.update(frames[34][0], 100)
     assert amb.correction(H, 100, 0, LIT, 0.0, profile).frames == 35  # 3 frames on: measured again
-    other = profile.copy()  # a fall-off fitted again is measured against at once
-    assert amb.correction(H, 100, 0, LIT, 0.0, other) is not first
+    # a fall-off fitted again divides the same pattern anew (it is kept in linear light)
+    other = profile * 1.1
+    amb.update(frames[35][0], 100)
+    moved = amb.correction(H, 100, 0, LIT, 0.0, other)
+    assert moved.frames == 35
+    lo, hi = LIT
+    same = amb.correction(H, 100, 0, LIT, 0.0, profile)
+    assert np.allclose(moved.offset[lo:hi] * 1.1, same.offset[lo:hi], rtol=1e-5)
 
 
 def test_the_roi_may_move_a_little_and_keep_its_average():

@@ -72,8 +72,10 @@ class OtherCamera:
                  framing: Framing, seed: int, height: int = 1080, ppm: float = 40.0, led_tau_us: float = 2.0,
                  extinction: float = 0.06, crosstalk: float = 0.04, mosaic: bool = True,
                  declared_off: float | None = None, texture: float = 0.06,
-                 source_rows: tuple[float, float] = (0.05, 0.95), edge_px: float = 6.0):
+                 source_rows: tuple[float, float] = (0.05, 0.95), edge_px: float = 6.0, flicker: float = 0.0,
+                 flicker_hz: float = 100.0):
         self.ts = row_period_us
+        self.flicker, self.flicker_hz = flicker, flicker_hz  # the ambient light's mains flicker: depth, rate
         self.source_rows = source_rows  # the diffuser's top and bottom, shares of the frame's height
         self.edge_px = edge_px  # its edges' roll-off, 10 % to 90 %, in pixels (0: hard edges)
         # the sensor integrates whole exposure steps, and reports that (picamera2); ``declared_off``: the
@@ -151,7 +153,13 @@ class OtherCamera:
     def electrons(self, k: int, flux: float) -> np.ndarray:
         """Noiseless electrons of every site, crosstalk included, for ``flux`` electrons at the LED's peak."""
         led = self.row_light(k)[:, None] * self.source * self.led_gain
-        e = flux * (led + self.background)
+        background = self.background
+        if self.flicker:  # 1 + m sin(w t), averaged over each row's exposure
+            w = 2 * math.pi * self.flicker_hz * 1e-6
+            start = k * 1e6 / FPS + np.arange(self.h) * self.ts
+            mean = (np.cos(w * start) - np.cos(w * (start + self.exp))) / (w * self.exp)
+            background = background * (1.0 + self.flicker * mean)[:, None]
+        e = flux * (led + background)
         ct = self.crosstalk
         pad = np.pad(e, 1, mode="edge")
         return (1 - 4 * ct) * e + ct * (pad[:-2, 1:-1] + pad[2:, 1:-1] + pad[1:-1, :-2] + pad[1:-1, 2:])
@@ -262,6 +270,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-mosaic", action="store_true", help="a monochrome sensor: no Bayer mosaic, no demosaic")
     ap.add_argument("--declared-off", type=float, help="declared exposure = true x (1 + this), the true one "
                     "not rounded to whole steps (default: both the true one rounded to whole steps)")
+    ap.add_argument("--flicker", type=float, default=0.0,
+                    help="the ambient light's mains flicker: its depth (0: steady, 1: full), at --flicker-hz")
+    ap.add_argument("--flicker-hz", type=float, default=100.0, help="the flicker's rate (100 Hz: 50 Hz mains)")
     ap.add_argument("--texture", type=float, default=0.06,
                     help="the background's texture: its range over the frame, a share of the LED's peak")
     ap.add_argument("--led-tau-us", type=float, default=2.0, help="the LED's rise and fall time constant")
@@ -289,6 +300,7 @@ def main(argv: list[str] | None = None) -> int:
         oc = OtherCamera(mode.row_period_us, exp, mode.exposure_step_us, a.snr, framing,
                          seed=a.seed + 100 * ci + ei + 10_000 * si, height=1080, crosstalk=a.crosstalk,
                          mosaic=not a.no_mosaic, declared_off=a.declared_off, texture=a.texture,
+                         flicker=a.flicker, flicker_hz=a.flicker_hz,
                          led_tau_us=a.led_tau_us, ppm=a.ppm, extinction=a.extinction,
                          source_rows=source_rows, edge_px=a.edge_px)
         d = root / f"{cam}_{int(exp)}us_s{si}"

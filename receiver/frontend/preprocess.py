@@ -16,7 +16,9 @@ Steps, each a small function:
    smooth (polynomial) fit of the local mean level;
 6. take out a static pattern over the source (ambient light on the diffuser),
    measured over the frames before this one, where it stands out of that
-   average's noise (``receiver.frontend.ambient``).
+   average's noise (``receiver.frontend.ambient``);
+7. take out the ambient light's mains flicker, fitted in this frame at 100 or
+   120 Hz where it stands out of the data (``receiver.frontend.flicker``).
 
 Only the ROI columns of a frame are ever converted to float at full height.
 """
@@ -32,6 +34,7 @@ import cv2
 import numpy as np
 
 from receiver.frontend.ambient import AmbientConfig, AmbientCorrection, AmbientPattern
+from receiver.frontend.flicker import FlickerConfig, FlickerFit
 from receiver.types import RoiSignal
 from receiver.phy.gamma import check_gamma, decode_gamma
 from receiver.phy.link import LinkParams
@@ -58,6 +61,7 @@ class PreprocessConfig:
     saturation_level: float = 0.995
     column_offset: int | None = None  # force the ROI's first column (skips the search)
     ambient: AmbientConfig = field(default_factory=AmbientConfig)  # a static pattern over the source
+    flicker: FlickerConfig = field(default_factory=FlickerConfig)  # the ambient light's mains flicker
 
 
 @dataclass
@@ -456,6 +460,7 @@ class Preprocessor:
         self._geometry: tuple | None = None  # (col0, lit, bg, profile, lit less soft edges) last fitted
         self._geometry_age = 0
         self.ambient = AmbientPattern(self.config.ambient)
+        self.flicker = FlickerFit(self.config.flicker)
         self._primed: set[int] = set()  # frames already in the ambient average (prime)
         self._ambient_last: tuple[tuple, AmbientCorrection] | None = None  # the last frame's correction
 
@@ -639,6 +644,14 @@ class Preprocessor:
             self._ambient_last = ((frame.index, col0, a, comp.shape), amb)
         if amb.offset is not None:
             comp -= amb.offset[:, None]
+        # mains flicker of the ambient light, fitted in this frame (flicker.py)
+        if not bad_rows.any():  # (a frame with unusable rows is left as it is)
+            y = (level[a:b] - bg) / profile  # the compensated ROI's column mean, without a pass over its pixels
+            if amb.offset is not None:
+                y -= amb.offset
+            flick = self.flicker.fit(y, trimmed, a, link.row_period_us, link.rows_per_chip)
+            if flick is not None:
+                comp -= flick[:, None]
         if frame.index in self._primed:
             self._primed.discard(frame.index)
         elif not again:

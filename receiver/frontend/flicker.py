@@ -30,6 +30,10 @@ class FlickerConfig:
     rates_hz: tuple[float, ...] = (100.0, 120.0)  # twice 50 and 60 Hz mains
     min_chi2: float = 30.0  # the weights' significance (2 degrees of freedom) to take the flicker out
     min_periods: float = 0.5  # the lit rows must span this much of a flicker period
+    # on a steady scene (steady_frames fits in a row with a chi-square under a quarter of min_chi2) the fit
+    # runs every idle_every frames: room lights that come on are found within as many frames
+    idle_every: int = 4
+    steady_frames: int = 8
 
 
 class FlickerFit:
@@ -39,6 +43,16 @@ class FlickerFit:
         self.config = config or FlickerConfig()
         self._bases: dict[tuple, tuple] = {}
         self.last: tuple[float, float, float] | None = None  # (rate, amplitude, chi2) of the last frame taken out
+        self._quiet = 0  # frames to skip: the scene has been steady
+        self._steady = 0  # fits in a row that found no trace of flicker
+
+    def due(self) -> bool:
+        """Whether this frame is fitted (a steady scene is fitted every ``idle_every`` frames)."""
+        if self._quiet > 0:
+            self._quiet -= 1
+            self.last = None
+            return False
+        return self.config.enabled
 
     STEP = 4  # the fit reads every 4th lit row: the flicker is smooth over hundreds of rows
 
@@ -100,6 +114,12 @@ class FlickerFit:
             chi2 = (ws * (prec[0][0] * ws + prec[0][1] * wc) + wc * (prec[1][0] * ws + prec[1][1] * wc)) / var
             if best is None or chi2 > best[0]:
                 best = (chi2, rate, (ws, wc), full)
+        if best is None or best[0] < 0.25 * cfg.min_chi2:
+            self._steady += 1
+            if self._steady >= cfg.steady_frames:  # steady for a while: look every idle_every frames
+                self._quiet = max(cfg.idle_every - 1, 0)
+        else:
+            self._steady = 0
         if best is None or best[0] < cfg.min_chi2:
             return None
         chi2, rate, (ws, wc), full = best

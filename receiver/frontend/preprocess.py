@@ -645,7 +645,7 @@ class Preprocessor:
         if amb.offset is not None:
             comp -= amb.offset[:, None]
         # mains flicker of the ambient light, fitted in this frame (flicker.py)
-        if not bad_rows.any():  # (a frame with unusable rows is left as it is)
+        if not bad_rows.any() and self.flicker.due():  # (a frame with unusable rows is left as it is)
             y = (level[a:b] - bg) / profile  # the compensated ROI's column mean, without a pass over its pixels
             if amb.offset is not None:
                 y -= amb.offset

@@ -82,3 +82,20 @@ def test_room_light_flicker_on_the_other_camera(tmp_path):
     assert on.bits >= 1500 and on.bits == off.bits
     assert off.missed > on.packets // 3
     assert on.errors < off.errors / 10 and on.missed <= 6 and on.false_packets == 0
+
+
+def test_a_steady_scene_is_fitted_every_idle_every_frames_and_flicker_is_found_soon():
+    fit = FlickerFit(FlickerConfig(idle_every=4, steady_frames=8))
+    fitted = []
+    for k in range(20):
+        if fit.due():
+            fitted.append(k)
+            assert fit.fit(_rows(k), LIT, 0, TS, 5.0) is None
+    assert fitted == [0, 1, 2, 3, 4, 5, 6, 7, 11, 15, 19]  # 8 steady fits, then every 4th frame
+    # the lights come on at frame 20: found by frame 23 at the latest, then fitted every frame
+    found = []
+    for k in range(20, 32):
+        if fit.due() and fit.fit(_rows(k) + _sine(100.0, 0.1, k), LIT, 0, TS, 5.0) is not None:
+            found.append(k)
+    assert found and found[0] <= 23 and found == list(range(found[0], 32))
+

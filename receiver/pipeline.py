@@ -18,6 +18,7 @@ from receiver.equalizers import Equalizer, make_equalizer, model_topology, model
 from receiver.equalizers.calibration import BackgroundCalibration, ExposureCalibrator
 from receiver.phy.exposure import manchester_null, off_null_exposures
 from receiver.phy.link import LinkParams
+from receiver.frontend.ambient import PRIME_FRAMES
 from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
 from receiver.second_look import SecondLook
 from receiver.types import Frame, Packet, RoiSignal, SceneInfo
@@ -75,6 +76,7 @@ class FrameDecoder:
         calibrate_every: int = 0,
         validation=None,
         calibrate_in_background: bool = False,
+        prime_frames: int = PRIME_FRAMES,
     ):
         self.scene = scene
         #: the equalizer instance given, if one was (else None: built by name, per model and link)
@@ -87,6 +89,7 @@ class FrameDecoder:
         self.decode_config = decode_config or DecodeConfig()
         self.preprocessor = Preprocessor(scene, preprocess_config)
         self._ambient_on = False  # the preprocessor takes a static pattern out of the frames (logged as it changes)
+        self.prime_frames = max(0, int(prime_frames))  # a stream's first frames to hold for prime() (the daemon)
         self.equalizer_options = equalizer_options or {}
         self._equalizers: dict[object, Equalizer] = {}
         self._chosen: dict[tuple[LinkParams, str], Path] = {}  # the model chosen for each link timing seen
@@ -227,8 +230,6 @@ class FrameDecoder:
             dec = self.second_look.fill(pre.roi, dec, self._second[second], decoder, frame.index, frame.timestamp_ns)
         # (the second look's time, equalizing included, counts as decoding)
         return _Decoded(link, name, path, snr, eq.warnings, dec, time.perf_counter() - t)
-
-    PRIME_FRAMES = 16  # frames a stream's start is held for, to fill the ambient pattern's average (prime)
 
     def prime(self, frames: list[Frame]) -> int:
         """Fill the preprocessor's ambient-pattern average from a stream's first frames before they are

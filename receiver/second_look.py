@@ -167,8 +167,9 @@ class SecondLook:
             for p in got.packets:
                 start = self._start(p) - roi.row0
                 on_slot = any(abs(start - s) <= tolerance for s in slots if a <= s < b)
-                near = [q for q in packets if abs(self._start(q) - roi.row0 - start) < length / 2]
-                doubted = [q for q in near if id(q) in doubts and abs(self._start(q) - roi.row0 - start) <= tolerance]
+                dist = [(q, abs(self._start(q) - roi.row0 - start)) for q in packets]
+                near = [q for q, d in dist if d < length / 2]
+                doubted = [q for q, d in dist if d <= tolerance and id(q) in doubts]
                 if on_slot and doubted:  # the reference's reading of a packet the first equalizer was unsure of
                     packets.remove(doubted[0])
                     packets.append(replace(p))

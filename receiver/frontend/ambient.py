@@ -61,6 +61,10 @@ class AmbientCorrection:
 
 NONE = AmbientCorrection(None, 0.0, 0)
 
+#: frames a stream's start is held for to fill the average before they are decoded (the daemon's
+#: ``--prime-frames``, ``FrameDecoder.prime``): 0.53 s at 30 fps
+PRIME_FRAMES = 16
+
 
 class AmbientPattern:
     """Running per-row light level and its spread, in frame rows; the pattern's correction from them."""

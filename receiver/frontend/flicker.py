@@ -10,10 +10,11 @@ data's swing (docs/other_camera.md, finding 10).
 The frequency is known from the physics and the rows' times from the row period, so each frame's
 flicker is two numbers: the sine's and the cosine's weights, fitted by least squares to the ROI's lit
 rows (with a constant) at 100 and at 120 Hz.  (A depth that varies over the rows, as the ambient
-light on the diffuser does, was tried as a quadratic: it took more of the data and lost more packets.)  Manchester data has almost no power at a period of some
-50 bits, so the fit takes little of the data.  The frequency that explains more is taken out, only
-where its weights stand out of their own noise (a chi-square over the residual's variance, made
-conservative for rows that share a chip): on a steady scene nothing changes.
+light on the diffuser does, was tried as a quadratic: it took more of the data and lost more
+packets.)  Manchester data has almost no power at a period of some 50 bits, so the fit takes little
+of the data.  The frequency that explains more is taken out, only where its weights stand out of
+their own noise (a chi-square over the residual's variance, made conservative for rows that share a
+chip): on a steady scene nothing changes.
 """
 
 from __future__ import annotations
@@ -65,13 +66,13 @@ class FlickerFit:
             idx = slice(lo, hi, self.STEP)
             m = len(range(lo, hi, self.STEP))
             per_rate = []
-            waves = [np.ones(m)]
+            waves = [np.ones(m)]  # the constant, then each rate's sine and cosine on the rows read
             for rate in self.config.rates_hz:
                 w = 2.0 * math.pi * rate * 1e-6 * row_period_us
                 t = (row0 + np.arange(rows)) * w
                 full = np.stack([np.sin(t), np.cos(t)])  # (2, rows)
                 waves += [full[0, idx], full[1, idx]]
-                x = np.stack([np.ones(m), full[0, idx], full[1, idx]])
+                x = np.stack([waves[0], waves[-2], waves[-1]])  # this rate's basis
                 inv = np.linalg.inv(x @ x.T)
                 # the weights' covariance is var * inv[1:, 1:]; its inverse gives their chi-square
                 prec = np.linalg.inv(inv[1:, 1:])

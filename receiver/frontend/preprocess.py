@@ -568,20 +568,19 @@ class Preprocessor:
         else:
             finite = np.isfinite(pixels)
             bad_rows = ~finite.all(axis=1)
-        if bad_rows.any():
+        any_bad = bool(bad_rows.any())
+        if any_bad:
             warnings.append(f"{int(bad_rows.sum())} rows hold NaN or inf; they are ignored")
             pixels = np.where(finite, pixels, 0.0).astype(np.float32)
         level = row_means(pixels)
         hot = repair_outlier_rows(pixels, level=level, rows_per_chip=link.rows_per_chip)
         if hot.size:
             warnings.append(f"{hot.size} outlying row(s) repaired (hot or dead rows): {hot[:5].tolist()}")
-        if bad_rows.any():
-            avg, n_avg = self._average_level(np.where(bad_rows, np.nan, level), col0)
-        else:
-            avg, n_avg = self._average_level(level, col0, complete=True)
+        usable = np.where(bad_rows, np.nan, level) if any_bad else level  # NaN where a row is unusable
+        avg, n_avg = self._average_level(usable, col0, complete=not any_bad)
         geo = self._geometry
         reuse = (geo is not None and geo[0] == col0 and n_avg >= 4 and self._geometry_age < cfg.geometry_every
-                 and not bad_rows.any())
+                 and not any_bad)
         if reuse:
             assert geo is not None
             _, lit, bg, profile, _ = geo
@@ -634,7 +633,7 @@ class Preprocessor:
         comp = roi_pixels - np.float32(bg)
         comp /= profile.astype(np.float32)[:, None]
         # a static pattern over the source, from the frames before this one (ambient.py)
-        trimmed = (sharp[0] - a, sharp[1] - a)
+        trimmed = (sharp[0] - a, sharp[1] - a)  # the lit rows less soft edges, in ROI rows
         again = self._ambient_last is not None and self._ambient_last[0] == (frame.index, col0, a, comp.shape)
         if again:  # the same frame once more (a caller that runs the stages twice): the same correction,
             assert self._ambient_last is not None  # and the frame is not averaged twice
@@ -645,7 +644,7 @@ class Preprocessor:
         if amb.offset is not None:
             comp -= amb.offset[:, None]
         # mains flicker of the ambient light, fitted in this frame (flicker.py)
-        if not bad_rows.any() and self.flicker.due():  # (a frame with unusable rows is left as it is)
+        if not any_bad and self.flicker.due():  # (a frame with unusable rows is left as it is)
             y = (level[a:b] - bg) / profile  # the compensated ROI's column mean, without a pass over its pixels
             if amb.offset is not None:
                 y -= amb.offset
@@ -655,10 +654,9 @@ class Preprocessor:
         if frame.index in self._primed:
             self._primed.discard(frame.index)
         elif not again:
-            self.ambient.update(np.where(bad_rows, np.nan, level) if bad_rows.any() else level, col0,
-                                complete=not bad_rows.any())
+            self.ambient.update(usable, col0, complete=not any_bad)
         if not valid.all():
             comp[~valid] = 1.0
-        roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=(sharp[0] - a, sharp[1] - a))
+        roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=trimmed)
         return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated,
                                 ambient=amb)

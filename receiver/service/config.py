@@ -18,6 +18,7 @@ from pathlib import Path
 from collections.abc import Mapping
 from typing import Any, Callable
 
+from receiver.frontend.ambient import PRIME_FRAMES
 from receiver.messages.profile import DEFAULT_PROFILE, PROFILES, get_profile
 from receiver.phy.framing import Framing, FramingError
 from receiver.phy.link import LinkError, LinkParams
@@ -134,7 +135,7 @@ OPTIONS: tuple[Option, ...] = (
            "figures on the same frames (0: off, trust the declared figures)",
            DECODE, metavar="N",
            range=(0, 100000)),
-    Option("prime-frames", int, 16, "a stream's first N frames are held and measured for a static ambient "
+    Option("prime-frames", int, PRIME_FRAMES, "a stream's first N frames are held and measured for a static ambient "
            "pattern over the source before they are decoded, in order (a start-up delay of N frames; 0: off)",
            DECODE, metavar="N", range=(0, 256)),
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",

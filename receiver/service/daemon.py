@@ -306,7 +306,8 @@ class Daemon:
         # a stream's first frames are held and given to the decoder to prime (its ambient-pattern average),
         # then decoded in order: a start-up delay of that many frames, nothing reordered or lost
         held: list[Frame] = []
-        holding = callable(getattr(decoder, "prime", None)) and int(getattr(decoder, "PRIME_FRAMES", 0)) > 0
+        hold = int(getattr(decoder, "prime_frames", 0)) if callable(getattr(decoder, "prime", None)) else 0
+        holding = hold > 0
         try:
             while True:
                 if self._stop.is_set():
@@ -337,7 +338,7 @@ class Daemon:
                                  scene.link.esr)
                     if holding:
                         held.append(item)
-                        if len(held) >= int(getattr(decoder, "PRIME_FRAMES", 0)):
+                        if len(held) >= hold:
                             holding = False
                             next_index = self._release(decoder, held, recorder, camera.scene)
                     else:

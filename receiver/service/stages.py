@@ -110,7 +110,6 @@ def default_decoder_factory(scene: SceneInfo, s: Settings) -> Decoder:
     # a live camera (or a paced replay, which stands for one) never waits for a calibration measurement;
     # a plain replay measures in line, so that its output does not depend on timing
     live = not s.replay or s.pace
-    dec = FrameDecoder(scene, equalizer=equalizer, model=s.model, threads=s.threads, decode_config=decode,
-                       calibrate_every=s.calibrate_every, calibrate_in_background=live)
-    dec.PRIME_FRAMES = s.prime_frames  # the daemon holds that many first frames for dec.prime
-    return dec
+    return FrameDecoder(scene, equalizer=equalizer, model=s.model, threads=s.threads, decode_config=decode,
+                        calibrate_every=s.calibrate_every, calibrate_in_background=live,
+                        prime_frames=s.prime_frames)

@@ -151,9 +151,10 @@ def _box(x: np.ndarray, n: int, axis: int = 0) -> np.ndarray:
     return (take(hi) - take(lo)) / (hi - lo).reshape(shape)
 
 
-# While an ambient pattern is taken out, a modulated ROI keeps its columns while their modulation is this
-# share of the best band's: on a wide source the best band wanders with the noise and the pattern's own
-# gradients, and a move restarts the pattern's average (the frames after it would go uncorrected)
+# A modulated ROI keeps its columns while their modulation is this share of the best band's: on a wide
+# source the best band wanders with the noise (and an ambient pattern's own gradients), and a move restarts
+# the averages over frames (the light profile's, so the lit rows and fall-off are fitted again on the next
+# frames, and the ambient pattern's, so the frames after it would go uncorrected)
 STAY_MODULATED = 0.8
 
 
@@ -526,8 +527,7 @@ class Preprocessor:
             coarse = np.nan_to_num(coarse)
         if prefer is not None and not 0 <= prefer <= w - m:
             prefer = None
-        c0, modulated, _ = find_columns(coarse, m, stride, cfg.modulation_z, prefer,
-                                        STAY_MODULATED if self.ambient.acting else None)
+        c0, modulated, _ = find_columns(coarse, m, stride, cfg.modulation_z, prefer, STAY_MODULATED)
         if prefer is not None and c0 == prefer:
             return c0, modulated  # the columns in use are still (nearly) the best: stay
         lo = max(0, c0 - 2 * stride)

@@ -213,18 +213,22 @@ class _Row:
 
 
 BLOCK = 20  # frames a row decodes in a row before the next row's turn
+SETTLE = 10  # untimed frames at the start of each row's turn
 
 
 def measure(rows: list[_Row], frames: list[Frame], n_frames: int, warmup: int = 3, memory_frames: int = 3,
-            block: int = BLOCK) -> None:
+            block: int = BLOCK, settle: int = SETTLE) -> None:
     """Decode ``n_frames`` frames (cycling ``frames``) with every row, in turns of ``block`` frames.
 
     Taking turns puts every row under the same machine load over the run, so the
     ratios between rows hold on a busy machine where absolute times do not.  The
     turns are blocks, not single frames: a receiver decodes only its own frames, and
     a row that ran right after another row's frame would start with that row's data
-    in the caches (it made the light rows about 1.5x slower than alone).  Each block
-    starts with one untimed frame.
+    in the caches (it made the light rows about 1.5x slower than alone).  Each turn
+    starts with ``settle`` untimed frames: with one, the row that ran right after the
+    paper's turn was still 3-5 % slower than the same work in another place of the
+    turn (``auto`` and ``cae+mlse``, which run the same path at 210 us, swapped their
+    times with their places; 2026-12-24, docs/speed.md), and ten took that away.
     """
     for row in rows:
         for i in range(warmup):
@@ -233,7 +237,8 @@ def measure(rows: list[_Row], frames: list[Frame], n_frames: int, warmup: int = 
     while done < n_frames:
         k = min(block, n_frames - done)
         for row in rows:
-            row.dec.decode(frames[(done + k) % len(frames)])  # warm this row's caches, untimed
+            for j in range(max(1, settle)):  # warm this row's caches, untimed
+                row.dec.decode(frames[(done + k + j) % len(frames)])
             for i in range(done, done + k):
                 row.step(frames[i % len(frames)])
         done += k

@@ -143,3 +143,27 @@ def test_frame_path_rows(capsys):
         assert r["frames"] == 6 and r["median_ms"] > 0 and r["packets"] > 0, r
     text = bench.format_path_table(rows)
     assert "x decode" in text and "picamera2 stand-in" in text
+
+
+def test_each_turn_starts_with_untimed_frames():
+    """measure(): every row decodes in turns of ``block`` timed frames, each turn after ``settle`` untimed
+    ones (with one, the row right after the paper's turn ran 3-5 % slower than the same work elsewhere
+    in the turn; docs/speed.md)."""
+    from receiver.tools import bench
+
+    scene, frames = bench.synth_frames(444.0, 20.0, 3, columns=64)
+    rows = [bench._Row(scene, name, 1, 40) for name in ("none", "mlse")]
+    calls = {}
+    for row in rows:
+        real = row.dec.decode
+        calls[row.res.name] = 0
+
+        def counted(frame, real=real, name=row.res.name):
+            calls[name] += 1
+            return real(frame)
+
+        row.dec.decode = counted
+    bench.measure(rows, frames, 40, warmup=3, memory_frames=0, block=20, settle=10)
+    for row in rows:
+        assert len(row.res.total_ms) == 40  # timed
+        assert calls[row.res.name] == 3 + 2 * (10 + 20)  # warm-up, then two turns of 10 untimed + 20 timed

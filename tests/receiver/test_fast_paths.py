@@ -255,3 +255,48 @@ def test_cae_output_needs_the_header_alone_only_at_the_source_top():
             assert a.candidates <= b.candidates
             found += len(a.packets)
         assert found >= 10
+
+
+def test_a_modulated_wide_source_keeps_its_columns():
+    """On a source wider than the ROI the best band's modulation wanders with the noise: the search at
+    column stride 4 found the bands at 792 and 812 in turn on the bench's frames, and each move restarted
+    the averaged light profile (and the ambient average), so the lit rows and fall-off were fitted again
+    on 36 frames of 180 instead of 22.  The columns in use stay while their modulation is 80 % of the
+    best band's; a source that moves away is still followed."""
+    rng = np.random.default_rng(5)
+    chips = rng.integers(0, 2, 300).astype(np.float32)
+    rows = np.repeat(chips, 2)[:300, None]  # a modulated source: every column's rows change together
+    lin = 0.05 + 0.01 * rng.standard_normal((300, 120)).astype(np.float32)
+    gain = np.zeros(120, np.float32)
+    gain[40:80] = 1.0 - 0.5 * ((np.arange(40) - 19.5) / 20.0) ** 2  # wide, brightest in its middle
+    lin += 0.4 * rows * gain[None, :]
+    best, modulated, _ = P.find_columns(lin, 16, 4, 6.0)
+    assert modulated and 160 <= best <= 320 - 16
+    near = best + 12  # three sampled columns over: a little less modulated than the best
+    assert P.find_columns(lin, 16, 4, 6.0, prefer=near, stay=P.STAY_MODULATED)[0] == near
+    assert P.find_columns(lin, 16, 4, 6.0, prefer=near)[0] == best  # without stay: the best band
+    assert P.find_columns(lin, 16, 4, 6.0, prefer=300, stay=P.STAY_MODULATED)[0] == best  # its edge: moves
+    assert P.find_columns(lin, 16, 4, 6.0, prefer=20, stay=P.STAY_MODULATED)[0] == best  # off the source
+
+
+def test_the_bench_scene_fits_its_geometry_at_its_cadence(monkeypatch):
+    """The same 12 full 1920x1080 frames decoded in turn (occ-rx bench's scene, 210 us, 20 dB), 180 frames:
+    the ROI keeps its columns, and the lit rows and fall-off are fitted again only every
+    ``geometry_every`` frames (and on the first few, while the averaged profile is young)."""
+    from receiver.tools import bench
+
+    scene, frames = bench.synth_frames(210.0, 20.0, 12)
+    pre = P.Preprocessor(scene, bench.bench_preprocess_config())
+    calls = []
+    real = P.find_lit_rows
+    monkeypatch.setattr(P, "find_lit_rows", lambda *a, **k: calls.append(1) or real(*a, **k))
+    cols = set()
+    refits = 0
+    for i in range(180):
+        r = pre.process(frames[i % 12])
+        assert r.roi is not None
+        cols.add(r.col0)
+        refits += pre._geometry_age == 0
+    assert max(cols) - min(cols) <= 4, cols
+    every = pre.config.geometry_every
+    assert refits <= 180 // (every + 1) + 4, refits  # 22 here; 36 when the columns moved

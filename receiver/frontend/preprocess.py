@@ -491,31 +491,40 @@ class Preprocessor:
         """Fill the ambient pattern's average from ``frames`` before they are processed (the daemon holds a
         stream's first frames for this: without it, the first frames of a scene with a strong pattern have
         no average to take out), and the light profile's average.  The frames go through a copy of this
-        preprocessor, and only where a pattern stood out in them are those averages kept (else nothing
+        preprocessor, and only where a pattern stood out in them are those averages kept, or the light
+        profile's alone where the room light's flicker was taken out of most of them (else nothing
         changes); when the frames are processed afterwards the ambient average does not count them again.
-        Returns the frames the ambient average took (0: nothing kept)."""
-        if not self.config.ambient.enabled or not frames:
+        Returns the frames the ambient average took (0: no pattern kept)."""
+        if not (self.config.ambient.enabled or self.config.flicker.enabled) or not frames:
             return 0
         probe = copy.deepcopy(self)
         added: list[int] = []  # the frames in the probe's average (it starts again if the ROI jumps)
+        flickered = 0  # held frames whose mains flicker the probe took out
         for k, frame in enumerate(frames):
             before = probe.ambient.frames_seen
             probe.process(frame, links[k] if links else None)
+            flickered += probe.flicker.last is not None
             now = probe.ambient.frames_seen
             if now == before + 1:
                 added.append(frame.index)
             elif now < before:
                 added = [frame.index] if now == 1 else []
-        if not probe.ambient.acting:  # no pattern in the held frames: they decode as they would have
+        pattern = self.config.ambient.enabled and probe.ambient.acting
+        # room light flickering in most held frames: one frame's level carries the flicker, and the fall-off
+        # fitted to it follows part of it (by up to 28 % on the other camera model's first frames, where
+        # packets were lost), while the held frames' average has it averaged out
+        flicker = 2 * flickered >= len(frames)
+        if not pattern and not flicker:  # neither in the held frames: they decode as they would have
             return 0
-        self.ambient = probe.ambient
-        self._primed = set(added)
-        # the light profile's average too: the first frames' lit rows and fall-off then come from the
-        # held frames' average, as later frames' do, not from one frame's level (which the ambient
-        # pattern would be measured against)
+        if pattern:
+            self.ambient = probe.ambient
+            self._primed = set(added)
+        # the light profile's average: the first frames' lit rows and fall-off then come from the held
+        # frames' average, as later frames' do, not from one frame's level (which the ambient pattern
+        # would be measured against, and which carries that frame's flicker)
         self._level, self._level_frames, self._level_key = probe._level, probe._level_frames, probe._level_key
         self._level_complete = probe._level_complete
-        return len(added)
+        return len(added) if pattern else 0
 
     def _search_columns(self, plane: np.ndarray, prefer: int | None = None) -> tuple[int, bool]:
         cfg = self.config
@@ -648,9 +657,14 @@ class Preprocessor:
             y = (level[a:b] - bg) / profile  # the compensated ROI's column mean, without a pass over its pixels
             if amb.offset is not None:
                 y -= amb.offset
-            flick = self.flicker.fit(y, trimmed, a, link.row_period_us, link.rows_per_chip)
+            flick = self.flicker.fit(y, trimmed, a, link.row_period_us, link.rows_per_chip, columns=col0)
             if flick is not None:
                 comp -= flick[:, None]
+                # the ambient average takes the frame without its flicker: the flicker moves from frame to
+                # frame, and in the rows' variance over frames it hid a static pattern from the gate (a
+                # 15 % texture under full-depth flicker: the ratio stayed under 2, against 3.4-8.2 without)
+                usable = usable.copy()
+                usable[a:b] -= flick * profile
         if frame.index in self._primed:
             self._primed.discard(frame.index)
         elif not again:

@@ -136,7 +136,8 @@ OPTIONS: tuple[Option, ...] = (
            DECODE, metavar="N",
            range=(0, 100000)),
     Option("prime-frames", int, PRIME_FRAMES, "a stream's first N frames are held and measured for a static ambient "
-           "pattern over the source before they are decoded, in order (a start-up delay of N frames; 0: off)",
+           "pattern over the source and the room light's flicker before they are decoded, in order (a start-up "
+           "delay of N frames; 0: off)",
            DECODE, metavar="N", range=(0, 256)),
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",
            OUTPUT, metavar="PORT"),

@@ -89,6 +89,7 @@ class FrameDecoder:
         self.decode_config = decode_config or DecodeConfig()
         self.preprocessor = Preprocessor(scene, preprocess_config)
         self._ambient_on = False  # the preprocessor takes a static pattern out of the frames (logged as it changes)
+        self._flicker_on = False  # ... and the room light's mains flicker (logged as it changes)
         self.prime_frames = max(0, int(prime_frames))  # a stream's first frames to hold for prime() (the daemon)
         self.equalizer_options = equalizer_options or {}
         self._equalizers: dict[object, Equalizer] = {}
@@ -251,6 +252,14 @@ class FrameDecoder:
                          "frames) is taken out of each frame", pre.ambient.ratio, pre.ambient.frames)
             elif pre.roi is not None:
                 log.info("no static pattern over the source stands out any more: frames are used as they are")
+        flicker = self.preprocessor.flicker
+        if flicker.acting != self._flicker_on and pre.roi is not None:
+            self._flicker_on = flicker.acting
+            if flicker.acting and flicker.last is not None:
+                log.info("the room light flickers at %.0f Hz over the source (%.0f %% of its light): taken out "
+                         "of each frame", flicker.last[0], 100 * flicker.last[1])
+            elif not flicker.acting:
+                log.info("no room light flicker over the source any more")
         result = FrameResult(warnings=list(pre.warnings), col0=pre.col0, lit=pre.lit, exposure_us=link.exposure_us)
         if pre.roi is None:
             result.timings_ms = {"preprocess": 1e3 * (t1 - t0)}

@@ -244,3 +244,31 @@ def test_a_static_pattern_is_found_under_flickering_light(tmp_path):
         flickered += pre.flicker.last is not None
     assert flickered >= 20  # the flicker is found and taken out
     assert pre.ambient.acting and r.ambient is not None and r.ambient.ratio >= 2.5
+
+
+def test_the_log_says_when_flicker_is_taken_out(tmp_path, caplog):
+    """The receiver is not silent about what it does to the frames: the log says once when the room
+    light's flicker is found and taken out (its rate and depth), and nothing on a steady scene."""
+    import logging
+
+    from benchmarks.other_camera import OtherCamera
+    from receiver.io.capture import open_capture
+    from receiver.phy.framing import Framing
+    from receiver.phy.sensors import SENSORS
+
+    mode = SENSORS["imx219-1080p"]
+    for flicker, name in ((1.0, "flicker"), (0.0, "steady")):
+        d = tmp_path / name
+        OtherCamera(mode.row_period_us, 560.0, mode.exposure_step_us, 20.0, Framing(data_bits=18), seed=48,
+                    flicker=flicker).write(d, 8, "imx219-1080p")
+        cap = open_capture(d)
+        dec = FrameDecoder(cap.scene, equalizer="mlse")
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="occ-rx"):
+            for frame in cap:
+                dec.decode(frame)
+        said = [r.getMessage() for r in caplog.records if "flicker" in r.getMessage()]
+        if flicker:
+            assert len(said) == 1 and "flickers at 100 Hz" in said[0], said
+        else:
+            assert said == []

@@ -234,8 +234,9 @@ class FrameDecoder:
 
     def prime(self, frames: list[Frame]) -> int:
         """Fill the preprocessor's ambient-pattern average from a stream's first frames before they are
-        decoded (receiver/frontend/ambient.py): their own decoding then has the pattern to take out.
-        Decoding is unchanged otherwise.  Returns the frames averaged."""
+        decoded (receiver/frontend/ambient.py): their own decoding then has the pattern to take out, and,
+        where the room light flickered in them, their averaged light profile (``Preprocessor.prime``).
+        Decoding is unchanged otherwise.  Returns the frames the ambient average took."""
         return self.preprocessor.prime(frames, [self.link_for(f) for f in frames])
 
     def decode(self, frame: Frame) -> FrameResult:
@@ -252,13 +253,13 @@ class FrameDecoder:
                          "frames) is taken out of each frame", pre.ambient.ratio, pre.ambient.frames)
             elif pre.roi is not None:
                 log.info("no static pattern over the source stands out any more: frames are used as they are")
-        flicker = self.preprocessor.flicker
-        if flicker.acting != self._flicker_on and pre.roi is not None:
-            self._flicker_on = flicker.acting
-            if flicker.acting and flicker.last is not None:
+        flicker = pre.flicker is not None
+        if flicker != self._flicker_on and pre.roi is not None:
+            self._flicker_on = flicker
+            if pre.flicker is not None:
                 log.info("the room light flickers at %.0f Hz over the source (%.0f %% of its light): taken out "
-                         "of each frame", flicker.last[0], 100 * flicker.last[1])
-            elif not flicker.acting:
+                         "of each frame", pre.flicker[0], 100 * pre.flicker[1])
+            else:
                 log.info("no room light flicker over the source any more")
         result = FrameResult(warnings=list(pre.warnings), col0=pre.col0, lit=pre.lit, exposure_us=link.exposure_us)
         if pre.roi is None:

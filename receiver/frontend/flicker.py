@@ -183,10 +183,10 @@ class FlickerDepth:
         """Add this frame and return the flicker to take out of it, ``k g(row) depth(row)`` with ``k``
         refitted on the rows read (``idx``), or None while nothing is measured beyond the sinusoid."""
         end = row0 + y.size
-        if key != self._key or self._num is None or self._den is None or self._num.size < end:
-            if key != self._key or self._num is None:
-                self.reset()
-                self._key = key
+        if key != self._key:  # other columns: other ambient light
+            self.reset()
+            self._key = key
+        if self._num is None or self._den is None or self._num.size < end:  # first frame, or more rows
             num, den = np.zeros(end), np.zeros(end)
             if self._num is not None and self._den is not None:
                 num[: self._num.size], den[: self._den.size] = self._num, self._den

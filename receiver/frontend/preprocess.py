@@ -74,6 +74,8 @@ class PreprocessResult:
     warnings: list[str] = field(default_factory=list)
     modulated: bool = False
     ambient: AmbientCorrection | None = None  # the static pattern taken out of this frame's ROI, if any
+    # the room light's flicker being taken out: (rate Hz, amplitude, chi-square) of its last fit; None: not
+    flicker: tuple[float, float, float] | None = None
 
 
 # -- 1-2: plane and linearisation -----------------------------------------
@@ -673,4 +675,4 @@ class Preprocessor:
             comp[~valid] = 1.0
         roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=trimmed)
         return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated,
-                                ambient=amb)
+                                ambient=amb, flicker=self.flicker.last if self.flicker.acting else None)

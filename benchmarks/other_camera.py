@@ -27,7 +27,9 @@ The camera, per capture:
 - **Sensor.** Electrons: optical crosstalk of 4 % of a pixel's light to each of its four
   neighbours, shot noise (Poisson), read noise 3 e- rms, a 16 DN black level and 10-bit
   quantisation.  The light level is set so that the SNR in the decoding columns is ``--snr``
-  (docs/spec.md's definition: mean(s^2) / sigma^2 in the linear domain, s and sigma^2 in electrons).
+  (docs/spec.md's definition: mean(s^2) / sigma^2 in the linear domain, s and sigma^2 in electrons),
+  and the gain so that the source's brightest pixel reads 80 % of full scale (``--peak``: above 1 the
+  brightest rows clip, as an over-exposed source does).
 - **ISP.** Black level subtracted, bilinear demosaic (green at red and blue sites = the mean of its
   four neighbours, which mixes adjacent rows), sRGB encoding, 8-bit RGB PNG.
 
@@ -73,8 +75,9 @@ class OtherCamera:
                  extinction: float = 0.06, crosstalk: float = 0.04, mosaic: bool = True,
                  declared_off: float | None = None, texture: float = 0.06,
                  source_rows: tuple[float, float] = (0.05, 0.95), edge_px: float = 6.0, flicker: float = 0.0,
-                 flicker_hz: float = 100.0):
+                 flicker_hz: float = 100.0, peak: float = 0.8):
         self.ts = row_period_us
+        self.peak = peak  # the LED's brightest pixel as a share of full scale (above 1 it clips)
         self.flicker, self.flicker_hz = flicker, flicker_hz  # the ambient light's mains flicker: depth, rate
         self.source_rows = source_rows  # the diffuser's top and bottom, shares of the frame's height
         self.edge_px = edge_px  # its edges' roll-off, 10 % to 90 %, in pixels (0: hard edges)
@@ -174,7 +177,7 @@ class OtherCamera:
         # m2 f^2 = target (m1 f + read^2)
         self.flux = (target * m1 + math.sqrt((target * m1) ** 2 + 4 * m2 * target * self.read_e**2)) / (2 * m2)
         peak_e = self.flux * 1.1
-        self.gain = (FULL_WELL_DN - BLACK_DN) * 0.8 / peak_e  # DN per electron: the peak at 80 % of full scale
+        self.gain = (FULL_WELL_DN - BLACK_DN) * self.peak / peak_e  # DN per electron: the peak at ``peak`` of full scale
 
     # -- a frame -------------------------------------------------------------------------------
     def frame(self, k: int) -> np.ndarray:
@@ -282,6 +285,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="the diffuser's top and bottom, shares of the frame's height")
     ap.add_argument("--edge-px", type=float, default=6.0,
                     help="the diffuser's edges' roll-off, 10 %% to 90 %%, in pixels (0: hard edges)")
+    ap.add_argument("--peak", type=float, default=0.8,
+                    help="the LED's brightest pixel as a share of the sensor's full scale; above 1 the brightest "
+                    "rows clip, as an over-exposed source does (the SNR is still set before clipping)")
     ap.add_argument("--equalizer", help="pass --equalizer to occ-rx (default: its own, auto)")
     ap.add_argument("--json", type=Path, help="write the results here")
     a = ap.parse_args(argv)
@@ -302,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
                          mosaic=not a.no_mosaic, declared_off=a.declared_off, texture=a.texture,
                          flicker=a.flicker, flicker_hz=a.flicker_hz,
                          led_tau_us=a.led_tau_us, ppm=a.ppm, extinction=a.extinction,
-                         source_rows=source_rows, edge_px=a.edge_px)
+                         source_rows=source_rows, edge_px=a.edge_px, peak=a.peak)
         d = root / f"{cam}_{int(exp)}us_s{si}"
         oc.write(d, a.frames, cam)
         out, secs, log = decode(d, ["--equalizer", a.equalizer] if a.equalizer else [])

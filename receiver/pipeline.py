@@ -40,6 +40,7 @@ class FrameResult:
     calibration: dict | None = None  # the self-calibration's current estimate, when enabled
     equalizer: str | None = None  # the equalizer that ran (for auto: its choice)
     snr_db: float | None = None  # the scene's SNR as measured from the frames (auto, or a validation check)
+    idle: bool = False  # the source shows no modulation over its noise: the frame was not decoded
 
 
 class FrameDecoder:
@@ -90,6 +91,7 @@ class FrameDecoder:
         self.preprocessor = Preprocessor(scene, preprocess_config)
         self._ambient_on = False  # the preprocessor takes a static pattern out of the frames (logged as it changes)
         self._flicker_on = False  # ... and the room light's mains flicker (logged as it changes)
+        self._idle = False  # the source shows no modulation: frames are not decoded (logged as it changes)
         self.prime_frames = max(0, int(prime_frames))  # a stream's first frames to hold for prime() (the daemon)
         self.equalizer_options = equalizer_options or {}
         self._equalizers: dict[object, Equalizer] = {}
@@ -262,7 +264,16 @@ class FrameDecoder:
             else:
                 log.info("no room light flicker over the source any more")
         result = FrameResult(warnings=list(pre.warnings), col0=pre.col0, lit=pre.lit, exposure_us=link.exposure_us)
-        if pre.roi is None:
+        if pre.roi is not None and pre.sending == self._idle:
+            self._idle = not pre.sending
+            if self._idle:
+                log.info("the source shows no modulation over its noise (%.2f times the noise's power, frame to "
+                         "frame; 1 for a steady source): frames are not decoded until it does", pre.activity or 0.0)
+            else:
+                log.info("the source is modulated again (%.2f times the noise's power): decoding",
+                         self.preprocessor.activity.last or pre.activity or 0.0)
+        result.idle = pre.roi is not None and not pre.sending
+        if pre.roi is None or result.idle:
             result.timings_ms = {"preprocess": 1e3 * (t1 - t0)}
             return result
         proposal = None

@@ -18,7 +18,10 @@ Steps, each a small function:
    measured over the frames before this one, where it stands out of that
    average's noise (``receiver.frontend.ambient``);
 7. take out the ambient light's mains flicker, fitted in this frame at 100 or
-   120 Hz where it stands out of the data (``receiver.frontend.flicker``).
+   120 Hz where it stands out of the data (``receiver.frontend.flicker``);
+8. tell whether the source is sending: a modulation that stands out of the
+   noise from frame to frame (``receiver.frontend.activity``); a steady or
+   saturated source is not decoded.
 
 Only the ROI columns of a frame are ever converted to float at full height.
 """
@@ -33,6 +36,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from receiver.frontend.activity import ActivityCheck, ActivityConfig
 from receiver.frontend.ambient import AmbientConfig, AmbientCorrection, AmbientPattern
 from receiver.frontend.flicker import FlickerConfig, FlickerFit
 from receiver.types import RoiSignal
@@ -62,6 +66,7 @@ class PreprocessConfig:
     column_offset: int | None = None  # force the ROI's first column (skips the search)
     ambient: AmbientConfig = field(default_factory=AmbientConfig)  # a static pattern over the source
     flicker: FlickerConfig = field(default_factory=FlickerConfig)  # the ambient light's mains flicker
+    activity: ActivityConfig = field(default_factory=ActivityConfig)  # is the source sending at all
 
 
 @dataclass
@@ -76,6 +81,10 @@ class PreprocessResult:
     ambient: AmbientCorrection | None = None  # the static pattern taken out of this frame's ROI, if any
     # the room light's flicker being taken out: (rate Hz, amplitude, chi-square) of its last fit; None: not
     flicker: tuple[float, float, float] | None = None
+    # whether the source's rows carry a modulation that stands out of their noise (activity.py): False, the
+    # frame is not to be decoded; ``activity``: that ratio pooled over recent frames (None: not measured yet)
+    sending: bool = True
+    activity: float | None = None
 
 
 # -- 1-2: plane and linearisation -----------------------------------------
@@ -464,6 +473,7 @@ class Preprocessor:
         self._geometry_age = 0
         self.ambient = AmbientPattern(self.config.ambient)
         self.flicker = FlickerFit(self.config.flicker)
+        self.activity = ActivityCheck(self.config.activity)
         self._primed: set[int] = set()  # frames already in the ambient average (prime)
         self._ambient_last: tuple[tuple, AmbientCorrection] | None = None  # the last frame's correction
 
@@ -497,7 +507,7 @@ class Preprocessor:
         profile's alone where the room light's flicker was taken out of most of them (else nothing
         changes); when the frames are processed afterwards the ambient average does not count them again.
         Returns the frames the ambient average took (0: no pattern kept)."""
-        if not (self.config.ambient.enabled or self.config.flicker.enabled) or not frames:
+        if not (self.config.ambient.enabled or self.config.flicker.enabled or self.config.activity.enabled) or not frames:
             return 0
         probe = copy.deepcopy(self)
         added: list[int] = []  # the frames in the probe's average (it starts again if the ROI jumps)
@@ -511,6 +521,8 @@ class Preprocessor:
                 added.append(frame.index)
             elif now < before:
                 added = [frame.index] if now == 1 else []
+        if not probe.activity.open:  # a source not sending in the held frames: they are not decoded either
+            self.activity = probe.activity
         pattern = self.config.ambient.enabled and probe.ambient.acting
         # room light flickering in most held frames: one frame's level carries the flicker, and the fall-off
         # fitted to it follows part of it (by up to 28 % on the other camera model's first frames, where
@@ -673,6 +685,9 @@ class Preprocessor:
             self.ambient.update(usable, col0, complete=not any_bad)
         if not valid.all():
             comp[~valid] = 1.0
+        sending = self.activity.update(comp, a, trimmed, None if valid.all() else valid, link.rows_per_chip,
+                                       key=(col0, m))
         roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=trimmed)
         return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated,
-                                ambient=amb, flicker=self.flicker.last if self.flicker.acting else None)
+                                ambient=amb, flicker=self.flicker.last if self.flicker.acting else None,
+                                sending=sending, activity=self.activity.pooled)

@@ -139,6 +139,10 @@ OPTIONS: tuple[Option, ...] = (
            "pattern over the source and the room light's flicker before they are decoded, in order (a start-up "
            "delay of N frames; 0: off)",
            DECODE, metavar="N", range=(0, 256)),
+    Option("min-activity", float, 1.3, "decode a frame only while the source's rows change from frame to frame by "
+           "at least this many times their noise (pooled over 8 frames; a steady or saturated source reads 1 or "
+           "less, and its noise alone would pass short packets' checks now and then; 0: decode every frame)",
+           DECODE, metavar="R", range=(0, 100)),
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",
            OUTPUT, metavar="PORT"),
     Option("baud", int, 115200, "serial line speed", OUTPUT, range=(50, 4000000)),

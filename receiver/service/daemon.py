@@ -174,6 +174,8 @@ class Daemon:
                 self.stats.add("messages")
         t2 = time.perf_counter()
         self.stats.add("frames_decoded")
+        if getattr(result, "idle", False):
+            self.stats.add("frames_idle")
         self.stats.add("packets", len(result.packets))
         self.stats.add("candidates", result.candidates)
         self.stats.add("rejected", result.rejected)
@@ -458,6 +460,7 @@ class Daemon:
         c = self.stats.snapshot()["counts"]
         lines = [
             f"frames: {c['frames_decoded']} decoded of {c['frames_in']} read"
+            + (f" ({c['frames_idle']} with the source not sending)" if c['frames_idle'] else "")
             + (f", {c['frames_bad']} bad frames skipped" if c['frames_bad'] else ", no bad frames")
             + (f", {c['decoder_errors']} failed to decode" if c['decoder_errors'] else "")
             + (f", {c['frames_dropped']} dropped (decoder too slow)" if c['frames_dropped'] else "")

@@ -110,6 +110,11 @@ def default_decoder_factory(scene: SceneInfo, s: Settings) -> Decoder:
     # a live camera (or a paced replay, which stands for one) never waits for a calibration measurement;
     # a plain replay measures in line, so that its output does not depend on timing
     live = not s.replay or s.pace
+    from receiver.frontend.activity import ActivityConfig
+    from receiver.frontend.preprocess import PreprocessConfig
+
+    activity = ActivityConfig(enabled=s.min_activity > 0, threshold=s.min_activity)
     return FrameDecoder(scene, equalizer=equalizer, model=s.model, threads=s.threads, decode_config=decode,
+                        preprocess_config=PreprocessConfig(activity=activity),
                         calibrate_every=s.calibrate_every, calibrate_in_background=live,
                         prime_frames=s.prime_frames)

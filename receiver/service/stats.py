@@ -40,6 +40,7 @@ COUNTERS = (
     "frames_dropped",  # frames the decoder could not keep up with (frame queue full)
     "frames_unprocessed",  # frames read but not decoded because a stop or reload came first
     "frames_bad",  # corrupt/unreadable frames the source reported and skipped (never in frames_in)
+    "frames_idle",  # decoded frames whose source showed no modulation (not sending): no packet looked for
     "frames_recorded",
     "record_errors",  # frames (or capture.json) the recorder failed to write
     "packets",  # packets published

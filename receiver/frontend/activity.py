@@ -1,0 +1,157 @@
+"""Is the source sending?  A modulation that stands out of the noise, measured from frame to frame.
+
+A steadily lit source (the transmitter off, a lamp in view) or a source saturated flat is still
+found and handed to the equalizers, and on noise alone the decoder finds what it looks for: with
+18-bit packets a packet checks 12 known line bits (header, stuffed bits, trailer), and a frame holds
+some hundred sync peaks, each tried at a few row offsets.  On the other camera model's captures of a
+steady source (benchmarks/other_camera.py ``--extinction 1``: "off" as bright as "on") that published
+49 packets in 1,560 frames, all of them false, and the calibration followed them.
+
+The data is what differs between two frames of one source: the scene around it (the fall-off, a
+static pattern, a soft edge) is the same in both, and the noise is new in each.  So the ROI's
+columns are split into two groups that lie ``GAP`` columns apart (no demosaic or crosstalk reaches
+across), and each frame's two group means are differenced against the previous frame's, row by row:
+
+- their sum carries the data (common to the columns) and the noise;
+- their difference carries the noise alone, in the same amount.
+
+Both are high-passed to the chips' scale (a difference over a chip's rows, less its local mean over
+four chips: what is left of a room light's flicker or a slow drift does not pass), and the ratio
+of their mean squares is 1 on a steady source and grows with the data's swing over the noise.
+It is pooled over recent frames (its spread on one frame is about +-0.2 on 900 rows).
+
+Measured on the other camera model (IMX219 1080p, 12 frames each; ``docs/decoding.md``): steady
+sources read 0.96-1.09 pooled; modulated ones at ESR 8.3 read 1.2 at 5 dB (where nothing decodes),
+1.5 at 10 dB; at ESR 7 1.4 at 5 dB and 2.1 at 10 dB; below ESR 5 above 1.6 from 5 dB.  Frames are not
+decoded while the pooled ratio stays under ``threshold`` (1.3); a single frame far above it
+(``burst``) is decoded at once, so a transmitter that starts is not waited for.  Once the ratio is
+clearly high (``sure``) it is measured every ``every`` frames only: the measurement costs about
+30 us a frame on the x86-64 VM of docs/speed.md.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+GAP = 4  # columns between the two groups: FAR_LAGS[0] of receiver/frontend/snr.py
+
+
+@dataclass(frozen=True)
+class ActivityConfig:
+    enabled: bool = True
+    threshold: float = 1.3  # pooled ratio under which frames are not decoded
+    burst: float = 2.0  # one frame's ratio at or above which it is decoded whatever the pool says
+    sure: float = 2.0  # pooled ratio above which the ratio is measured every ``every`` frames only
+    every: int = 8
+    memory: int = 8  # frames pooled
+    min_frames: int = 1  # ratios pooled before the check can stop decoding
+
+
+def _chip_highpass(x: np.ndarray, lag: int) -> np.ndarray:
+    """Of each row of ``x`` (k, samples): ``x[r + lag] - x[r]`` less its mean over the ``4 lag + 1`` differences
+    around it, where that window lies inside (``4 lag`` fewer samples than the differences)."""
+    d = x[:, lag:] - x[:, :-lag]
+    k = 4 * lag + 1
+    local = cv2.blur(d, (k, 1), borderType=cv2.BORDER_REPLICATE)  # OpenCV's box filter: 3x numpy's running sum
+    return (d - local)[:, k // 2 : d.shape[1] - k // 2]
+
+
+@functools.lru_cache(maxsize=8)
+def _group_weights(m: int) -> np.ndarray:
+    """(2, m): the two groups' means summed and differenced, as one matrix product."""
+    g = (m - GAP) // 2
+    w = np.zeros((2, m), np.float32)
+    w[:, :g] = 1.0 / g
+    w[0, m - g :] = 1.0 / g
+    w[1, m - g :] = -1.0 / g
+    return w
+
+
+class ActivityCheck:
+    """Per frame (:meth:`update`): whether the source's rows carry a modulation that stands out of their noise."""
+
+    def __init__(self, config: ActivityConfig | None = None):
+        self.config = config or ActivityConfig()
+        # the last frame's ((key, first frame row, rows), its (2, rows) group sum and difference, usable rows)
+        self._prev: tuple[tuple, np.ndarray, np.ndarray | None] | None = None
+        self._pool: deque[tuple[float, float]] = deque(maxlen=self.config.memory)
+        self._since = 0  # frames since the last measurement
+        self.last: float | None = None  # the last frame's own ratio
+        self.pooled: float | None = None  # over the pool; None: not measured yet
+
+    def reset(self) -> None:
+        self._prev, self.last, self.pooled, self._since = None, None, None, 0
+        self._pool.clear()
+
+    def _due(self) -> bool:
+        cfg = self.config
+        return self.pooled is None or self.pooled < cfg.sure or self._since >= cfg.every
+
+    def update(self, pixels: np.ndarray, row0: int, lit: tuple[int, int], valid: np.ndarray | None,
+               rows_per_chip: float, key: tuple) -> bool:
+        """Take one frame's ROI (``pixels``: rows x columns, compensated; ``row0``: its first frame row;
+        ``lit``: its lit rows; ``key``: what must match between two frames to compare them, e.g. the
+        columns).  Returns whether the frame is to be decoded."""
+        cfg = self.config
+        self._since += 1
+        m = pixels.shape[1]
+        if not cfg.enabled or m < 2 * 2 + GAP:
+            return True
+        if self._prev is not None and self._prev[0][0] != key:
+            self.reset()  # other columns: another part of the scene
+        if not self._due():
+            return True
+        self._since = 0
+        lo, hi = max(0, lit[0]), min(pixels.shape[0], lit[1])
+        x = pixels[lo:hi]
+        # (2, rows): the groups' sum and difference (the ROI is finite: rows the preprocessor could not use hold 1.0)
+        sd = (_group_weights(m) @ x.T).astype(np.float64)
+        good = None if valid is None else np.asarray(valid[lo:hi], dtype=bool)
+        first = row0 + lo
+        prev, self._prev = self._prev, ((key, first, sd.shape[1]), sd, good)
+        if prev is None:
+            return self.open
+        (_, pfirst, pn), psd, pgood = prev
+        start, stop = max(first, pfirst), min(first + sd.shape[1], pfirst + pn)  # frame rows both frames hold
+        lag = max(1, int(round(rows_per_chip)))
+        if stop - start < 8 * lag:
+            return self.open
+        diff = sd[:, start - first : stop - first] - psd[:, start - pfirst : stop - pfirst]
+        h = _chip_highpass(diff, lag)
+        unusable = [g[start - at : stop - at] for g, at in ((good, first), (pgood, pfirst)) if g is not None]
+        if unusable:  # rows a frame could not use: the high-passed rows that read them are left out
+            bad = ~np.logical_and.reduce(unusable).astype(bool)
+            # h[i] reads rows i .. i + 5 lag (a difference over lag rows, its mean over 4 lag + 1 of them)
+            reach = np.convolve(bad, np.ones(5 * lag + 1), mode="full")[5 * lag :][: h.shape[1]]
+            h = h[:, reach == 0]
+        num, den = np.einsum("ij,ij->i", h, h).tolist()
+        if not (np.isfinite(num) and np.isfinite(den)):
+            return self.open
+        if den <= 0.0:
+            if num <= 0.0:  # the same rows as the last frame's: a repeated frame, or a source saturated flat
+                if not np.any(x != x[0]):
+                    self.last = 0.0
+                    self._pool.append((0.0, 1.0))
+                    self.pooled = self._pooled()
+                return self.open
+            den = num * 1e-9
+        self.last = num / den
+        self._pool.append((num, den))
+        self.pooled = self._pooled()
+        return self.open or self.last >= cfg.burst
+
+    def _pooled(self) -> float:
+        num = sum(n for n, _ in self._pool)
+        den = sum(d for _, d in self._pool)
+        return num / den if den > 0 else 0.0
+
+    @property
+    def open(self) -> bool:
+        """Whether frames are decoded now (True until ``min_frames`` ratios have been measured)."""
+        return (self.pooled is None or len(self._pool) < self.config.min_frames
+                or self.pooled >= self.config.threshold)

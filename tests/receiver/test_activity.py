@@ -1,0 +1,173 @@
+"""A source that is not sending is not decoded (receiver/frontend/activity.py).
+
+With 18-bit packets a packet checks only 12 known line bits, and a steadily lit source's noise passed
+them about once a second (benchmarks/other_camera.py ``--extinction 1``: 49 false packets in 1,560
+frames).  Bit counts: every test below that scores packets says how many data bits it scored.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from receiver.frontend.activity import ActivityCheck, ActivityConfig
+from receiver.phy.framing import Framing
+from receiver.phy.link import LinkParams
+from receiver.pipeline import FrameDecoder
+from receiver.tools.scoring import score_packets
+from receiver.tools.simulate import SimConfig, Simulator
+from receiver.types import Frame
+
+from tests.receiver.other_camera_support import decode_other_camera
+
+SHORT = Framing(data_bits=18)
+
+
+def _scene(exposure_us: float, snr_db: float, transmit: str = "data", seed: int = 3, **kw) -> SimConfig:
+    return SimConfig(link=LinkParams(exposure_us=exposure_us), framing=SHORT, snr_db=snr_db, transmit=transmit,
+                     source_rows=(0.05, 0.95), seed=seed, **kw).keep_columns(48)
+
+
+def _decode(cfg: SimConfig, frames: int, dec: FrameDecoder | None = None, first: int = 0):
+    sim = Simulator(cfg)
+    dec = dec or FrameDecoder(cfg.scene(), equalizer="auto", calibrate_every=30)
+    results, truth = [], []
+    for k in range(first, first + frames):
+        results.append(dec.decode(sim.render(k)))
+        truth += sim.truth_packets(k)
+    return dec, results, truth
+
+
+@pytest.mark.parametrize("exposure_us", [310.0, 444.0, 800.0])
+def test_a_steady_source_publishes_nothing(exposure_us, caplog):
+    """occ-sim's steadily lit source, 120 frames at 20 dB, the default path, frame by frame: no packet after
+    the first frame (which has no frame before it to be compared with: the daemon holds a stream's first
+    frames, and judges them together, test_a_steady_capture_replays_to_nothing), and the log says why.
+    (Without the check, these frames published 4, 5 and 3 false packets after the first.)"""
+    caplog.set_level(logging.INFO, logger="occ-rx.pipeline")
+    dec, results, truth = _decode(_scene(exposure_us, 20.0, transmit="on"), 120)
+    assert truth == []
+    assert sum(len(r.packets) for r in results[1:]) == 0
+    assert all(r.idle for r in results[1:])
+    assert dec.preprocessor.activity.pooled < ActivityConfig().threshold
+    assert any("shows no modulation over its noise" in r.message for r in caplog.records)
+
+
+def test_the_other_camera_steady_source_publishes_nothing(tmp_path):
+    """The other camera model's steady source (its "off" as bright as "on", demosaiced, textured), 60 frames."""
+    s, _, last = decode_other_camera(tmp_path, "imx219-1080p", 470.0, 61, 60, from_frame=1, extinction=1.0)
+    assert s.decoded == 0 and s.false_packets == 0
+    assert last.idle
+
+
+def test_a_steady_capture_replays_to_nothing(tmp_path):
+    """``occ-rx --replay`` of a steady source (the daemon holds the first 16 frames and primes the check with
+    them): not a single packet, the first frame's included, where it published 3 before."""
+    import subprocess
+    import sys
+
+    from receiver.tools.simulate import write_capture
+
+    cfg = _scene(444.0, 20.0, transmit="on", seed=3)
+    write_capture(cfg, 60, tmp_path / "cap")
+    p = subprocess.run([sys.executable, "-m", "receiver.service.cli", "--replay", str(tmp_path / "cap"),
+                        "--log-level", "info"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert [ln for ln in p.stdout.splitlines() if '"packet"' in ln or '"data_bits"' in ln] == []
+    assert "frames are not decoded until it does" in p.stderr
+    assert "frames: 60 decoded of 60 read (60 with the source not sending)" in p.stderr
+    off = subprocess.run([sys.executable, "-m", "receiver.service.cli", "--replay", str(tmp_path / "cap"),
+                          "--log-level", "info", "--min-activity", "0"], capture_output=True, text=True, timeout=300)
+    assert off.returncode == 0, off.stderr[-2000:]
+    assert "frames are not decoded" not in off.stderr  # --min-activity 0: every frame decoded, as before
+
+
+def test_a_modulated_source_at_low_snr_is_decoded_in_every_frame():
+    """ESR 7.4 at 8 dB (mlse's FEC crossing at ESR 6.7 lies at 8.2 dB): the check never stops a frame,
+    and the packets are those decoded without it (1,818 data bits)."""
+    cfg = _scene(700.0, 8.0)
+    dec, results, truth = _decode(cfg, 45)
+    assert not any(r.idle for r in results)
+    assert dec.preprocessor.activity.pooled >= ActivityConfig().threshold
+    off = FrameDecoder(cfg.scene(), equalizer="auto", calibrate_every=30)
+    off.preprocessor.activity.config = replace(ActivityConfig(), enabled=False)
+    _, plain, _ = _decode(cfg, 45, off)
+    s = score_packets(truth, [p.to_dict() for r in results for p in r.packets])
+    assert s.bits >= 1_700
+    assert [p.to_dict() for r in results for p in r.packets] == [p.to_dict() for r in plain for p in r.packets]
+
+
+def test_a_transmitter_that_starts_is_decoded_from_its_first_frame():
+    """60 frames of a steady source, then the same scene sending: its first frame's packets are published."""
+    steady, sending = _scene(444.0, 20.0, transmit="on"), _scene(444.0, 20.0)
+    dec, results, _ = _decode(steady, 60)
+    assert results[-1].idle
+    _, results, truth = _decode(sending, 5, dec, first=60)
+    first = [t for t in truth if t["frame"] == 60]
+    assert first and not results[0].idle
+    s = score_packets(first, [p.to_dict() for p in results[0].packets])
+    assert s.decoded == len(first) and s.errors == 0
+
+
+def test_a_source_saturated_flat_is_not_decoded():
+    """Every pixel of the source's rows clipped (all 1.0 after linearisation): the frames cannot differ, and
+    the check stops decoding (a repeated frame, whose rows vary, gives no verdict instead)."""
+    chk = ActivityCheck()
+    flat = np.ones((900, 16), np.float32)
+    assert chk.update(flat, 100, (0, 900), None, 5.0, key=(0, 16))  # the first frame: nothing to compare
+    assert not chk.update(flat.copy(), 100, (0, 900), None, 5.0, key=(0, 16))
+    assert chk.last == 0.0 and not chk.open
+
+
+def _pixels(rng, rows=900, cols=16, data=None):
+    x = 0.5 + 0.02 * rng.standard_normal((rows, cols))
+    if data is not None:
+        x += data[:, None]
+    return x.astype(np.float32)
+
+
+def test_the_ratio_reads_one_on_noise_and_grows_with_data():
+    rng = np.random.default_rng(0)
+    noise = ActivityCheck()
+    for _ in range(8):
+        noise.update(_pixels(rng), 100, (0, 900), None, 5.0, key=(0, 16))
+    assert 0.8 < noise.pooled < 1.2 and not noise.open
+    data = ActivityCheck()
+    chips = np.repeat(rng.integers(0, 2, 200), 5)[:900] * 0.01  # a weak swing: half the noise's std
+    for k in range(8):
+        data.update(_pixels(rng, data=np.roll(chips, 37 * k)), 100, (0, 900), None, 5.0, key=(0, 16))
+    assert data.pooled > 1.5 and data.open
+
+
+def test_a_repeated_frame_or_new_columns_do_not_close_it():
+    rng = np.random.default_rng(1)
+    chk = ActivityCheck()
+    x = _pixels(rng)
+    for _ in range(6):  # the same frame over and over (a harness that runs stages twice): no verdict
+        assert chk.update(x, 100, (0, 900), None, 5.0, key=(0, 16))
+    assert chk.pooled is None
+    for _ in range(5):
+        chk.update(_pixels(rng), 100, (0, 900), None, 5.0, key=(0, 16))
+    assert not chk.open
+    assert chk.update(_pixels(rng), 100, (0, 900), None, 5.0, key=(40, 16))  # other columns: measured again
+    assert chk.pooled is None and chk.open
+
+
+def test_rows_a_frame_could_not_use_are_left_out():
+    """Rows the preprocessor marked unusable (NaN or inf in the frame) hold a stand-in value: left out of the
+    ratio, also where the high-pass reads them.  Here they hold a level common to the columns that changes
+    from frame to frame, which would read as data."""
+    rng = np.random.default_rng(2)
+    valid = np.ones(900, bool)
+    valid[400:420] = False
+    masked, unmasked = ActivityCheck(), ActivityCheck()
+    for _ in range(8):
+        x = _pixels(rng)
+        x[400:420] = 1.0 + rng.random((20, 1)).astype(np.float32)
+        masked.update(x, 100, (0, 900), valid, 5.0, key=(0, 16))
+        unmasked.update(x, 100, (0, 900), None, 5.0, key=(0, 16))
+    assert 0.8 < masked.pooled < 1.2 and not masked.open
+    assert unmasked.pooled > 2.0

@@ -92,6 +92,7 @@ class FrameDecoder:
         self._ambient_on = False  # the preprocessor takes a static pattern out of the frames (logged as it changes)
         self._flicker_on = False  # ... and the room light's mains flicker (logged as it changes)
         self._idle = False  # the source shows no modulation: frames are not decoded (logged as it changes)
+        self._binned = 1  # source columns in each ROI column (logged as it changes)
         self.prime_frames = max(0, int(prime_frames))  # a stream's first frames to hold for prime() (the daemon)
         self.equalizer_options = equalizer_options or {}
         self._equalizers: dict[object, Equalizer] = {}
@@ -272,6 +273,16 @@ class FrameDecoder:
             else:
                 log.info("the source is modulated again (%.2f times the noise's power): decoding",
                          self.preprocessor.activity.last or pre.activity or 0.0)
+        if pre.roi is not None and pre.binned != self._binned:
+            self._binned = pre.binned
+            if pre.binned > 1:
+                log.info("noisy source (SNR %s in its 16 columns): each ROI column now averages %d of the source's "
+                         "columns (the SNR auto reads from now on is the binned ROI's)", "unknown" if self.preprocessor.binning.snr_db is None else
+                         f"{self.preprocessor.binning.snr_db:.1f} dB", pre.binned)
+            else:
+                log.info("the ROI's 16 columns are the source's own again (SNR %s binned)",
+                         "unknown" if self.preprocessor.binning.snr_db is None else
+                         f"{self.preprocessor.binning.snr_db:.1f} dB")
         result.idle = pre.roi is not None and not pre.sending
         if pre.roi is None or result.idle:
             result.timings_ms = {"preprocess": 1e3 * (t1 - t0)}

@@ -83,9 +83,12 @@ class ActivityCheck:
         self._since = 0  # frames since the last measurement
         self.last: float | None = None  # the last frame's own ratio
         self.pooled: float | None = None  # over the pool; None: not measured yet
+        # the ROI's noise variance per pixel read from the last ratio's denominator (the noise alone, frame to
+        # frame, so a static texture over the source is not counted in it); None: not measured yet
+        self.noise_var: float | None = None
 
     def reset(self) -> None:
-        self._prev, self.last, self.pooled, self._since = None, None, None, 0
+        self._prev, self.last, self.pooled, self._since, self.noise_var = None, None, None, 0, None
         self._pool.clear()
 
     def _due(self) -> bool:
@@ -140,6 +143,10 @@ class ActivityCheck:
                     self.pooled = self._pooled()
                 return self.open
             den = num * 1e-9
+        # the denominator's rows: the two groups' mean difference (2 sigma^2 / g per pixel variance sigma^2),
+        # differenced over frames (x 2), over ``lag`` rows (x 2) and less its mean over k of those (x (1 + lag / k^2))
+        g, k = (m - GAP) // 2, 4 * lag + 1
+        self.noise_var = den / h.shape[1] * g / (8.0 * (1.0 + lag / k**2))
         self.last = num / den
         self._pool.append((num, den))
         self.pooled = self._pooled()

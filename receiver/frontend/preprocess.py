@@ -38,7 +38,9 @@ import numpy as np
 
 from receiver.frontend.activity import ActivityCheck, ActivityConfig
 from receiver.frontend.ambient import AmbientConfig, AmbientCorrection, AmbientPattern
+from receiver.frontend.binning import BinningConfig, ColumnBinning
 from receiver.frontend.flicker import FlickerConfig, FlickerFit
+from receiver.frontend.snr import estimate_snr_db
 from receiver.types import RoiSignal
 from receiver.phy.gamma import check_gamma, decode_gamma
 from receiver.phy.link import LinkParams
@@ -67,6 +69,7 @@ class PreprocessConfig:
     ambient: AmbientConfig = field(default_factory=AmbientConfig)  # a static pattern over the source
     flicker: FlickerConfig = field(default_factory=FlickerConfig)  # the ambient light's mains flicker
     activity: ActivityConfig = field(default_factory=ActivityConfig)  # is the source sending at all
+    binning: BinningConfig = field(default_factory=BinningConfig)  # more source columns in each ROI column
 
 
 @dataclass
@@ -85,6 +88,7 @@ class PreprocessResult:
     # frame is not to be decoded; ``activity``: that ratio pooled over recent frames (None: not measured yet)
     sending: bool = True
     activity: float | None = None
+    binned: int = 1  # source columns averaged into each ROI column (binning.py)
 
 
 # -- 1-2: plane and linearisation -----------------------------------------
@@ -474,6 +478,7 @@ class Preprocessor:
         self.ambient = AmbientPattern(self.config.ambient)
         self.flicker = FlickerFit(self.config.flicker)
         self.activity = ActivityCheck(self.config.activity)
+        self.binning = ColumnBinning(self.config.binning)
         self._primed: set[int] = set()  # frames already in the ambient average (prime)
         self._ambient_last: tuple[tuple, AmbientCorrection] | None = None  # the last frame's correction
 
@@ -523,6 +528,7 @@ class Preprocessor:
                 added = [frame.index] if now == 1 else []
         if not probe.activity.open:  # a source not sending in the held frames: they are not decoded either
             self.activity = probe.activity
+        self.binning = probe.binning  # the held frames' SNR and the source's columns, as the averages below
         pattern = self.config.ambient.enabled and probe.ambient.acting
         # room light flickering in most held frames: one frame's level carries the flicker, and the fall-off
         # fitted to it follows part of it (by up to 28 % on the other camera model's first frames, where
@@ -539,6 +545,18 @@ class Preprocessor:
         self._level, self._level_frames, self._level_key = probe._level, probe._level_frames, probe._level_key
         self._level_complete = probe._level_complete
         return len(added) if pattern else 0
+
+    def _noise_snr_db(self, roi: RoiSignal) -> float | None:
+        """The ROI's SNR with the noise read from frame to frame (the activity check's), so that a static texture
+        over the source, which differs between columns, does not count as noise as it does in auto's reading
+        (receiver/frontend/snr.py); that reading where there is none yet."""
+        var = self.activity.noise_var
+        if var is None or not var > 0:
+            return estimate_snr_db(roi)
+        lo, hi = roi.lit if roi.lit is not None else (0, roi.pixels.shape[0])
+        x = roi.pixels[lo:hi]
+        power = float(np.vdot(x, x)) / max(x.size, 1) - var
+        return 10.0 * math.log10(power / var) if power > 0 else None
 
     def _search_columns(self, plane: np.ndarray, prefer: int | None = None) -> tuple[int, bool]:
         cfg = self.config
@@ -585,7 +603,8 @@ class Preprocessor:
         self._frames_since_search += 1
         col0 = int(min(self._col0 or 0, w - m))
 
-        pixels = self.linearize(plane[:, col0 : col0 + m])
+        pixels = self.binning.pixels(plane, col0, m, self.linearize)
+        ident = self.binning.key(col0)  # what the averages over frames are kept for: these columns, so binned
         if self.linearize.always_finite(plane.dtype):
             bad_rows = np.zeros(h, dtype=bool)
         else:
@@ -600,9 +619,9 @@ class Preprocessor:
         if hot.size:
             warnings.append(f"{hot.size} outlying row(s) repaired (hot or dead rows): {hot[:5].tolist()}")
         usable = np.where(bad_rows, np.nan, level) if any_bad else level  # NaN where a row is unusable
-        avg, n_avg = self._average_level(usable, col0, complete=not any_bad)
+        avg, n_avg = self._average_level(usable, ident, complete=not any_bad)
         geo = self._geometry
-        reuse = (geo is not None and geo[0] == col0 and n_avg >= 4 and self._geometry_age < cfg.geometry_every
+        reuse = (geo is not None and geo[0] == ident and n_avg >= 4 and self._geometry_age < cfg.geometry_every
                  and not any_bad)
         if reuse:
             assert geo is not None
@@ -649,7 +668,7 @@ class Preprocessor:
             if sharp != lit:
                 profile = falloff_profile(lvl - bg, link.rows_per_chip, cfg.falloff_degree,
                                           lit=(sharp[0] - a, sharp[1] - a))
-            self._geometry, self._geometry_age = (col0, lit, bg, profile, sharp), 0
+            self._geometry, self._geometry_age = (ident, lit, bg, profile, sharp), 0
         else:
             assert geo is not None
             sharp = geo[4]
@@ -657,13 +676,13 @@ class Preprocessor:
         comp /= profile.astype(np.float32)[:, None]
         # a static pattern over the source, from the frames before this one (ambient.py)
         trimmed = (sharp[0] - a, sharp[1] - a)  # the lit rows less soft edges, in ROI rows
-        again = self._ambient_last is not None and self._ambient_last[0] == (frame.index, col0, a, comp.shape)
+        again = self._ambient_last is not None and self._ambient_last[0] == (frame.index, ident, a, comp.shape)
         if again:  # the same frame once more (a caller that runs the stages twice): the same correction,
             assert self._ambient_last is not None  # and the frame is not averaged twice
             amb = self._ambient_last[1]
         else:
-            amb = self.ambient.correction(h, col0, a, trimmed, bg, profile)
-            self._ambient_last = ((frame.index, col0, a, comp.shape), amb)
+            amb = self.ambient.correction(h, ident, a, trimmed, bg, profile)
+            self._ambient_last = ((frame.index, ident, a, comp.shape), amb)
         if amb.offset is not None:
             comp -= amb.offset[:, None]
         # mains flicker of the ambient light, fitted in this frame (flicker.py)
@@ -671,7 +690,7 @@ class Preprocessor:
             y = (level[a:b] - bg) / profile  # the compensated ROI's column mean, without a pass over its pixels
             if amb.offset is not None:
                 y -= amb.offset
-            flick = self.flicker.fit(y, trimmed, a, link.row_period_us, link.rows_per_chip, columns=col0)
+            flick = self.flicker.fit(y, trimmed, a, link.row_period_us, link.rows_per_chip, columns=ident)
             if flick is not None:
                 comp -= flick[:, None]
                 # the ambient average takes the frame without its flicker: the flicker moves from frame to
@@ -682,12 +701,16 @@ class Preprocessor:
         if frame.index in self._primed:
             self._primed.discard(frame.index)
         elif not again:
-            self.ambient.update(usable, col0, complete=not any_bad)
+            self.ambient.update(usable, ident, complete=not any_bad)
         if not valid.all():
             comp[~valid] = 1.0
         sending = self.activity.update(comp, a, trimmed, None if valid.all() else valid, link.rows_per_chip,
-                                       key=(col0, m))
+                                       key=(ident, m))
         roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=trimmed)
+        binned = self.binning.factor  # what this frame's ROI was made with
+        if self.binning.due():  # more columns in each of the ROI's while its SNR is low (binning.py)
+            self.binning.decide(self._noise_snr_db(roi), plane, col0, m, (a + trimmed[0], a + trimmed[1]),
+                                self.linearize, bg)
         return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated,
                                 ambient=amb, flicker=self.flicker.last if self.flicker.acting else None,
-                                sending=sending, activity=self.activity.pooled)
+                                sending=sending, activity=self.activity.pooled, binned=binned)

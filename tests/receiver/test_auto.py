@@ -268,9 +268,13 @@ def test_auto_on_a_demosaiced_scene_chooses_by_the_noise_the_equalizers_see():
     from receiver.tools import grid
     from receiver.tools.scoring import score_packets
 
+    from receiver.frontend.binning import BinningConfig
+    from receiver.frontend.preprocess import PreprocessConfig
+
     frames, cfg = grid.FrameStore(grid.Point(660.0, 18.903508771929825, "imx219-1080p"), 1600).get(14.0)
     blur = np.array([[0.25, 0.5, 0.25]], np.float32)
-    dec = FrameDecoder(cfg.scene(), equalizer="auto")
+    # the ROI's own 16 columns: at 14 dB the column binning would lift its SNR (tests/receiver/test_binning.py)
+    dec = FrameDecoder(cfg.scene(), equalizer="auto", preprocess_config=PreprocessConfig(binning=BinningConfig(enabled=False)))
     truth, got, used, snr = [], [], set(), None
     for frame, tr in frames:
         res = dec.decode(replace(frame, image=cv2.filter2D(frame.image, -1, blur, borderType=cv2.BORDER_REFLECT)))

@@ -9,7 +9,8 @@ from receiver.phy import exposure as expo
 from receiver.equalizers.calibration import ExposureCalibrator, measure_timing
 from receiver.equalizers.mlse import MlseEqualizer
 from receiver.phy.link import LinkParams
-from receiver.frontend.preprocess import Preprocessor
+from receiver.frontend.binning import BinningConfig
+from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
 from receiver.tools.simulate import SimConfig, Simulator
 
 TS, TSYM = 18.904, 94.5
@@ -92,7 +93,8 @@ def _run_sim(declared, calibrate, n_frames, snr_db, tx_ppm=0.0):
     cfg = SimConfig(snr_db=snr_db, channel="gray", seed=7, declared_exposure_us=declared,
                     crop_x=700, crop_width=200, tx_ppm=tx_ppm)
     sim = Simulator(cfg)
-    pre = Preprocessor(cfg.scene())
+    # the ROI's own 16 columns: the 4 dB test needs its BER measurable (the column binning lifts it)
+    pre = Preprocessor(cfg.scene(), PreprocessConfig(binning=BinningConfig(enabled=False)))
     cal = ExposureCalibrator(cfg.scene().link) if calibrate else None
     eq = MlseEqualizer(calibrator=cal)
     errors = bits = 0

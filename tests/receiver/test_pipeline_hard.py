@@ -80,8 +80,12 @@ def test_no_source_in_view(equalizer):
         assert any("no lit source" in w for w in res.warnings)
 
 
-def _decode_all(cfg: SimConfig, n: int, equalizer: str, mutate=None):
-    dec = FrameDecoder(cfg.scene(), equalizer=equalizer)
+def _decode_all(cfg: SimConfig, n: int, equalizer: str, mutate=None, binning: bool = True):
+    from receiver.frontend.binning import BinningConfig
+    from receiver.frontend.preprocess import PreprocessConfig
+
+    dec = FrameDecoder(cfg.scene(), equalizer=equalizer,
+                       preprocess_config=PreprocessConfig(binning=BinningConfig(enabled=binning)))
     truth, got, warnings = [], [], []
     for frame, tr in simulate_frames(cfg, n):
         if mutate is not None:
@@ -138,13 +142,26 @@ def test_nan_and_inf_in_float_frames_are_ignored_with_a_warning():
 def test_snr_at_or_below_0db_is_stable(equalizer, snr):
     """20 frames at ESR 4.7 hold 13 packets, 546 data bits.  Measured (2026-12-16, every equalizer): none
     of them is decoded at 0 or -3 dB (BER 0.5 by the missed-packet rule; the FEC limit needs about 6 dB
-    and more, docs/report).  What a working decoder must do here: publish nothing wrong."""
+    and more, docs/report).  What a working decoder must do here: publish nothing wrong.  The ROI's own 16
+    columns: binned 4 of the 64 into each (+6 dB) the scene is no longer this hard (the next test)."""
     cfg = SimConfig(link=LinkParams(exposure_us=444.0), snr_db=snr, source_rows=(0.03, 0.97), seed=8).keep_columns(64)
-    score, _ = _decode_all(cfg, 20, equalizer)
+    score, _ = _decode_all(cfg, 20, equalizer, binning=False)
     assert score.packets == 13 and score.bits == 546, score.describe()  # the scene is what it claims
     assert score.false_packets == 0 and score.extra_packets == 0
     assert score.packet_errors == 0, f"a wrong packet was published: {score.describe()}"
     assert score.errors == 0.5 * 42 * score.missed  # every error is a missed packet's half of its 42 bits
+
+
+@pytest.mark.parametrize("equalizer", EQUALIZERS)
+def test_a_binned_roi_at_or_below_0db_is_stable(equalizer):
+    """The same scene at -3 dB, binned as the default path does (4 of its 64 columns into each ROI column,
+    so the ROI's own SNR is about 3 dB; measured, none of the 13 packets decodes yet): nothing wrong
+    published (546 data bits)."""
+    cfg = SimConfig(link=LinkParams(exposure_us=444.0), snr_db=-3.0, source_rows=(0.03, 0.97), seed=8).keep_columns(64)
+    score, _ = _decode_all(cfg, 20, equalizer)
+    assert score.packets == 13 and score.bits == 546, score.describe()
+    assert score.false_packets == 0 and score.extra_packets == 0
+    assert score.packet_errors == 0, f"a wrong packet was published: {score.describe()}"
 
 
 @pytest.mark.skipif(not HAVE_CAE, reason="no shipped CAE")

@@ -5,19 +5,24 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from receiver.frontend.preprocess import Preprocessor
+from receiver.frontend.binning import BinningConfig
+from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
 from receiver.frontend.snr import estimate_snr_db, noise_estimate
 from receiver.phy.link import LinkParams
 from receiver.tools.simulate import SimConfig, simulate_frames
 from receiver.types import RoiSignal
 
+NO_BINNING = PreprocessConfig(binning=BinningConfig(enabled=False))  # the ROI's own 16 columns
+
 
 @pytest.mark.parametrize("exposure_us, row_period_us", [(161.0, 18.904), (633.0, 13.361)])
 @pytest.mark.parametrize("snr_db", [5.0, 15.0, 25.0])
 def test_estimate_tracks_the_simulated_snr(exposure_us, row_period_us, snr_db):
+    """The ROI's own 16 columns (the column binning, which lifts a noisy ROI's SNR by design, is off:
+    tests/receiver/test_binning.py)."""
     cfg = SimConfig(link=LinkParams(row_period_us, exposure_us), snr_db=snr_db, source_rows=(0.05, 0.95),
                     seed=8).keep_columns(32)
-    pre = Preprocessor(cfg.scene())
+    pre = Preprocessor(cfg.scene(), NO_BINNING)
     est = [estimate_snr_db(pre.process(f, cfg.scene().link).roi) for f, _ in simulate_frames(cfg, 6)]
     # measured on this generator: 0.6-1.0 dB low (the background is subtracted before the estimate)
     assert all(snr_db - 1.5 <= e <= snr_db + 0.3 for e in est), est
@@ -153,9 +158,9 @@ def test_auto_reads_a_demosaiced_scene_by_the_noise_its_equalizers_see():
     blurred = [replace(f, image=cv2.filter2D(f.image, -1, blur, borderType=cv2.BORDER_REFLECT)) for f in frames]
     read = {}
     for name, fr in (("plain", frames), ("blurred", blurred)):
-        dec = FrameDecoder(cfg.scene(), equalizer="auto")
+        dec = FrameDecoder(cfg.scene(), equalizer="auto", preprocess_config=NO_BINNING)  # 15 dB: 16 columns
         read[name] = [dec.decode(f).snr_db for f in fr][-1]
-        pre = Preprocessor(cfg.scene())
+        pre = Preprocessor(cfg.scene(), NO_BINNING)
         est = noise_estimate(pre.process(fr[-1], cfg.scene().link).roi)
         if name == "blurred":
             assert est.per_pixel_db > read["plain"] + 3.0 and est.correlation[0] > 0.5, est

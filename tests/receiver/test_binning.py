@@ -1,0 +1,109 @@
+"""More of a wide source's columns in each ROI column while the SNR is low (receiver/frontend/binning.py).
+
+Bit counts: each test that scores packets says how many data bits it scored.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+
+import numpy as np
+
+from receiver.frontend.binning import BinningConfig, ColumnBinning, source_extent
+from receiver.frontend.preprocess import PreprocessConfig
+from receiver.phy.framing import Framing
+from receiver.phy.link import LinkParams
+from receiver.pipeline import FrameDecoder
+from receiver.tools.scoring import score_packets
+from receiver.tools.simulate import SimConfig, Simulator
+
+from tests.receiver.other_camera_support import decode_other_camera
+
+SHORT = Framing(data_bits=18)
+
+
+def _scene(exposure_us: float, snr_db: float, columns: int = 160, seed: int = 4, **kw) -> SimConfig:
+    return SimConfig(link=LinkParams(exposure_us=exposure_us), framing=SHORT, snr_db=snr_db,
+                     source_rows=(0.05, 0.95), seed=seed, **kw).keep_columns(columns)
+
+
+def _run(cfg: SimConfig, frames: int, binning: bool = True):
+    pre = PreprocessConfig(binning=BinningConfig(enabled=binning))
+    dec = FrameDecoder(cfg.scene(), equalizer="auto", calibrate_every=30, preprocess_config=pre)
+    sim = Simulator(cfg)
+    truth, got, factors = [], [], []
+    for k in range(frames):
+        truth += sim.truth_packets(k)
+        got += [p.to_dict() for p in dec.decode(sim.render(k)).packets]
+        factors.append(dec.preprocessor.binning.factor)
+    return score_packets(truth, got), factors, dec
+
+
+def test_a_noisy_wide_source_is_binned_and_decodes(caplog):
+    """occ-sim at ESR 6.9 (650 us), 7 dB, its 160-column source: from the second frame on each ROI column
+    averages 7 of them (its fall-off across the columns leaves 124 with 70 % of the centre's light), and the
+    packets decode (1,800 data bits or more)."""
+    caplog.set_level(logging.INFO, logger="occ-rx.pipeline")
+    cfg = _scene(650.0, 7.0)
+    s, factors, _ = _run(cfg, 50)
+    plain, flat, _ = _run(cfg, 50, binning=False)
+    assert s.bits >= 1_800 and plain.bits == s.bits
+    assert factors[1:] == [7] * 49 and set(flat) == {1}
+    assert s.ber <= 1e-3 and s.false_packets == 0
+    assert plain.ber > 3.8e-3  # the same frames, 16 columns: above the FEC limit
+    assert any("each ROI column now averages 7" in r.message for r in caplog.records)
+
+
+def test_a_clean_source_keeps_its_own_16_columns():
+    """At 20 dB and above nothing changes: the validation table's scenes, and the fast path's cost."""
+    for snr in (20.0, 30.0):
+        _, factors, _ = _run(_scene(444.0, snr), 40)
+        assert set(factors) == {1}
+
+
+def test_a_narrow_source_is_not_binned():
+    """A source 24 columns wide has no second ROI's worth of columns: nothing to average."""
+    _, factors, _ = _run(_scene(444.0, 7.0, columns=48, source_width=24), 40)
+    assert set(factors) == {1}
+
+
+def test_the_binning_stops_when_the_noise_goes():
+    cfg = _scene(444.0, 6.0)
+    dec = FrameDecoder(cfg.scene(), equalizer="auto", calibrate_every=30)
+    noisy, clean = Simulator(cfg), Simulator(replace(cfg, snr_db=35.0))
+    for k in range(10):
+        dec.decode(noisy.render(k))
+    assert dec.preprocessor.binning.factor == 7
+    for k in range(10, 75):
+        dec.decode(clean.render(k))
+    assert dec.preprocessor.binning.factor == 1
+
+
+def test_the_other_camera_at_12_db(tmp_path):
+    """The other camera model (demosaiced: neighbouring columns share noise) at 12 dB, IMX219 760 us (ESR 8.0,
+    next to the 4-bit null), 40 frames: with 16 columns it lost 10 of 89 packets; binned, none (1,602 bits)."""
+    s, _, _ = decode_other_camera(tmp_path / "binned", "imx219-1080p", 760.0, 32, 40, snr_db=12.0)
+    plain, _, _ = decode_other_camera(
+        tmp_path / "plain", "imx219-1080p", 760.0, 32, 40, snr_db=12.0,
+        decoder=lambda scene: FrameDecoder(scene, equalizer="auto", calibrate_every=30,
+                                           preprocess_config=PreprocessConfig(binning=BinningConfig(enabled=False))))
+    assert s.bits == plain.bits >= 1_600
+    assert plain.missed >= 5
+    assert s.missed == 0 and s.errors == 0 and s.false_packets == 0
+
+
+def test_source_extent():
+    levels = np.array([0.1, 0.1, 0.5, 0.8, 0.9, 1.0, 0.95, 0.9, 0.6, 0.1])
+    assert source_extent(levels, 5, 0.1, 0.7) == (3, 8)  # 0.8-0.9 hold 78-89 % of the centre's 0.9 above 0.1
+    assert source_extent(levels, 0, 0.1, 0.7) == (0, 1)  # no light above the background: the column alone
+
+
+def test_the_band_follows_the_roi():
+    b = ColumnBinning()
+    b.factor, b.first = 4, 100
+    plane = np.full((64, 400), 128, np.uint8)
+    lin = lambda x: x.astype(np.float32) / 255  # noqa: E731
+    assert b.pixels(plane, 120, 16, lin).shape == (64, 16) and b.factor == 4
+    b.pixels(plane, 300, 16, lin)  # the ROI moved out of the band: unbinned, and decided again at once
+    assert b.factor == 1 and b.due()

@@ -72,6 +72,20 @@ def point_seed(point: Point, snr_db: float) -> int:
     return 100_000 + int(point.exposure_us) * 1_000 + int(round(point.row_period_us * 10)) * 7 + int(snr_db * 10)
 
 
+def _table_preprocessing():
+    from receiver.frontend.binning import BinningConfig
+    from receiver.frontend.preprocess import PreprocessConfig
+
+    return PreprocessConfig(binning=BinningConfig(enabled=False))
+
+
+# The table's cells are ROIs of 16 of the source's columns each, at the cell's SNR: the key `auto` looks its
+# choice up by is the SNR of the ROI it decodes, which the column binning raises on a noisy wide source
+# (receiver/frontend/binning.py).  A cell measured with the binning on would be keyed by the scene's SNR
+# instead, and `auto` would read it as an ROI that noisy holding: so the cells are measured without it.
+TABLE_PREPROCESSING = _table_preprocessing()
+
+
 class FrameStore:
     """Simulated frames of one point, per SNR, grown on demand to hold ``min_bits`` data bits."""
 
@@ -101,7 +115,7 @@ def measure(store: FrameStore, snr_db: float, method: str, models_dir=None, tabl
     from receiver.tools.scoring import score_packets
 
     frames, cfg = store.get(snr_db)
-    kw = {"models_dir": models_dir}
+    kw: dict = {"models_dir": models_dir, "preprocess_config": TABLE_PREPROCESSING}
     if table is not None:
         kw["validation"] = table
     dec = FrameDecoder(cfg.scene(), equalizer=method, **kw)
@@ -298,7 +312,7 @@ def retime(table: dict, periods: dict[str, float], frames: int, progress=None, e
         from receiver.tools.simulate import Simulator
 
         sim = Simulator(cfg)
-        decs = {m: FrameDecoder(cfg.scene(), equalizer=m) for m in methods}
+        decs = {m: FrameDecoder(cfg.scene(), equalizer=m, preprocess_config=TABLE_PREPROCESSING) for m in methods}
         for k in range(frames):
             fr = sim.render(k)
             for m in methods:

@@ -187,3 +187,33 @@ def test_the_tables_card_counts_only_the_cells_it_is_made_of():
     table = make_table(cells, ["--report-only"], 1600)
     assert table["card"]["cells"] == 2 and table["card"]["min_bits_per_cell"] == 1700
     assert sorted(table["methods"]) == ["none"]
+
+
+def test_cells_are_measured_on_the_rois_own_columns():
+    """A cell is an ROI of 16 of the source's columns at the cell's SNR, the key `auto` reads: the column
+    binning (which would make this 6 dB, ESR 4.7 cell an ROI of about 10.8 dB) is off while it is measured."""
+    from receiver.pipeline import FrameDecoder
+    from receiver.tools.scoring import score_packets
+
+    from receiver.tools import grid
+
+    store = grid.FrameStore(grid.Point(444.0, 18.904, "imx219-1080p"), 400)
+    cell = grid.measure(store, 6.0, "mlse")
+    frames, cfg = store.get(6.0)
+
+    def score(binning: bool):
+        from receiver.frontend.binning import BinningConfig
+        from receiver.frontend.preprocess import PreprocessConfig
+
+        dec = FrameDecoder(cfg.scene(), equalizer="mlse",
+                           preprocess_config=PreprocessConfig(binning=BinningConfig(enabled=binning)))
+        truth, got = [], []
+        for frame, tr in frames:
+            truth += tr
+            got += [p.to_dict() for p in dec.decode(frame).packets]
+        return score_packets(truth, got)
+
+    own, binned = score(False), score(True)
+    assert cell["bits"] == own.bits >= 400
+    assert cell["errors"] == own.errors and cell["missed"] == own.missed
+    assert binned.errors < own.errors  # the binning would have made the cell another one

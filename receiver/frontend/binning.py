@@ -117,6 +117,8 @@ class ColumnBinning:
             lo, hi = source_extent(levels, centre - x0, bg, cfg.share)
             lo, hi = lo + x0, hi + x0
             k = max(1, min(cfg.max_factor, (hi - lo) // m))
+            if self.factor > 1 and lo <= self.first and self.first + m * self.factor <= hi and self.factor >= k - 1:
+                return False  # the band in use still lies on the source: kept (a move restarts the averages)
             if k == 1:
                 self.factor = 1
             else:

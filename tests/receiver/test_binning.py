@@ -107,3 +107,18 @@ def test_the_band_follows_the_roi():
     assert b.pixels(plane, 120, 16, lin).shape == (64, 16) and b.factor == 4
     b.pixels(plane, 300, 16, lin)  # the ROI moved out of the band: unbinned, and decided again at once
     assert b.factor == 1 and b.due()
+
+
+def test_a_band_on_the_source_is_kept():
+    """Once binning, a decision that finds the source where it was keeps the band (a new band restarts the
+    averages over frames: light profile, ambient pattern); a band off the source is replaced."""
+    b = ColumnBinning()
+    plane = np.zeros((200, 400), np.uint8)
+    plane[20:180, 100:260] = 200  # a source 160 columns wide
+    lin = lambda x: x.astype(np.float32) / 255  # noqa: E731
+    assert b.decide(5.0, plane, 170, 16, (20, 180), lin, 0.0) and b.factor == 8 and b.first == 114
+    b.first = 110  # as if found a little to the left before
+    assert not b.decide(5.0, plane, 170, 16, (20, 180), lin, 0.0) and (b.factor, b.first) == (8, 110)
+    b.first = 60  # off the source
+    assert b.decide(5.0, plane, 170, 16, (20, 180), lin, 0.0) and b.first == 114
+    assert b.decide(40.0, plane, 170, 16, (20, 180), lin, 0.0) and b.factor == 1  # clean: its own columns

@@ -7,9 +7,11 @@ drive it frame by frame.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -110,6 +112,13 @@ class FrameDecoder:
         self._auto = _AutoState(self, validation, models_dir) if self.equalizer is None else None
         if self.equalizer_name != "auto":
             self.equalizer_for(scene.link)  # load and check the model now, not at the first frame
+        # the column binning also acts where, on the source's own 16 columns, only mlse would hold, whatever the
+        # SNR: mlse's cost dwarfs the binning's (receiver/frontend/binning.py)
+        table = self._auto.table if self._auto is not None else None
+        if self.equalizer_name == "auto" and table is not None:
+            self.preprocessor.binning.costly = lambda link, snr: table.choose(cast(LinkParams, link), snr).name == "mlse"
+        elif self.equalizer_name == "mlse":
+            self.preprocessor.binning.costly = lambda link, snr: True
 
     # -- stage construction, cached per exposure -----------------------------
     def equalizer_for(self, link: LinkParams, name: str | None = None) -> tuple[Equalizer, Path | None]:
@@ -275,14 +284,14 @@ class FrameDecoder:
                          self.preprocessor.activity.last or pre.activity or 0.0)
         if pre.roi is not None and pre.binned != self._binned:
             self._binned = pre.binned
+            bn = self.preprocessor.binning
+            own = "unknown" if bn.own_snr_db is None else f"{bn.own_snr_db:.1f} dB"
             if pre.binned > 1:
-                log.info("noisy source (SNR %s in its 16 columns): each ROI column now averages %d of the source's "
-                         "columns (the SNR auto reads from now on is the binned ROI's)", "unknown" if self.preprocessor.binning.snr_db is None else
-                         f"{self.preprocessor.binning.snr_db:.1f} dB", pre.binned)
+                log.info("%s (SNR %s in its own 16 columns): each ROI column now averages %d of the source's "
+                         "columns (the SNR auto reads from now on is the binned ROI's)",
+                         "a scene only mlse holds at" if bn.for_cost else "noisy source", own, pre.binned)
             else:
-                log.info("the ROI's 16 columns are the source's own again (SNR %s binned)",
-                         "unknown" if self.preprocessor.binning.snr_db is None else
-                         f"{self.preprocessor.binning.snr_db:.1f} dB")
+                log.info("the ROI's 16 columns are the source's own again (SNR %s in them)", own)
         result.idle = pre.roi is not None and not pre.sending
         if pre.roi is None or result.idle:
             result.timings_ms = {"preprocess": 1e3 * (t1 - t0)}
@@ -479,6 +488,12 @@ class _AutoState:
         if self.snr is not None and self._since_snr < self.SNR_EVERY:
             return self.snr
         s = estimate_snr_db(roi)
+        bn = self.owner.preprocessor.binning
+        if s is not None and bn.factor > 1 and bn.for_cost:
+            # binned for mlse's sake, not for the noise: chosen as on the source's own columns, so mlse stays
+            # (a cheaper path the binned SNR would let through lost packets on the other camera model, whose
+            # frames the table was not measured on: docs/other_camera.md, finding 13)
+            s -= bn.gain_db if bn.gain_db is not None else 10 * math.log10(bn.factor)
         if s is not None:
             keep = self.SNR_MEMORY ** self._since_snr
             self.snr = s if self.snr is None else keep * self.snr + (1.0 - keep) * s

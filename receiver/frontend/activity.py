@@ -106,7 +106,9 @@ class ActivityCheck:
         if not cfg.enabled or m < 2 * 2 + GAP:
             return True
         if self._prev is not None and self._prev[0][0] != key:
-            self.reset()  # other columns: another part of the scene
+            # other columns (or binned): nothing to compare this frame with, and another noise; the verdict
+            # stands until new ratios replace it in the pool
+            self._prev, self.noise_var, self._since = None, None, 0
         if not self._due():
             return True
         self._since = 0

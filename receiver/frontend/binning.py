@@ -7,14 +7,24 @@ columns sees the same chips.  Averaging ``k`` adjacent columns into each ROI col
 as it is and divides the noise's power by up to ``k``: at 8 dB on the other camera model it took the
 captures at BER <= 1e-3 from 16 to 39 of 39, and at 12 dB from 26 (docs/other_camera.md, finding 13).
 
-Only where the noise costs: linearising 8 x 16 columns and averaging them costs about 0.19 ms a
-frame on the x86-64 VM of docs/speed.md (0.11 ms the lookup table, 0.1 ms the mean), a fifth of a
-frame where a CAE runs.  So the preprocessor
-measures the ROI's SNR every ``every`` frames, bins while it is under ``below_db`` (16 dB), and stops
-once the binned ROI reads ``10 log10(k) + 3`` dB above that.  The noise is read from frame to frame
-(receiver/frontend/activity.py: a static texture over the source, which differs between columns,
-does not count; on clean scenes it agrees with ``auto``'s reading within 0.3 dB).  At 20 dB the other
-camera model reads 18.0-19.4 dB, so nothing changes there: the validation table's scenes, the fast
+Only where it pays: linearising 8 x 16 columns and averaging them costs about 0.19 ms a frame on the
+x86-64 VM of docs/speed.md (0.11 ms the lookup table, 0.1 ms the mean), a fifth of a frame where a
+CAE runs and a few per cent of one where ``mlse`` does.  So the preprocessor reads the ROI's SNR every
+``every`` frames and bins
+
+- while the SNR on the source's own 16 columns is under ``below_db`` (16 dB): then ``auto`` reads the
+  binned ROI's SNR and chooses for it;
+- or where, on the source's own columns, only ``mlse`` would hold (the pipeline's ``costly``: ``auto``'s
+  table, or ``--equalizer mlse``), whatever the SNR.  Then ``auto`` goes on choosing by the own
+  columns' SNR, so ``mlse`` stays: on the other camera model a cheaper path that a binned ROI's SNR let
+  through lost packets (the table was measured on occ-sim).  The other camera's hardest 20 dB scene,
+  a texture under full flicker, went from 22 to 39 of 39 captures (finding 13).
+
+It stops once the own columns' SNR (the binned reading less the gain the binning brought, read on the
+frame where it started) is 3 dB over ``below_db`` and ``mlse`` is no longer the only path.  The noise
+is read from frame to frame (receiver/frontend/activity.py: a static texture over the source, which
+differs between columns, does not count; on clean scenes it agrees with ``auto``'s reading within
+0.3 dB).  At 20 dB, where a CAE or the threshold holds, nothing changes: the bench's scenes, the fast
 path's cost.
 
 Which columns: those next to the ROI that are as bright as its own, over the lit rows (at least
@@ -26,6 +36,7 @@ in proportion.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -66,6 +77,15 @@ class ColumnBinning:
         self.first = 0  # the band's first frame column (when factor > 1)
         self._age: int | None = None  # frames since the last decision; None: none made yet
         self.snr_db: float | None = None  # the SNR the last decision read
+        # the ROI's SNR on the source's own 16 columns: read before binning, and while binning the binned
+        # reading less the gain the binning brought on the frame where it started (``gain_db``: the preprocessor
+        # reads both ROIs of that frame; 10 log10(factor) until then)
+        self.own_snr_db: float | None = None
+        self.gain_db: float | None = None
+        # where binning also pays whatever the SNR (set by the pipeline): ``costly(link, own_snr_db)`` is True
+        # where, on the source's own columns, only the costliest equalizer (mlse) would hold there
+        self.costly: Callable[[object, float], bool] | None = None
+        self.for_cost = False
         self.gains = np.ones(16, np.float32)  # each binned column's scale to one share of the source's light
 
     def key(self, col0: int) -> int:
@@ -93,19 +113,29 @@ class ColumnBinning:
         self._age = 0 if self._age is None else self._age + 1
         return self._age == 0 or self._age >= self.config.every
 
+    def _own(self, snr_db: float) -> float:
+        """The SNR the ROI would have on the source's own columns, from this reading of the ROI as it is."""
+        if self.factor == 1:
+            return snr_db
+        return snr_db - (self.gain_db if self.gain_db is not None else 10 * math.log10(self.factor))
+
     def decide(self, snr_db: float | None, plane: np.ndarray, col0: int, m: int, lit: tuple[int, int],
-               linearize, bg: float) -> bool:
-        """Bin or not, from the ROI's SNR (``snr_db``, of this frame's ROI as it was made) and the source's
-        extent in this frame's lit rows (``lit``: frame rows).  Returns whether the binning changed."""
+               linearize, bg: float, link: object = None) -> bool:
+        """Bin or not, from the ROI's SNR (``snr_db``, of this frame's ROI as it was made), the decoding cost
+        of the scene (``costly``, for ``link``) and the source's extent in this frame's lit rows (``lit``:
+        frame rows).  Returns whether the binning changed."""
         cfg = self.config
         self._age = 0
         self.snr_db = snr_db
         before = (self.factor, self.first)
         if snr_db is None:
             return False
-        if self.factor > 1 and snr_db > cfg.below_db + 10 * math.log10(self.factor) + 3.0:
-            self.factor = 1
-        elif self.factor > 1 or snr_db < cfg.below_db:
+        own = self.own_snr_db = self._own(snr_db)
+        costly = self.costly is not None and self.costly(link, own)
+        self.for_cost = costly and own >= cfg.below_db  # binning for mlse's sake, not for the noise
+        if self.factor > 1 and own > cfg.below_db + 3.0 and not costly:
+            self.factor, self.gain_db = 1, None
+        elif self.factor > 1 or own < cfg.below_db or costly:
             h, w = plane.shape
             a, b = max(0, lit[0]), min(h, lit[1])
             if b - a < 8:
@@ -120,8 +150,10 @@ class ColumnBinning:
             if self.factor > 1 and lo <= self.first and self.first + m * self.factor <= hi and self.factor >= k - 1:
                 return False  # the band in use still lies on the source: kept (a move restarts the averages)
             if k == 1:
-                self.factor = 1
+                self.factor, self.gain_db = 1, None
             else:
+                if k != self.factor:
+                    self.gain_db = None  # measured again at the next reading
                 self.factor = k
                 self.first = int(min(max(lo, centre - m * k // 2), hi - m * k))
                 # the binned columns' share of the source's light differs more than 16 adjacent columns' (a

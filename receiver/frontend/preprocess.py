@@ -514,18 +514,28 @@ class Preprocessor:
         Returns the frames the ambient average took (0: no pattern kept)."""
         if not (self.config.ambient.enabled or self.config.flicker.enabled or self.config.activity.enabled) or not frames:
             return 0
-        probe = copy.deepcopy(self)
-        added: list[int] = []  # the frames in the probe's average (it starts again if the ROI jumps)
-        flickered = 0  # held frames whose mains flicker the probe took out
-        for k, frame in enumerate(frames):
-            before = probe.ambient.frames_seen
-            probe.process(frame, links[k] if links else None)
-            flickered += probe.flicker.last is not None
-            now = probe.ambient.frames_seen
-            if now == before + 1:
-                added.append(frame.index)
-            elif now < before:
-                added = [frame.index] if now == 1 else []
+        def run(binning: ColumnBinning | None) -> tuple[Preprocessor, list[int], int]:
+            probe = copy.deepcopy(self)
+            if binning is not None:
+                probe.binning = copy.deepcopy(binning)
+            added: list[int] = []  # the frames in the probe's average (it starts again if the ROI jumps)
+            flickered = 0  # held frames whose mains flicker the probe took out
+            for k, frame in enumerate(frames):
+                before = probe.ambient.frames_seen
+                probe.process(frame, links[k] if links else None)
+                flickered += probe.flicker.last is not None
+                now = probe.ambient.frames_seen
+                if now == before + 1:
+                    added.append(frame.index)
+                elif now < before:
+                    added = [frame.index] if now == 1 else []
+            return probe, added, flickered
+
+        probe, added, flickered = run(None)
+        if probe.binning.factor > 1 and probe.binning.factor != self.binning.factor:
+            # the column binning started during the held frames, and restarted the averages there: the held
+            # frames again, binned from the first (binning.py)
+            probe, added, flickered = run(probe.binning)
         if not probe.activity.open:  # a source not sending in the held frames: they are not decoded either
             self.activity = probe.activity
         self.binning = probe.binning  # the held frames' SNR and the source's columns, as the averages below
@@ -709,8 +719,14 @@ class Preprocessor:
         roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=trimmed)
         binned = self.binning.factor  # what this frame's ROI was made with
         if self.binning.due():  # more columns in each of the ROI's while its SNR is low (binning.py)
-            self.binning.decide(self._noise_snr_db(roi), plane, col0, m, (a + trimmed[0], a + trimmed[1]),
-                                self.linearize, bg)
+            if self.binning.decide(self._noise_snr_db(roi), plane, col0, m, (a + trimmed[0], a + trimmed[1]),
+                                   self.linearize, bg, link) and self.binning.factor > 1:
+                # the gain the binning brings, read on this frame's two ROIs (the same reading for both)
+                wide = self.binning.pixels(plane, col0, m, self.linearize)[a:b] - np.float32(bg)
+                wide /= profile.astype(np.float32)[:, None]
+                own, binned_snr = estimate_snr_db(roi), estimate_snr_db(RoiSignal(wide, a, link, lit=trimmed))
+                if own is not None and binned_snr is not None:
+                    self.binning.gain_db = max(0.0, binned_snr - own)
         return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated,
                                 ambient=amb, flicker=self.flicker.last if self.flicker.acting else None,
                                 sending=sending, activity=self.activity.pooled, binned=binned)

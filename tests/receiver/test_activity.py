@@ -46,12 +46,15 @@ def test_a_steady_source_publishes_nothing(exposure_us, caplog):
     """occ-sim's steadily lit source, 120 frames at 20 dB, the default path, frame by frame: no packet after
     the first frame (which has no frame before it to be compared with: the daemon holds a stream's first
     frames, and judges them together, test_a_steady_capture_replays_to_nothing), and the log says why.
+    At 800 us (ESR 8.5, where only mlse holds) the column binning starts after the first frame, and the
+    binned ROI's first frame has none to be compared with either.
     (Without the check, these frames published 4, 5 and 3 false packets after the first.)"""
     caplog.set_level(logging.INFO, logger="occ-rx.pipeline")
     dec, results, truth = _decode(_scene(exposure_us, 20.0, transmit="on"), 120)
     assert truth == []
     assert sum(len(r.packets) for r in results[1:]) == 0
-    assert all(r.idle for r in results[1:])
+    first = 2 if dec.preprocessor.binning.factor > 1 else 1
+    assert all(r.idle for r in results[first:])
     assert dec.preprocessor.activity.pooled < ActivityConfig().threshold
     assert any("shows no modulation over its noise" in r.message for r in caplog.records)
 
@@ -152,8 +155,11 @@ def test_a_repeated_frame_or_new_columns_do_not_close_it():
     for _ in range(5):
         chk.update(_pixels(rng), 100, (0, 900), None, 5.0, key=(0, 16))
     assert not chk.open
-    assert chk.update(_pixels(rng), 100, (0, 900), None, 5.0, key=(40, 16))  # other columns: measured again
-    assert chk.pooled is None and chk.open
+    # other columns (or the binning's): nothing to compare with, the verdict stands until new ratios come
+    assert not chk.update(_pixels(rng), 100, (0, 900), None, 5.0, key=(40, 16))
+    assert chk.noise_var is None and not chk.open
+    chk.update(_pixels(rng), 100, (0, 900), None, 5.0, key=(40, 16))
+    assert chk.noise_var is not None
 
 
 def test_rows_a_frame_could_not_use_are_left_out():

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from receiver.frontend.ambient import AmbientConfig, AmbientPattern
+from receiver.frontend.binning import BinningConfig
 from receiver.frontend.preprocess import PreprocessConfig
 from receiver.pipeline import FrameDecoder
 from tests.receiver.other_camera_support import decode_other_camera
@@ -138,7 +139,9 @@ def test_a_textured_diffuser_on_the_other_camera(tmp_path):
 
     def decoder(ambient: bool):
         def make(scene):
-            cfg = PreprocessConfig()
+            # the ROI's own 16 columns: binned (as mlse's scenes are), 8 columns' texture averages into each
+            # and the pattern no longer defeats the detector without the correction (test_binning.py)
+            cfg = replace(PreprocessConfig(), binning=BinningConfig(enabled=False))
             cfg = replace(cfg, ambient=replace(cfg.ambient, enabled=ambient))
             return FrameDecoder(scene, equalizer="mlse", preprocess_config=cfg)
         return make
@@ -196,7 +199,9 @@ def test_priming_fills_the_average_once(tmp_path):
                 texture=0.3).write(tmp_path, 10, "imx219-1080p")
     cap = open_capture(tmp_path)
     frames = list(cap)
-    dec = FrameDecoder(cap.scene, equalizer="mlse")
+    # the ROI's own 16 columns (binned, the texture averaged over 8 times the columns stands out of the young
+    # average less, and the test's 8 frames are not enough for it)
+    dec = FrameDecoder(cap.scene, equalizer="mlse", preprocess_config=PreprocessConfig(binning=BinningConfig(enabled=False)))
     assert dec.prime(frames[:8]) == 8
     # the two averages, and nothing else of the preprocessor (no ROI columns chosen yet)
     assert dec.preprocessor.ambient.frames_seen == 8 and dec.preprocessor._level_frames == 8

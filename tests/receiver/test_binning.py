@@ -122,3 +122,48 @@ def test_a_band_on_the_source_is_kept():
     b.first = 60  # off the source
     assert b.decide(5.0, plane, 170, 16, (20, 180), lin, 0.0) and b.first == 114
     assert b.decide(40.0, plane, 170, 16, (20, 180), lin, 0.0) and b.factor == 1  # clean: its own columns
+
+
+def test_a_scene_only_mlse_holds_at_is_binned_at_20_db(caplog):
+    """At 20 dB the binning also acts where, on the source's own columns, only mlse would hold (its cost
+    dwarfs the binning's): occ-sim at ESR 8.5 (800 us, past every CAE). auto keeps mlse, chosen as on the
+    source's own columns, and the log says why."""
+    caplog.set_level(logging.INFO, logger="occ-rx.pipeline")
+    s, factors, dec = _run(_scene(800.0, 20.0), 30)
+    assert factors[1:] == [7] * 29
+    assert dec.preprocessor.binning.for_cost
+    assert any("a scene only mlse holds at" in r.message for r in caplog.records)
+    assert s.bits >= 1_000 and s.errors == 0 and s.false_packets == 0
+    assert dec._auto.current == "mlse" and dec._auto.snr < 21.0  # the own columns' SNR, not the binned ROI's
+
+
+def test_the_other_camera_under_texture_and_flicker(tmp_path):
+    """The other camera model's hardest 20 dB scene: a 15 % texture under full 100 Hz flicker, IMX219 760 us
+    (ESR 8.0), mlse, frame by frame without the daemon's start-up hold, scored from frame 10 on (1,224 data
+    bits): on the source's own 16 columns 120 errors (13 packets of 68 lost); binned for mlse's sake, one
+    packet.  (Replayed with the start-up hold, all 90 of the capture's packets decode.)"""
+    kw = dict(snr_db=20.0, texture=0.15, flicker=1.0, from_frame=10)
+    s, _, _ = decode_other_camera(tmp_path / "binned", "imx219-1080p", 760.0, 62, 40, **kw)
+    plain, _, _ = decode_other_camera(
+        tmp_path / "plain", "imx219-1080p", 760.0, 62, 40,
+        decoder=lambda scene: FrameDecoder(scene, equalizer="auto", calibrate_every=30,
+                                           preprocess_config=PreprocessConfig(binning=BinningConfig(enabled=False))),
+        **kw)
+    assert s.bits == plain.bits >= 1_200
+    assert plain.missed >= 8
+    assert s.missed <= 1 and s.false_packets == 0
+
+
+def test_the_start_up_hold_bins_from_the_first_frame():
+    """The daemon's start-up hold (FrameDecoder.prime): where the binning starts in the held frames, they are
+    measured again binned from the first, and the stream's first frame is binned too (without the hold the
+    first frame decides, for the frames after it)."""
+    cfg = _scene(800.0, 20.0)
+    sim = Simulator(cfg)
+    frames = [sim.render(k) for k in range(8)]
+    dec = FrameDecoder(cfg.scene(), equalizer="auto", calibrate_every=30)
+    dec.prime(frames)
+    assert dec.preprocessor.process(frames[0]).binned == 7
+    unprimed = FrameDecoder(cfg.scene(), equalizer="auto", calibrate_every=30)
+    assert unprimed.preprocessor.process(frames[0]).binned == 1
+    assert unprimed.preprocessor.process(frames[1]).binned == 7

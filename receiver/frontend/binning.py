@@ -18,7 +18,7 @@ CAE runs and a few per cent of one where ``mlse`` does.  So the preprocessor rea
   table, or ``--equalizer mlse``), whatever the SNR.  Then ``auto`` goes on choosing by the own
   columns' SNR, so ``mlse`` stays: on the other camera model a cheaper path that a binned ROI's SNR let
   through lost packets (the table was measured on occ-sim).  The other camera's hardest 20 dB scene,
-  a texture under full flicker, went from 22 to 39 of 39 captures (finding 13).
+  a texture under full flicker, went from 22 to 38 of 39 captures (finding 13).
 
 It stops once the own columns' SNR (the binned reading less the gain the binning brought, read on the
 frame where it started) is 3 dB over ``below_db`` and ``mlse`` is no longer the only path.  The noise

@@ -6,6 +6,7 @@ drive it frame by frame.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -116,7 +117,11 @@ class FrameDecoder:
         # SNR: mlse's cost dwarfs the binning's (receiver/frontend/binning.py)
         table = self._auto.table if self._auto is not None else None
         if self.equalizer_name == "auto" and table is not None:
-            self.preprocessor.binning.costly = lambda link, snr: table.choose(cast(LinkParams, link), snr).name == "mlse"
+            @functools.lru_cache(maxsize=64)
+            def only_mlse(link: LinkParams, snr_half_db: float) -> bool:  # a table lookup costs about 74 us
+                return table.choose(link, snr_half_db).name == "mlse"
+
+            self.preprocessor.binning.costly = lambda link, snr: only_mlse(cast(LinkParams, link), round(snr * 2) / 2)
         elif self.equalizer_name == "mlse":
             self.preprocessor.binning.costly = lambda link, snr: True
 

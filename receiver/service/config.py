@@ -143,6 +143,9 @@ OPTIONS: tuple[Option, ...] = (
            "at least this many times their noise (pooled over 8 frames; a steady or saturated source reads 1 or "
            "less, and its noise alone would pass short packets' checks now and then; 0: decode every frame)",
            DECODE, metavar="R", range=(0, 100)),
+    Option("max-bin", int, 8, "source columns averaged into each of the ROI's 16 at most, where it pays: the SNR on "
+           "its own columns under 16 dB, or a scene only mlse holds at (1: the ROI's own columns always)",
+           DECODE, metavar="N", range=(1, 64)),
     Option("serial", str, None, "publish packets on this serial port (e.g. /dev/ttyAMA0, /dev/ttyUSB0)",
            OUTPUT, metavar="PORT"),
     Option("baud", int, 115200, "serial line speed", OUTPUT, range=(50, 4000000)),

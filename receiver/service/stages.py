@@ -111,10 +111,12 @@ def default_decoder_factory(scene: SceneInfo, s: Settings) -> Decoder:
     # a plain replay measures in line, so that its output does not depend on timing
     live = not s.replay or s.pace
     from receiver.frontend.activity import ActivityConfig
+    from receiver.frontend.binning import BinningConfig
     from receiver.frontend.preprocess import PreprocessConfig
 
     activity = ActivityConfig(enabled=s.min_activity > 0, threshold=s.min_activity)
+    binning = BinningConfig(enabled=s.max_bin > 1, max_factor=s.max_bin)
     return FrameDecoder(scene, equalizer=equalizer, model=s.model, threads=s.threads, decode_config=decode,
-                        preprocess_config=PreprocessConfig(activity=activity),
+                        preprocess_config=PreprocessConfig(activity=activity, binning=binning),
                         calibrate_every=s.calibrate_every, calibrate_in_background=live,
                         prime_frames=s.prime_frames)

@@ -167,3 +167,20 @@ def test_the_start_up_hold_bins_from_the_first_frame():
     unprimed = FrameDecoder(cfg.scene(), equalizer="auto", calibrate_every=30)
     assert unprimed.preprocessor.process(frames[0]).binned == 1
     assert unprimed.preprocessor.process(frames[1]).binned == 7
+
+
+def test_max_bin_on_the_command_line(tmp_path):
+    """``occ-rx --max-bin 1`` keeps the ROI's own columns on a noisy wide source; the default bins it (the log
+    says so)."""
+    import subprocess
+    import sys
+
+    from receiver.tools.simulate import write_capture
+
+    write_capture(_scene(650.0, 7.0), 12, tmp_path / "cap")
+    args = [sys.executable, "-m", "receiver.service.cli", "--replay", str(tmp_path / "cap"), "--log-level", "info"]
+    on = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    off = subprocess.run(args + ["--max-bin", "1"], capture_output=True, text=True, timeout=300)
+    assert on.returncode == off.returncode == 0, on.stderr[-2000:] + off.stderr[-2000:]
+    assert "each ROI column now averages 7" in on.stderr
+    assert "each ROI column now averages" not in off.stderr

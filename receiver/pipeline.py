@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -498,7 +497,7 @@ class _AutoState:
             # binned for mlse's sake, not for the noise: chosen as on the source's own columns, so mlse stays
             # (a cheaper path the binned SNR would let through lost packets on the other camera model, whose
             # frames the table was not measured on: docs/other_camera.md, finding 13)
-            s -= bn.gain_db if bn.gain_db is not None else 10 * math.log10(bn.factor)
+            s = bn.own_snr(s)
         if s is not None:
             keep = self.SNR_MEMORY ** self._since_snr
             self.snr = s if self.snr is None else keep * self.snr + (1.0 - keep) * s

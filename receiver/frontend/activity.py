@@ -82,18 +82,14 @@ class ActivityCheck:
         self._pool: deque[tuple[float, float]] = deque(maxlen=self.config.memory)
         self._since = 0  # frames since the last measurement
         self.last: float | None = None  # the last frame's own ratio
-        self.pooled: float | None = None  # over the pool; None: not measured yet
         # the ROI's noise variance per pixel read from the last ratio's denominator (the noise alone, frame to
         # frame, so a static texture over the source is not counted in it); None: not measured yet
         self.noise_var: float | None = None
 
-    def reset(self) -> None:
-        self._prev, self.last, self.pooled, self._since, self.noise_var = None, None, None, 0, None
-        self._pool.clear()
-
     def _due(self) -> bool:
         cfg = self.config
-        return self.pooled is None or self.pooled < cfg.sure or self._since >= cfg.every
+        pooled = self.pooled
+        return pooled is None or pooled < cfg.sure or self._since >= cfg.every
 
     def update(self, pixels: np.ndarray, row0: int, lit: tuple[int, int], valid: np.ndarray | None,
                rows_per_chip: float, key: tuple) -> bool:
@@ -142,7 +138,6 @@ class ActivityCheck:
                 if not np.any(x != x[0]):
                     self.last = 0.0
                     self._pool.append((0.0, 1.0))
-                    self.pooled = self._pooled()
                 return self.open
             den = num * 1e-9
         # the denominator's rows: the two groups' mean difference (2 sigma^2 / g per pixel variance sigma^2),
@@ -151,10 +146,13 @@ class ActivityCheck:
         self.noise_var = den / h.shape[1] * g / (8.0 * (1.0 + lag / k**2))
         self.last = num / den
         self._pool.append((num, den))
-        self.pooled = self._pooled()
         return self.open or self.last >= cfg.burst
 
-    def _pooled(self) -> float:
+    @property
+    def pooled(self) -> float | None:
+        """The ratio over the pool (its powers summed); None: not measured yet."""
+        if not self._pool:
+            return None
         num = sum(n for n, _ in self._pool)
         den = sum(d for _, d in self._pool)
         return num / den if den > 0 else 0.0
@@ -162,5 +160,5 @@ class ActivityCheck:
     @property
     def open(self) -> bool:
         """Whether frames are decoded now (True until ``min_frames`` ratios have been measured)."""
-        return (self.pooled is None or len(self._pool) < self.config.min_frames
-                or self.pooled >= self.config.threshold)
+        pooled = self.pooled
+        return pooled is None or len(self._pool) < self.config.min_frames or pooled >= self.config.threshold

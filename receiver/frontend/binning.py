@@ -76,7 +76,6 @@ class ColumnBinning:
         self.factor = 1
         self.first = 0  # the band's first frame column (when factor > 1)
         self._age: int | None = None  # frames since the last decision; None: none made yet
-        self.snr_db: float | None = None  # the SNR the last decision read
         # the ROI's SNR on the source's own 16 columns: read before binning, and while binning the binned
         # reading less the gain the binning brought on the frame where it started (``gain_db``: the preprocessor
         # reads both ROIs of that frame; 10 log10(factor) until then)
@@ -113,7 +112,7 @@ class ColumnBinning:
         self._age = 0 if self._age is None else self._age + 1
         return self._age == 0 or self._age >= self.config.every
 
-    def _own(self, snr_db: float) -> float:
+    def own_snr(self, snr_db: float) -> float:
         """The SNR the ROI would have on the source's own columns, from this reading of the ROI as it is."""
         if self.factor == 1:
             return snr_db
@@ -126,11 +125,10 @@ class ColumnBinning:
         frame rows).  Returns whether the binning changed."""
         cfg = self.config
         self._age = 0
-        self.snr_db = snr_db
         before = (self.factor, self.first)
         if snr_db is None:
             return False
-        own = self.own_snr_db = self._own(snr_db)
+        own = self.own_snr_db = self.own_snr(snr_db)
         costly = self.costly is not None and self.costly(link, own)
         self.for_cost = costly and own >= cfg.below_db  # binning for mlse's sake, not for the noise
         if self.factor > 1 and own > cfg.below_db + 3.0 and not costly:

@@ -95,6 +95,7 @@ class FrameDecoder:
         self._flicker_on = False  # ... and the room light's mains flicker (logged as it changes)
         self._idle = False  # the source shows no modulation: frames are not decoded (logged as it changes)
         self._binned = 1  # source columns in each ROI column (logged as it changes)
+        self._plane = scene.channel  # the colour plane the ROI is read from (logged as it changes)
         self.prime_frames = max(0, int(prime_frames))  # a stream's first frames to hold for prime() (the daemon)
         self.equalizer_options = equalizer_options or {}
         self._equalizers: dict[object, Equalizer] = {}
@@ -255,6 +256,17 @@ class FrameDecoder:
         Decoding is unchanged otherwise.  Returns the frames the ambient average took."""
         return self.preprocessor.prime(frames, [self.link_for(f) for f in frames])
 
+    def _log_plane(self, plane: str) -> None:
+        look = self.preprocessor.planes.last
+        shares = "" if look is None else " (rows at full scale over the source: " + ", ".join(
+            f"{p} {100 * look.saturated[p]:.1f} %" for p in look.saturated) + ")"
+        configured = self.preprocessor.planes.configured
+        if plane == configured:
+            log.info("the %s plane no longer clips over the source: decoding it again%s", plane, shares)
+        else:
+            log.warning("the %s plane clips over the source (too bright for this exposure and gain): decoding the "
+                        "%s plane instead%s", configured, plane, shares)
+
     def decode(self, frame: Frame) -> FrameResult:
         t0 = time.perf_counter()
         link = self.link_for(frame)
@@ -296,6 +308,9 @@ class FrameDecoder:
                          "a scene only mlse holds at" if bn.for_cost else "noisy source", own, pre.binned)
             else:
                 log.info("the ROI's 16 columns are the source's own again (SNR %s in them)", own)
+        if pre.roi is not None and pre.plane and pre.plane != self._plane:
+            self._plane = pre.plane
+            self._log_plane(pre.plane)
         result.idle = pre.roi is not None and not pre.sending
         if pre.roi is None or result.idle:
             result.timings_ms = {"preprocess": 1e3 * (t1 - t0)}
@@ -450,6 +465,10 @@ class CalibrationGate:
                 f"not used: {why} {self.in_use.exposure_us:g} us, {self.in_use.symbol_us:g} us in {n} frames")
 
 
+FALLBACK_CLIPPED = "mlse"  # the equalizer of a source that clips (_AutoState)
+NO_MODEL = "none"  # the threshold, which decides a clipped row as lit (receiver.equalizers.auto.NO_MODEL)
+
+
 class _AutoState:
     """``auto``'s per-scene choice (and, for a named equalizer, the check that it is used where it was
     validated): the SNR measured every ``SNR_EVERY`` frames and smoothed, the choice re-made when the
@@ -462,6 +481,10 @@ class _AutoState:
     # would.  Reading one frame in four costs a quarter of the estimate (docs/speed.md).
     SNR_EVERY = 4
     SNR_MEMORY = 0.8
+    # a source clipping in more than CLIP_ENTER of the ROI's rows (in the colour plane it is read from, the one
+    # that clips least) is decoded by mlse, until under CLIP_LEAVE
+    CLIP_ENTER = 0.05
+    CLIP_LEAVE = 0.02
 
     def __init__(self, owner: "FrameDecoder", validation, models_dir):
         from receiver.equalizers.auto import ValidationError, ValidationTable
@@ -482,8 +505,9 @@ class _AutoState:
         self.snr: float | None = None
         self._since_snr = 0  # frames since the last SNR reading
         self.current: str | None = None
-        self._key: tuple[LinkParams, float | None] | None = None
+        self._key: tuple[LinkParams, float | None, bool] | None = None
         self._warned: set = set()
+        self.clipping = False
 
     def _measure(self, roi) -> float | None:
         from receiver.frontend.snr import estimate_snr_db
@@ -512,21 +536,42 @@ class _AutoState:
             return name, self.snr
         return self.table.choose(link, self.snr, current=self.current).name, self.snr
 
+    def _clips(self, roi) -> float:
+        """The share of the ROI's rows at the sensor's full scale (RoiSignal.clipped), with hysteresis: a scene
+        counts as clipping from CLIP_ENTER on until it is under CLIP_LEAVE."""
+        share = 0.0 if roi.clipped is None else float(np.count_nonzero(roi.clipped)) / max(roi.rows, 1)
+        self.clipping = share > (self.CLIP_LEAVE if self.clipping else self.CLIP_ENTER)
+        return share
+
     def equalizer(self, roi, link: LinkParams) -> tuple[str, float | None]:
         name = self.owner.equalizer_name
         if self.table is None or (name != "auto" and name not in self.table.points):
             return name, None
+        share = self._clips(roi)
+        # the table was measured on sources within full scale; of the equalizers only mlse models a clipped row
+        # (receiver/equalizers/mlse.py, censored_metrics), and the threshold decides a clipped row as lit, as it is
+        clipping = self.clipping and name != FALLBACK_CLIPPED
+        if clipping and name != "auto" and ("clipping", name) not in self._warned:
+            self._warned.add(("clipping", name))
+            log.warning("equalizer %s on a source that clips in %.0f %% of its rows: outside its validated range "
+                        "(every table cell is of a source within full scale; mlse models the clipping)",
+                        name, 100 * share)
         snr = self._measure(roi)
-        key = (link, None if snr is None else round(snr * 2) / 2)
+        key = (link, None if snr is None else round(snr * 2) / 2, clipping)
         if key == self._key and self.current is not None:
             return self.current, snr
         self._key = key
         if name == "auto":
             choice = self.table.choose(link, snr, current=self.current)
-            if choice.name != self.current:
-                (log.info if choice.validated else log.warning)(
-                    "auto: %s%s", f"{self.current} -> " if self.current else "", choice.reason)
-                self.current = choice.name
+            pick, reason, loud = choice.name, choice.reason, not choice.validated
+            if clipping and pick != NO_MODEL:
+                pick, loud = FALLBACK_CLIPPED, True
+                reason = (f"the source clips in {100 * share:.0f} % of its rows, in every colour plane (too bright for "
+                          f"this exposure and gain): {pick}, the one equalizer that models a clipped row (within full "
+                          f"scale: {choice.name})")
+            if pick != self.current:
+                (log.warning if loud else log.info)("auto: %s%s", f"{self.current} -> " if self.current else "", reason)
+                self.current = pick
             return self.current, snr
         ok, why = self.table.covers(name, link, snr)
         state = (link, ok)

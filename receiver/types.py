@@ -41,11 +41,22 @@ class SceneInfo:
 class Frame:
     """One camera frame with the metadata that travels with it."""
 
-    image: np.ndarray  # H x W or H x W x 3 (RGB), uint8/uint16/float32
+    image: np.ndarray  # H x W, or H x W x 3 or 4 colour planes in the order ``colours`` names; uint8/uint16/float32
     index: int
     timestamp_ns: int | None = None
     exposure_us: float | None = None  # what the camera reported for this frame, if anything
     source: str = ""  # file name or camera name, for messages
+    # the planes of a colour ``image`` along its last axis: "RGB" (replay), "BGR" (OpenCV), "RGBX" (a picamera2
+    # XBGR8888 buffer; X is unused); ignored for a single plane
+    colours: str = "RGB"
+
+    def rgb(self) -> np.ndarray:
+        """``image`` as H x W or H x W x 3 in R, G, B order (a view where it already is)."""
+        img = self.image
+        if img.ndim != 3 or self.colours.upper().startswith("RGB") and img.shape[2] == 3:
+            return img
+        order = [self.colours.upper().index(c) for c in "RGB"]
+        return img[..., order]
 
 
 def proven_finite(x: np.ndarray) -> bool:
@@ -184,6 +195,9 @@ class RoiSignal:
     # bool (rows,): rows carrying usable light; not given (or None): every row
     valid: np.ndarray = field(default_factory=lambda: _EVERY_ROW)
     lit: tuple[int, int] | None = None  # rows [start, stop) of pixels that the source lights (None: all)
+    # bool (rows,): rows at the sensor's full scale (half their columns saturated), whose light is at least what
+    # they read; None: none clips (receiver/frontend/planes.py, clipped_rows)
+    clipped: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.pixels.ndim != 2:

@@ -56,6 +56,7 @@ __all__ = [
     "Trellis",
     "build_trellis",
     "branch_metrics",
+    "censored_metrics",
     "viterbi",
     "viterbi_metrics",
     "max_log_bcjr",
@@ -240,6 +241,24 @@ def branch_metrics(y: np.ndarray, tr: Trellis, gain: float, offset: float,
     b = _bit_sums(d[:, None] * tr.local_w, tr.bit_slices) @ tr.hyp_chips  # (n_bits, 2**K)
     bm = a[:, None] - (2.0 * gain) * b + (gain * gain) * tr.square_sums(valid)
     return np.maximum(bm, 0.0, out=bm)  # a sum of squares; rounding may leave -1e-15
+
+
+def censored_metrics(y: np.ndarray, tr: Trellis, gain: float, offset: float, clipped: np.ndarray) -> np.ndarray:
+    """(n_bits, 2**K): per bit, over its ``clipped`` rows, ``max(0, y - level_h)^2`` summed.
+
+    A row at the sensor's full scale says only that its light was at least what it reads: a hypothesis
+    is charged where it predicts less than that, and not where it predicts more (the ML metric of a
+    clipped Gaussian observation at high SNR).  Where every hypothesis of a bit predicts at least the
+    clip, the bit's metric does not depend on it and its LLR is 0: nothing is decided from clipping alone.
+    """
+    out = np.zeros((tr.n_bits, tr.hyp_chips.shape[1]))
+    rows = np.flatnonzero(clipped)
+    if rows.size == 0 or tr.n_bits == 0:
+        return out
+    pred = offset + gain * (tr.local_w[rows] @ tr.hyp_chips)  # (clipped rows, 2**K) noiseless levels
+    short = np.maximum(np.asarray(y, dtype=np.float64)[rows, None] - pred, 0.0)
+    np.add.at(out, tr.row_bit[rows], short * short)
+    return out
 
 
 # --------------------------------------------------------------------------------------
@@ -443,9 +462,10 @@ class MlseEqualizer:
         pixels = np.asarray(roi.pixels, dtype=np.float64)
         valid = np.asarray(roi.valid, dtype=bool) & np.all(np.isfinite(pixels), axis=1)
         pixels = np.where(np.isfinite(pixels), pixels, 0.0)
-        y, _ = combine_columns(pixels, valid)
+        clipped = None if roi.clipped is None else np.asarray(roi.clipped, dtype=bool)
+        y, _ = combine_columns(pixels, valid if clipped is None else valid & ~clipped)
         if roi.lit is None or not self.config.lit_rows_only:
-            return self.detect_signal(y, ch, valid)
+            return self.detect_signal(y, ch, valid, clipped)
         # Only the rows the source lights are evidence: the dark rows the preprocessor keeps around
         # the source (two chips either side) are not an exposure of Manchester chips, and fitting
         # them biased the gain and pulled the path, so that the last bits before the source's
@@ -453,13 +473,16 @@ class MlseEqualizer:
         # Their chip levels still come out (from the bits the lit rows' windows see), marked valid.
         lit = np.zeros(roi.rows, dtype=bool)
         lit[max(0, roi.lit[0]) : max(0, roi.lit[1])] = True
-        res = self.detect_signal(y, ch, valid & lit)
+        res = self.detect_signal(y, ch, valid & lit, clipped)
         if res.bits.size:
             res.valid = valid & np.isfinite(y)
         return res
 
-    def detect_signal(self, y: np.ndarray, channel: Channel, valid: np.ndarray | None = None) -> MlseResult:
-        """Detect from an already combined row signal ``y`` (rows,)."""
+    def detect_signal(self, y: np.ndarray, channel: Channel, valid: np.ndarray | None = None,
+                      clipped: np.ndarray | None = None) -> MlseResult:
+        """Detect from an already combined row signal ``y`` (rows,); ``clipped``: rows at the sensor's full
+        scale, whose reading is only a lower bound on their light (:func:`censored_metrics`).  The gain, offset
+        and timing are measured on the other rows."""
         cfg = self.config
         y = np.asarray(y, dtype=np.float64)
         n = y.size
@@ -471,10 +494,20 @@ class MlseEqualizer:
         bitlen = 2 * p
         if v.sum() < max(8, int(2 * bitlen)):
             return self._empty(y, v, channel, ["mlse: too few valid rows to detect anything"])
+        cens = None
+        if clipped is not None and (clipped & v).any():
+            cens = clipped & v
+            v = v & ~cens  # the rows read as they are
+            if v.sum() < max(8, int(4 * bitlen), int(0.05 * (v | cens).sum())):  # gain and timing from too few rows
+                return self._empty(y, v | cens, channel, [
+                    f"mlse: the source clips in {100 * cens.sum() / max((v | cens).sum(), 1):.0f} % of its rows: "
+                    "too few unclipped rows to detect anything"])
 
         g, o = channel.gain, channel.offset
         if g is None or o is None:
-            g0, o0 = self._moment_affine(y, v, e, p, channel.noise_std)
+            # from every row, the clipped ones at their reading: the unclipped alone are the dim ones, whose spread
+            # understates the swing (a first guess; the fit against the decided chips below uses the unclipped)
+            g0, o0 = self._moment_affine(y, v if cens is None else v | cens, e, p, channel.noise_std)
             g = g0 if g is None else g
             o = o0 if o is None else o
 
@@ -482,10 +515,14 @@ class MlseEqualizer:
         if channel.chip_start is None:
             m = min(n, max(cfg.search_rows, int(8 * bitlen + e)))
             ys, vs = y[:m], v[:m]
-            c0 = self._coarse_phase(ys, vs, e, p, g, o)
+            cs = None if cens is None else cens[:m]
+            c0 = self._coarse_phase(ys, vs, e, p, g, o, cs)
             for _ in range(max(cfg.iterations, 1)):
                 tr = build_trellis(m, e, p, c0, cfg.max_memory_bits)
-                bits, _ = viterbi(branch_metrics(ys, tr, g, o, vs))
+                bm = branch_metrics(ys, tr, g, o, vs)
+                if cs is not None:  # the clipped rows tell the bit phase apart (Manchester's one-chip ambiguity)
+                    bm += censored_metrics(ys, tr, g, o, cs)
+                bits, _ = viterbi(bm)
                 chips = manchester.encode(bits)
                 if cfg.refine_timing:
                     c0 = self._refine_phase(ys, vs, chips, c0, e, p, bitlen / cfg.n_phase / 2)
@@ -508,6 +545,8 @@ class MlseEqualizer:
                 g = gf if channel.gain is None else g
                 o = of if channel.offset is None else o
                 bm = branch_metrics(y, tr, g, o, v)
+        if cens is not None:
+            bm += censored_metrics(y, tr, g, o, cens)
         # the noise variance comes from the minimum path metric, which BCJR's forward pass gives too
         # (a separate Viterbi pass for it cost a tenth of the detector)
         m0, m1, metric = _bcjr_minima(bm)
@@ -519,7 +558,8 @@ class MlseEqualizer:
         llr = _llr(m0, m1, noise_var, cfg.llr_clip)
         if g <= 0 or not math.isfinite(g):
             warnings.append("mlse: no usable signal swing (gain <= 0)")
-        return self._result(y, v, bits, llr, c0, p, e, g, o, math.sqrt(noise_var), metric, tr.memory_bits, warnings)
+        return self._result(y, v if cens is None else v | cens, bits, llr, c0, p, e, g, o, math.sqrt(noise_var), metric,
+                            tr.memory_bits, warnings)
 
     # -- steps ------------------------------------------------------------------
     @staticmethod
@@ -549,7 +589,7 @@ class MlseEqualizer:
             tr = cache[key] = build_trellis(n_rows, e, p, c, self.config.max_memory_bits)
         return tr
 
-    def _coarse_phase(self, y, v, e, p, g, o) -> float:
+    def _coarse_phase(self, y, v, e, p, g, o, cens=None) -> float:
         """The candidate (of ``n_phase`` over one bit) with the smallest Viterbi path metric; the
         first one on a tie, and the first when none is finite."""
         bitlen = 2 * p
@@ -561,7 +601,10 @@ class MlseEqualizer:
         for i, tr in enumerate(trellises):  # candidates whose windows span another number of bits
             widths.setdefault(tr.memory_bits, []).append(i)
         for idx in widths.values():
-            metrics[idx] = viterbi_metrics([branch_metrics(y, trellises[i], g, o, v) for i in idx])
+            metrics[idx] = viterbi_metrics([
+                branch_metrics(y, trellises[i], g, o, v) if cens is None
+                else branch_metrics(y, trellises[i], g, o, v) + censored_metrics(y, trellises[i], g, o, cens)
+                for i in idx])
         metrics[~np.isfinite(metrics)] = np.inf
         return float(cands[int(np.argmin(metrics))])
 

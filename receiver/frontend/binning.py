@@ -112,6 +112,10 @@ class ColumnBinning:
         self._age = 0 if self._age is None else self._age + 1
         return self._age == 0 or self._age >= self.config.every
 
+    def decide_next(self) -> None:
+        """Decide again on the next frame (the preprocessor moved to another colour plane: another SNR)."""
+        self._age = None
+
     def own_snr(self, snr_db: float) -> float:
         """The SNR the ROI would have on the source's own columns, from this reading of the ROI as it is."""
         if self.factor == 1:

@@ -40,6 +40,7 @@ from receiver.frontend.activity import ActivityCheck, ActivityConfig
 from receiver.frontend.ambient import AmbientConfig, AmbientCorrection, AmbientPattern
 from receiver.frontend.binning import BinningConfig, ColumnBinning
 from receiver.frontend.flicker import FlickerConfig, FlickerFit
+from receiver.frontend.planes import PLANES, PlaneChoice, PlaneConfig, plane_index
 from receiver.frontend.snr import estimate_snr_db
 from receiver.types import RoiSignal
 from receiver.phy.gamma import check_gamma, decode_gamma
@@ -70,6 +71,7 @@ class PreprocessConfig:
     flicker: FlickerConfig = field(default_factory=FlickerConfig)  # the ambient light's mains flicker
     activity: ActivityConfig = field(default_factory=ActivityConfig)  # is the source sending at all
     binning: BinningConfig = field(default_factory=BinningConfig)  # more source columns in each ROI column
+    planes: PlaneConfig = field(default_factory=PlaneConfig)  # another colour plane where the configured one clips
 
 
 @dataclass
@@ -89,21 +91,30 @@ class PreprocessResult:
     sending: bool = True
     activity: float | None = None
     binned: int = 1  # source columns averaged into each ROI column (binning.py)
+    plane: str = ""  # the colour plane this frame's ROI was read from (planes.py): the configured channel, or
+    # another where that one clips
 
 
 # -- 1-2: plane and linearisation -----------------------------------------
 
-def select_plane(image: np.ndarray, channel: str) -> np.ndarray:
-    """The 2-D plane that carries the signal (a view when possible)."""
+def select_plane(image: np.ndarray, channel: str, colours: str = "RGB") -> np.ndarray:
+    """The 2-D plane that carries the signal (a view when possible); ``colours``: the order of a colour
+    image's planes (:attr:`receiver.types.Frame.colours`)."""
     if image.ndim == 2:
         return image
     if image.ndim != 3 or image.shape[2] not in (3, 4):
         raise PreprocessError(f"frame must be H x W or H x W x 3, got shape {image.shape}")
     if channel == "gray":
-        return image[..., :3].mean(axis=2, dtype=np.float32).astype(image.dtype, copy=False)
+        if colours.upper().startswith(("RGB", "BGR")):
+            return image[..., :3].mean(axis=2, dtype=np.float32).astype(image.dtype, copy=False)
+        order = [plane_index(colours, c) for c in PLANES]
+        return image[..., order].mean(axis=2, dtype=np.float32).astype(image.dtype, copy=False)
     if channel not in CHANNELS:
         raise PreprocessError(f"unknown channel {channel!r} (red, green, blue or gray)")
-    return image[..., CHANNELS[channel]]
+    try:
+        return image[..., plane_index(colours, channel)]
+    except ValueError:
+        raise PreprocessError(f"frame planes {colours!r} hold no {channel} plane") from None
 
 
 class Linearizer:
@@ -479,6 +490,7 @@ class Preprocessor:
         self.flicker = FlickerFit(self.config.flicker)
         self.activity = ActivityCheck(self.config.activity)
         self.binning = ColumnBinning(self.config.binning)
+        self.planes = PlaneChoice(scene.channel, self.config.planes)
         self._primed: set[int] = set()  # frames already in the ambient average (prime)
         self._ambient_last: tuple[tuple, AmbientCorrection] | None = None  # the last frame's correction
 
@@ -539,6 +551,7 @@ class Preprocessor:
         if not probe.activity.open:  # a source not sending in the held frames: they are not decoded either
             self.activity = probe.activity
         self.binning = probe.binning  # the held frames' SNR and the source's columns, as the averages below
+        self.planes = probe.planes  # and their colour plane (the averages below are that plane's)
         pattern = self.config.ambient.enabled and probe.ambient.acting
         # room light flickering in most held frames: one frame's level carries the flicker, and the fall-off
         # fitted to it follows part of it (by up to 28 % on the other camera model's first frames, where
@@ -555,6 +568,18 @@ class Preprocessor:
         self._level, self._level_frames, self._level_key = probe._level, probe._level_frames, probe._level_key
         self._level_complete = probe._level_complete
         return len(added) if pattern else 0
+
+    def _restart_averages(self) -> None:
+        """Another colour plane from the next frame on: its light differs from the last one's, so the averages
+        over frames (the light profile, a static pattern, the flicker) and the fitted geometry start again, and
+        the binning is decided again on its SNR.  The columns and the activity verdict stand (the same source
+        sends the same data in every plane)."""
+        self._level, self._level_key, self._level_frames, self._level_complete = None, None, 0, False
+        self._geometry = None
+        self.ambient = AmbientPattern(self.config.ambient)
+        self.flicker = FlickerFit(self.config.flicker)
+        self._ambient_last = None
+        self.binning.decide_next()
 
     def _noise_snr_db(self, roi: RoiSignal) -> float | None:
         """The ROI's SNR with the noise read from frame to frame (the activity check's), so that a static texture
@@ -591,7 +616,7 @@ class Preprocessor:
     def process(self, frame: Frame, link: LinkParams | None = None) -> PreprocessResult:
         cfg = self.config
         link = link or self.scene.link
-        plane = select_plane(frame.image, self.scene.channel)
+        plane = select_plane(frame.image, self.planes.current, frame.colours)
         if plane.ndim != 2:
             raise PreprocessError(f"frame {frame.index}: expected a 2-D plane, got shape {plane.shape}")
         h, w = plane.shape
@@ -660,6 +685,23 @@ class Preprocessor:
         sat = np.count_nonzero(roi_pixels >= cfg.saturation_level) / max(roi_pixels.size, 1)
         if sat > 0.01:
             warnings.append(f"{100 * sat:.0f} % of the source's pixels are saturated")
+        # the rows at full scale (half their columns saturated): their light is at least what they read
+        # (planes.py); a binned column is a mean, so its own columns tell whether a row clips
+        clip_rows: np.ndarray | None = None
+        if sat > 0 or self.binning.factor > 1:
+            own_px = roi_pixels if self.binning.factor == 1 else self.linearize(plane[a:b, col0 : col0 + m])
+            clip_rows = 2 * np.count_nonzero(own_px >= cfg.saturation_level, axis=1) >= m
+            if not clip_rows.any():
+                clip_rows = None
+        plane_used = self.planes.current
+        if self.planes.active(frame.image):  # the plane in use clipping: another one (planes.py)
+            clipped = 0.0 if clip_rows is None else float(np.count_nonzero(clip_rows)) / clip_rows.size
+            if self.planes.due(clipped):
+                look = self.planes.read(frame.image, frame.colours, slice(a, b), slice(col0, col0 + m),
+                                        self.linearize, cfg.saturation_level)
+                if self.planes.choose(look) is not None:  # this frame again, from the plane chosen
+                    self._restart_averages()
+                    return self.process(frame, link)
         if not reuse:
             lvl = avg[a:b].astype(np.float64) if n_avg >= 4 else level[a:b].astype(np.float64)
             known = np.isfinite(lvl) & valid
@@ -715,8 +757,8 @@ class Preprocessor:
         if not valid.all():
             comp[~valid] = 1.0
         sending = self.activity.update(comp, a, trimmed, None if valid.all() else valid, link.rows_per_chip,
-                                       key=(ident, m))
-        roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=trimmed)
+                                       key=(ident, m, plane_used))
+        roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=trimmed, clipped=clip_rows)
         binned = self.binning.factor  # what this frame's ROI was made with
         if self.binning.due():  # more columns in each of the ROI's while its SNR is low (binning.py)
             if self.binning.decide(self._noise_snr_db(roi), plane, col0, m, (a + trimmed[0], a + trimmed[1]),
@@ -729,4 +771,4 @@ class Preprocessor:
                     self.binning.gain_db = max(0.0, binned_snr - own)
         return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated,
                                 ambient=amb, flicker=self.flicker.last if self.flicker.acting else None,
-                                sending=sending, activity=self.activity.pooled, binned=binned)
+                                sending=sending, activity=self.activity.pooled, binned=binned, plane=plane_used)

@@ -111,7 +111,7 @@ class Recorder:
     def _open(self, frame: Frame, scene: SceneInfo, col0: int | None) -> CaptureWriter:
         h, w = frame.image.shape[:2]
         if self.columns and self.columns < w:
-            first = col0 if col0 is not None else brightest_band(frame.image, scene)
+            first = col0 if col0 is not None else brightest_band(frame.rgb(), scene)
             centre = int(first) + ROI_COLUMNS // 2
             self.x0 = int(min(max(0, centre - self.columns // 2), w - self.columns))
             self.x1 = self.x0 + self.columns
@@ -133,10 +133,10 @@ class Recorder:
         try:
             if self.writer is None:
                 self.writer = self._open(frame, scene, col0)
-            img = frame.image[:, self.x0:self.x1]
+            img = replace(frame, image=frame.image[:, self.x0:self.x1]).rgb()  # a capture's colour frames are R, G, B
             if calibration:
                 self.writer.extra["calibration"] = calibration  # saved with capture.json
-            self.writer.write(replace(frame, image=np.ascontiguousarray(img)))
+            self.writer.write(replace(frame, image=np.ascontiguousarray(img), colours="RGB"))
         except Exception as e:  # OSError (full disk, read-only), CaptureError, cv2 errors
             self.stats.add("record_errors")
             self.failures_in_row += 1

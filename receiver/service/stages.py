@@ -112,11 +112,13 @@ def default_decoder_factory(scene: SceneInfo, s: Settings) -> Decoder:
     live = not s.replay or s.pace
     from receiver.frontend.activity import ActivityConfig
     from receiver.frontend.binning import BinningConfig
+    from receiver.frontend.planes import PlaneConfig
     from receiver.frontend.preprocess import PreprocessConfig
 
     activity = ActivityConfig(enabled=s.min_activity > 0, threshold=s.min_activity)
     binning = BinningConfig(enabled=s.max_bin > 1, max_factor=s.max_bin)
     return FrameDecoder(scene, equalizer=equalizer, model=s.model, threads=s.threads, decode_config=decode,
-                        preprocess_config=PreprocessConfig(activity=activity, binning=binning),
+                        preprocess_config=PreprocessConfig(activity=activity, binning=binning,
+                                                           planes=PlaneConfig(enabled=not s.keep_channel)),
                         calibrate_every=s.calibrate_every, calibrate_in_background=live,
                         prime_frames=s.prime_frames)

@@ -15,6 +15,7 @@ from receiver.io.cameras.v4l2 import V4l2Camera
 from receiver.io.capture import CaptureWriter
 from receiver.phy.link import LinkParams
 from receiver.types import Frame, SceneInfo
+from receiver.frontend.preprocess import select_plane
 
 import picamera2_standin  # tests/picamera2_standin.py (pytest puts tests/ on sys.path)
 
@@ -91,12 +92,15 @@ def test_picamera2_controls_fixed_exposure(standin, monkeypatch, new_controls):
         assert f.index == i
         assert f.exposure_us == round(rounded)  # what the sensor used (libcamera: whole us), not what was asked
         assert f.timestamp_ns == 1_000_000_000 + (standin.LATENCY_FRAMES + i) * 33_333_333
-        assert f.image.shape == (48, 64)  # the green plane only
-        assert (f.image == ((standin.LATENCY_FRAMES + i) * 7) % 256).all()  # green, not red (200) or blue (10)
+        # the colour buffer as it lies in memory (XBGR8888: R, G, B, X), the green plane read from it by its order
+        assert f.image.shape == (48, 64, 4) and f.colours == "RGBX"
+        green = select_plane(f.image, cam.scene.channel, f.colours)
+        assert (green == ((standin.LATENCY_FRAMES + i) * 7) % 256).all()  # green, not red (200) or blue (10)
+        assert (select_plane(f.image, "red", f.colours) == 200).all() and (f.rgb()[..., 2] == 10).all()
     assert cam.scene.link.exposure_us == round(rounded)
-    assert cam.scene.channel == "gray" and cam.scene.gamma == "srgb"
+    assert cam.scene.channel == "green" and cam.scene.gamma == "srgb"
     assert pc.released == pc.handed_out - 3  # the frames still referenced hold their requests
-    del frames, f
+    del frames, f, green
     assert pc.released == pc.handed_out  # every request went back to libcamera once its frame was gone
     cam.stop()
     assert pc.closed and not pc.started
@@ -158,8 +162,10 @@ def test_v4l2_backend_on_a_video_file(video):
             got.append(cam.read())
     assert len(got) == len(written)
     for i, f in enumerate(got):
-        assert f.index == i and f.image.shape == (48, 64)  # one plane
-        g = f.image[:, 20:36].mean()  # the green plane (red is 10 there, blue 0)
+        # OpenCV's B, G, R frame as it is, the green plane read from it by its order
+        assert f.index == i and f.image.shape == (48, 64, 3) and f.colours == "BGR"
+        g = select_plane(f.image, "green", f.colours)[:, 20:36].mean()  # the green plane (red is 10 there, blue 0)
+        assert abs(f.rgb()[:, 20:36, 0].mean() - 10) < 6  # red
         assert abs(g - (40 + 40 * i)) < 6, (i, g)
     cam.stop()
 
@@ -309,14 +315,14 @@ def test_picamera2_main_stream_hands_a_view_of_its_buffer(standin, fed):
     k = pc.frame - 1
     buf = pc._pool[k % 4]["main"]
     assert np.shares_memory(f1.image, buf)  # zero copy
-    assert np.array_equal(f1.image, frames[k % 4].image[..., 1])  # the green plane, R G B X order undone
+    assert np.array_equal(f1.rgb(), frames[k % 4].image)  # the planes, R G B X order undone
     f2 = cam.read()
     assert np.shares_memory(f2.image, pc._pool[(pc.frame - 1) % 4]["main"])
     f3 = cam.read()  # two requests held: this one is copied and released at once
     assert not np.shares_memory(f3.image, pc._pool[(pc.frame - 1) % 4]["main"]) and cam.copied == 1
-    assert np.array_equal(f3.image, frames[(pc.frame - 1) % 4].image[..., 1])
+    assert np.array_equal(f3.rgb(), frames[(pc.frame - 1) % 4].image)
     assert pc.released == pc.handed_out - 2
-    view = f1.image[:, 10:26]  # a view of a held plane keeps its request too
+    view = select_plane(f1.image, "green", f1.colours)[:, 10:26]  # a view of a held buffer keeps its request too
     del f1
     assert pc.released == pc.handed_out - 2
     del view, f2
@@ -346,13 +352,15 @@ def test_standin_copies_as_picamera2_does(standin, fed):
     assert np.array_equal(full, arr) and pc.released == pc.handed_out
 
 
-def test_picamera2_rgb888_plane_is_green_too(standin, fed):
+def test_picamera2_rgb888_planes_in_their_order(standin, fed):
     cfg, frames = _sim_frames(1)
     fed(frames)
     cam = Picamera2Camera(cfg.scene(), main_format="RGB888")
     cam.start()
     f = cam.read()
-    assert np.array_equal(f.image, frames[0].image[..., 1])
+    assert f.colours == "BGR"  # RGB888 is B, G, R in memory
+    assert np.array_equal(select_plane(f.image, "green", f.colours), frames[0].image[..., 1])
+    assert np.array_equal(select_plane(f.image, "red", f.colours), frames[0].image[..., 0])
     cam.stop()
 
 

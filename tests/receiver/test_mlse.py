@@ -273,3 +273,63 @@ def test_packets_near_the_bottom_edge_are_found_once_at_their_row(exposure_us, s
     late = [g for g in inside if not any(abs(g["row_exact"] - t["row"]) < 2 and g["frame"] == t["frame"]
                                          for t in truth)]
     assert len(inside) >= 25 and not late, late
+
+
+def _clipped(esr, n_bits, seed, share, snr_db=25.0):
+    """``synth``'s ROI with every pixel over a level held at it, the level chosen so that ``share`` of the rows
+    clip: a source brighter than the sensor's full scale.  Also the rows that clip (half their columns at it)."""
+    rng = np.random.default_rng(seed)
+    roi, bits, c0, e, g, o, sigma = synth(esr, n_bits, rng, snr_db=snr_db, gain=1.0, offset=0.05)
+    top = float(np.quantile(roi.pixels.mean(axis=1), 1.0 - share))
+    px = np.minimum(roi.pixels, top)
+    rows = 2 * np.count_nonzero(px >= top, axis=1) >= px.shape[1]
+    return RoiSignal(px, 0, roi.link, clipped=rows), rows, bits, c0
+
+
+def test_censored_metric_charges_only_a_level_under_the_clip():
+    from receiver.equalizers.mlse import censored_metrics
+
+    tr = build_trellis(40, 2.0 * P, P, -0.3)
+    hyp_levels = tr.local_w @ tr.hyp_chips  # (rows, 2**K), gain 1, offset 0
+    y = np.full(40, 0.5)
+    clipped = np.zeros(40, bool)
+    clipped[12] = True
+    cm = censored_metrics(y, tr, 1.0, 0.0, clipped)
+    j = tr.row_bit[12]
+    want = np.maximum(0.5 - hyp_levels[12], 0.0) ** 2
+    assert np.allclose(cm[j], want) and not np.delete(cm, j, axis=0).any()
+    assert (cm[j][hyp_levels[12] >= 0.5] == 0).all() and (cm[j][hyp_levels[12] < 0.4] > 0.01).all()
+
+
+@pytest.mark.parametrize("esr", [2.0, 4.7, 6.7])
+@pytest.mark.parametrize("share", [0.2, 0.6, 0.8])
+def test_a_clipped_source_decides_only_what_its_rows_tell(esr, share):
+    """A source clipped in 20-87 % of its rows, its clipped rows lower bounds (3 x 1,500 bits a case, 25 dB): no
+    decided bit (|LLR| > 1) is wrong; a bit that only clipped rows see is left undecided (LLR 0, so a packet
+    holding it fails the decoder's bit margin): at 20 % at least 97 % of the bits are decided, at 60 % 70 %.  The
+    unclipped rows alone would not tell the bit phase apart (Manchester's one-chip ambiguity): the timing search
+    needs the clipped ones too."""
+    wrong = decided = n = 0
+    for seed in range(3):
+        roi, rows, bits, c0 = _clipped(esr, 1500, seed, share)
+        res = MlseEqualizer().detect(roi)
+        off = (res.chip_start - c0) / (2 * P)
+        assert abs(off - round(off)) < 0.05, f"bit timing off by {off - round(off):.3f} bits"
+        k = np.arange(res.bits.size) + int(round(off))
+        ok = (k >= 3) & (k < bits.size - 3)
+        sure = np.abs(res.bit_llr[ok]) > 1.0
+        wrong += int((res.bits[ok][sure] != bits[k[ok]][sure]).sum())
+        decided += int(sure.sum())
+        n += int(ok.sum())
+    assert n >= 4_400
+    assert wrong == 0
+    assert decided >= {0.2: 0.97, 0.6: 0.7, 0.8: 0.3}[share] * n
+
+
+def test_a_source_clipped_flat_decides_nothing():
+    roi, rows, *_ = _clipped(6.7, 600, 1, 0.995)
+    assert rows.mean() > 0.98
+    res = MlseEqualizer().detect(roi)
+    assert res.bits.size == 0 and any("clips in" in w for w in res.warnings)
+    out = MlseEqualizer().equalize(roi)
+    assert np.all(out.values == 0.5)  # no chip leans either way: no packet can pass

@@ -37,7 +37,6 @@ import threading
 from typing import Any
 from dataclasses import replace
 
-import cv2
 import numpy as np
 
 from receiver.io import raw as rawfmt
@@ -50,6 +49,8 @@ STREAMS = ("main", "raw")
 ISP_MODES = ("clean", "default")
 MAIN_FORMATS = {"XBGR8888": {"red": 0, "green": 1, "blue": 2}, "XRGB8888": {"red": 2, "green": 1, "blue": 0},
                 "RGB888": {"red": 2, "green": 1, "blue": 0}, "BGR888": {"red": 0, "green": 1, "blue": 2}}
+# the planes of each format's buffer in memory order (receiver.types.Frame.colours; X: unused)
+MAIN_COLOURS = {"XBGR8888": "RGBX", "XRGB8888": "BGRX", "RGB888": "BGR", "BGR888": "RGB"}
 
 PICAMERA2_MISSING = (
     "the picamera2 camera backend needs the 'picamera2' Python module, which is not installed "
@@ -289,7 +290,9 @@ class Picamera2Camera(Camera):
                 black = self._scene.black_level if self._scene.bit_depth == fmt.bits else req.black_level
             return replace(req, width=req.width // 2, height=req.height, gamma=1.0, black_level=float(black),
                            bit_depth=fmt.bits, channel="gray", link=self._scene.link)
-        return replace(req, gamma="srgb", bit_depth=8, black_level=0.0, channel="gray", link=self._scene.link)
+        # the main stream hands over its colour buffer (the preprocessor reads the configured plane, or another
+        # where that one clips: receiver/frontend/planes.py), or the planes' mean for "gray"
+        return replace(req, gamma="srgb", bit_depth=8, black_level=0.0, link=self._scene.link)
 
     def _exposure_taken(self, reported: float | None) -> bool:
         if reported is None:
@@ -335,11 +338,12 @@ class Picamera2Camera(Camera):
                 idx = MAIN_FORMATS[self.main_format]
                 rgb = img[..., [idx["red"], idx["green"], idx["blue"]]]
                 return rgb.mean(axis=2, dtype=np.float32).astype(np.uint8), True
-            c = MAIN_FORMATS[self.main_format][channel]
+            # the colour buffer as it lies in memory (Frame.colours says its order): the preprocessor reads the
+            # configured plane from it, or another one where that plane clips (receiver/frontend/planes.py)
             if hold:
-                return held_view(img[..., c], _HeldRequest(request, self)), False
+                return held_view(img, _HeldRequest(request, self)), False
             self.copied += 1
-            return cv2.extractChannel(img, c), True
+            return np.array(img), True
 
     def read(self, timeout: float = 2.0) -> Frame:
         if self._cam is None:
@@ -386,7 +390,7 @@ class Picamera2Camera(Camera):
                 self._scene = replace(self._scene, link=self._scene.link.with_exposure(float(exp)))
             frame = Frame(image=image, index=self._index, timestamp_ns=md.get("SensorTimestamp"),
                           exposure_us=None if exp is None else float(exp),
-                          source=f"picamera2:{self.camera_num}")
+                          source=f"picamera2:{self.camera_num}", colours=MAIN_COLOURS.get(self.main_format, "RGB"))
             self._index += 1
             return frame
 

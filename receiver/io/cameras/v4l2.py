@@ -9,8 +9,9 @@ applied (UVC: whole 100 µs steps, so 444 µs becomes 400 µs) is logged and is 
 frames carry, so decoding and the choice of model use it.  Frames carry the driver's buffer
 timestamp (``CAP_PROP_POS_MSEC``) where the driver gives one, else the time they were read.
 
-The decoder gets one colour plane (the green one, or the one ``scene.channel`` names), not a
-converted full frame.
+The decoder gets OpenCV's B, G, R frame as it is (``Frame.colours`` "BGR", no conversion) and reads the
+plane ``scene.channel`` names from it (green by default), or another where that one clips
+(receiver/frontend/planes.py); for ``gray`` it gets the green plane.
 
 A Raspberry Pi CSI camera on the libcamera stack is not a plain V4L2 capture device: use
 the picamera2 backend for it.
@@ -156,13 +157,15 @@ class V4l2Camera(Camera):
                 raise CameraTimeout(f"{self.device}: no frame within {timeout} s")
             raise CameraError(f"{self.device}: the camera delivered no frame (unplugged or stream ended)")
         ts = self._timestamp_ns()
-        if image.ndim == 3:  # OpenCV delivers B, G, R: hand over one plane, no full-frame conversion
-            image = cv2.extractChannel(image, BGR_PLANE.get(self._scene.channel, 1))
+        # OpenCV delivers B, G, R: handed over as it is (no conversion); the preprocessor reads the configured
+        # plane, or another where that one clips (receiver/frontend/planes.py).  "gray" is the green plane.
+        if image.ndim == 3 and self._scene.channel not in BGR_PLANE:
+            image = cv2.extractChannel(image, BGR_PLANE["green"])
         h, w = image.shape[:2]
         if (w, h) != (self._scene.width, self._scene.height):
             self._scene = replace(self._scene, width=w, height=h)
-        frame = Frame(image=image, index=self._index, timestamp_ns=ts,
-                      exposure_us=self.exposure_us, source=str(self.device))
+        frame = Frame(image=image, index=self._index, timestamp_ns=ts, exposure_us=self.exposure_us,
+                      source=str(self.device), colours="BGR")
         self._index += 1
         return frame
 

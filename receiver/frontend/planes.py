@@ -1,0 +1,127 @@
+"""Which colour plane carries the signal: the configured one, or another where it clips.
+
+An LED reaches the three planes of a colour sensor with different strengths: a white LED on a
+Bayer sensor gives green about twice what it gives red or blue, and a coloured LED differs more.
+A source bright enough to drive the configured plane to full scale has lost its waveform there: a
+saturated pixel says only that the light was at least full scale, and every equalizer models a
+row as the linear mean of the LED's light over its exposure.  On the other camera model
+(benchmarks/other_camera.py ``--peak 3``: the source's brightest pixel at three times full scale)
+the green plane was 97 % saturated over the source, 4 of 39 captures decoded and 36 false packets
+were published; its red plane, with a third of green's light, decoded them all
+(docs/other_camera.md, finding 14).
+
+So while the plane in use has more than ``max_saturated`` of the source's rows clipped (half their
+columns at full scale: :func:`clipped_rows`),
+the preprocessor reads the same pixels of the frame's other planes (on the first such frame, then every
+``every`` frames; a move takes effect on the frame that found it) and
+moves to the brightest of those with at most ``clean`` (the most light, so the best SNR, where one
+does not clip), or where every plane clips to the one that clips least (at most ``all_clip_ratio`` of the
+share of the one in use: at ESR 1.4 on the other camera, green 66 %, red 41 % saturated, the threshold
+lost 4 of 90 packets on green and none on red).  It goes back to the configured plane once
+that plane has under ``back_below`` saturated (the light dimmed, the exposure was shortened),
+checked every ``back_every`` frames.  The frame must hold all three planes (a replay of colour
+frames, a camera backend that hands over its colour buffer); a single plane has nothing to move to.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+PLANES = ("red", "green", "blue")
+
+
+@dataclass(frozen=True)
+class PlaneConfig:
+    enabled: bool = True
+    max_saturated: float = 0.02  # share of the source's rows clipped over which another plane is sought
+    clean: float = 0.005  # a plane with at most this share of its rows clipped does not clip
+    back_below: float = 0.001  # the configured plane's share under which it is taken back
+    every: int = 5  # frames between two looks at the other planes while the plane in use clips
+    back_every: int = 30  # frames between two looks at the configured plane while another is in use
+    all_clip_ratio: float = 0.8  # where every plane clips: another is taken when its share is at most this of the one's in use
+
+
+@dataclass(frozen=True)
+class PlaneReading:
+    """One look at the planes over the source: each plane's share of saturated pixels and its mean light."""
+
+    saturated: dict[str, float]
+    light: dict[str, float]
+
+
+def clipped_rows(pixels: np.ndarray, level: float) -> float:
+    """The share of the rows of ``pixels`` (rows, columns; linear light) in which at least half the columns are at
+    or over ``level``.  An over-exposed source clips whole rows (its light is common to its columns); noise over
+    a bright source's peaks reaches full scale in scattered pixels (occ-sim at 6 dB: 1.9 % of the pixels), which
+    costs the decisions nothing, and moving to a plane with a third of the light would."""
+    if pixels.size == 0:
+        return 0.0
+    over = np.count_nonzero(pixels >= level, axis=1)
+    return float(np.count_nonzero(2 * over >= pixels.shape[1])) / pixels.shape[0]
+
+
+def plane_index(colours: str, name: str) -> int:
+    """Where plane ``name`` (red, green, blue) lies on an image's last axis, in the order ``colours``
+    names them (``"RGB"``, ``"BGR"``, ``"RGBX"``, ...)."""
+    return colours.upper().index(name[0].upper())
+
+
+class PlaneChoice:
+    """The plane in use (``current``) and when to look at the others."""
+
+    def __init__(self, configured: str, config: PlaneConfig | None = None):
+        self.config = config or PlaneConfig()
+        self.configured = configured
+        self.current = configured
+        self._age = self.config.every  # frames since the last look (the first clipping frame is looked at at once)
+        self.last: PlaneReading | None = None  # the last look, for the log
+
+    def active(self, image: np.ndarray) -> bool:
+        """Whether a choice exists for this frame: colour planes, and a single colour configured."""
+        return (self.config.enabled and self.configured in PLANES and image.ndim == 3
+                and image.shape[2] in (3, 4))
+
+    def due(self, saturated: float) -> bool:
+        """Whether to look at the planes now, from the plane in use's share of saturated pixels this frame."""
+        cfg = self.config
+        self._age += 1
+        if saturated > cfg.max_saturated:
+            return self._age >= cfg.every
+        return self.current != self.configured and self._age >= cfg.back_every
+
+    def read(self, image: np.ndarray, colours: str, rows: slice, cols: slice, linearize,
+             level: float) -> PlaneReading:
+        """Each plane's share of clipped rows (:func:`clipped_rows`) and mean light over the pixels ``rows`` x
+        ``cols`` of ``image``."""
+        sat, light = {}, {}
+        for name in PLANES:
+            px = linearize(image[rows, cols, plane_index(colours, name)])
+            sat[name] = clipped_rows(px, level)
+            light[name] = float(np.mean(px, dtype=np.float64)) if px.size else 0.0
+        return PlaneReading(sat, light)
+
+    def choose(self, reading: PlaneReading) -> str | None:
+        """The plane to use from the next frame on, after a look; None: the one in use stays."""
+        cfg = self.config
+        self._age = 0
+        self.last = reading
+        sat = reading.saturated
+        if self.current != self.configured and sat[self.configured] < cfg.back_below:
+            return self._move(self.configured)
+        if sat[self.current] <= cfg.max_saturated:
+            return None
+        clean = [p for p in PLANES if sat[p] <= cfg.clean]
+        if clean:
+            return self._move(max(clean, key=lambda p: reading.light[p]))
+        best = min(PLANES, key=lambda p: sat[p])
+        if sat[best] <= cfg.all_clip_ratio * sat[self.current]:  # every plane clips: the one that clips least,
+            return self._move(best)  # if clearly less (a plane that clips less loses less of the waveform)
+        return None
+
+    def _move(self, name: str) -> str | None:
+        if name == self.current:
+            return None
+        self.current = name
+        return name

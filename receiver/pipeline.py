@@ -466,7 +466,6 @@ class CalibrationGate:
 
 
 FALLBACK_CLIPPED = "mlse"  # the equalizer of a source that clips (_AutoState)
-NO_MODEL = "none"  # the threshold, which decides a clipped row as lit (receiver.equalizers.auto.NO_MODEL)
 
 
 class _AutoState:
@@ -549,7 +548,9 @@ class _AutoState:
             return name, None
         share = self._clips(roi)
         # the table was measured on sources within full scale; of the equalizers only mlse models a clipped row
-        # (receiver/equalizers/mlse.py, censored_metrics), and the threshold decides a clipped row as lit, as it is
+        # (receiver/equalizers/mlse.py, censored_metrics).  The threshold too fails there: its level comes from
+        # the ROI's spread, which the clipped rows squeeze (the other camera model's monochrome sensor at 3 times
+        # full scale, ESR 1.4: 3 of 90 packets, mlse 90)
         clipping = self.clipping and name != FALLBACK_CLIPPED
         if clipping and name != "auto" and ("clipping", name) not in self._warned:
             self._warned.add(("clipping", name))
@@ -564,7 +565,7 @@ class _AutoState:
         if name == "auto":
             choice = self.table.choose(link, snr, current=self.current)
             pick, reason, loud = choice.name, choice.reason, not choice.validated
-            if clipping and pick != NO_MODEL:
+            if clipping:
                 pick, loud = FALLBACK_CLIPPED, True
                 reason = (f"the source clips in {100 * share:.0f} % of its rows, in every colour plane (too bright for "
                           f"this exposure and gain): {pick}, the one equalizer that models a clipped row (within full "

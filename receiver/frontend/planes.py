@@ -1,26 +1,25 @@
 """Which colour plane carries the signal: the configured one, or another where it clips.
 
-An LED reaches the three planes of a colour sensor with different strengths: a white LED on a
-Bayer sensor gives green about twice what it gives red or blue, and a coloured LED differs more.
-A source bright enough to drive the configured plane to full scale has lost its waveform there: a
-saturated pixel says only that the light was at least full scale, and every equalizer models a
-row as the linear mean of the LED's light over its exposure.  On the other camera model
-(benchmarks/other_camera.py ``--peak 3``: the source's brightest pixel at three times full scale)
-the green plane was 97 % saturated over the source, 4 of 39 captures decoded and 36 false packets
-were published; its red plane, with a third of green's light, decoded them all
-(docs/other_camera.md, finding 14).
+An LED reaches the three planes of a colour sensor with different strengths (the other camera model's
+white LED gives red and blue 55 % and 70 % of green's light; a coloured LED differs more).  A source
+bright enough to drive the configured plane to full scale has lost its waveform there: a saturated
+pixel says only that the light was at least full scale, and the equalizers model a row as the linear
+mean of the LED's light over its exposure.  On the other camera model (benchmarks/other_camera.py
+``--peak 3``: the source's brightest pixel at three times full scale) the green plane clipped in
+60-99 % of the source's rows, 4 of 39 captures decoded and 36 false packets were published; read from
+the plane that clips least (red), with ``mlse`` reading the rows still clipped there as lower bounds
+(receiver/equalizers/mlse.py), all 39 decode (docs/other_camera.md, finding 14).
 
 So while the plane in use has more than ``max_saturated`` of the source's rows clipped (half their
-columns at full scale: :func:`clipped_rows`),
-the preprocessor reads the same pixels of the frame's other planes (on the first such frame, then every
-``every`` frames; a move takes effect on the frame that found it) and
-moves to the brightest of those with at most ``clean`` (the most light, so the best SNR, where one
-does not clip), or where every plane clips to the one that clips least (at most ``all_clip_ratio`` of the
-share of the one in use: at ESR 1.4 on the other camera, green 66 %, red 41 % saturated, the threshold
-lost 4 of 90 packets on green and none on red).  It goes back to the configured plane once
-that plane has under ``back_below`` saturated (the light dimmed, the exposure was shortened),
-checked every ``back_every`` frames.  The frame must hold all three planes (a replay of colour
-frames, a camera backend that hands over its colour buffer); a single plane has nothing to move to.
+columns at full scale: :func:`clipped_rows`), the preprocessor reads the same pixels of the frame's
+other planes (on the first such frame, then every ``every`` frames; a move takes effect on the frame
+that found it) and moves to the brightest of those with at most ``clean`` (the most light, so the best
+SNR, where one does not clip), or, where every plane clips, to the one that clips least (at most
+``all_clip_ratio`` of the share of the one in use: a plane that clips less loses less of the
+waveform).  It goes back to the configured plane once that plane has under ``back_below`` of its rows
+clipped (the light dimmed, the exposure was shortened), checked every ``back_every`` frames.  The frame
+must hold all three planes (a replay of colour frames, a camera backend that hands over its colour
+buffer); a single plane has nothing to move to.
 """
 
 from __future__ import annotations

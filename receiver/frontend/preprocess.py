@@ -686,9 +686,11 @@ class Preprocessor:
         if sat > 0.01:
             warnings.append(f"{100 * sat:.0f} % of the source's pixels are saturated")
         # the rows at full scale (half their columns saturated): their light is at least what they read
-        # (planes.py); a binned column is a mean, so its own columns tell whether a row clips
+        # (planes.py); a binned column is a mean, so its own columns tell whether a row clips.  Under 0.5 % of
+        # the pixels saturated, under 1 % of the rows can clip: they are read as they are (noise over a bright
+        # source's peaks, in scattered pixels, is the usual cause), and the frame is spared the count
         clip_rows: np.ndarray | None = None
-        if sat > 0 or self.binning.factor > 1:
+        if sat > 0.005 or self.binning.factor > 1:
             own_px = roi_pixels if self.binning.factor == 1 else self.linearize(plane[a:b, col0 : col0 + m])
             clip_rows = 2 * np.count_nonzero(own_px >= cfg.saturation_level, axis=1) >= m
             if not clip_rows.any():

@@ -175,3 +175,14 @@ def test_a_monochrome_sensor_clipped_flat_publishes_nothing(tmp_path, caplog):
     assert s.decoded == 0 and s.false_packets == 0 and s.packet_errors == 0
     assert "too few unclipped rows to detect anything" in " ".join(res.warnings)
     assert "the source clips in" in caplog.text
+
+
+def test_a_monochrome_sensor_clipped_at_a_short_exposure_decodes(tmp_path, caplog):
+    """The same sensor and LED at 130 us (ESR 1.4): the rows whose window holds few lit chips stay under full
+    scale.  The threshold, which the table picks within full scale, decoded 3 of 90 packets (its level comes
+    from the ROI's spread, which the clipped rows squeeze); ``auto`` runs mlse, which decodes all 90 with 0
+    errors in 1,620 bits."""
+    with caplog.at_level(logging.INFO, logger="occ-rx.pipeline"):
+        s, _, _ = decode_other_camera(tmp_path, "imx219-1080p", 130.0, 62, 40, peak=3.0, mosaic=False)
+    assert "the source clips in" in caplog.text and "(within full scale: none)" in caplog.text
+    assert s.bits >= 1_600 and s.missed == 0 and s.errors == 0 and s.false_packets == 0

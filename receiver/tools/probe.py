@@ -58,6 +58,16 @@ class ProbeResult:
     col0: int
     lit: tuple[int, int]
     camera_model: str | None = None
+    plane: str = ""  # the colour plane the band signal came from (the preprocessing's choice)
+    clipped: float = 0.0  # the largest share of the source's rows at full scale in one frame, in that plane
+
+    def warnings(self) -> list[str]:
+        """What the user should change before trusting the figures."""
+        if self.clipped < 0.02:
+            return []
+        return [f"the source is at full scale in {100 * self.clipped:.0f} % of its rows ({self.plane} plane): "
+                f"lower the exposure or the gain until it is not; the fit models unclipped rows, so the "
+                f"exposure it measures is off"]
 
     def config_lines(self, symbol_us: float | None = None) -> list[str]:
         lines = [f"row-period-us = {self.row_period_us:.4f}", f"exposure-us = {self.exposure_us:.1f}"]
@@ -69,8 +79,9 @@ class ProbeResult:
 
 
 # ----------------------------------------------------------------------------- measuring
-def band_signal(frames, scene) -> tuple[list[np.ndarray], list[np.ndarray], int, tuple[int, int]]:
-    """The per-row signal of the source's columns in each frame (the preprocessing's ROI, linear light)."""
+def band_signal(frames, scene) -> tuple[list[np.ndarray], list[np.ndarray], int, tuple[int, int], str, float]:
+    """The per-row signal of the source's columns in each frame (the preprocessing's ROI, linear light), the
+    source's columns and lit rows, the colour plane read and the largest share of lit rows at full scale."""
     from receiver.frontend.preprocess import PreprocessConfig, Preprocessor
 
     # the probe's square wave repeats within a few frames: no ambient pattern is taken out of it
@@ -89,6 +100,7 @@ def band_signal(frames, scene) -> tuple[list[np.ndarray], list[np.ndarray], int,
         raise ProbeError("the source is lit but shows no bands: is the LED blinking (a square wave or the "
                          "transmitter's packets) and the exposure shorter than its period?")
     frame_lit = (0, 0)
+    clipped = 0.0
     for r in modulated:
         roi = r.roi
         assert roi is not None and roi.valid is not None
@@ -97,7 +109,9 @@ def band_signal(frames, scene) -> tuple[list[np.ndarray], list[np.ndarray], int,
         ys.append(y)
         valids.append(roi.valid[a:b] & np.isfinite(y))
         frame_lit = (roi.row0 + a, roi.row0 + b)
-    return ys, valids, int(modulated[-1].col0 or 0), frame_lit
+        if roi.clipped is not None and b > a:
+            clipped = max(clipped, float(np.count_nonzero(roi.clipped[a:b])) / (b - a))
+    return ys, valids, int(modulated[-1].col0 or 0), frame_lit, modulated[-1].plane, clipped
 
 
 def spectral_half_period(y: np.ndarray, min_rows: float = 1.5) -> tuple[float, float]:
@@ -156,7 +170,7 @@ def probe(frames, scene, square_hz: float | None = None, symbol_us: float | None
     if (square_hz is None) == (symbol_us is None):
         raise ProbeError("give the square wave's frequency (--square-hz) or the packet stream's chip time "
                          "(--packets --symbol-us)")
-    ys, valids, col0, lit = band_signal(frames, scene)
+    ys, valids, col0, lit, plane, clipped = band_signal(frames, scene)
     ts_list, e_list, p_list, e_rows = [], [], [], []
     for y, v in zip(ys, valids):
         if square_hz is not None:
@@ -190,7 +204,7 @@ def probe(frames, scene, square_hz: float | None = None, symbol_us: float | None
     ts = statistics.median(ts_list)
     ex = statistics.median(e_list)
     res = ProbeResult(ts, ex, statistics.median(p_list), statistics.median(e_rows), len(ts_list),
-                      max(ts_list) - min(ts_list), int(col0), lit)
+                      max(ts_list) - min(ts_list), int(col0), lit, plane=plane, clipped=clipped)
     if mode is not None and abs(mode.row_period_us - ts) <= 0.02 * mode.row_period_us:
         res.camera_model = mode.name
     return res, ys[-1]
@@ -319,6 +333,9 @@ def main(argv: list[str] | None = None) -> int:
 
         print(f"# the camera table's {a.camera_model} says {lookup(a.camera_model).row_period_us} us: not this "
               f"camera mode (or not this square wave frequency)")
+    for w in res.warnings():
+        print(f"# warning: {w}")
+        print(f"occ-rx probe: warning: {w}", file=sys.stderr)
     print("# for /etc/occ-rx/occ-rx.toml:")
     for line in lines:
         print(line)

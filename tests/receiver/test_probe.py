@@ -17,7 +17,7 @@ from receiver.types import Frame, SceneInfo
 
 
 def square_wave_capture(path, hz: float, ts_us: float, exposure_us: float, frames: int = 6, snr_sd: float = 0.01,
-                        steady: bool = False):
+                        steady: bool = False, bright: float = 1.0):
     """A capture of an LED driven by a square wave: the exposure integral of receiver.phy, 8-bit sRGB."""
     h, w = 1080, 64
     rng = np.random.default_rng(4)
@@ -35,9 +35,9 @@ def square_wave_capture(path, hz: float, ts_us: float, exposure_us: float, frame
             if steady:
                 rows = np.ones(h)
             lin = np.full((h, w), 0.03)
-            lin[lit, 20:44] = 0.05 + 0.6 * (0.05 + 0.95 * rows[lit, None])
+            lin[lit, 20:44] = 0.05 + bright * 0.6 * (0.05 + 0.95 * rows[lit, None])
             lin += rng.standard_normal(lin.shape) * snr_sd
-            img = np.rint(encode_gamma(lin, "srgb") * 255).astype(np.uint8)
+            img = np.rint(encode_gamma(np.clip(lin, 0.0, 1.0), "srgb") * 255).astype(np.uint8)
             wr.write(Frame(image=img, index=k, timestamp_ns=int(t0 * 1e3)))
     return path
 
@@ -60,6 +60,15 @@ def test_probe_measures_row_period_and_exposure(tmp_path, ts_us, exposure_us):
     assert img is not None and img.shape[0] == 1080 and img.shape[1] == 64 + 320
     assert (img[:, :64, 1] > 200).any()  # the green ROI box is drawn on the frame
     assert (img[500, 64:, 0] > 200).any() or (img[:, 64:, 0] > 200).sum() > 500  # the band signal plotted
+    assert "warning" not in r.stdout + r.stderr
+
+
+def test_probe_warns_of_a_source_at_full_scale(tmp_path):
+    """The LED at 2.5 times the light that fills the sensor: most rows clip, and the square-wave fit (linear rows)
+    would read the exposure off; the probe says so, with the share."""
+    cap = square_wave_capture(tmp_path / "sq", hz=1000.0, ts_us=18.904, exposure_us=300.0, bright=2.5)
+    r = run_probe("--capture", str(cap), "--square-hz", "1000", "--preview", str(tmp_path / "p.png"))
+    assert "warning: the source is at full scale in" in r.stdout and "lower the exposure or the gain" in r.stderr
 
 
 def test_probe_camera_model_agrees_or_is_a_clear_error(tmp_path):

@@ -75,8 +75,13 @@ class OtherCamera:
                  extinction: float = 0.06, crosstalk: float = 0.04, mosaic: bool = True,
                  declared_off: float | None = None, texture: float = 0.06,
                  source_rows: tuple[float, float] = (0.05, 0.95), edge_px: float = 6.0, flicker: float = 0.0,
-                 flicker_hz: float = 100.0, peak: float = 0.8):
+                 flicker_hz: float = 100.0, peak: float = 0.8,
+                 led_rgb: tuple[float, float, float] = (0.55, 1.0, 0.70)):
         self.ts = row_period_us
+        # the LED's light on the red, green and blue sites, the brightest 1 (a white LED by default; a red one
+        # is e.g. 1, 0.15, 0.05): the peak is set on the brightest site, as a user exposes for what clips first
+        top = max(led_rgb)
+        self.led_rgb = tuple(float(c) / top for c in led_rgb)
         self.peak = peak  # the LED's brightest pixel as a share of full scale (above 1 it clips)
         self.flicker, self.flicker_hz = flicker, flicker_hz  # the ambient light's mains flicker: depth, rate
         self.source_rows = source_rows  # the diffuser's top and bottom, shares of the frame's height
@@ -132,7 +137,7 @@ class OtherCamera:
         site[1::2, 0::2] = 1
         site[1::2, 1::2] = 2
         self.site = site
-        self.led_gain = np.choose(site, [0.55, 1.0, 0.70]) if self.mosaic else np.ones((h, w))
+        self.led_gain = np.choose(site, list(self.led_rgb)) if self.mosaic else np.ones((h, w))
         self.decoding = slice(int(w / 2) - 8, int(w / 2) + 8)
 
     # -- light ---------------------------------------------------------------------------------
@@ -271,6 +276,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=1, help="captures per point, each with its own seed")
     ap.add_argument("--crosstalk", type=float, default=0.04, help="share of a pixel's light on each neighbour")
     ap.add_argument("--no-mosaic", action="store_true", help="a monochrome sensor: no Bayer mosaic, no demosaic")
+    ap.add_argument("--led-rgb", default="0.55,1,0.7",
+                    help="the LED's light on the red, green and blue sites, R,G,B (default: a white LED; a red "
+                         "one: 1,0.15,0.05); the brightest site's peak is --peak")
     ap.add_argument("--declared-off", type=float, help="declared exposure = true x (1 + this), the true one "
                     "not rounded to whole steps (default: both the true one rounded to whole steps)")
     ap.add_argument("--flicker", type=float, default=0.0,
@@ -292,6 +300,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, help="write the results here")
     a = ap.parse_args(argv)
     framing = Framing(data_bits=a.data_bits)
+    try:
+        led_rgb = tuple(float(x) for x in a.led_rgb.split(","))
+    except ValueError:
+        led_rgb = ()
+    if len(led_rgb) != 3 or min(led_rgb) < 0 or max(led_rgb) <= 0:
+        ap.error(f"--led-rgb wants R,G,B, three shares of light, not all 0, got {a.led_rgb!r}")
     source_rows = tuple(float(x) for x in a.source_rows.split(","))
     if len(source_rows) != 2 or not 0.0 <= source_rows[0] < source_rows[1] <= 1.0:
         ap.error(f"--source-rows wants TOP,BOTTOM with 0 <= TOP < BOTTOM <= 1, got {a.source_rows!r}")
@@ -308,7 +322,8 @@ def main(argv: list[str] | None = None) -> int:
                          mosaic=not a.no_mosaic, declared_off=a.declared_off, texture=a.texture,
                          flicker=a.flicker, flicker_hz=a.flicker_hz,
                          led_tau_us=a.led_tau_us, ppm=a.ppm, extinction=a.extinction,
-                         source_rows=source_rows, edge_px=a.edge_px, peak=a.peak)
+                         source_rows=source_rows, edge_px=a.edge_px, peak=a.peak,
+                         led_rgb=led_rgb)
         d = root / f"{cam}_{int(exp)}us_s{si}"
         oc.write(d, a.frames, cam)
         out, secs, log = decode(d, ["--equalizer", a.equalizer] if a.equalizer else [])

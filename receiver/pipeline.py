@@ -95,7 +95,7 @@ class FrameDecoder:
         self._flicker_on = False  # ... and the room light's mains flicker (logged as it changes)
         self._idle = False  # the source shows no modulation: frames are not decoded (logged as it changes)
         self._binned = 1  # source columns in each ROI column (logged as it changes)
-        self._plane = scene.channel  # the colour plane the ROI is read from (logged as it changes)
+        self._plane = self._plane_before = scene.channel  # the colour plane the ROI is read from (logged as it changes)
         self.prime_frames = max(0, int(prime_frames))  # a stream's first frames to hold for prime() (the daemon)
         self.equalizer_options = equalizer_options or {}
         self._equalizers: dict[object, Equalizer] = {}
@@ -260,12 +260,17 @@ class FrameDecoder:
         look = self.preprocessor.planes.last
         shares = "" if look is None else " (rows at full scale over the source: " + ", ".join(
             f"{p} {100 * look.saturated[p]:.1f} %" for p in look.saturated) + ")"
-        configured = self.preprocessor.planes.configured
-        if plane == configured:
+        planes = self.preprocessor.planes
+        if planes.reason == "back":
             log.info("the %s plane no longer clips over the source: decoding it again%s", plane, shares)
+        elif planes.reason == "light":
+            light = "" if look is None else (f" ({look.light[plane] / max(look.light[planes.configured], 1e-9):.1f} "
+                                             f"times the {planes.configured} plane's light)")
+            log.warning("the %s plane carries most of the source's light%s, a coloured LED: decoding it instead of "
+                        "the %s plane", plane, light, planes.configured)
         else:
             log.warning("the %s plane clips over the source (too bright for this exposure and gain): decoding the "
-                        "%s plane instead%s", configured, plane, shares)
+                        "%s plane instead%s", self._plane_before, plane, shares)
 
     def decode(self, frame: Frame) -> FrameResult:
         t0 = time.perf_counter()
@@ -309,7 +314,7 @@ class FrameDecoder:
             else:
                 log.info("the ROI's 16 columns are the source's own again (SNR %s in them)", own)
         if pre.roi is not None and pre.plane and pre.plane != self._plane:
-            self._plane = pre.plane
+            self._plane_before, self._plane = self._plane, pre.plane
             self._log_plane(pre.plane)
         result.idle = pre.roi is not None and not pre.sending
         if pre.roi is None or result.idle:

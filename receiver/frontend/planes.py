@@ -17,7 +17,14 @@ that found it) and moves to the brightest of those with at most ``clean`` (the m
 SNR, where one does not clip), or, where every plane clips, to the one that clips least (at most
 ``all_clip_ratio`` of the share of the one in use: a plane that clips less loses less of the
 waveform).  It goes back to the configured plane once that plane has under ``back_below`` of its rows
-clipped (the light dimmed, the exposure was shortened), checked every ``back_every`` frames.  The frame
+clipped (the light dimmed, the exposure was shortened) and is not ``brighter`` times dimmer than the
+brightest plane that does not clip, checked every ``back_every`` frames.
+
+The same look (on the first frame, then every ``back_every`` frames) moves to a plane that does not clip
+and carries ``brighter`` times the light of the one in use: a coloured LED, whose light the configured
+plane barely sees (a red LED gives a Bayer sensor's green sites about a sixth of what the red ones get;
+on the other camera model at 12 dB, IMX219 760 us, green lost 30 of 89 packets and published 15 with
+wrong bits, red none).  A white LED, whose red and blue are a half to two thirds of green, stays on green.  The frame
 must hold all three planes (a replay of colour frames, a camera backend that hands over its colour
 buffer); a single plane has nothing to move to.
 """
@@ -40,6 +47,7 @@ class PlaneConfig:
     every: int = 5  # frames between two looks at the other planes while the plane in use clips
     back_every: int = 30  # frames between two looks at the configured plane while another is in use
     all_clip_ratio: float = 0.8  # where every plane clips: another is taken when its share is at most this of the one's in use
+    brighter: float = 2.0  # a plane that does not clip is taken where it has this many times the light of the one in use
 
 
 @dataclass(frozen=True)
@@ -74,8 +82,9 @@ class PlaneChoice:
         self.config = config or PlaneConfig()
         self.configured = configured
         self.current = configured
-        self._age = self.config.every  # frames since the last look (the first clipping frame is looked at at once)
+        self._age = self.config.back_every  # frames since the last look (the first frame is looked at at once)
         self.last: PlaneReading | None = None  # the last look, for the log
+        self.reason = ""  # why the last move: "clips" (the plane left clipped), "light" (another is brighter), "back"
 
     def active(self, image: np.ndarray) -> bool:
         """Whether a choice exists for this frame: colour planes, and a single colour configured."""
@@ -88,7 +97,7 @@ class PlaneChoice:
         self._age += 1
         if saturated > cfg.max_saturated:
             return self._age >= cfg.every
-        return self.current != self.configured and self._age >= cfg.back_every
+        return self._age >= cfg.back_every
 
     def read(self, image: np.ndarray, colours: str, rows: slice, cols: slice, linearize,
              level: float) -> PlaneReading:
@@ -106,21 +115,25 @@ class PlaneChoice:
         cfg = self.config
         self._age = 0
         self.last = reading
-        sat = reading.saturated
-        if self.current != self.configured and sat[self.configured] < cfg.back_below:
-            return self._move(self.configured)
-        if sat[self.current] <= cfg.max_saturated:
-            return None
+        sat, light = reading.saturated, reading.light
         clean = [p for p in PLANES if sat[p] <= cfg.clean]
-        if clean:
-            return self._move(max(clean, key=lambda p: reading.light[p]))
-        best = min(PLANES, key=lambda p: sat[p])
-        if sat[best] <= cfg.all_clip_ratio * sat[self.current]:  # every plane clips: the one that clips least,
-            return self._move(best)  # if clearly less (a plane that clips less loses less of the waveform)
+        if sat[self.current] > cfg.max_saturated:  # the plane in use clips
+            if clean:
+                return self._move(max(clean, key=lambda p: light[p]), "clips")
+            best = min(PLANES, key=lambda p: sat[p])
+            if sat[best] <= cfg.all_clip_ratio * sat[self.current]:  # every plane clips: the one that clips least,
+                return self._move(best, "clips")  # if clearly less (a plane that clips less loses less of the waveform)
+            return None
+        bright = max(clean, key=lambda p: light[p]) if clean else self.current
+        if (self.current != self.configured and sat[self.configured] < cfg.back_below
+                and cfg.brighter * light[self.configured] > light[bright]):
+            return self._move(self.configured, "back")  # it no longer clips, and is not far dimmer than the brightest
+        if light[bright] >= cfg.brighter * light[self.current]:  # a coloured LED: another plane has far more light
+            return self._move(bright, "light")
         return None
 
-    def _move(self, name: str) -> str | None:
+    def _move(self, name: str, why: str) -> str | None:
         if name == self.current:
             return None
-        self.current = name
+        self.current, self.reason = name, why
         return name

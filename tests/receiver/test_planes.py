@@ -32,11 +32,25 @@ def test_the_choice():
     assert c.choose(_look(0.55, 0.66, 0.6)) is None  # every plane clips, none clearly less (0.55 > 0.8 x 0.66)
     assert c.choose(_look(0.41, 0.66, 0.51)) == "red"  # the one that clips least
     assert c.choose(_look(0.41, 0.6, 0.51)) is None  # and it stays while green clips
-    assert c.choose(_look(0.004, 0.004, 0.3)) is None  # red no longer clips, green at 0.4 %: not yet back
+    # red no longer clips, green at 0.4 % and not twice red's light: not yet back
+    assert c.choose(_look(0.004, 0.004, 0.3, light=(0.3, 0.5, 0.3))) is None
     assert c.choose(_look(0.3, 0.004, 0.3)) == "green"  # red clipping again: the brightest that does not
     red_only = PlaneChoice("red")
     assert red_only.choose(_look(0.03, 0.0, 0.0, light=(0.9, 0.5, 0.2))) == "green"  # a configured red, too
     assert red_only.choose(_look(0.03, 0.006, 0.006)) is None  # none under 0.5 %, none clipping clearly less
+
+
+def test_a_plane_with_far_more_light():
+    """A coloured LED: a plane that does not clip and has twice the light of the one in use is taken; back to the
+    configured plane once that one is no longer half as bright as the brightest.  A white LED stays on green."""
+    assert PlaneChoice("green").choose(_look(0.0, 0.0, 0.0, light=(0.55, 1.0, 0.7))) is None
+    c = PlaneChoice("green")
+    assert c.choose(_look(0.0, 0.0, 0.0, light=(0.9, 0.15, 0.05))) == "red" and c.reason == "light"
+    assert c.choose(_look(0.0, 0.0, 0.0, light=(0.9, 0.15, 0.05))) is None
+    assert c.choose(_look(0.0, 0.0, 0.0, light=(0.9, 0.4, 0.05))) is None  # green under half of red: stays
+    assert c.choose(_look(0.0, 0.0, 0.0, light=(0.5, 0.3, 0.1))) == "green" and c.reason == "back"
+    c = PlaneChoice("green")
+    assert c.choose(_look(0.3, 0.0, 0.0, light=(0.99, 0.15, 0.05))) is None  # the bright plane clips: no move
 
 
 def test_clipped_rows():
@@ -59,7 +73,7 @@ def test_when_the_planes_are_looked_at():
                 c.choose(look)
         return seen
 
-    assert frames(40, 0.005, None) == []  # not clipping: never
+    assert frames(40, 0.005, _look(0.0, 0.005, 0.0)) == [0, 30]  # not clipping: the first frame, then every 30
     assert frames(20, 0.2, _look(0.3, 0.2, 0.3)) == [0, 5, 10, 15]  # clipping: at once, then every 5th frame
     assert frames(1, 0.2, _look(0.0, 0.2, 0.0)) == [0]  # 5 frames after the last look
     assert c.current == "red"
@@ -186,3 +200,22 @@ def test_a_monochrome_sensor_clipped_at_a_short_exposure_decodes(tmp_path, caplo
         s, _, _ = decode_other_camera(tmp_path, "imx219-1080p", 130.0, 62, 40, peak=3.0, mosaic=False)
     assert "the source clips in" in caplog.text and "(within full scale: none)" in caplog.text
     assert s.bits >= 1_600 and s.missed == 0 and s.errors == 0 and s.false_packets == 0
+
+
+def test_a_red_led_is_read_from_the_red_plane(tmp_path, caplog):
+    """A red LED (the other camera model's sites get 1, 0.15 and 0.05 of its light), exposed for the red sites,
+    12 dB, IMX219 760 us: on the green plane 30 of 89 packets were lost and 15 published with wrong bits
+    (``occ-rx --replay``, 1,602 bits); from the red plane, which carries 3 times green's light over the source,
+    all of them."""
+    # from frame 1: the first frame is decoded before the binning starts (the daemon's start-up hold, which this
+    # frame-by-frame decoder has not, bins from the first frame), and at 9.7 dB on 16 columns ESR 8 is past mlse
+    red = {"led_rgb": (1.0, 0.15, 0.05), "snr_db": 12.0, "from_frame": 1}
+    with caplog.at_level(logging.INFO, logger="occ-rx.pipeline"):
+        s, _, _ = _other_camera(tmp_path / "default", 0.8, **red)
+    assert "the red plane carries most of the source's light" in caplog.text
+    kept, _, _ = _other_camera(tmp_path / "kept", 0.8, decoder=lambda scene: FrameDecoder(
+        scene, equalizer="auto", calibrate_every=30, preprocess_config=PreprocessConfig(planes=PlaneConfig(enabled=False))),
+        **red)
+    assert s.bits == kept.bits >= 1_560
+    assert kept.missed >= 10 and kept.packet_errors + kept.false_packets >= 5
+    assert s.missed == 0 and s.errors == 0 and s.false_packets == 0 and s.packet_errors == 0

@@ -40,7 +40,7 @@ from receiver.frontend.activity import ActivityCheck, ActivityConfig
 from receiver.frontend.ambient import AmbientConfig, AmbientCorrection, AmbientPattern
 from receiver.frontend.binning import BinningConfig, ColumnBinning
 from receiver.frontend.flicker import FlickerConfig, FlickerFit
-from receiver.frontend.planes import PLANES, PlaneChoice, PlaneConfig, plane_index
+from receiver.frontend.planes import PLANES, PlaneChoice, PlaneConfig, clipped_mask, plane_index
 from receiver.frontend.snr import estimate_snr_db
 from receiver.types import RoiSignal
 from receiver.phy.gamma import check_gamma, decode_gamma
@@ -692,14 +692,13 @@ class Preprocessor:
         clip_rows: np.ndarray | None = None
         if sat > 0.005 or self.binning.factor > 1:
             own_px = roi_pixels if self.binning.factor == 1 else self.linearize(plane[a:b, col0 : col0 + m])
-            clip_rows = 2 * np.count_nonzero(own_px >= cfg.saturation_level, axis=1) >= m
-            if not clip_rows.any():
-                clip_rows = None
+            clip_rows = clipped_mask(own_px, cfg.saturation_level)
         plane_used = self.planes.current
         if self.planes.active(frame.image):  # the plane in use clipping: another one (planes.py)
             clipped = 0.0 if clip_rows is None else float(np.count_nonzero(clip_rows)) / clip_rows.size
             if self.planes.due(clipped):
-                look = self.planes.read(frame.image, frame.colours, slice(a, b), slice(col0, col0 + m),
+                # every 4th row: some 250 rows of 16 pixels a plane tell the shares and the light (a third the cost)
+                look = self.planes.read(frame.image, frame.colours, slice(a, b, 4), slice(col0, col0 + m),
                                         self.linearize, cfg.saturation_level)
                 if self.planes.choose(look) is not None:  # this frame again, from the plane chosen
                     self._restart_averages()

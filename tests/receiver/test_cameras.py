@@ -434,3 +434,15 @@ def test_picamera2_metadata_and_buffer_failures_are_camera_errors(standin, fault
         cam.read()
     assert pc.released == pc.handed_out  # the failed request was released too
     cam.stop()
+
+
+def test_v4l2_gray_is_its_green_plane(video):
+    """``--channel gray`` on V4L2: one plane, the green one (no per-frame mean of three planes)."""
+    path, written = video
+    scene = SceneInfo(link=LinkParams(exposure_us=444.0), width=64, height=48, fps=10.0, channel="gray")
+    cam = V4l2Camera(scene, device=str(path), capture_factory=lambda dev: cv2.VideoCapture(dev))
+    cam.start()
+    f = cam.read()
+    assert f.image.shape == (48, 64)
+    assert abs(f.image[:, 20:36].mean() - 40) < 6  # the first frame's green band
+    cam.stop()

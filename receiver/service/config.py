@@ -106,7 +106,7 @@ OPTIONS: tuple[Option, ...] = (
     Option("keep-channel", bool, False, "decode the channel's plane whatever the others show (default: where more "
            "than 2 %% of the source's rows are at full scale there, the brightest colour plane that does not clip, "
            "or the one that clips least; a plane that does not clip and has twice its light, as a coloured LED "
-           "gives; and back once it no longer clips and is not half as bright)", SOURCE),
+           "gives; and back once it no longer clips and is at least half as bright)", SOURCE),
     Option("black-level", float, None, "black level in pixel units (live default 0)", SOURCE, metavar="DN",
            range=(0, 65535)),
     Option("exposure-us", float, None, "exposure in microseconds (live: requested, default 444; replay: "

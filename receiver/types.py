@@ -37,6 +37,15 @@ class SceneInfo:
     camera_model: str | None = None  # camera table entry (receiver.phy.sensors) the frames came from
 
 
+PLANES = ("red", "green", "blue")
+
+
+def plane_index(colours: str, name: str) -> int:
+    """Where plane ``name`` (red, green, blue) lies on an image's last axis, in the order ``colours`` names
+    them (:attr:`Frame.colours`: ``"RGB"``, ``"BGR"``, ``"RGBX"``, ...); ValueError where it names none."""
+    return colours.upper().index(name[0].upper())
+
+
 @dataclass
 class Frame:
     """One camera frame with the metadata that travels with it."""
@@ -55,8 +64,7 @@ class Frame:
         img = self.image
         if img.ndim != 3 or self.colours.upper().startswith("RGB") and img.shape[2] == 3:
             return img
-        order = [self.colours.upper().index(c) for c in "RGB"]
-        return img[..., order]
+        return img[..., [plane_index(self.colours, p) for p in PLANES]]
 
 
 def proven_finite(x: np.ndarray) -> bool:
@@ -196,7 +204,7 @@ class RoiSignal:
     valid: np.ndarray = field(default_factory=lambda: _EVERY_ROW)
     lit: tuple[int, int] | None = None  # rows [start, stop) of pixels that the source lights (None: all)
     # bool (rows,): rows at the sensor's full scale (half their columns saturated), whose light is at least what
-    # they read; None: none clips (receiver/frontend/planes.py, clipped_rows)
+    # they read; None: none clips (receiver/frontend/planes.py, clipped_mask)
     clipped: np.ndarray | None = None
 
     def __post_init__(self) -> None:

@@ -261,6 +261,15 @@ def censored_metrics(y: np.ndarray, tr: Trellis, gain: float, offset: float, cli
     return out
 
 
+def _metrics(y: np.ndarray, tr: Trellis, gain: float, offset: float, valid: np.ndarray | None,
+             clipped: np.ndarray | None) -> np.ndarray:
+    """:func:`branch_metrics` over the ``valid`` rows, plus :func:`censored_metrics` over the ``clipped`` ones."""
+    bm = branch_metrics(y, tr, gain, offset, valid)
+    if clipped is not None:
+        bm += censored_metrics(y, tr, gain, offset, clipped)
+    return bm
+
+
 # --------------------------------------------------------------------------------------
 # Viterbi and max-log BCJR over bits
 # --------------------------------------------------------------------------------------
@@ -494,20 +503,21 @@ class MlseEqualizer:
         bitlen = 2 * p
         if v.sum() < max(8, int(2 * bitlen)):
             return self._empty(y, v, channel, ["mlse: too few valid rows to detect anything"])
+        seen = v  # every valid row, clipped or not
         cens = None
         if clipped is not None and (clipped & v).any():
             cens = clipped & v
             v = v & ~cens  # the rows read as they are
-            if v.sum() < max(8, int(4 * bitlen), int(0.05 * (v | cens).sum())):  # gain and timing from too few rows
-                return self._empty(y, v | cens, channel, [
-                    f"mlse: the source clips in {100 * cens.sum() / max((v | cens).sum(), 1):.0f} % of its rows: "
+            if v.sum() < max(8, int(4 * bitlen), int(0.05 * seen.sum())):  # gain and timing from too few rows
+                return self._empty(y, seen, channel, [
+                    f"mlse: the source clips in {100 * cens.sum() / max(seen.sum(), 1):.0f} % of its rows: "
                     "too few unclipped rows to detect anything"])
 
         g, o = channel.gain, channel.offset
         if g is None or o is None:
             # from every row, the clipped ones at their reading: the unclipped alone are the dim ones, whose spread
             # understates the swing (a first guess; the fit against the decided chips below uses the unclipped)
-            g0, o0 = self._moment_affine(y, v if cens is None else v | cens, e, p, channel.noise_std)
+            g0, o0 = self._moment_affine(y, seen, e, p, channel.noise_std)
             g = g0 if g is None else g
             o = o0 if o is None else o
 
@@ -519,10 +529,8 @@ class MlseEqualizer:
             c0 = self._coarse_phase(ys, vs, e, p, g, o, cs)
             for _ in range(max(cfg.iterations, 1)):
                 tr = build_trellis(m, e, p, c0, cfg.max_memory_bits)
-                bm = branch_metrics(ys, tr, g, o, vs)
-                if cs is not None:  # the clipped rows tell the bit phase apart (Manchester's one-chip ambiguity)
-                    bm += censored_metrics(ys, tr, g, o, cs)
-                bits, _ = viterbi(bm)
+                # the clipped rows tell the bit phase apart (Manchester's one-chip ambiguity)
+                bits, _ = viterbi(_metrics(ys, tr, g, o, vs, cs))
                 chips = manchester.encode(bits)
                 if cfg.refine_timing:
                     c0 = self._refine_phase(ys, vs, chips, c0, e, p, bitlen / cfg.n_phase / 2)
@@ -558,8 +566,7 @@ class MlseEqualizer:
         llr = _llr(m0, m1, noise_var, cfg.llr_clip)
         if g <= 0 or not math.isfinite(g):
             warnings.append("mlse: no usable signal swing (gain <= 0)")
-        return self._result(y, v if cens is None else v | cens, bits, llr, c0, p, e, g, o, math.sqrt(noise_var), metric,
-                            tr.memory_bits, warnings)
+        return self._result(y, seen, bits, llr, c0, p, e, g, o, math.sqrt(noise_var), metric, tr.memory_bits, warnings)
 
     # -- steps ------------------------------------------------------------------
     @staticmethod
@@ -601,10 +608,7 @@ class MlseEqualizer:
         for i, tr in enumerate(trellises):  # candidates whose windows span another number of bits
             widths.setdefault(tr.memory_bits, []).append(i)
         for idx in widths.values():
-            metrics[idx] = viterbi_metrics([
-                branch_metrics(y, trellises[i], g, o, v) if cens is None
-                else branch_metrics(y, trellises[i], g, o, v) + censored_metrics(y, trellises[i], g, o, cens)
-                for i in idx])
+            metrics[idx] = viterbi_metrics([_metrics(y, trellises[i], g, o, v, cens) for i in idx])
         metrics[~np.isfinite(metrics)] = np.inf
         return float(cands[int(np.argmin(metrics))])
 

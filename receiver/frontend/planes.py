@@ -36,7 +36,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-PLANES = ("red", "green", "blue")
+from receiver.types import PLANES, plane_index
+
+__all__ = ["PLANES", "PlaneChoice", "PlaneConfig", "PlaneReading", "clipped_mask", "clipped_rows", "plane_index"]
 
 
 @dataclass(frozen=True)
@@ -53,7 +55,8 @@ class PlaneConfig:
 
 @dataclass(frozen=True)
 class PlaneReading:
-    """One look at the planes over the source: each plane's share of saturated pixels and its mean light."""
+    """One look at the planes over the source: each plane's share of clipped rows (:func:`clipped_rows`) and its
+    mean light."""
 
     saturated: dict[str, float]
     light: dict[str, float]
@@ -81,12 +84,6 @@ def clipped_rows(pixels: np.ndarray, level: float) -> float:
     return 0.0 if rows is None else float(np.count_nonzero(rows)) / rows.size
 
 
-def plane_index(colours: str, name: str) -> int:
-    """Where plane ``name`` (red, green, blue) lies on an image's last axis, in the order ``colours``
-    names them (``"RGB"``, ``"BGR"``, ``"RGBX"``, ...)."""
-    return colours.upper().index(name[0].upper())
-
-
 class PlaneChoice:
     """The plane in use (``current``) and when to look at the others."""
 
@@ -104,7 +101,7 @@ class PlaneChoice:
                 and image.shape[2] in (3, 4))
 
     def due(self, saturated: float) -> bool:
-        """Whether to look at the planes now, from the plane in use's share of saturated pixels this frame."""
+        """Whether to look at the planes now, from the plane in use's share of clipped rows in this frame."""
         cfg = self.config
         self._age += 1
         if saturated > cfg.max_saturated:

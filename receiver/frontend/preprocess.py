@@ -92,7 +92,7 @@ class PreprocessResult:
     activity: float | None = None
     binned: int = 1  # source columns averaged into each ROI column (binning.py)
     plane: str = ""  # the colour plane this frame's ROI was read from (planes.py): the configured channel, or
-    # another where that one clips
+    # another where that one clips or another has far more light
 
 
 # -- 1-2: plane and linearisation -----------------------------------------
@@ -570,9 +570,9 @@ class Preprocessor:
         return len(added) if pattern else 0
 
     def _restart_averages(self) -> None:
-        """Another colour plane from the next frame on: its light differs from the last one's, so the averages
-        over frames (the light profile, a static pattern, the flicker) and the fitted geometry start again, and
-        the binning is decided again on its SNR.  The columns and the activity verdict stand (the same source
+        """Another colour plane, from the frame that chose it on: its light differs from the last one's, so the
+        averages over frames (the light profile, a static pattern, the flicker) and the fitted geometry start
+        again, and the binning is decided again on its SNR.  The columns and the activity verdict stand (the same source
         sends the same data in every plane)."""
         self._level, self._level_key, self._level_frames, self._level_complete = None, None, 0, False
         self._geometry = None
@@ -693,7 +693,6 @@ class Preprocessor:
         if sat > 0.005 or self.binning.factor > 1:
             own_px = roi_pixels if self.binning.factor == 1 else self.linearize(plane[a:b, col0 : col0 + m])
             clip_rows = clipped_mask(own_px, cfg.saturation_level)
-        plane_used = self.planes.current
         if self.planes.active(frame.image):  # the plane in use clipping: another one (planes.py)
             clipped = 0.0 if clip_rows is None else float(np.count_nonzero(clip_rows)) / clip_rows.size
             if self.planes.due(clipped):
@@ -758,7 +757,7 @@ class Preprocessor:
         if not valid.all():
             comp[~valid] = 1.0
         sending = self.activity.update(comp, a, trimmed, None if valid.all() else valid, link.rows_per_chip,
-                                       key=(ident, m, plane_used))
+                                       key=(ident, m, self.planes.current))
         roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=trimmed, clipped=clip_rows)
         binned = self.binning.factor  # what this frame's ROI was made with
         if self.binning.due():  # more columns in each of the ROI's while its SNR is low (binning.py)
@@ -772,4 +771,4 @@ class Preprocessor:
                     self.binning.gain_db = max(0.0, binned_snr - own)
         return PreprocessResult(roi, col0=col0, lit=(a, b), warnings=warnings, modulated=self._modulated,
                                 ambient=amb, flicker=self.flicker.last if self.flicker.acting else None,
-                                sending=sending, activity=self.activity.pooled, binned=binned, plane=plane_used)
+                                sending=sending, activity=self.activity.pooled, binned=binned, plane=self.planes.current)

@@ -42,14 +42,12 @@ import numpy as np
 from receiver.io import raw as rawfmt
 from receiver.io.cameras.base import Camera, CameraError, CameraTimeout, CameraUnavailable
 from receiver.io.isp import srgb_tone_curve
-from receiver.types import Frame, SceneInfo
+from receiver.types import PLANES, Frame, SceneInfo, plane_index
 
 MANUAL = 1  # libcamera's ExposureTimeModeManual / AnalogueGainModeManual
 STREAMS = ("main", "raw")
 ISP_MODES = ("clean", "default")
-MAIN_FORMATS = {"XBGR8888": {"red": 0, "green": 1, "blue": 2}, "XRGB8888": {"red": 2, "green": 1, "blue": 0},
-                "RGB888": {"red": 2, "green": 1, "blue": 0}, "BGR888": {"red": 0, "green": 1, "blue": 2}}
-# the planes of each format's buffer in memory order (receiver.types.Frame.colours; X: unused)
+# the planes of each main-stream format's buffer in memory order (receiver.types.Frame.colours; X: unused)
 MAIN_COLOURS = {"XBGR8888": "RGBX", "XRGB8888": "BGRX", "RGB888": "BGR", "BGR888": "RGB"}
 
 PICAMERA2_MISSING = (
@@ -148,9 +146,9 @@ class Picamera2Camera(Camera):
             raise CameraUnavailable(f"picamera2: unknown stream {stream!r} (main or raw)")
         if isp not in ISP_MODES:
             raise CameraUnavailable(f"picamera2: unknown ISP setting {isp!r} (clean or default)")
-        if main_format not in MAIN_FORMATS:
+        if main_format not in MAIN_COLOURS:
             raise CameraUnavailable(f"picamera2: unknown main stream format {main_format!r} "
-                                    f"({', '.join(MAIN_FORMATS)})")
+                                    f"({', '.join(MAIN_COLOURS)})")
         try:
             self.raw_format = rawfmt.parse_format(raw_format) if raw_format else None
         except rawfmt.RawFormatError as e:
@@ -335,8 +333,7 @@ class Picamera2Camera(Camera):
                                   f"{getattr(img, 'shape', None)}, not an {self.main_format} image")
             if channel == "gray":  # the mean of the colour planes; always a copy
                 self.copied += 1
-                idx = MAIN_FORMATS[self.main_format]
-                rgb = img[..., [idx["red"], idx["green"], idx["blue"]]]
+                rgb = img[..., [plane_index(MAIN_COLOURS[self.main_format], p) for p in PLANES]]
                 return rgb.mean(axis=2, dtype=np.float32).astype(np.uint8), True
             # the colour buffer as it lies in memory (Frame.colours says its order): the preprocessor reads the
             # configured plane from it, or another one where that plane clips (receiver/frontend/planes.py)
@@ -390,7 +387,7 @@ class Picamera2Camera(Camera):
                 self._scene = replace(self._scene, link=self._scene.link.with_exposure(float(exp)))
             frame = Frame(image=image, index=self._index, timestamp_ns=md.get("SensorTimestamp"),
                           exposure_us=None if exp is None else float(exp),
-                          source=f"picamera2:{self.camera_num}", colours=MAIN_COLOURS.get(self.main_format, "RGB"))
+                          source=f"picamera2:{self.camera_num}", colours=MAIN_COLOURS[self.main_format])
             self._index += 1
             return frame
 

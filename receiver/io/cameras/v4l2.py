@@ -28,7 +28,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from receiver.types import Frame, SceneInfo
+from receiver.types import PLANES, Frame, SceneInfo, plane_index
 from receiver.io.cameras.base import Camera, CameraError, CameraTimeout, CameraUnavailable
 
 V4L2_AUTO_EXPOSURE_MANUAL = 1  # V4L2_EXPOSURE_MANUAL through OpenCV's CAP_PROP_AUTO_EXPOSURE
@@ -42,9 +42,6 @@ def device_index(device: str | int) -> str | int:
         return int(device)
     m = re.fullmatch(r"/dev/video(\d+)", os.path.realpath(device))
     return int(m.group(1)) if m else device
-
-
-BGR_PLANE = {"blue": 0, "green": 1, "red": 2}
 
 
 def open_v4l2(device: str | int) -> cv2.VideoCapture:
@@ -159,8 +156,8 @@ class V4l2Camera(Camera):
         ts = self._timestamp_ns()
         # OpenCV delivers B, G, R: handed over as it is (no conversion); the preprocessor reads the configured
         # plane, or another where that one clips (receiver/frontend/planes.py).  "gray" is the green plane.
-        if image.ndim == 3 and self._scene.channel not in BGR_PLANE:
-            image = cv2.extractChannel(image, BGR_PLANE["green"])
+        if image.ndim == 3 and self._scene.channel not in PLANES:
+            image = cv2.extractChannel(image, plane_index("BGR", "green"))
         h, w = image.shape[:2]
         if (w, h) != (self._scene.width, self._scene.height):
             self._scene = replace(self._scene, width=w, height=h)

@@ -183,6 +183,10 @@ def load_weights_into(model: nn.Module, proto, path: str | Path = "model") -> nn
     for node in proto.graph.node:  # the exporter stores equal tensors once and aliases the rest
         if node.op_type == "Identity" and node.input[0] in tensors:
             tensors[node.output[0]] = tensors[node.input[0]]
+        if node.op_type == "GRU":  # its fused weights, by their role (the family maps them to its own names)
+            for role, name in zip("WRB", node.input[1:4]):
+                if name in tensors:
+                    tensors[f"GRU:{role}"] = tensors[name]
     want = model.state_dict()
     state = nets.family_of(model).weights_from_onnx(tensors, list(want))
     misfit = [n for n in want if n not in state or tuple(state[n].shape) != tuple(want[n].shape)]

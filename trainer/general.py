@@ -135,6 +135,15 @@ def onnx_start(path: str | Path, arch: gnets.GeneralConfig) -> dict:
     return {"arch": arch.to_dict(), "model": model.state_dict()}
 
 
+def _onnx_start_of(path: str | Path, arch: gnets.GeneralConfig) -> dict:
+    """A shipped model's weights for ``arch``: its own layout, or that layout without the recurrent block,
+    which then starts as the identity."""
+    import onnx
+
+    has_rnn = any(n.op_type == "GRU" for n in onnx.load(str(path)).graph.node)
+    return onnx_start(path, arch if has_rnn else replace(arch, recurrent=0))
+
+
 def _save(path: Path, state: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
@@ -153,17 +162,20 @@ def train(cfg: GeneralTrainConfig, checkpoint: str | Path | None = None, resume:
     model = gnets.GeneralCAE(arch)
     if cfg.init_from:
         shipped = str(cfg.init_from).endswith(".onnx")
-        src = (onnx_start(cfg.init_from, arch) if shipped
+        src = (_onnx_start_of(cfg.init_from, arch) if shipped
                else torch.load(cfg.init_from, map_location="cpu", weights_only=False))
-        base = {k: v for k, v in arch.to_dict().items() if k not in ("chain_dilations", "chain_width")}
-        if src.get("arch") not in (arch.to_dict(), base):
+        ad = arch.to_dict()
+        no_rnn = {k: v for k, v in ad.items() if k != "recurrent"}
+        base = {k: v for k, v in no_rnn.items() if k not in ("chain_dilations", "chain_width")}
+        if src.get("arch") not in (ad, no_rnn, base):
             raise SystemExit(f"{cfg.init_from}: checkpoint is of another architecture ({src.get('arch')})")
         missing, unexpected = model.load_state_dict(src.get("best_state") or src["model"], strict=False)
-        if unexpected or any(not k.startswith("chain.") for k in missing):
+        if unexpected or any(not k.startswith(("chain.", "rnn.", "rnn_out.")) for k in missing):
             raise SystemExit(f"{cfg.init_from}: weights do not fit ({missing} missing, {unexpected} unexpected)")
         log(f"[general] weights from {cfg.init_from} "
             + ("(a shipped model)" if shipped else f"(its best epoch {src.get('best_epoch', -1) + 1})")
-            + (f"; the chain block {list(arch.chain_dilations)} starts as the identity" if missing else ""))
+            + (f"; the new blocks ({', '.join(sorted({k.split('.')[0] for k in missing}))}) start as the identity"
+               if missing else ""))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ckpt = Path(checkpoint) if checkpoint else None
     history: list[dict] = []

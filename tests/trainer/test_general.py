@@ -169,6 +169,53 @@ def test_the_chain_block_starts_as_the_identity_and_exports(tmp_path):
         general.train(_tiny_cfg(max_epochs=0, arch=other, init_from=str(tmp_path / "p.pt")), None, log=lambda s: None)
 
 
+def test_the_recurrent_block_starts_as_the_identity_carries_far_and_exports(tmp_path):
+    # a shipped model warm-starts a layout with the GRU at the bottleneck without changing its function; a
+    # trained GRU lets a row's output depend on rows beyond the convolutions' reach; the side-by-side graph
+    # onnxruntime runs is the same function
+    torch.manual_seed(11)
+    plain_cfg = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4)
+    rnn_cfg = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4, recurrent=6)
+    assert gnets.GeneralConfig.from_dict(rnn_cfg.to_dict()) == rnn_cfg
+    assert "recurrent" not in plain_cfg.to_dict()  # cards written before the block read as before
+    steps = 256 // 2 ** 3
+    assert gnets.macs_per_window(rnn_cfg) == gnets.macs_per_window(plain_cfg) + steps * (2 * 3 * 6 * 14 + 2 * 6 * 8)
+    plain = general.train(_tiny_cfg(max_epochs=1, arch=plain_cfg.to_dict()), None, log=lambda s: None)
+    shipped = tmp_path / "plain.onnx"
+    general.export(plain, shipped, "python -m trainer.general train ...")
+    res = general.train(_tiny_cfg(max_epochs=0, arch=rnn_cfg.to_dict(), init_from=str(shipped)), None,
+                        log=lambda s: None)
+    x, _, _ = gdata.generate(gdata.SceneRanges(), 4, seed=9)
+    with torch.no_grad():
+        a = plain.model(torch.from_numpy(x)).numpy()
+        b = res.model(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    net = res.model.eval()
+    with torch.no_grad():
+        for p in list(net.rnn.parameters()) + list(net.rnn_out.parameters()):
+            torch.nn.init.normal_(p, std=0.5)
+        want = net(torch.from_numpy(x)).numpy()
+        far = x.copy()
+        far[:, 0, 200:] += 3.0  # rows 200-255 only
+        moved = np.abs(net(torch.from_numpy(far)).numpy() - want)[:, 0, :, 0]
+        plain_moved = np.abs(plain.model(torch.from_numpy(far)).numpy() - a)[:, 0, :, 0]
+    assert plain_moved[:, :100].max() == 0.0  # the convolutions alone do not reach 100 rows back
+    assert moved[:, :100].max() > 1e-4  # the recurrence does
+    for n in (1, 3):
+        torch.testing.assert_close(net.run(torch.from_numpy(x[:n]), side_by_side=True),
+                                   net(torch.from_numpy(x[:n])), atol=1e-6, rtol=0)
+    res.history = [{"epoch": 0, "train_loss": 0.1, "val_loss": 0.1, "val_row_error": 0.1, "lr": 1e-3, "seconds": 1}]
+    res.best_val, res.seconds = 0.1, 1.0
+    out = tmp_path / "rnn.onnx"
+    card = general.export(res, out, "python -m trainer.general train ...")
+    assert card["architecture"]["recurrent"] == 6
+    np.testing.assert_allclose(models.load_onnx(out).run(x), want, atol=1e-5)
+    start = general.train(_tiny_cfg(max_epochs=0, arch=rnn_cfg.to_dict(), init_from=str(out)), None,
+                          log=lambda s: None)  # and a model with the block warm-starts itself
+    for k, v in net.state_dict().items():
+        torch.testing.assert_close(start.model.state_dict()[k], v)
+
+
 def test_resuming_a_run_that_spent_its_time_budget_trains_no_further(tmp_path):
     # a chain of commands (a card's reproduce) resumes its base checkpoint: the same budget must not add
     # an epoch each time; a larger budget continues

@@ -46,6 +46,12 @@ class GeneralConfig:
     # (receiver.phy.exposure.manchester_null) and the equalizer must follow those chains
     chain_dilations: tuple[int, ...] = ()
     chain_width: int = 16
+    # the recurrent block (0: none): a bidirectional GRU of this many units a direction along the rows of the
+    # encoder's output (the bottleneck, 256 / 2**stages rows), added back through a linear map that starts
+    # at zero.  A recurrence carries a decision along the whole window, as a Viterbi detector's state does,
+    # where convolutions reach only their receptive field: at a null the chain of bit differences
+    # b[n] - b[n+k] may be resolved many bits away
+    recurrent: int = 0
 
     def __post_init__(self) -> None:
         if len(self.filters) != len(self.kernels) or not self.filters:
@@ -60,6 +66,8 @@ class GeneralConfig:
             d["chain_dilations"] = list(self.chain_dilations)
         else:  # no chain block: the dict of the layouts written before it existed
             del d["chain_dilations"], d["chain_width"]
+        if not self.recurrent:
+            del d["recurrent"]
         return d
 
     @staticmethod
@@ -67,7 +75,7 @@ class GeneralConfig:
         return GeneralConfig(tuple(int(f) for f in d["filters"]), tuple(int(k) for k in d["kernels"]),
                              int(d["out_kernel"]), int(d.get("film_hidden", 16)), bool(d.get("conditioned", True)),
                              d.get("name", "cae-general"), tuple(int(x) for x in d.get("chain_dilations", ())),
-                             int(d.get("chain_width", 16)))
+                             int(d.get("chain_width", 16)), int(d.get("recurrent", 0)))
 
 
 class GeneralCAE(nn.Module):
@@ -94,6 +102,13 @@ class GeneralCAE(nn.Module):
             nn.init.zeros_(outer.weight)  # a new branch starts as the identity: warm starts keep their function
             nn.init.zeros_(outer.bias)
             self.chain.append(nn.Sequential(inner, nn.ReLU(), outer))
+        if cfg.recurrent:
+            self.rnn = nn.GRU(cfg.filters[-1], cfg.recurrent, bidirectional=True)
+            self.rnn_out = nn.Conv2d(2 * cfg.recurrent, cfg.filters[-1], 1)  # a 1x1 convolution: the export keeps its name
+            nn.init.zeros_(self.rnn_out.weight)  # starts as the identity: a warm start keeps its function
+            nn.init.zeros_(self.rnn_out.bias)
+        else:
+            self.rnn = None
         self.channels = list(cfg.filters) + list(reversed(cfg.filters))
         self.pool = nn.MaxPool2d((2, 1), (2, 1))
         self.up = nn.Upsample(scale_factor=(2.0, 1.0), mode="nearest")
@@ -144,10 +159,22 @@ class GeneralCAE(nn.Module):
             if i == 0 and len(self.chain):
                 h = h + sum(branch(h) for branch in self.chain)
             h = self.pool(h) if i < len(self.enc) else self.up(h)  # encoder: 2x1 pooling; decoder: 2x1 upsampling
+            if i == len(self.enc) - 1 and self.rnn is not None:
+                h = h + self._recurrent(h, side_by_side)
         y = torch.sigmoid(self.head(h))
         if side_by_side:  # (1, 1, 256, N) -> (N, 1, 256, 1)
             return y.reshape(rows, -1).t().reshape(-1, 1, rows, 1)
         return y
+
+
+    def _recurrent(self, h: torch.Tensor, side_by_side: bool) -> torch.Tensor:
+        """The GRU along the rows of the bottleneck, for every window: (N, C, L, 1), or (1, C, L, N) side by
+        side, in and out."""
+        assert self.rnn is not None
+        seq = h[0].permute(1, 2, 0) if side_by_side else h[..., 0].permute(2, 0, 1)  # (L, N, C)
+        out = self.rnn(seq)[0]  # (L, N, 2 x units)
+        out = out.permute(2, 0, 1).unsqueeze(0) if side_by_side else out.permute(1, 2, 0).unsqueeze(-1)
+        return self.rnn_out(out)
 
 
 class SideBySide(nn.Module):
@@ -175,7 +202,9 @@ def macs_per_window(cfg: GeneralConfig) -> int:
 
     film = cfg.film_hidden * (1 + 4 * sum(cfg.filters)) if cfg.conditioned else 0
     chain = len(cfg.chain_dilations) * 2 * WINDOW[0] * 3 * cfg.filters[0] * cfg.chain_width
-    return column_macs(cfg) + film + chain  # type: ignore[arg-type]  # same filters / kernels / out_kernel fields
+    h, c, steps = cfg.recurrent, cfg.filters[-1], WINDOW[0] // 2 ** len(cfg.filters)
+    rnn = steps * (2 * 3 * h * (c + h) + 2 * h * c) if h else 0  # two directions, three gates; the 1x1 map back
+    return column_macs(cfg) + film + chain + rnn  # type: ignore[arg-type]  # same filters / kernels / out_kernel fields
 
 
 LAYOUT = ("input plane 0: Conv (k x 16, valid across columns), then row-only Conv/ReLU/MaxPool 2x1 encoder, "
@@ -186,6 +215,23 @@ LAYOUT = ("input plane 0: Conv (k x 16, valid across columns), then row-only Con
 INPUT_DOC = ("(N,2,256,16) float32: plane 0 the ROI resampled to 5 rows per chip (receiver.frontend.resample), "
              "z-scored per window; plane 1 constant log10(ESR) of the declared exposure")
 OUTPUT_DOC = "(N,1,256,1): sigmoid chip level at the start of each canonical row's exposure"
+
+
+def _gru_weights(w: torch.Tensor, r: torch.Tensor, b: torch.Tensor, prefix: str) -> dict[str, torch.Tensor]:
+    """torch's GRU parameters from an ONNX GRU's inputs: W (dirs, 3H, in), R (dirs, 3H, H), B (dirs, 6H), gate
+    blocks in ONNX's order z, r, h, which torch orders r, z, n."""
+    h = r.shape[-1]
+
+    def torch_order(t: torch.Tensor) -> torch.Tensor:
+        return torch.cat([t[h : 2 * h], t[:h], t[2 * h :]])
+
+    out = {}
+    for d, suffix in enumerate(("_l0", "_l0_reverse")[: w.shape[0]]):
+        out[f"{prefix}weight_ih{suffix}"] = torch_order(w[d])
+        out[f"{prefix}weight_hh{suffix}"] = torch_order(r[d])
+        out[f"{prefix}bias_ih{suffix}"] = torch_order(b[d, : 3 * h])
+        out[f"{prefix}bias_hh{suffix}"] = torch_order(b[d, 3 * h :])
+    return out
 
 
 class GeneralFamily(Family):
@@ -214,6 +260,8 @@ class GeneralFamily(Family):
         tensors = dict(tensors)
         if "first_weight" in tensors:  # SideBySide's copy of the first convolution's, columns as channels
             tensors[self.onnx_prefix + "enc.0.1.weight"] = tensors["first_weight"].permute(0, 3, 2, 1).contiguous()
+        if "GRU:W" in tensors:  # the exporter fuses the GRU's weights into the ONNX GRU's W, R, B (gates z, r, h)
+            tensors.update(_gru_weights(tensors["GRU:W"], tensors["GRU:R"], tensors["GRU:B"], self.onnx_prefix + "rnn."))
         found = super().weights_from_onnx(tensors, names)
         # a model exported before SideBySide (2026-12-21) names its weights as the network does
         return found if len(found) == len(names) else {n: tensors[n] for n in names if n in tensors}

@@ -68,6 +68,7 @@ class GeneralTrainConfig:
     seed: int = 0
     name: str = "cae-general"  # the card's name; every member of the family has topology cae-general
     init_from: str | None = None  # a checkpoint whose best weights start the training (a band's warm start)
+    clip_grad: float = 0.0  # clip the gradient's norm to this (0: off); a recurrent block's training is steadier
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -223,6 +224,8 @@ def train(cfg: GeneralTrainConfig, checkpoint: str | Path | None = None, resume:
                     loss = loss + cfg.l2 * sum((p * p).sum() for p in model.parameters() if p.ndim > 1)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
+                if cfg.clip_grad:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_grad)
                 opt.step()
                 run += float(mse.detach()) * len(idx)
                 seen += len(idx)
@@ -382,6 +385,7 @@ def make_card(res: GeneralResult, reproduce: str, validated: dict | None = None,
                          f"; in the last {cfg.anneal_minutes:g} of {cfg.max_minutes:g} minutes halve after every "
                          "epoch" if cfg.anneal_minutes else ""), "batch_size": cfg.batch_size,
                      "loss": "MSE on the lit rows (edge windows masked) + L2 weight penalty", "l2": cfg.l2,
+                     **({"gradient_norm_clip": cfg.clip_grad} if cfg.clip_grad else {}),
                      "epochs_run": len(hist), "best_epoch": res.best_epoch + 1, "stopped": res.stopped,
                      "seconds": round(res.seconds, 1), "machine": _config.machine_description(),
                      "threads": cfg.threads,
@@ -651,6 +655,8 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--max-minutes", type=float, default=None)
     t.add_argument("--anneal-minutes", type=float, default=0.0,
                    help="in the last this many minutes of --max-minutes, halve the learning rate after every epoch")
+    t.add_argument("--clip-grad", type=float, default=d.clip_grad, metavar="NORM",
+                   help="clip the gradient's norm (default off)")
     t.add_argument("--threads", type=int, default=1)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--blind", action="store_true", help="no ESR conditioning (for comparison)")
@@ -720,7 +726,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = GeneralTrainConfig(arch=arch.to_dict(), epoch_windows=a.epoch_windows, val_windows=a.val_windows,
                                  batch_size=a.batch_size, lr=a.lr, plateau=a.plateau, min_lr=a.min_lr,
                                  max_epochs=a.max_epochs, max_minutes=a.max_minutes, anneal_minutes=a.anneal_minutes,
-                                 threads=a.threads, seed=a.seed, name=a.name, init_from=a.init_from,
+                                 threads=a.threads, seed=a.seed, name=a.name, init_from=a.init_from, clip_grad=a.clip_grad,
                                  ranges=gdata.SceneRanges(esr=tuple(a.esr), rows_per_chip=tuple(a.rows_per_chip),
                                                           snr_db=tuple(a.snr), esr_jitter=a.esr_jitter,
                                                           column_blur=a.column_blur).to_dict())

@@ -208,7 +208,7 @@ def test_the_recurrent_block_starts_as_the_identity_carries_far_and_exports(tmp_
     res.best_val, res.seconds = 0.1, 1.0
     out = tmp_path / "rnn.onnx"
     card = general.export(res, out, "python -m trainer.general train ...")
-    assert card["architecture"]["recurrent"] == 6
+    assert card["architecture"]["recurrent"] == 6 and "bidirectional GRU of 6 units" in card["architecture"]["layout"]
     np.testing.assert_allclose(models.load_onnx(out).run(x), want, atol=1e-5)
     start = general.train(_tiny_cfg(max_epochs=0, arch=rnn_cfg.to_dict(), init_from=str(out)), None,
                           log=lambda s: None)  # and a model with the block warm-starts itself

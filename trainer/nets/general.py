@@ -212,6 +212,18 @@ LAYOUT = ("input plane 0: Conv (k x 16, valid across columns), then row-only Con
           "shift after every hidden convolution")
 
 
+def layout(cfg: GeneralConfig) -> str:
+    """The card's description of ``cfg``'s layout."""
+    out = LAYOUT
+    if cfg.chain_dilations:
+        out += (f"; after the first convolution, residual branches of two 3-tap row convolutions dilated by "
+                f"{'/'.join(str(d) for d in cfg.chain_dilations)} canonical rows")
+    if cfg.recurrent:
+        out += (f"; at the bottleneck, a bidirectional GRU of {cfg.recurrent} units a direction along the rows, "
+                "added back through a 1x1 convolution")
+    return out
+
+
 INPUT_DOC = ("(N,2,256,16) float32: plane 0 the ROI resampled to 5 rows per chip (receiver.frontend.resample), "
              "z-scored per window; plane 1 constant log10(ESR) of the declared exposure")
 OUTPUT_DOC = "(N,1,256,1): sigmoid chip level at the start of each canonical row's exposure"
@@ -244,7 +256,7 @@ class GeneralFamily(Family):
 
     def card_fields(self, model: nn.Module) -> dict:
         assert isinstance(model, GeneralCAE)
-        return {"architecture": model.cfg.to_dict() | {"layout": LAYOUT}, "input": INPUT_DOC, "output": OUTPUT_DOC,
+        return {"architecture": model.cfg.to_dict() | {"layout": layout(model.cfg)}, "input": INPUT_DOC, "output": OUTPUT_DOC,
                 "macs_per_window": macs_per_window(model.cfg)}
 
     def loss_pair(self, model: nn.Module, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -23,7 +23,8 @@ It is pooled over recent frames (its spread on one frame is about +-0.2 on 900 r
 Measured on the other camera model (IMX219 1080p, 12 frames each; ``docs/decoding.md``): steady
 sources read 0.96-1.09 pooled; modulated ones at ESR 8.3 read 1.2 at 5 dB (where nothing decodes),
 1.5 at 10 dB; at ESR 7 1.4 at 5 dB and 2.1 at 10 dB; below ESR 5 above 1.6 from 5 dB.  Frames are not
-decoded while the pooled ratio stays under ``threshold`` (1.3); a single frame far above it
+decoded while the pooled ratio stays under ``threshold`` (1.3), and once decoded they stay so down to
+``keep`` (1.2), so that a modulated source at low SNR is not dropped where its ratio dips; a single frame far above it
 (``burst``) is decoded at once, so a transmitter that starts is not waited for.  Once the ratio is
 clearly high (``sure``) it is measured every ``every`` frames only: the measurement costs about
 30 us a frame on the x86-64 VM of docs/speed.md.
@@ -45,6 +46,10 @@ GAP = 4  # columns between the two groups: FAR_LAGS[0] of receiver/frontend/snr.
 class ActivityConfig:
     enabled: bool = True
     threshold: float = 1.3  # pooled ratio under which frames are not decoded
+    # once frames are decoded, the pooled ratio down to which they stay decoded: a modulated source at low SNR
+    # and ESR 6 (a 16-column ROI, 6 dB) reads 1.26-1.66 pooled, and frames left out where it dipped under 1.3
+    # lost its packets; steady sources read 0.96-1.09 (docs/decoding.md)
+    keep: float = 1.2
     burst: float = 2.0  # one frame's ratio at or above which it is decoded whatever the pool says
     sure: float = 2.0  # pooled ratio above which the ratio is measured every ``every`` frames only
     every: int = 8
@@ -85,6 +90,7 @@ class ActivityCheck:
         # the ROI's noise variance per pixel read from the last ratio's denominator (the noise alone, frame to
         # frame, so a static texture over the source is not counted in it); None: not measured yet
         self.noise_var: float | None = None
+        self._on = False  # the verdict once measured: frames decoded (hysteresis between ``keep`` and ``threshold``)
 
     def _due(self) -> bool:
         cfg = self.config
@@ -137,7 +143,7 @@ class ActivityCheck:
             if num <= 0.0:  # the same rows as the last frame's: a repeated frame, or a source saturated flat
                 if not np.any(x != x[0]):
                     self.last = 0.0
-                    self._pool.append((0.0, 1.0))
+                    self.admit(0.0, 1.0)
                 return self.open
             den = num * 1e-9
         # the denominator's rows: the two groups' mean difference (2 sigma^2 / g per pixel variance sigma^2),
@@ -145,8 +151,13 @@ class ActivityCheck:
         g, k = (m - GAP) // 2, 4 * lag + 1
         self.noise_var = den / h.shape[1] * g / (8.0 * (1.0 + lag / k**2))
         self.last = num / den
-        self._pool.append((num, den))
+        self.admit(num, den)
         return self.open or self.last >= cfg.burst
+
+    def admit(self, num: float, den: float) -> None:
+        """Pool one frame's powers (the ratio's numerator and denominator) and settle the verdict."""
+        self._pool.append((num, den))
+        self._on = self.open
 
     @property
     def pooled(self) -> float | None:
@@ -159,6 +170,9 @@ class ActivityCheck:
 
     @property
     def open(self) -> bool:
-        """Whether frames are decoded now (True until ``min_frames`` ratios have been measured)."""
+        """Whether frames are decoded now: True until ``min_frames`` ratios have been measured; then from a pooled
+        ratio of ``threshold`` up, and while decoding, down to ``keep``."""
         pooled = self.pooled
-        return pooled is None or len(self._pool) < self.config.min_frames or pooled >= self.config.threshold
+        if pooled is None or len(self._pool) < self.config.min_frames:
+            return True
+        return pooled >= (min(self.config.keep, self.config.threshold) if self._on else self.config.threshold)

@@ -145,7 +145,8 @@ OPTIONS: tuple[Option, ...] = (
            DECODE, metavar="N", range=(0, 256)),
     Option("min-activity", float, 1.3, "decode a frame only while the source's rows change from frame to frame by "
            "at least this many times their noise (pooled over 8 frames; a steady or saturated source reads 1 or "
-           "less, and its noise alone would pass short packets' checks now and then; 0: decode every frame)",
+           "less, and its noise alone would pass short packets' checks now and then; once decoding, frames stay "
+           "decoded down to 1.2 or R if lower; 0: decode every frame)",
            DECODE, metavar="R", range=(0, 100)),
     Option("max-bin", int, 8, "source columns averaged into each of the ROI's 16 at most, where it pays: the SNR on "
            "its own columns under 16 dB, or a scene only mlse holds at (1: the ROI's own columns always)",

@@ -177,3 +177,38 @@ def test_rows_a_frame_could_not_use_are_left_out():
         unmasked.update(x, 100, (0, 900), None, 5.0, key=(0, 16))
     assert 0.8 < masked.pooled < 1.2 and not masked.open
     assert unmasked.pooled > 2.0
+
+
+def test_once_decoding_a_dip_under_the_threshold_does_not_drop_frames():
+    # the verdict has hysteresis: it opens from a pooled ratio of 1.3 and, once open, stays open down to 1.2. A
+    # modulated source at 6 dB and ESR 6.2 on a 16-column ROI read 1.26-1.66 pooled and lost its packets in
+    # the frames where the pool dipped under 1.3; a steady source reads 0.96-1.09 and never opens
+    chk = ActivityCheck(ActivityConfig(memory=1))
+    verdicts = []
+    for ratio in (1.25, 1.35, 1.25, 1.21, 1.19, 1.25, 1.31):
+        chk.admit(ratio, 1.0)
+        verdicts.append(chk.open)
+    assert verdicts == [False, True, True, True, False, False, True]
+    steady = ActivityCheck(ActivityConfig(memory=8))
+    for ratio in (1.09, 0.96, 1.05, 1.08, 1.0, 1.09, 1.02, 1.07, 1.09):
+        steady.admit(ratio, 1.0)
+        assert not steady.open
+    assert ActivityCheck(ActivityConfig(threshold=1.1)).config.keep == 1.2  # a lower threshold bounds keep
+    low = ActivityCheck(ActivityConfig(threshold=1.1, memory=1))
+    low.admit(1.15, 1.0)
+    low.admit(1.12, 1.0)
+    assert low.open  # keep never lies above the threshold: min(keep, threshold)
+    low.admit(1.05, 1.0)
+    assert not low.open
+
+
+def test_a_table_cell_at_low_snr_next_to_a_null_keeps_every_frame():
+    # the validation table's cell that showed it (IMX477 1332x990, 585 us = ESR 6.2, 6 dB, 16 ROI columns):
+    # with the threshold alone 6 frames of 180 were left out and 2 packets lost (18 errors in 1,656 data bits)
+    from receiver.phy.sensors import SENSORS
+    from receiver.tools import grid
+
+    pt = grid.Point(585.0, SENSORS["imx477-1332x990"].row_period_us, "imx477-1332x990")
+    cell = grid.measure(grid.FrameStore(pt, 1600), 6.0, "mlse")
+    assert cell["bits"] >= 1600
+    assert cell["errors"] == 0 and cell["missed"] == 0 and cell["false_packets"] == 0, cell

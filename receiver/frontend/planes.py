@@ -62,9 +62,17 @@ class PlaneReading:
     light: dict[str, float]
 
 
-def clipped_mask(pixels: np.ndarray, level: float) -> np.ndarray | None:
-    """The rows of ``pixels`` (rows, columns; linear light) in which at least half the columns are at or over
-    ``level``; None where none is.  An over-exposed source clips whole rows (its light is common to its
+CENSOR_SHARE = 0.5  # a row with this share of its columns at full scale reads a lower bound on its light (mlse)
+# the share that makes a row count towards moving to another plane: an over-exposed source clips whole rows, and at
+# 0-2 dB noise puts half the columns of more than 2 % of a bright source's rows at full scale: with half the columns
+# as the plane's rule too (until session 16) the receiver moved to a dimmer plane there, and mlse lost 541 of
+# 1,620 data bits at occ-sim's 85 us, 0 dB (0 on the configured plane)
+PLANE_SHARE = 0.75
+
+
+def clipped_mask(pixels: np.ndarray, level: float, share: float = CENSOR_SHARE) -> np.ndarray | None:
+    """The rows of ``pixels`` (rows, columns; linear light) in which at least ``share`` of the columns are at or
+    over ``level``; None where none is.  An over-exposed source clips whole rows (its light is common to its
     columns); noise over a bright source's peaks reaches full scale in scattered pixels (occ-sim at 6 dB: 1.9 %
     of the pixels), which costs the decisions nothing, and moving to a plane with a third of the light would."""
     if pixels.size == 0:
@@ -74,13 +82,13 @@ def clipped_mask(pixels: np.ndarray, level: float) -> np.ndarray | None:
         return None
     # OpenCV's row sum: a sixth of numpy's count along an axis on 1,000 x 16 pixels
     counts = cv2.reduce(np.ascontiguousarray(over).view(np.uint8), 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S)[:, 0]
-    rows = 2 * counts >= pixels.shape[1]
+    rows = counts >= share * pixels.shape[1]
     return rows if rows.any() else None
 
 
-def clipped_rows(pixels: np.ndarray, level: float) -> float:
-    """The share of the rows of ``pixels`` that clip (:func:`clipped_mask`)."""
-    rows = clipped_mask(pixels, level)
+def clipped_rows(pixels: np.ndarray, level: float, share: float = PLANE_SHARE) -> float:
+    """The share of the rows of ``pixels`` that clip (:func:`clipped_mask`; by default the plane choice's rule)."""
+    rows = clipped_mask(pixels, level, share)
     return 0.0 if rows is None else float(np.count_nonzero(rows)) / rows.size
 
 

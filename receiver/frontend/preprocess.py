@@ -40,7 +40,7 @@ from receiver.frontend.activity import ActivityCheck, ActivityConfig
 from receiver.frontend.ambient import AmbientConfig, AmbientCorrection, AmbientPattern
 from receiver.frontend.binning import BinningConfig, ColumnBinning
 from receiver.frontend.flicker import FlickerConfig, FlickerFit
-from receiver.frontend.planes import PLANES, PlaneChoice, PlaneConfig, clipped_mask, plane_index
+from receiver.frontend.planes import PLANES, PlaneChoice, PlaneConfig, clipped_mask, clipped_rows, plane_index
 from receiver.frontend.snr import estimate_snr_db
 from receiver.types import RoiSignal
 from receiver.phy.gamma import check_gamma, decode_gamma
@@ -694,7 +694,8 @@ class Preprocessor:
             own_px = roi_pixels if self.binning.factor == 1 else self.linearize(plane[a:b, col0 : col0 + m])
             clip_rows = clipped_mask(own_px, cfg.saturation_level)
         if self.planes.active(frame.image):  # the plane in use clipping: another one (planes.py)
-            clipped = 0.0 if clip_rows is None else float(np.count_nonzero(clip_rows)) / clip_rows.size
+            # by the plane choice's rule (whole rows at full scale; planes.PLANE_SHARE), not the censored rows'
+            clipped = 0.0 if clip_rows is None else clipped_rows(own_px, cfg.saturation_level)
             if self.planes.due(clipped):
                 # every 4th row: some 250 rows of 16 pixels a plane tell the shares and the light (a third the cost)
                 look = self.planes.read(frame.image, frame.colours, slice(a, b, 4), slice(col0, col0 + m),

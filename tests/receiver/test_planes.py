@@ -58,7 +58,12 @@ def test_clipped_rows():
     px[:10, :8] = 1.0  # ten rows half clipped
     px[10:20, :7] = 1.0  # ten with 7 of 16 columns
     px[50:, 3] = 1.0  # one column everywhere (a hot column, scattered pixels)
-    assert clipped_rows(px, 0.995) == 0.10
+    assert clipped_rows(px, 0.995, share=0.5) == 0.10  # mlse's censored rows: half the columns at full scale
+    # the plane choice counts only rows three quarters at full scale: noise at 0-2 dB puts half the columns of a
+    # bright source's rows there, an over-exposed LED clips whole rows
+    assert clipped_rows(px, 0.995) == 0.0
+    px[30:35, :12] = 1.0
+    assert clipped_rows(px, 0.995) == 0.05 and clipped_rows(px, 0.995, share=0.5) == 0.15
     assert clipped_rows(px[:0], 0.995) == 0.0
 
 
@@ -219,3 +224,16 @@ def test_a_red_led_is_read_from_the_red_plane(tmp_path, caplog):
     assert s.bits == kept.bits >= 1_560
     assert kept.missed >= 10 and kept.packet_errors + kept.false_packets >= 5
     assert s.missed == 0 and s.errors == 0 and s.false_packets == 0 and s.packet_errors == 0
+
+
+def test_noise_at_full_scale_at_0_db_keeps_the_configured_plane():
+    # occ-sim's table cell at 85 us (ESR 0.9), IMX219, 0 dB: noise puts half the columns of more than 2 % of the
+    # rows at full scale. The plane choice counts whole rows only (planes.PLANE_SHARE): with half the columns as
+    # its rule the receiver moved to a dimmer plane and mlse lost 541 of 1,620 data bits; 0 on green
+    from receiver.phy.sensors import SENSORS
+    from receiver.tools import grid
+
+    pt = grid.Point(85.0, SENSORS["imx219-1080p"].row_period_us, "imx219-1080p")
+    cell = grid.measure(grid.FrameStore(pt, 1600), 0.0, "mlse")
+    assert cell["bits"] >= 1600
+    assert cell["errors"] == 0 and cell["missed"] == 0 and cell["false_packets"] == 0, cell

@@ -67,15 +67,16 @@ def _run(method: str, frames, cfg):
     return score_packets(truth, got), dec
 
 
-@pytest.mark.parametrize("camera, exposure_us", [("imx219-1080p", 285.0), ("imx219-1080p", 485.0)])
+@pytest.mark.parametrize("camera, exposure_us", [("imx477-2028x1080", 410.0), ("imx219-1080p", 485.0)])
 def test_the_packets_cae_loses_are_found_by_the_second_look(camera, exposure_us):
-    """occ-rx validate's scenes at 25 dB (8,064 data bits, 200 frames, 448 packets): the CAE alone loses
-    one and two packets there (BER 1.1e-3 and 2.2e-3, above the 1e-3 the validation table asks for);
-    mlse over those packets' rows finds them, and the second look runs on a few frames only."""
+    """occ-rx validate's scenes at 25 dB (8,046-8,064 data bits, about 200 frames, 447-448 packets): the CAE
+    alone loses a packet or two there (BER 1.1e-3 and 2.2e-3, above the 1e-3 the validation table asks for;
+    the recurrent -mid of session 16 loses none at IMX219 285 us, which this case used before); mlse over
+    those packets' rows finds them, and the second look runs on a few frames only."""
     frames, cfg = _frames(camera, exposure_us, 25.0)
     alone, _ = _run("cae", frames, cfg)
     both, dec = _run("cae+mlse", frames, cfg)
-    assert alone.bits == both.bits == 8_064
+    assert alone.bits == both.bits >= 8_000
     assert alone.missed >= 1, alone.describe()
     assert both.missed == 0 and both.errors == 0 and both.false_packets == 0, both.describe()
     assert 1 <= dec.second_look.looks <= 10 and dec.second_look.found == alone.missed
@@ -182,8 +183,10 @@ def test_a_doubtful_packet_is_read_again_and_the_second_reading_wins():
 
 def test_on_the_other_camera_the_cae_packets_it_doubts_are_read_again(tmp_path):
     """benchmarks/other_camera.py (a camera model that is not occ-sim), IMX219 1080p at 470 µs (ESR 5.0), 20 dB,
-    60 frames, 2,412 data bits: the CAE (-mid) alone published 3 packets with wrong bits, scoring 0.65-0.81;
-    the second look reads those slots with mlse, and publishes no packet with a wrong bit."""
+    60 frames, 2,412 data bits: the chain-block -mid alone published 3 packets with wrong bits, scoring
+    0.65-0.81, and the second look read those slots with mlse and published none. The recurrent -mid of
+    session 16 publishes none there on its own either (nor at 460, 485 or 510 us); the second look must
+    keep it so, and lose no packet the CAE found."""
     from other_camera_support import decode_other_camera
 
     from receiver.pipeline import FrameDecoder as FD
@@ -194,5 +197,5 @@ def test_on_the_other_camera_the_cae_packets_it_doubts_are_read_again(tmp_path):
 
     alone, both = run("cae"), run("cae+mlse")
     assert alone.bits == both.bits == 2_412
-    assert alone.packet_errors >= 1, alone.describe()
+    assert alone.packet_errors == 0 and alone.false_packets == 0, alone.describe()
     assert both.packet_errors == 0 and both.false_packets == 0 and both.missed <= alone.missed, both.describe()

@@ -38,7 +38,8 @@ import numpy as np
 
 from receiver.types import PLANES, plane_index
 
-__all__ = ["PLANES", "PlaneChoice", "PlaneConfig", "PlaneReading", "clipped_mask", "clipped_rows", "plane_index"]
+__all__ = ["PLANES", "PlaneChoice", "PlaneConfig", "PlaneReading", "clipped_counts", "clipped_mask", "clipped_rows",
+           "clipped_share", "clipping", "plane_index"]
 
 
 @dataclass(frozen=True)
@@ -70,26 +71,43 @@ CENSOR_SHARE = 0.5  # a row with this share of its columns at full scale reads a
 PLANE_SHARE = 0.75
 
 
-def clipped_mask(pixels: np.ndarray, level: float, share: float = CENSOR_SHARE) -> np.ndarray | None:
-    """The rows of ``pixels`` (rows, columns; linear light) in which at least ``share`` of the columns are at or
-    over ``level``; None where none is.  An over-exposed source clips whole rows (its light is common to its
-    columns); noise over a bright source's peaks reaches full scale in scattered pixels (occ-sim at 6 dB: 1.9 %
-    of the pixels), which costs the decisions nothing, and moving to a plane with a third of the light would."""
+def clipped_counts(pixels: np.ndarray, level: float) -> np.ndarray | None:
+    """Per row of ``pixels`` (rows, columns; linear light), how many of its columns are at or over ``level``; None
+    where no pixel is."""
     if pixels.size == 0:
         return None
     over = pixels >= level
     if not over.any():
         return None
     # OpenCV's row sum: a sixth of numpy's count along an axis on 1,000 x 16 pixels
-    counts = cv2.reduce(np.ascontiguousarray(over).view(np.uint8), 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S)[:, 0]
-    rows = counts >= share * pixels.shape[1]
+    return cv2.reduce(np.ascontiguousarray(over).view(np.uint8), 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S)[:, 0]
+
+
+def clipping(counts: np.ndarray | None, columns: int, share: float = CENSOR_SHARE) -> np.ndarray | None:
+    """The rows whose :func:`clipped_counts` reach ``share`` of their ``columns``; None where none does."""
+    if counts is None:
+        return None
+    rows = counts >= share * columns
     return rows if rows.any() else None
+
+
+def clipped_mask(pixels: np.ndarray, level: float, share: float = CENSOR_SHARE) -> np.ndarray | None:
+    """The rows of ``pixels`` (rows, columns; linear light) in which at least ``share`` of the columns are at or
+    over ``level``; None where none is.  An over-exposed source clips whole rows (its light is common to its
+    columns); noise over a bright source's peaks reaches full scale in scattered pixels (occ-sim at 6 dB: 1.9 %
+    of the pixels), which costs the decisions nothing, and moving to a plane with a third of the light would."""
+    return clipping(clipped_counts(pixels, level), pixels.shape[1] if pixels.ndim == 2 else 0, share)
+
+
+def clipped_share(counts: np.ndarray | None, columns: int, share: float = PLANE_SHARE) -> float:
+    """The share of the rows that clip (:func:`clipping`; by default the plane choice's rule)."""
+    rows = clipping(counts, columns, share)
+    return 0.0 if rows is None else float(np.count_nonzero(rows)) / rows.size
 
 
 def clipped_rows(pixels: np.ndarray, level: float, share: float = PLANE_SHARE) -> float:
     """The share of the rows of ``pixels`` that clip (:func:`clipped_mask`; by default the plane choice's rule)."""
-    rows = clipped_mask(pixels, level, share)
-    return 0.0 if rows is None else float(np.count_nonzero(rows)) / rows.size
+    return clipped_share(clipped_counts(pixels, level), pixels.shape[1] if pixels.ndim == 2 else 0, share)
 
 
 class PlaneChoice:

@@ -40,7 +40,7 @@ from receiver.frontend.activity import ActivityCheck, ActivityConfig
 from receiver.frontend.ambient import AmbientConfig, AmbientCorrection, AmbientPattern
 from receiver.frontend.binning import BinningConfig, ColumnBinning
 from receiver.frontend.flicker import FlickerConfig, FlickerFit
-from receiver.frontend.planes import PLANES, PlaneChoice, PlaneConfig, clipped_mask, clipped_rows, plane_index
+from receiver.frontend.planes import PLANES, PlaneChoice, PlaneConfig, clipped_counts, clipped_share, clipping, plane_index
 from receiver.frontend.snr import estimate_snr_db
 from receiver.types import RoiSignal
 from receiver.phy.gamma import check_gamma, decode_gamma
@@ -689,13 +689,14 @@ class Preprocessor:
         # (planes.py); a binned column is a mean, so its own columns tell whether a row clips.  Under 0.5 % of
         # the pixels saturated, under 1 % of the rows can clip: they are read as they are (noise over a bright
         # source's peaks, in scattered pixels, is the usual cause), and the frame is spared the count
-        clip_rows: np.ndarray | None = None
+        counts = None  # per row, its own columns at full scale (counted once for both rules below)
         if sat > 0.005 or self.binning.factor > 1:
             own_px = roi_pixels if self.binning.factor == 1 else self.linearize(plane[a:b, col0 : col0 + m])
-            clip_rows = clipped_mask(own_px, cfg.saturation_level)
+            counts = clipped_counts(own_px, cfg.saturation_level)
+        clip_rows = clipping(counts, m)
         if self.planes.active(frame.image):  # the plane in use clipping: another one (planes.py)
             # by the plane choice's rule (whole rows at full scale; planes.PLANE_SHARE), not the censored rows'
-            clipped = 0.0 if clip_rows is None else clipped_rows(own_px, cfg.saturation_level)
+            clipped = clipped_share(counts, m)
             if self.planes.due(clipped):
                 # every 4th row: some 250 rows of 16 pixels a plane tell the shares and the light (a third the cost)
                 look = self.planes.read(frame.image, frame.colours, slice(a, b, 4), slice(col0, col0 + m),

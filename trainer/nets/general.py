@@ -47,7 +47,7 @@ class GeneralConfig:
     chain_dilations: tuple[int, ...] = ()
     chain_width: int = 16
     # the recurrent block (0: none): a bidirectional GRU of this many units a direction along the rows of the
-    # encoder's output (the bottleneck, 256 / 2**stages rows), added back through a linear map that starts
+    # encoder's output (the bottleneck, 256 / 2**stages rows), added back through a 1x1 convolution that starts
     # at zero.  A recurrence carries a decision along the whole window, as a Viterbi detector's state does,
     # where convolutions reach only their receptive field: at a null the chain of bit differences
     # b[n] - b[n+k] may be resolved many bits away
@@ -165,7 +165,6 @@ class GeneralCAE(nn.Module):
         if side_by_side:  # (1, 1, 256, N) -> (N, 1, 256, 1)
             return y.reshape(rows, -1).t().reshape(-1, 1, rows, 1)
         return y
-
 
     def _recurrent(self, h: torch.Tensor, side_by_side: bool) -> torch.Tensor:
         """The GRU along the rows of the bottleneck, for every window: (N, C, L, 1), or (1, C, L, N) side by

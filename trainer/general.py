@@ -531,8 +531,13 @@ def quantize(src: str | Path, dst: str | Path, n_calib: int = 512, seed: int = 2
 CHAIN_BITS = {"none": (), "2-3-4": (2, 3, 4), "1-2-3-4": (1, 2, 3, 4), "2-4": (2, 4)}
 
 
-def suggest(trial, chain: bool = True) -> tuple[gnets.GeneralConfig, float]:
-    """A layout from the search space; ``chain=False``: the first study's space (no chain block)."""
+#: the recurrent block's choices: GRU units a direction at the bottleneck (0: none)
+RECURRENT_UNITS = [0, 16, 32, 48]
+
+
+def suggest(trial, chain: bool = True, recurrent: bool = False) -> tuple[gnets.GeneralConfig, float]:
+    """A layout from the search space; ``chain=False``: the first study's space (no chain block);
+    ``recurrent``: the bottleneck's GRU too (``RECURRENT_UNITS``)."""
     n = trial.suggest_int("stages", 3, 4)
     filters = tuple(trial.suggest_categorical(f"filters_{i}", [8, 16, 24, 32, 48]) for i in range(n))
     kernels = tuple(trial.suggest_categorical(f"kernel_{i}", [3, 5, 7, 9, 11]) for i in range(n))
@@ -545,7 +550,9 @@ def suggest(trial, chain: bool = True) -> tuple[gnets.GeneralConfig, float]:
         dil = tuple(b * rows_per_bit for b in CHAIN_BITS[trial.suggest_categorical("chain", list(CHAIN_BITS))])
         if dil:
             width = trial.suggest_categorical("chain_width", [8, 16])
-    return gnets.GeneralConfig(filters, kernels, out_k, chain_dilations=dil, chain_width=width), lr
+    units = trial.suggest_categorical("recurrent", RECURRENT_UNITS) if recurrent else 0
+    return gnets.GeneralConfig(filters, kernels, out_k, chain_dilations=dil, chain_width=width,
+                               recurrent=units), lr
 
 
 #: session 2's banded layout (cae-general-high's; cae-general-mid's until the chain search replaced it), queued as
@@ -554,13 +561,20 @@ SHIPPED_TRIAL = {"stages": 4, "filters_0": 16, "filters_1": 32, "filters_2": 32,
                  "kernel_0": 9, "kernel_1": 7, "kernel_2": 5, "kernel_3": 5, "out_kernel": 5, "lr": 2e-3,
                  "chain": "2-3-4", "chain_width": 16}
 
+#: session 16's recurrent -mid (the chain study's trial 41, its chain block replaced by a 32-unit GRU by hand),
+#: queued as a recurrent study's first trial
+RECURRENT_TRIAL = {"stages": 3, "filters_0": 16, "filters_1": 8, "filters_2": 32, "kernel_0": 3, "kernel_1": 7,
+                   "kernel_2": 3, "out_kernel": 3, "lr": 4e-3, "chain": "none", "recurrent": 32}
+
 
 def run_search(trials: int, storage: str | None = DEFAULT_STORAGE, study: str = "cae-general",
                max_epochs: int = 9, epoch_windows: int = 4096, val_windows: int = 2048, seed: int = 0,
                max_macs: int = 4_000_000, timeout_s: float | None = None, log=print,
-               ranges: gdata.SceneRanges | None = None, chain: bool = False):
+               ranges: gdata.SceneRanges | None = None, chain: bool = False, recurrent: bool = False):
     """Run (or continue) a study.  ``chain``: the space with the chain block, the shipped layout queued first;
+    ``recurrent``: the space with the chain block and the GRU, the shipped recurrent ``-mid`` queued first;
     ``ranges``: the scenes the windows come from (default the base model's)."""
+    chain = chain or recurrent
     import optuna
 
     if storage and storage.startswith("sqlite:///"):
@@ -571,7 +585,7 @@ def run_search(trials: int, storage: str | None = DEFAULT_STORAGE, study: str = 
     val = validation_set(base)
 
     def objective(trial):
-        arch, lr = suggest(trial, chain)
+        arch, lr = suggest(trial, chain, recurrent)
         macs = gnets.macs_per_window(arch)
         trial.set_user_attr("macs_per_window", macs)
         trial.set_user_attr("params", gnets.count_params(gnets.GeneralCAE(arch)))
@@ -597,7 +611,7 @@ def run_search(trials: int, storage: str | None = DEFAULT_STORAGE, study: str = 
     st = optuna.create_study(study_name=study, storage=storage, direction="minimize", pruner=pruner,
                              sampler=optuna.samplers.TPESampler(seed=seed), load_if_exists=True)
     if chain and not st.trials:
-        st.enqueue_trial(SHIPPED_TRIAL)
+        st.enqueue_trial(RECURRENT_TRIAL if recurrent else SHIPPED_TRIAL)
     st.optimize(objective, n_trials=trials, timeout=timeout_s)
     return st
 
@@ -692,8 +706,13 @@ def main(argv: list[str] | None = None) -> int:
     h.add_argument("--max-macs", type=int, default=4_000_000, help="prune layouts above this many MACs a window")
     h.add_argument("--chain", action="store_true",
                    help="search the chain block too (dilations in whole bits, width); the shipped layout runs first")
+    h.add_argument("--recurrent", action="store_true",
+                   help="search the chain block and the bottleneck's GRU (units %s); the recurrent -mid runs first"
+                        % RECURRENT_UNITS)
     h.add_argument("--esr", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                    help="the windows' ESR range (default the base model's, %s)" % list(gdata.SceneRanges().esr))
+    h.add_argument("--snr", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="the windows' SNR range in dB (default the base model's, %s)" % list(gdata.SceneRanges().snr_db))
     h.add_argument("--esr-jitter", type=float, default=None, help="declared-ESR error (default the base model's)")
     h.add_argument("--log", default=None)
     q = sub.add_parser("quantize", help="static int8 version of an exported general model")
@@ -748,10 +767,13 @@ def main(argv: list[str] | None = None) -> int:
         log = _logger(a.log)
         if a.esr and not 0 < a.esr[0] < a.esr[1]:
             p.error(f"--esr {a.esr[0]:g} {a.esr[1]:g}: need 0 < LO < HI")
-        given = {"esr": tuple(a.esr) if a.esr else None, "esr_jitter": a.esr_jitter}
+        if a.snr and not a.snr[0] < a.snr[1]:
+            p.error(f"--snr {a.snr[0]:g} {a.snr[1]:g}: need LO < HI")
+        given = {"esr": tuple(a.esr) if a.esr else None, "esr_jitter": a.esr_jitter,
+                 "snr_db": tuple(a.snr) if a.snr else None}
         r = replace(gdata.SceneRanges(), **{k: v for k, v in given.items() if v is not None})
         st = run_search(a.trials, a.storage or None, a.study, a.max_epochs, a.epoch_windows, timeout_s=a.timeout_s,
-                        log=log, max_macs=a.max_macs, ranges=r, chain=a.chain)
+                        log=log, max_macs=a.max_macs, ranges=r, chain=a.chain, recurrent=a.recurrent)
         done = [x for x in st.trials if x.state.name == "COMPLETE"]
         log(f"[hpo] {len(st.trials)} trials ({len(done)} complete, "
             f"{sum(x.state.name == 'PRUNED' for x in st.trials)} pruned)")

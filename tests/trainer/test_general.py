@@ -251,6 +251,31 @@ def test_chain_search_runs_the_shipped_layout_first_and_picks_the_cheapest_near_
     assert general.cheapest_near_best(optuna.create_study()) is None
 
 
+def test_recurrent_search_runs_the_shipped_recurrent_mid_first_and_its_layouts_build(tmp_path):
+    # the recurrent study's space holds the GRU; its first trial is the shipped -mid's layout exactly (the card's
+    # arch), so every other trial is compared with it on the same budget and windows
+    optuna = pytest.importorskip("optuna")
+    from pathlib import Path
+
+    url = f"sqlite:///{tmp_path / 'rnn.db'}"
+    ranges = gdata.SceneRanges(esr=(2.8, 5.4), esr_jitter=0.03, snr_db=(3.0, 25.0))
+    st = general.run_search(3, url, "r", max_epochs=1, epoch_windows=32, val_windows=32, log=lambda s: None,
+                            ranges=ranges, recurrent=True, max_macs=4_100_000)
+    assert st.trials[0].params == general.RECURRENT_TRIAL
+    card = json.loads((Path(__file__).parents[2] / "models" / "cae-general-mid.json").read_text())
+    shipped = gnets.GeneralConfig.from_dict(card["architecture"])
+    first, _ = general.suggest(optuna.trial.FixedTrial(st.trials[0].params), recurrent=True)
+    assert first == shipped and first.recurrent == 32
+    assert st.trials[0].user_attrs["macs_per_window"] == gnets.macs_per_window(shipped)
+    for t in st.trials:  # every layout of the space is a network that runs, with a GRU of a listed size or none
+        arch, _ = general.suggest(optuna.trial.FixedTrial(t.params), recurrent=True)
+        assert arch.recurrent in general.RECURRENT_UNITS
+        y = gnets.GeneralCAE(arch)(torch.zeros(1, 2, 256, 16))
+        assert tuple(y.shape) == (1, 1, 256, 1) and torch.isfinite(y).all()
+    # the plain chain space has no recurrent parameter
+    assert "recurrent" not in general.SHIPPED_TRIAL
+
+
 def test_export_records_where_the_layout_came_from(tmp_path):
     # the card of a searched layout names its study and trial, and a card re-made by its reproduce command
     # (train ... --architecture-search) keeps that record

@@ -771,9 +771,9 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--snr {a.snr[0]:g} {a.snr[1]:g}: need LO < HI")
         given = {"esr": tuple(a.esr) if a.esr else None, "esr_jitter": a.esr_jitter,
                  "snr_db": tuple(a.snr) if a.snr else None}
-        r = replace(gdata.SceneRanges(), **{k: v for k, v in given.items() if v is not None})
+        windows = replace(gdata.SceneRanges(), **{k: v for k, v in given.items() if v is not None})
         st = run_search(a.trials, a.storage or None, a.study, a.max_epochs, a.epoch_windows, timeout_s=a.timeout_s,
-                        log=log, max_macs=a.max_macs, ranges=r, chain=a.chain, recurrent=a.recurrent)
+                        log=log, max_macs=a.max_macs, ranges=windows, chain=a.chain, recurrent=a.recurrent)
         done = [x for x in st.trials if x.state.name == "COMPLETE"]
         log(f"[hpo] {len(st.trials)} trials ({len(done)} complete, "
             f"{sum(x.state.name == 'PRUNED' for x in st.trials)} pruned)")

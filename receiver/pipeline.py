@@ -227,14 +227,16 @@ class FrameDecoder:
         return link, est.to_dict()
 
     # -- one frame ------------------------------------------------------------
-    def _equalize_and_decode(self, pre, link: LinkParams, frame: Frame, quiet: bool = False):
-        """auto's choice for ``link`` (``quiet``: without measuring the SNR again or logging a change),
-        the equalizer run over the ROI with that timing, and the packets decoded from it."""
+    def _equalize_and_decode(self, pre, link: LinkParams, frame: Frame, quiet: bool = False,
+                             name: str | None = None):
+        """auto's choice for ``link`` (``quiet``: without measuring the SNR again or logging a change;
+        ``name``: this equalizer instead), the equalizer run over the ROI with that timing, and the packets
+        decoded from it."""
         pre.roi.link = link
         snr = None
-        if self._auto is not None:
+        if name is None and self._auto is not None:
             name, snr = self._auto.peek(link) if quiet else self._auto.equalizer(pre.roi, link)
-        else:
+        elif name is None:
             name = self.equalizer_name
         equalizer, path = self.equalizer_for(link, name)
         eq = equalizer.equalize(pre.roi)
@@ -328,7 +330,10 @@ class FrameDecoder:
         result.snr_db = out.snr
         decode_s = out.decode_s
         if proposal is not None:  # the calibration's link has not yet shown that it pays: both decode
-            alt = self._equalize_and_decode(pre, proposal, frame, quiet=True)
+            # with the same equalizer, the one in use: packet scores of two equalizers do not compare (mlse's
+            # are surer than a CAE's on the same packets), and a trial between them would judge the equalizers,
+            # not the links (a declared exposure 20 % long put auto on mlse, the true one on cae+mlse)
+            alt = self._equalize_and_decode(pre, proposal, frame, quiet=True, name=out.name)
             decode_s += alt.decode_s
             mine, theirs = out.result.score(), alt.result.score()
             verdict = self._gate.record(mine, theirs)

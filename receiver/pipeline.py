@@ -330,10 +330,16 @@ class FrameDecoder:
         result.snr_db = out.snr
         decode_s = out.decode_s
         if proposal is not None:  # the calibration's link has not yet shown that it pays: both decode
-            # with the same equalizer, the one in use: packet scores of two equalizers do not compare (mlse's
-            # are surer than a CAE's on the same packets), and a trial between them would judge the equalizers,
-            # not the links (a declared exposure 20 % long put auto on mlse, the true one on cae+mlse)
-            alt = self._equalize_and_decode(pre, proposal, frame, quiet=True, name=out.name)
+            # with the same equalizer, the costlier of the two links' choices: packet scores of two equalizers
+            # do not compare (mlse's are surer than a CAE's on the same packets: a declared exposure 20 % long
+            # put auto on mlse, the true one on cae+mlse, and the trial kept the declared), and the cheaper
+            # choice may decode neither (20 % short: the threshold), where the trial would wait for its end
+            judge = out.name if self._auto is None else self._auto.stronger(out.name, self._auto.peek(proposal)[0])
+            if judge != out.name:  # the link in use once more, with the trial's equalizer
+                again = self._equalize_and_decode(pre, link, frame, quiet=True, name=judge)
+                decode_s += again.decode_s
+                out = replace(again, snr=out.snr)
+            alt = self._equalize_and_decode(pre, proposal, frame, quiet=True, name=judge)
             decode_s += alt.decode_s
             mine, theirs = out.result.score(), alt.result.score()
             verdict = self._gate.record(mine, theirs)
@@ -536,6 +542,14 @@ class _AutoState:
             self.snr = s if self.snr is None else keep * self.snr + (1.0 - keep) * s
             self._since_snr = 0
         return self.snr
+
+    def stronger(self, a: str, b: str) -> str:
+        """Of two equalizers, the one the table ranks costlier (``a`` where they are the same or either is not
+        in the table)."""
+        order = self.table.methods if self.table is not None else []
+        if a == b or a not in order or b not in order:
+            return a
+        return a if order.index(a) > order.index(b) else b
 
     def peek(self, link: LinkParams) -> tuple[str, float | None]:
         """What :meth:`equalizer` would choose for ``link`` at the SNR last measured, without measuring,

@@ -15,7 +15,7 @@ from receiver.tools.scoring import score_packets
 from receiver.tools.simulate import SimConfig, simulate_frames
 
 
-@pytest.mark.parametrize("true_us, factor", [(444.0, 0.8), (444.0, 1.2), (633.0, 0.8), (633.0, 1.2)])
+@pytest.mark.parametrize("true_us, factor", [(444.0, 0.8), (444.0, 1.2), (633.0, 0.8), (633.0, 1.2), (185.0, 0.8), (185.0, 1.2)])
 def test_default_path_with_the_declared_exposure_20_percent_off(true_us, factor, caplog):
     caplog.set_level(logging.INFO, logger="occ-rx")
     cfg = SimConfig(link=LinkParams(exposure_us=true_us), declared_exposure_us=round(true_us * factor, 1),

@@ -227,17 +227,18 @@ class FrameDecoder:
         return link, est.to_dict()
 
     # -- one frame ------------------------------------------------------------
-    def _equalize_and_decode(self, pre, link: LinkParams, frame: Frame, quiet: bool = False,
-                             name: str | None = None):
-        """auto's choice for ``link`` (``quiet``: without measuring the SNR again or logging a change;
-        ``name``: this equalizer instead), the equalizer run over the ROI with that timing, and the packets
-        decoded from it."""
+    def _choose(self, pre, link: LinkParams, quiet: bool = False) -> tuple[str, float | None]:
+        """auto's choice for ``link`` and the SNR it read (``quiet``: without measuring the SNR again or logging
+        a change); a named equalizer as it is."""
+        if self._auto is None:
+            return self.equalizer_name, None
         pre.roi.link = link
-        snr = None
-        if name is None and self._auto is not None:
-            name, snr = self._auto.peek(link) if quiet else self._auto.equalizer(pre.roi, link)
-        elif name is None:
-            name = self.equalizer_name
+        return self._auto.peek(link) if quiet else self._auto.equalizer(pre.roi, link)
+
+    def _equalize_and_decode(self, pre, link: LinkParams, frame: Frame, name: str, snr: float | None = None):
+        """The equalizer ``name`` run over the ROI with ``link``'s timing, and the packets decoded from it
+        (``snr``: the SNR the choice read, carried in the result)."""
+        pre.roi.link = link
         equalizer, path = self.equalizer_for(link, name)
         eq = equalizer.equalize(pre.roi)
         t = time.perf_counter()
@@ -326,20 +327,19 @@ class FrameDecoder:
         if self.calibrate_every:
             measured, result.calibration = self._calibrated(pre.roi, link)
             link, proposal = self._gate.links(link, measured)
-        out = self._equalize_and_decode(pre, link, frame)
+        name, snr = self._choose(pre, link)
+        if proposal is not None and self._auto is not None:
+            # the calibration's link has not yet shown that it pays: both links decode this frame, with the same
+            # equalizer, the costlier of the two links' choices: packet scores of two equalizers do not compare
+            # (mlse's are surer than a CAE's on the same packets: a declared exposure 20 % long put auto on mlse,
+            # the true one on cae+mlse, and the trial kept the declared), and the cheaper choice may decode
+            # neither (20 % short: the threshold), where the trial would wait for its end
+            name = self._auto.stronger(name, self._choose(pre, proposal, quiet=True)[0])
+        out = self._equalize_and_decode(pre, link, frame, name, snr)
         result.snr_db = out.snr
         decode_s = out.decode_s
-        if proposal is not None:  # the calibration's link has not yet shown that it pays: both decode
-            # with the same equalizer, the costlier of the two links' choices: packet scores of two equalizers
-            # do not compare (mlse's are surer than a CAE's on the same packets: a declared exposure 20 % long
-            # put auto on mlse, the true one on cae+mlse, and the trial kept the declared), and the cheaper
-            # choice may decode neither (20 % short: the threshold), where the trial would wait for its end
-            judge = out.name if self._auto is None else self._auto.stronger(out.name, self._auto.peek(proposal)[0])
-            if judge != out.name:  # the link in use once more, with the trial's equalizer
-                again = self._equalize_and_decode(pre, link, frame, quiet=True, name=judge)
-                decode_s += again.decode_s
-                out = replace(again, snr=out.snr)
-            alt = self._equalize_and_decode(pre, proposal, frame, quiet=True, name=judge)
+        if proposal is not None:
+            alt = self._equalize_and_decode(pre, proposal, frame, name)
             decode_s += alt.decode_s
             mine, theirs = out.result.score(), alt.result.score()
             verdict = self._gate.record(mine, theirs)

@@ -204,7 +204,7 @@ class RoiSignal:
     valid: np.ndarray = field(default_factory=lambda: _EVERY_ROW)
     lit: tuple[int, int] | None = None  # rows [start, stop) of pixels that the source lights (None: all)
     # bool (rows,): rows at the sensor's full scale (half their columns saturated), whose light is at least what
-    # they read; None: none clips (receiver/frontend/planes.py, clipped_mask)
+    # they read; None: none clips (receiver/frontend/planes.py, clipping)
     clipped: np.ndarray | None = None
 
     def __post_init__(self) -> None:

@@ -38,8 +38,8 @@ import numpy as np
 
 from receiver.types import PLANES, plane_index
 
-__all__ = ["PLANES", "PlaneChoice", "PlaneConfig", "PlaneReading", "clipped_counts", "clipped_mask", "clipped_rows",
-           "clipped_share", "clipping", "plane_index"]
+__all__ = ["PLANES", "PlaneChoice", "PlaneConfig", "PlaneReading", "clipped_counts", "clipped_rows", "clipped_share",
+           "clipping", "plane_index"]
 
 
 @dataclass(frozen=True)
@@ -84,19 +84,14 @@ def clipped_counts(pixels: np.ndarray, level: float) -> np.ndarray | None:
 
 
 def clipping(counts: np.ndarray | None, columns: int, share: float = CENSOR_SHARE) -> np.ndarray | None:
-    """The rows whose :func:`clipped_counts` reach ``share`` of their ``columns``; None where none does."""
+    """The rows whose :func:`clipped_counts` reach ``share`` of their ``columns``; None where none does.  An
+    over-exposed source clips whole rows (its light is common to its columns); noise over a bright source's
+    peaks reaches full scale in scattered pixels (occ-sim at 6 dB: 1.9 % of the pixels), which costs the
+    decisions nothing, and moving to a plane with a third of the light would."""
     if counts is None:
         return None
     rows = counts >= share * columns
     return rows if rows.any() else None
-
-
-def clipped_mask(pixels: np.ndarray, level: float, share: float = CENSOR_SHARE) -> np.ndarray | None:
-    """The rows of ``pixels`` (rows, columns; linear light) in which at least ``share`` of the columns are at or
-    over ``level``; None where none is.  An over-exposed source clips whole rows (its light is common to its
-    columns); noise over a bright source's peaks reaches full scale in scattered pixels (occ-sim at 6 dB: 1.9 %
-    of the pixels), which costs the decisions nothing, and moving to a plane with a third of the light would."""
-    return clipping(clipped_counts(pixels, level), pixels.shape[1] if pixels.ndim == 2 else 0, share)
 
 
 def clipped_share(counts: np.ndarray | None, columns: int, share: float = PLANE_SHARE) -> float:
@@ -106,7 +101,8 @@ def clipped_share(counts: np.ndarray | None, columns: int, share: float = PLANE_
 
 
 def clipped_rows(pixels: np.ndarray, level: float, share: float = PLANE_SHARE) -> float:
-    """The share of the rows of ``pixels`` that clip (:func:`clipped_mask`; by default the plane choice's rule)."""
+    """The share of the rows of ``pixels`` (rows, columns; linear light) that clip (:func:`clipping`; by default
+    the plane choice's rule)."""
     return clipped_share(clipped_counts(pixels, level), pixels.shape[1] if pixels.ndim == 2 else 0, share)
 
 

@@ -561,10 +561,12 @@ SHIPPED_TRIAL = {"stages": 4, "filters_0": 16, "filters_1": 32, "filters_2": 32,
                  "kernel_0": 9, "kernel_1": 7, "kernel_2": 5, "kernel_3": 5, "out_kernel": 5, "lr": 2e-3,
                  "chain": "2-3-4", "chain_width": 16}
 
-#: session 16's recurrent -mid (the chain study's trial 41, its chain block replaced by a 32-unit GRU by hand),
-#: queued as a recurrent study's first trial
-RECURRENT_TRIAL = {"stages": 3, "filters_0": 16, "filters_1": 8, "filters_2": 32, "kernel_0": 3, "kernel_1": 7,
-                   "kernel_2": 3, "out_kernel": 3, "lr": 4e-3, "chain": "none", "recurrent": 32}
+#: the shipped recurrent layout, queued as a recurrent study's first trial: since session 18 that of -mid and -high
+#: (trial 12 of the study cae-general-rnn-high); session 16's recurrent -mid before it (the chain study's trial 41,
+#: its chain block replaced by a 32-unit GRU by hand) was {"filters": 16/8/32, "kernel": 3/7/3, "out_kernel": 3,
+#: "lr": 4e-3, "chain": "none", "recurrent": 32}
+RECURRENT_TRIAL = {"stages": 3, "filters_0": 8, "filters_1": 32, "filters_2": 24, "kernel_0": 3, "kernel_1": 5,
+                   "kernel_2": 11, "out_kernel": 5, "lr": 2e-3, "chain": "2-4", "chain_width": 16, "recurrent": 32}
 
 
 def run_search(trials: int, storage: str | None = DEFAULT_STORAGE, study: str = "cae-general",

@@ -182,6 +182,9 @@ def check_general_scene(info: ModelInfo, link: LinkParams) -> str | None:
     if refuse:
         raise ModelError(f"{info.path.name} cannot serve this scene: {'; '.join(refuse)}; use --equalizer mlse")
     v_esr, v_npps = g["validated"]["esr"], g["validated"]["rows_per_chip"]
+    # the card writes its validated range to two decimals, from the table's points: compare at that precision,
+    # so that a table point at its edge (IMX477 1332x990, 11.9118 rows a chip, in "3.19-11.91") is inside
+    esr, npps = round(esr, 2), round(npps, 2)
     out = []
     if not v_esr[0] <= esr <= v_esr[1]:
         out.append(f"ESR {esr:.2f} ({link.exposure_us:g} us) is outside the validated {v_esr[0]:g}-{v_esr[1]:g}")

@@ -255,10 +255,12 @@ def test_auto_without_a_table_is_a_clear_error(tmp_path):
 
 def test_auto_on_a_demosaiced_scene_chooses_by_the_noise_the_equalizers_see():
     """660 us on the IMX219 row period at 14 dB, every frame blurred [1, 2, 1] / 4 across the columns
-    as a demosaic does (the shipped table: the general CAE holds there from 21 dB, mlse from 10 dB).
-    The blur hides noise from neighbour differences: the estimate before receiver/frontend/snr.py
-    read these frames at 22.1 dB, so auto chose the CAE and lost 42 of 1,620 bits (4 packets).  Now
-    it reads about 13 dB, runs mlse, and holds (>= 1,600 data bits, BER <= 1e-3, no wrong packet)."""
+    as a demosaic does.  The blur hides noise from neighbour differences: the estimate before
+    receiver/frontend/snr.py read these frames at 22.1 dB, so auto chose the CAE (then validated there
+    from 21 dB only) and lost 42 of 1,620 bits (4 packets).  Now it reads about 13 dB, runs what the
+    shipped table validates at that reading (mlse with the tables before session 18, cae+mlse since),
+    which holds at the true 14 dB too, and the scene holds (>= 1,600 data bits, BER <= 1e-3, no wrong
+    packet)."""
     from dataclasses import replace
 
     import cv2
@@ -283,7 +285,12 @@ def test_auto_on_a_demosaiced_scene_chooses_by_the_noise_the_equalizers_see():
         used.add(res.equalizer)
         snr = res.snr_db
     score = score_packets(truth, got)
-    assert used == {"mlse"} and snr < 15.0, (used, snr)
+    from receiver.equalizers.auto import ValidationTable
+
+    table = ValidationTable.shipped()
+    chosen = table.choose(cfg.link, snr).name
+    assert snr is not None and snr < 15.0 and used == {chosen}, (used, snr, chosen)
+    assert table.covers(chosen, cfg.link, 14.0, margin=0.0)[0], table.covers(chosen, cfg.link, 14.0, margin=0.0)
     assert score.bits >= 1600 and score.ber <= 1e-3 and score.false_packets == 0, score.describe()
 
 

@@ -125,6 +125,24 @@ def test_a_scene_outside_the_validated_range_is_logged(caplog):
     assert any("outside its validated range" in r.getMessage() for r in caplog.records)
 
 
+def test_the_table_points_at_a_validated_range_edge_are_inside_it():
+    """The cards' validated ranges are written to two decimals from the table's points; a camera of the table
+    at the edge (IMX477 1332x990 at 11.9118 rows a chip, IMX219 1080p at 4.9989) is inside, not warned of."""
+    from receiver.phy.sensors import SENSORS
+    edges = 0
+    for info in _family():
+        v = info.general["validated"]
+        esr = float(np.sqrt(v["esr"][0] * v["esr"][1]))
+        for cam in SENSORS.values():
+            link = LinkParams(row_period_us=cam.row_period_us, exposure_us=esr * 94.5)
+            npps = link.rows_per_chip
+            inside = v["rows_per_chip"][0] <= round(npps, 2) <= v["rows_per_chip"][1]
+            edges += inside and not v["rows_per_chip"][0] <= npps <= v["rows_per_chip"][1]
+            warning = models.check_general_scene(info, link)
+            assert (warning is None) == inside, (info.path.name, cam, npps, warning)
+    assert edges >= 1  # the family has a range whose edge is a table camera's rows per chip
+
+
 def test_in_range_scenes_have_no_warning_and_get_their_own_member():
     for info in _family():
         v = info.general["validated"]

@@ -67,12 +67,12 @@ def _run(method: str, frames, cfg):
     return score_packets(truth, got), dec
 
 
-@pytest.mark.parametrize("camera, exposure_us", [("imx477-2028x1080", 410.0), ("imx219-1080p", 485.0)])
+@pytest.mark.parametrize("camera, exposure_us", [("imx708-2304x1296", 185.0), ("ov5647-1080p", 485.0)])
 def test_the_packets_cae_loses_are_found_by_the_second_look(camera, exposure_us):
-    """occ-rx validate's scenes at 25 dB (8,046-8,064 data bits, about 200 frames, 447-448 packets): the CAE
-    alone loses a packet or two there (BER 1.1e-3 and 2.2e-3, above the 1e-3 the validation table asks for;
-    the recurrent -mid of session 16 loses none at IMX219 285 us, which this case used before); mlse over
-    those packets' rows finds them, and the second look runs on a few frames only."""
+    """occ-rx validate's scenes at 25 dB (at least 8,000 data bits, about 200 frames): the CAE alone loses a
+    packet or two there (BER 1.1e-3 and 2.0e-3 in the shipped table, above the 1e-3 it asks for); mlse over
+    those packets' rows finds them, and the second look runs on a few frames only.  (The cases before
+    session 18, IMX477 2028x1080 410 us and IMX219 485 us, lose none with its -mid and -high.)"""
     frames, cfg = _frames(camera, exposure_us, 25.0)
     alone, _ = _run("cae", frames, cfg)
     both, dec = _run("cae+mlse", frames, cfg)

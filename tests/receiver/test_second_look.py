@@ -67,12 +67,13 @@ def _run(method: str, frames, cfg):
     return score_packets(truth, got), dec
 
 
-@pytest.mark.parametrize("camera, exposure_us", [("imx708-2304x1296", 185.0), ("ov5647-1080p", 485.0)])
+@pytest.mark.parametrize("camera, exposure_us", [("ov5647-1080p", 485.0), ("imx708-2304x1296", 710.0)])
 def test_the_packets_cae_loses_are_found_by_the_second_look(camera, exposure_us):
     """occ-rx validate's scenes at 25 dB (at least 8,000 data bits, about 200 frames): the CAE alone loses a
-    packet or two there (BER 1.1e-3 and 2.0e-3 in the shipped table, above the 1e-3 it asks for); mlse over
+    packet or two there (BER 2.0e-3 and 1.2e-3 in the shipped table, above the 1e-3 it asks for); mlse over
     those packets' rows finds them, and the second look runs on a few frames only.  (The cases before
-    session 18, IMX477 2028x1080 410 us and IMX219 485 us, lose none with its -mid and -high.)"""
+    session 18, IMX477 2028x1080 410 us and IMX219 485 us, lose none with its family, nor does the low or
+    the mid band anywhere at 25 dB.)"""
     frames, cfg = _frames(camera, exposure_us, 25.0)
     alone, _ = _run("cae", frames, cfg)
     both, dec = _run("cae+mlse", frames, cfg)

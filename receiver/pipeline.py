@@ -232,8 +232,10 @@ class FrameDecoder:
         a change); a named equalizer as it is."""
         if self._auto is None:
             return self.equalizer_name, None
+        if quiet:
+            return self._auto.peek(link)
         pre.roi.link = link
-        return self._auto.peek(link) if quiet else self._auto.equalizer(pre.roi, link)
+        return self._auto.equalizer(pre.roi, link)
 
     def _equalize_and_decode(self, pre, link: LinkParams, frame: Frame, name: str, snr: float | None = None):
         """The equalizer ``name`` run over the ROI with ``link``'s timing, and the packets decoded from it

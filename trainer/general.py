@@ -561,7 +561,7 @@ SHIPPED_TRIAL = {"stages": 4, "filters_0": 16, "filters_1": 32, "filters_2": 32,
                  "kernel_0": 9, "kernel_1": 7, "kernel_2": 5, "kernel_3": 5, "out_kernel": 5, "lr": 2e-3,
                  "chain": "2-3-4", "chain_width": 16}
 
-#: the shipped recurrent layout, queued as a recurrent study's first trial: since session 18 that of -mid and -high
+#: the shipped recurrent layout, queued as a recurrent study's first trial: since session 18 that of all three members
 #: (trial 12 of the study cae-general-rnn-high); session 16's recurrent -mid before it (the chain study's trial 41,
 #: its chain block replaced by a 32-unit GRU by hand) was {"filters": 16/8/32, "kernel": 3/7/3, "out_kernel": 3,
 #: "lr": 4e-3, "chain": "none", "recurrent": 32}

@@ -290,7 +290,8 @@ def test_auto_on_a_demosaiced_scene_chooses_by_the_noise_the_equalizers_see():
     table = ValidationTable.shipped()
     chosen = table.choose(cfg.link, snr).name
     assert snr is not None and snr < 15.0 and used == {chosen}, (used, snr, chosen)
-    assert table.covers(chosen, cfg.link, 14.0, margin=0.0)[0], table.covers(chosen, cfg.link, 14.0, margin=0.0)
+    at_true = table.covers(chosen, cfg.link, 14.0, margin=0.0)
+    assert at_true[0], at_true
     assert score.bits >= 1600 and score.ber <= 1e-3 and score.false_packets == 0, score.describe()
 
 

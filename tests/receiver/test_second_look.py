@@ -72,8 +72,8 @@ def test_the_packets_cae_loses_are_found_by_the_second_look(camera, exposure_us)
     """occ-rx validate's scenes at 25 dB (at least 8,000 data bits, about 200 frames): the CAE alone loses a
     packet or two there (BER 2.0e-3 and 1.2e-3 in the shipped table, above the 1e-3 it asks for); mlse over
     those packets' rows finds them, and the second look runs on a few frames only.  (The cases before
-    session 18, IMX477 2028x1080 410 us and IMX219 485 us, lose none with its family, nor does the low or
-    the mid band anywhere at 25 dB.)"""
+    session 18, IMX477 2028x1080 410 us and IMX219 485 us, lose none with its family; at 25 dB the low and mid
+    bands lose packets only at the null of ESR 4.07, 385 us, where cae+mlse loses some too.)"""
     frames, cfg = _frames(camera, exposure_us, 25.0)
     alone, _ = _run("cae", frames, cfg)
     both, dec = _run("cae+mlse", frames, cfg)

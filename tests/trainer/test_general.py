@@ -264,9 +264,10 @@ def test_recurrent_search_runs_the_shipped_recurrent_mid_first_and_its_layouts_b
     assert st.trials[0].params == general.RECURRENT_TRIAL
     models = Path(__file__).parents[2] / "models"
     shipped = gnets.GeneralConfig.from_dict(json.loads((models / "cae-general-mid.json").read_text())["architecture"])
-    high = gnets.GeneralConfig.from_dict(json.loads((models / "cae-general-high.json").read_text())["architecture"])
+    others = [gnets.GeneralConfig.from_dict(json.loads((models / f"cae-general-{band}.json").read_text())["architecture"])
+              for band in ("low", "high")]
     first, _ = general.suggest(optuna.trial.FixedTrial(st.trials[0].params), recurrent=True)
-    assert first == shipped == high and first.recurrent == 32
+    assert first == shipped and others == [shipped, shipped] and first.recurrent == 32
     assert st.trials[0].user_attrs["macs_per_window"] == gnets.macs_per_window(shipped)
     for t in st.trials:  # every layout of the space is a network that runs, with a GRU of a listed size or none
         arch, _ = general.suggest(optuna.trial.FixedTrial(t.params), recurrent=True)

@@ -493,6 +493,40 @@ def annotate(path: str | Path, key: str, text: str) -> None:
     _export.write_card(card, card_path)
 
 
+#: the scene-general families a model can join (the receiver's ``cae`` and ``cae-fast``: FAST_CAE there)
+TOPOLOGIES = ("cae-general", "cae-general-fast")
+
+
+def retag(src: str | Path, dst: str | Path, name: str, topology: str, reproduce: str, note: str | None = None) -> None:
+    """Write a shipped general model's graph and weights unchanged to ``dst`` under another card name and
+    topology (the family the receiver's equalizer name selects), with the command that makes it from scratch;
+    the card (file and embedded copy) and the ``topology`` metadata change, nothing else.  ``note`` says where
+    the weights came from (the card's ``retagged``)."""
+    import onnx
+
+    from . import export as _export
+
+    src, dst = Path(src), Path(dst)
+    if topology not in TOPOLOGIES:
+        raise SystemExit(f"--topology {topology}: one of {', '.join(TOPOLOGIES)}")
+    proto = onnx.load(str(src))
+    entries = {m.key: m for m in proto.metadata_props}
+    if "card" not in entries or "general" not in entries:
+        raise SystemExit(f"{src}: not a scene-general model this trainer exported (no embedded card)")
+    card = json.loads(src.with_suffix(".json").read_text())
+    embedded = json.loads(entries["card"].value)
+    for c in (card, embedded):
+        c["name"], c["topology"], c["reproduce"] = name, topology, reproduce
+        if note:
+            c["retagged"] = note
+    entries["topology"].value = topology
+    entries["card"].value = json.dumps(embedded, sort_keys=True)
+    tmp = dst.with_name(dst.stem + ".retag.onnx")
+    onnx.save(proto, str(tmp))
+    os.replace(tmp, dst)
+    _export.write_card(card, dst.with_suffix(".json"))
+
+
 # -- int8 ------------------------------------------------------------------------
 def quantize(src: str | Path, dst: str | Path, n_calib: int = 512, seed: int = 2024) -> dict:
     """Static int8 (QDQ, per-channel weights; ``trainer.quantize``) of a general model, calibrated on windows
@@ -637,6 +671,8 @@ def _card_extra(a) -> dict | None:
         extra["chip_check_waiver"] = a.chip_waiver
     if a.architecture_search:
         extra["architecture_search"] = json.loads(a.architecture_search)
+    if getattr(a, "topology", None) and a.topology != "cae-general":
+        extra["topology"] = a.topology  # the receiver's equalizer name picks its family by topology
     return extra or None
 
 
@@ -688,6 +724,9 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--column-blur", type=float, default=r0.column_blur, metavar="SHARE",
                    help="share of windows with column-correlated noise (a demosaic's; default %(default)s)")
     t.add_argument("--name", default="cae-general", help="the card's name (a band of the family: cae-general-high)")
+    t.add_argument("--topology", default="cae-general", choices=TOPOLOGIES,
+                   help="the family the model joins: cae-general (the receiver's cae) or cae-general-fast "
+                        "(cae-fast, the convolution-only members; default %(default)s)")
     t.add_argument("--init-from", default=None,
                    help="start from this checkpoint's best weights, or a shipped model's (.onnx), same architecture")
     t.add_argument("--chip-waiver", default=None,
@@ -737,6 +776,16 @@ def main(argv: list[str] | None = None) -> int:
                         "trainer.reproduce then reports the shortfall instead of failing)")
     e.add_argument("--architecture-search", default=None, metavar="JSON",
                    help="where the layout came from (the Optuna study, storage and trial), recorded in the card")
+    e.add_argument("--topology", default="cae-general", choices=TOPOLOGIES,
+                   help="the family the model joins (default %(default)s)")
+    g = sub.add_parser("retag", help="copy a shipped general model into another family (new name, topology and "
+                                     "reproduce command; same graph and weights)")
+    g.add_argument("src")
+    g.add_argument("dst")
+    g.add_argument("--name", required=True, help="the copy's card name (e.g. cae-fast-low)")
+    g.add_argument("--topology", required=True, choices=TOPOLOGIES)
+    g.add_argument("--reproduce", required=True, help="the command that makes the copy from scratch")
+    g.add_argument("--note", default=None, help="where the weights came from, recorded in the card as 'retagged'")
     a = p.parse_args(argv)
     if a.cmd == "train":
         log = _logger(a.log)
@@ -788,6 +837,10 @@ def main(argv: list[str] | None = None) -> int:
     if a.cmd == "relayout":
         for m in a.models:
             print(f"{m}: re-exported, {GRAPH_LAYOUT.split(' (')[0]}; largest output change {relayout(m):.2g}")
+        return 0
+    if a.cmd == "retag":
+        retag(a.src, a.dst, a.name, a.topology, a.reproduce, a.note)
+        print(f"wrote {a.dst} ({a.topology}, {a.name})")
         return 0
     if a.cmd == "annotate":
         annotate(a.model, a.key, a.text)

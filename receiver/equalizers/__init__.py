@@ -15,12 +15,22 @@ from receiver.types import RoiSignal
 #: whichever of these models/validation.json shows holding at the scene.
 DEFAULT_CAE = "cae-general"
 
+#: the topology of ``cae-fast``: the convolution-only members of the scene-general family (no GRU): the same
+#: inputs and outputs as ``cae``'s, cheaper per frame, sharper only where the validation table shows them
+#: holding; auto runs whichever of the two holds at the scene at the lower cost (docs/auto.md, Session 19)
+FAST_CAE = "cae-general-fast"
+
+#: topologies of scene-general models (two input planes, receiver.equalizers.general)
+GENERAL_TOPOLOGIES = (DEFAULT_CAE, FAST_CAE, "cae-general-int8")
+
 #: name -> (description, needs an ONNX model of this topology or None)
 EQUALIZERS: dict[str, tuple[str, str | None]] = {
     # the scene-general CAE (issue 12): any exposure and row period its card validates, one model
     # (receiver.equalizers.general; docs/training.md)
     "cae": ("the scene-general CAE: ROI resampled to 5 rows per chip, conditioned on the ESR, one model for "
             "every exposure and row period", DEFAULT_CAE),
+    "cae-fast": ("cae's convolution-only sibling: the same inputs and bands, no recurrent layer, cheaper per frame",
+                 FAST_CAE),
     "cae2": ("the paper's two-stage CAE", "cae2"),
     "cae3": ("the paper's three-stage CAE", "cae3"),
     "cae1d": ("the column-combining CAE: 256x16 windows, first layer spans the columns, then 1-D", "cae1d"),
@@ -33,6 +43,8 @@ EQUALIZERS: dict[str, tuple[str, str | None]] = {
     # two equalizers: the CAE over the whole ROI, mlse only over the rows of the packets the CAE's packet
     # train shows missing (receiver/second_look.py)
     "cae+mlse": ("cae, then mlse over only the rows where the packet train shows a packet cae lost", DEFAULT_CAE),
+    "cae-fast+mlse": ("cae-fast, then mlse over only the rows where the packet train shows a packet it lost",
+                      FAST_CAE),
     # not an equalizer itself: per scene the cheapest of the above that models/validation.json shows
     # holding at the scene's ESR, rows per chip and measured SNR (receiver/equalizers/auto.py)
     "auto": ("per scene, the cheapest equalizer validated there (models/validation.json), else mlse", None),
@@ -66,7 +78,7 @@ def make_equalizer(name: str, model=None, **options) -> Equalizer:
             from receiver.equalizers.mlp import MlpEqualizer
 
             return MlpEqualizer(model, **options)
-        if topology in ("cae-general", "cae-general-int8"):
+        if topology in GENERAL_TOPOLOGIES:
             from receiver.equalizers.general import GeneralCaeEqualizer
 
             return GeneralCaeEqualizer(model, **options)
@@ -86,5 +98,5 @@ def make_equalizer(name: str, model=None, **options) -> Equalizer:
     raise AssertionError(name)
 
 
-__all__ = ["DEFAULT_CAE", "EQUALIZERS", "Equalized", "Equalizer", "RoiSignal", "make_equalizer", "model_topology",
+__all__ = ["DEFAULT_CAE", "EQUALIZERS", "FAST_CAE", "GENERAL_TOPOLOGIES", "Equalized", "Equalizer", "RoiSignal", "make_equalizer", "model_topology",
            "split_name"]

@@ -315,18 +315,24 @@ def retime(table: dict, periods: dict[str, float], frames: int, progress=None, e
         decs = {m: FrameDecoder(cfg.scene(), equalizer=m, preprocess_config=TABLE_PREPROCESSING) for m in methods}
         for k in range(frames):
             fr = sim.render(k)
-            for m in methods:
+            # the order rotates frame by frame: the method that decodes a frame first meets it out of the caches
+            # (it was just rendered), which made the first in a fixed order look the costliest (cae 2.2 against
+            # cae+mlse 1.9 ms, the same network on frames it decodes whole)
+            shift = k % len(methods)
+            for m in methods[shift:] + methods[:shift]:
                 t0 = time.perf_counter()
                 decs[m].decode(fr)
-                times[m].append(time.perf_counter() - t0)
+                if k:  # each decoder's first frame builds its sessions: not counted
+                    times[m].append(time.perf_counter() - t0)
     for m in methods:
-        t = sorted(times[m][len(periods):])  # each decoder's first frame builds its sessions: not counted
+        t = sorted(times[m])
         table["methods"][m]["ms_per_frame"] = round(1e3 * t[len(t) // 2], 3)
         if progress:
             progress(f"retime {m}: {table['methods'][m]['ms_per_frame']} ms per frame (median of {len(t)})")
     table["card"]["ms_per_frame"] = (f"median decode time of one 1080 x 48 frame, re-measured for every method in one "
                                      f"run ({frames} frames at {exposure_us:g} us, 20 dB, at each of "
-                                     f"{', '.join(periods)}; the methods in turns), {machine_line()}, "
+                                     f"{', '.join(periods)}; the methods in turns, their order rotating frame by "
+                                     f"frame), {machine_line()}, "
                                      f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     return table
 

@@ -63,6 +63,10 @@ CASES: tuple[Case, ...] = (
     Case("eq_cae_mlse", "the CAE, then mlse over the packet train's empty slots (--equalizer cae+mlse), near the "
          "three-bit null, where the second look finds a packet the CAE lost", _sim(560.0, 15.0, 30),
          args=("--equalizer", "cae+mlse")),
+    Case("eq_cae_fast", "the convolution-only general CAE (--equalizer cae-fast) in its low band",
+         _sim(210.0, 15.0, 31), args=("--equalizer", "cae-fast")),
+    Case("eq_cae_fast_mlse", "cae-fast, then mlse over the packet train's empty slots (--equalizer cae-fast+mlse), "
+         "in the high band", _sim(660.0, 15.0, 32), args=("--equalizer", "cae-fast+mlse")),
     Case("eq_cae1d_lite_int8", "the per-exposure column CAE that was the default before auto",
          _sim(444.0, 15.0, 29), args=("--equalizer", "cae1d-lite-int8")),
     Case("eq_cae_default", "the default equalizer (auto: the cheapest validated at the scene), on RGB frames",

@@ -277,3 +277,40 @@ def test_the_shipped_family_serves_each_band_with_its_member(exposure_us, stem):
     11) below ESR 2.8, where -mid's band starts; -high from 5.11 up, to the 1,000 us the issue asks for."""
     info, _ = models.choose_model(LinkParams(exposure_us=exposure_us), topology="cae-general")
     assert info.path.stem == stem
+
+
+# -- cae-fast: the convolution-only members, a family of its own -----------------------------------------------
+@pytest.mark.parametrize("exposure_us, stem", [
+    (210.0, "cae-fast-low"), (435.0, "cae-fast-mid"), (660.0, "cae-fast-high"), (1000.0, "cae-fast-high"),
+])
+def test_cae_fast_is_a_family_of_its_own_with_a_member_for_each_band(exposure_us, stem):
+    """``--equalizer cae-fast`` picks among the convolution-only members only, and ``cae`` never picks one of
+    them: the two families share inputs, bands and the equalizer code, not their models."""
+    link = LinkParams(exposure_us=exposure_us)
+    info, _ = models.choose_model(link, topology="cae-general-fast")
+    assert info.path.stem == stem
+    assert models.choose_model(link, topology="cae-general")[0].path.stem == stem.replace("cae-fast", "cae-general")
+    dec = FrameDecoder(SceneInfo(link=link), equalizer="cae-fast")
+    eq, path = dec.equalizer_for(link)
+    assert isinstance(eq, GeneralCaeEqualizer) and path is not None and path.stem == stem
+
+
+def test_cae_fast_members_have_no_recurrent_layer():
+    """What makes them cheaper (docs/auto.md, Session 19): the GRU runs its rows one after another, so it costs
+    more time than its MACs say (a recurrent member's card counts 2.15 M MACs a window against the fast ones'
+    2.21 M, and it runs slower); the speed itself is measured by ``occ-rx bench``, never asserted here."""
+    import onnx
+
+    for e in (210.0, 435.0, 660.0):
+        fast, full = (models.choose_model(LinkParams(exposure_us=e), topology=t)[0].path
+                      for t in ("cae-general-fast", "cae-general"))
+        ops_fast = {n.op_type for n in onnx.load(str(fast)).graph.node}
+        ops_full = {n.op_type for n in onnx.load(str(full)).graph.node}
+        assert "GRU" not in ops_fast and "GRU" in ops_full, (e, sorted(ops_fast))
+
+
+def test_cae_fast_decodes_an_untrained_exposure_at_a_non_imx219_row_period():
+    s = _ber(15.17, 230.0, 20.0, seed=33, equalizer="cae-fast")  # IMX477 2028x1080; 230 us is no training point
+    print(f"cae-fast, Ts 15.17 us, 230 us, 20 dB: {s.describe()}, {s.missed} of {s.packets} missed")
+    assert s.bits >= MIN_BITS, f"only {s.bits} data bits"
+    assert s.ber <= 1e-3 and s.false_packets == 0, s.describe()

@@ -10,6 +10,7 @@ import torch
 
 from receiver.equalizers import models
 from receiver.frontend import resample
+from receiver.phy.link import LinkParams
 from trainer import general, general_data as gdata
 from trainer.nets import general as gnets
 
@@ -416,3 +417,42 @@ def test_annotate_sets_a_card_key_in_the_file_and_the_embedded_copy_only(tmp_pat
     (tmp_path / "bare.json").write_text("{}")
     with pytest.raises(SystemExit, match="no embedded card"):
         general.annotate(tmp_path / "bare.onnx", "k", "v")
+
+
+def test_retag_copies_a_model_into_another_family_with_the_same_function(tmp_path):
+    import onnx
+
+    torch.manual_seed(3)
+    cfg = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4)
+    res = general.train(_tiny_cfg(max_epochs=1, arch=cfg.to_dict()), None, log=lambda s: None)
+    src = tmp_path / "cae-general-low.onnx"
+    general.export(res, src, "python -m trainer.general train ...")
+    dst = tmp_path / "cae-fast-low.onnx"
+    general.retag(src, dst, "cae-fast-low", "cae-general-fast", "python -m trainer.general train --topology ...",
+                  note="the weights of src")
+    a, b = models.load_onnx(src), models.load_onnx(dst)
+    assert (a.info.topology, b.info.topology) == ("cae-general", "cae-general-fast")
+    card = json.loads(dst.with_suffix(".json").read_text())
+    for c in (card, b.info.card):  # the file and the embedded copy
+        assert (c["name"], c["topology"], c["retagged"]) == ("cae-fast-low", "cae-general-fast", "the weights of src")
+        assert c["reproduce"] == "python -m trainer.general train --topology ..."
+    assert card["chip_check"] == json.loads(src.with_suffix(".json").read_text())["chip_check"]
+    assert onnx.load(str(dst)).graph.SerializeToString() == onnx.load(str(src)).graph.SerializeToString()
+    x = np.random.default_rng(0).standard_normal((2, 2, 256, 16)).astype(np.float32)
+    x[:, 1] = np.log10(2.0)
+    assert np.array_equal(a.run(x), b.run(x))
+    with pytest.raises(SystemExit, match="--topology"):
+        general.retag(src, tmp_path / "x.onnx", "x", "cae2", "python ...")
+
+
+def test_export_topology_joins_the_fast_family(tmp_path):
+    torch.manual_seed(4)
+    cfg = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4)
+    ckpt = tmp_path / "c.pt"
+    general.train(_tiny_cfg(max_epochs=1, arch=cfg.to_dict()), ckpt, log=lambda s: None)
+    out = tmp_path / "cae-fast-mid.onnx"
+    assert general.main(["export", str(ckpt), str(out), "--topology", "cae-general-fast"]) == 0
+    assert models.load_onnx(out).info.topology == "cae-general-fast"
+    assert json.loads(out.with_suffix(".json").read_text())["topology"] == "cae-general-fast"
+    info, _ = models.choose_model(LinkParams(exposure_us=400.0), topology="cae-general-fast", models_dir=tmp_path)
+    assert info.path == out

@@ -53,14 +53,20 @@ def test_shipped_model_decides_chips_at_high_snr(name):
     assert acc["accuracy"] >= 0.999, f"{name}: {acc['errors']} chip errors in {acc['chips']} chips"
 
 
+#: the scene-general families: file stem prefix -> the topology the receiver's equalizer asks for
+FAMILIES = {"cae-general-": "cae-general", "cae-fast-": "cae-general-fast"}
+
+
 @pytest.mark.parametrize("name", GENERAL)
 def test_the_scene_general_model_is_shipped_with_its_card(name):
-    assert {"cae-general-low", "cae-general-mid", "cae-general-high"} <= set(GENERAL)
-    assert all(g.startswith("cae-general-") for g in GENERAL)
+    for prefix in FAMILIES:
+        assert {f"{prefix}{band}" for band in ("low", "mid", "high")} <= set(GENERAL)
+    prefix = next((p for p in FAMILIES if name.startswith(p)), None)
+    assert prefix is not None, f"{name}: not a member of {sorted(FAMILIES)}"
     m = models.load_onnx(MODELS / f"{name}.onnx")
     card = json.loads((MODELS / f"{name}.json").read_text())
-    # the family's members (cae-general-low, -mid, -high) share the topology the receiver asks for
-    assert m.info.topology == card["topology"] == ("cae-general-int8" if name.endswith("-int8") else "cae-general")
+    # a family's members (-low, -mid, -high) share the topology the receiver asks for
+    assert m.info.topology == card["topology"] == ("cae-general-int8" if name.endswith("-int8") else FAMILIES[prefix])
     assert card["name"] == name
     assert m.info.general["validated"]["esr"] == tuple(card["general"]["validated"]["esr"])
     assert m.info.params == card["params"] and m.info.val_loss == pytest.approx(card["val_loss"])

@@ -121,9 +121,10 @@ OPTIONS: tuple[Option, ...] = (
            range=(0, 1024)),
     Option("trailer", str, None, "packet trailer bits (default 0)", LINK, metavar="BITS", check=_bits_text),
     Option("equalizer", str, "auto", "equalizer: auto (per scene the cheapest one measured to hold at its "
-           "ESR, rows per chip and SNR: models/validation.json), cae (the convolutional autoencoder), none "
-           "(plain threshold), mlse, cae+mlse (cae, then mlse over only the rows of a packet the packet train "
-           "shows cae lost) or any other the receiver offers", DECODE, metavar="NAME"),
+           "ESR, rows per chip and SNR: models/validation.json), cae (the convolutional autoencoder), cae-fast "
+           "(its convolution-only sibling, cheaper), none (plain threshold), mlse, cae+mlse (cae, then mlse over "
+           "only the rows of a packet the packet train shows cae lost), cae-fast+mlse or any other the receiver "
+           "offers", DECODE, metavar="NAME"),
     Option("model", str, None, "ONNX model file (default: the shipped model nearest the scene's ESR)",
            DECODE, metavar="PATH"),
     Option("threads", int, 1, "onnxruntime threads", DECODE, metavar="N", range=(1, 64)),

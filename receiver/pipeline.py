@@ -107,6 +107,7 @@ class FrameDecoder:
         self._calibrator: ExposureCalibrator | BackgroundCalibration | None = None
         self.calibrate_in_background = bool(calibrate_in_background)
         self._gate = CalibrationGate()
+        self._prime_links: tuple[LinkParams, ...] | None = None  # while prime() runs (_decoding_links)
         self.second_look = SecondLook()  # for a two-equalizer name (cae+mlse): its counts
         self._second: dict[str, Equalizer] = {}
         # auto's choice (or, for a named equalizer, the check that it runs where it was validated)
@@ -121,9 +122,32 @@ class FrameDecoder:
             def only_mlse(link: LinkParams, snr_half_db: float) -> bool:  # a table lookup costs about 74 us
                 return table.choose(link, snr_half_db).name == "mlse"
 
-            self.preprocessor.binning.costly = lambda link, snr: only_mlse(cast(LinkParams, link), round(snr * 2) / 2)
+            def costly(link: object, snr: float) -> bool:
+                # the links frames of this declared link are decoded with (the calibration's, and one on trial,
+                # decoded with the costlier choice of the two): a declared exposure 20 % short of the true one can
+                # read as a scene a CAE holds while mlse decodes it (other camera, IMX219 785 us declared 628 us)
+                return any(only_mlse(lk, round(snr * 2) / 2) for lk in self._decoding_links(cast(LinkParams, link)))
+
+            self.preprocessor.binning.costly = costly
         elif self.equalizer_name == "mlse":
             self.preprocessor.binning.costly = lambda link, snr: True
+
+    def _decoding_links(self, declared: LinkParams) -> tuple[LinkParams, ...]:
+        """The links a frame declaring ``declared`` is decoded with: the self-calibration's link in use for it
+        and a proposal on trial, or, while :meth:`prime` looks at the held frames, the declared link and the
+        calibration's first reading of them; the declared link alone without the calibration."""
+        if self._prime_links is not None and self._prime_links[0] == declared:
+            return self._prime_links
+        gate = self._gate
+        if not self.calibrate_every or gate.declared != declared or gate.in_use is None:
+            return (declared,)
+        return (gate.in_use,) if gate.proposal is None else (gate.in_use, gate.proposal)
+
+    def _follow_links(self, before: tuple[LinkParams, ...], declared: LinkParams) -> None:
+        """The column binning decides again on the next frame when the links decoded with changed (a proposal on
+        trial, a trial's verdict): whether only mlse holds may have changed with them (binning.py)."""
+        if self._decoding_links(declared) != before:
+            self.preprocessor.binning.decide_next()
 
     # -- stage construction, cached per exposure -----------------------------
     def equalizer_for(self, link: LinkParams, name: str | None = None) -> tuple[Equalizer, Path | None]:
@@ -214,7 +238,15 @@ class FrameDecoder:
         est = cal.update(roi)
         for w in est.warnings:
             log.debug("%s", w)
-        if cal.frames and est.confidence >= 0.5 and abs(est.exposure_us / link.exposure_us - 1) <= 0.3:
+        if cal.frames:
+            link = self._measured_link(est, link)
+        return link, est.to_dict()
+
+    @staticmethod
+    def _measured_link(est, link: LinkParams) -> LinkParams:
+        """The link a calibration estimate measures (``link`` itself where the estimate is unsure, far off or
+        within 1 % of it)."""
+        if est.confidence >= 0.5 and abs(est.exposure_us / link.exposure_us - 1) <= 0.3:
             # round so that a slowly moving estimate does not make a new decoder every frame
             e = round(est.exposure_us * 2) / 2
             sym = round(est.symbol_us, 3)
@@ -223,8 +255,8 @@ class FrameDecoder:
                 # on occ-sim too), 1-4 rows of drift over a frame, far more than a transmitter clock's error
                 sym = link.symbol_us
             if abs(e - link.exposure_us) > 0.01 * link.exposure_us or abs(sym / link.symbol_us - 1) > 2e-4:
-                link = LinkParams(link.row_period_us, e, sym)
-        return link, est.to_dict()
+                return LinkParams(link.row_period_us, e, sym)
+        return link
 
     # -- one frame ------------------------------------------------------------
     def _choose(self, pre, link: LinkParams, quiet: bool = False) -> tuple[str, float | None]:
@@ -258,8 +290,32 @@ class FrameDecoder:
         """Fill the preprocessor's ambient-pattern average from a stream's first frames before they are
         decoded (receiver/frontend/ambient.py): their own decoding then has the pattern to take out, and,
         where the room light flickered in them, their averaged light profile (``Preprocessor.prime``).
-        Decoding is unchanged otherwise.  Returns the frames the ambient average took."""
-        return self.preprocessor.prime(frames, [self.link_for(f) for f in frames])
+        Decoding is unchanged otherwise.  Returns the frames the ambient average took.
+
+        With the self-calibration on and ``auto`` choosing, the first held frame's exposure is measured first,
+        so that the column binning the held frames start with knows the link they will be decoded with too:
+        where only ``mlse`` holds at it, they are binned from the first frame on (a declared exposure 20 % short
+        of the true one had kept the first frames unbinned, and lost a packet at the source's edge there)."""
+        links = [self.link_for(f) for f in frames]
+        self._prime_links = self._first_reading(frames[0], links[0]) if frames else None
+        try:
+            return self.preprocessor.prime(frames, links)
+        finally:
+            self._prime_links = None
+
+    def _first_reading(self, frame: Frame, declared: LinkParams) -> tuple[LinkParams, LinkParams] | None:
+        """(declared, measured) from one calibration of ``frame`` on a copy of the preprocessor, where the
+        measured link differs from the declared one; None otherwise, or without the calibration or ``auto``."""
+        if not self.calibrate_every or self._auto is None:
+            return None
+        import copy
+
+        pre = copy.deepcopy(self.preprocessor).process(frame, declared)
+        if pre.roi is None:
+            return None
+        cal = ExposureCalibrator(declared, every=self.calibrate_every, warmup=self.CAL_WARMUP)
+        measured = self._measured_link(cal.update(pre.roi), declared)
+        return None if measured == declared else (declared, measured)
 
     def _log_plane(self, plane: str) -> None:
         look = self.preprocessor.planes.last
@@ -326,6 +382,8 @@ class FrameDecoder:
             result.timings_ms = {"preprocess": 1e3 * (t1 - t0)}
             return result
         proposal = None
+        declared = link
+        before = self._decoding_links(declared)
         if self.calibrate_every:
             measured, result.calibration = self._calibrated(pre.roi, link)
             link, proposal = self._gate.links(link, measured)
@@ -351,6 +409,8 @@ class FrameDecoder:
             if theirs > mine or (theirs == mine and self._gate.in_use is proposal):
                 out = alt
             pre.roi.link = out.link
+        if self.calibrate_every and self._auto is not None:
+            self._follow_links(before, declared)
         t3 = time.perf_counter()
         result.exposure_us = out.link.exposure_us
         result.model = out.path.name if out.path else None

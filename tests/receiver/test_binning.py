@@ -169,6 +169,34 @@ def test_the_start_up_hold_bins_from_the_first_frame():
     assert unprimed.preprocessor.process(frames[1]).binned == 7
 
 
+def test_the_start_up_hold_bins_for_the_link_the_calibration_measures():
+    """A declared exposure 20 % short (628 us for a true 785 us, ESR 6.65 for 8.31): at the declared ESR the
+    table has a CAE holding, at the true one only mlse.  The start-up hold measures the first held frame's
+    exposure, so the held frames, and the stream's first frame, are binned for the link they will be decoded
+    with; and once the calibration's link is in use the binning keeps to it.  Without the calibration the
+    declared link alone decides (unbinned).  (The other camera model lost a packet at the source's edge on
+    frame 1 of such a capture while its first frames went unbinned: docs/auto.md, "Session 19".)"""
+    cfg = _scene(785.0, 20.0, declared_exposure_us=628.0)
+    sim = Simulator(cfg)
+    frames = [sim.render(k) for k in range(8)]
+    declared = cfg.scene().link
+    assert declared.exposure_us == 628.0
+    dec = FrameDecoder(cfg.scene(), equalizer="auto", calibrate_every=30)
+    table = dec._auto.table
+    assert table.choose(declared, 20.0).name != "mlse"
+    assert table.choose(replace(declared, exposure_us=785.0), 20.0).name == "mlse"
+    dec.prime(frames)
+    assert getattr(dec, "_prime_links", None) is None  # only while prime() runs
+    assert dec.decode(frames[0]).packets is not None and dec.preprocessor.binning.factor == 7
+    for f in frames[1:]:
+        dec.decode(f)
+    assert abs(dec._gate.in_use.exposure_us - 785.0) < 8.0  # the calibration's link won its trial
+    assert dec.preprocessor.binning.factor == 7
+    blind = FrameDecoder(cfg.scene(), equalizer="auto", calibrate_every=0)
+    blind.prime(frames)
+    assert blind.preprocessor.process(frames[0]).binned == 1
+
+
 def test_max_bin_on_the_command_line(tmp_path):
     """``occ-rx --max-bin 1`` keeps the ROI's own columns on a noisy wide source; the default bins it (the log
     says so)."""

@@ -4,10 +4,11 @@ The validation table's cells (``occ-rx validate``, docs/grid) are ROIs of 16 of 
 measured with the column binning off (``receiver.tools.grid.TABLE_PREPROCESSING``), so its FEC crossings
 say what a 16-column source gives.  A real source is usually wider, and where the noise costs each ROI
 column averages up to 8 of its columns (receiver/frontend/binning.py).  This measures both on the same
-occ-sim frames: the source ``--columns`` wide (160: occ-sim's own), IMX219 1080p timing, 18-bit packets,
-at the issue's reference ESRs, each SNR (docs/spec.md's camera-domain SNR, per pixel) on fresh frames
-until ``--min-bits`` data bits, in 1 dB steps from ``--snr-from`` until two SNRs in a row pass; the
-crossing is log-interpolated as the grid's (receiver.tools.grid_report.fec_crossing).
+occ-sim frames, made and decoded as the table's cells are (``receiver.tools.grid``'s ``FrameStore`` and
+``measure``) but for the source's width: ``--columns`` wide (160: occ-sim's own), IMX219 1080p timing,
+18-bit packets, at the issue's reference ESRs, each SNR (docs/spec.md's camera-domain SNR, per pixel) on
+fresh frames until ``--min-bits`` data bits, in 1 dB steps from ``--snr-from`` until two SNRs in a row
+pass; the crossing is log-interpolated as the grid's (receiver.tools.grid_report.fec_crossing).
 
     python benchmarks/binning_fec.py --json build/binning_fec.json      # about 20 minutes on one core
 """
@@ -22,44 +23,18 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from receiver.frontend.binning import BinningConfig  # noqa: E402
 from receiver.frontend.preprocess import PreprocessConfig  # noqa: E402
-from receiver.phy.framing import Framing  # noqa: E402
-from receiver.phy.link import LinkParams  # noqa: E402
 from receiver.phy.sensors import SENSORS  # noqa: E402
-from receiver.pipeline import FrameDecoder  # noqa: E402
+from receiver.tools.grid import TABLE_PREPROCESSING, FrameStore, Point, measure  # noqa: E402
 from receiver.tools.grid_report import FEC_LIMIT, fec_crossing  # noqa: E402
-from receiver.tools.scoring import score_packets  # noqa: E402
-from receiver.tools.simulate import SimConfig, SimError, Simulator  # noqa: E402
+from receiver.tools.simulate import SimError  # noqa: E402
 
 CHIP_US = 94.5
 
 
-def frames_for(exposure_us: float, ts: float, snr_db: float, columns: int, min_bits: int, seed: int):
-    cfg = SimConfig(link=LinkParams(ts, exposure_us), framing=Framing(data_bits=18), snr_db=snr_db,
-                    source_rows=(0.05, 0.95), seed=seed).keep_columns(columns)
-    sim = Simulator(cfg)
-    out, bits, k = [], 0, 0
-    while bits < min_bits and k < 400:
-        truth = sim.truth_packets(k)
-        out.append((sim.render(k), truth))
-        bits += sum(len(t["data_bits"]) for t in truth)
-        k += 1
-    return cfg, out
-
-
-def cell(cfg, frames, method: str, binned: bool) -> dict:
-    pre = PreprocessConfig() if binned else PreprocessConfig(binning=BinningConfig(enabled=False))
-    dec = FrameDecoder(cfg.scene(), equalizer=method, calibrate_every=0, preprocess_config=pre)
-    truth, got, factors = [], [], []
-    for frame, tr in frames:
-        truth += tr
-        got += [p.to_dict() for p in dec.decode(frame).packets]
-        factors.append(dec.preprocessor.binning.factor)
-    s = score_packets(truth, got)
-    ber = s.errors / s.bits if s.bits else None
-    return {"snr_db": cfg.snr_db, "bits": s.bits, "errors": s.errors, "ber": ber, "packets": s.packets,
-            "missed": s.missed, "false_packets": s.false_packets, "binned": max(factors) if factors else 1}
+def seeds(esr: float):
+    """This benchmark's own seeds for a point at ``esr`` (not the table's: its frames are not the table's cells)."""
+    return lambda point, snr_db: int(1000 * esr + 10 * snr_db)
 
 
 def main(argv=None) -> int:
@@ -77,17 +52,17 @@ def main(argv=None) -> int:
     rows, t0 = [], time.time()
     for esr in a.esr:
         exposure = round(esr * CHIP_US, 1)  # ESR: the exposure over the chip time (docs/spec.md)
+        store = FrameStore(Point(exposure, ts, a.camera), a.min_bits, columns=a.columns, seed=seeds(esr))
         for method in a.methods:
             for binned in (False, True):
+                pre = PreprocessConfig() if binned else TABLE_PREPROCESSING
                 cells, ok_run, snr = [], 0, a.snr_from
                 while snr <= a.snr_to and ok_run < 2:
                     try:
-                        cfg, frames = frames_for(exposure, ts, snr, a.columns, a.min_bits,
-                                                 seed=int(1000 * esr + 10 * snr))
+                        c = measure(store, snr, method, preprocess_config=pre)
                     except SimError:  # occ-sim cannot show this much noise (clipping at black and full scale)
                         snr += 1.0
                         continue
-                    c = cell(cfg, frames, method, binned)
                     cells.append(c)
                     ok_run = ok_run + 1 if c["ber"] is not None and c["ber"] <= FEC_LIMIT else 0
                     print(f"ESR {esr} {method} {'binned' if binned else '16 columns'} {snr:+.0f} dB: BER "

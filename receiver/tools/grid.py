@@ -31,6 +31,7 @@ import platform
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,13 +60,14 @@ class Point:
         return f"{self.camera}|{self.exposure_us:g}|{snr_db:g}|{method}"
 
 
-def scene(point: Point, snr_db: float, seed: int):
+def scene(point: Point, snr_db: float, seed: int, columns: int = 48):
+    """The point's occ-sim scene: 18-bit packets, the source over 90 % of the rows, ``columns`` wide."""
     from receiver.phy.framing import Framing
     from receiver.phy.link import LinkParams
     from receiver.tools.simulate import SimConfig
 
     return SimConfig(link=LinkParams(point.row_period_us, point.exposure_us), framing=Framing(data_bits=18),
-                     snr_db=snr_db, source_rows=(0.05, 0.95), seed=seed).keep_columns(48)
+                     snr_db=snr_db, source_rows=(0.05, 0.95), seed=seed).keep_columns(columns)
 
 
 def point_seed(point: Point, snr_db: float) -> int:
@@ -87,17 +89,20 @@ TABLE_PREPROCESSING = _table_preprocessing()
 
 
 class FrameStore:
-    """Simulated frames of one point, per SNR, grown on demand to hold ``min_bits`` data bits."""
+    """Simulated frames of one point, per SNR, grown on demand to hold ``min_bits`` data bits (``columns``: the
+    source's width, the table's 48 unless a benchmark asks for a wider one; ``seed``: each SNR's seed)."""
 
-    def __init__(self, point: Point, min_bits: int, max_frames: int = 400):
+    def __init__(self, point: Point, min_bits: int, max_frames: int = 400, columns: int = 48,
+                 seed: Callable[[Point, float], int] = point_seed):
         self.point, self.min_bits, self.max_frames = point, min_bits, max_frames
+        self.columns, self.seed = columns, seed
         self._frames: dict[float, tuple[list, object]] = {}
 
     def get(self, snr_db: float):
         if snr_db not in self._frames:
             from receiver.tools.simulate import Simulator
 
-            cfg = scene(self.point, snr_db, point_seed(self.point, snr_db))
+            cfg = scene(self.point, snr_db, self.seed(self.point, snr_db), self.columns)
             sim = Simulator(cfg)
             frames, bits, k = [], 0, 0
             while bits < self.min_bits and k < self.max_frames:
@@ -109,21 +114,27 @@ class FrameStore:
         return self._frames[snr_db]
 
 
-def measure(store: FrameStore, snr_db: float, method: str, models_dir=None, table=None) -> dict:
-    """One cell: decode the point's frames at ``snr_db`` with ``method``; BER, counts and ms per frame."""
+def measure(store: FrameStore, snr_db: float, method: str, models_dir=None, table=None,
+            preprocess_config=None) -> dict:
+    """One cell: decode the point's frames at ``snr_db`` with ``method``; BER, counts and ms per frame.
+    ``preprocess_config``: another preprocessing than the table's (which has the column binning off); the cell
+    then also says how many source columns each ROI column averaged at most (``binned``)."""
     from receiver.pipeline import FrameDecoder
     from receiver.tools.scoring import score_packets
 
     frames, cfg = store.get(snr_db)
-    kw: dict = {"models_dir": models_dir, "preprocess_config": TABLE_PREPROCESSING}
+    kw: dict = {"models_dir": models_dir,
+                "preprocess_config": TABLE_PREPROCESSING if preprocess_config is None else preprocess_config}
     if table is not None:
         kw["validation"] = table
     dec = FrameDecoder(cfg.scene(), equalizer=method, **kw)
     truth, got, times, models, choices = [], [], [], set(), set()
+    binned = 1
     for frame, tr in frames:
         t0 = time.perf_counter()
         res = dec.decode(frame)
         times.append(time.perf_counter() - t0)
+        binned = max(binned, dec.preprocessor.binning.factor)
         truth += tr
         got += [p.to_dict() for p in res.packets]
         if res.model:
@@ -132,7 +143,7 @@ def measure(store: FrameStore, snr_db: float, method: str, models_dir=None, tabl
             choices.add(res.equalizer)
     s = score_packets(truth, got)
     times.sort()
-    return {
+    cell = {
         "camera": store.point.camera, "exposure_us": store.point.exposure_us,
         "row_period_us": store.point.row_period_us, "snr_db": snr_db, "method": method,
         "esr": cfg.link.esr, "rows_per_chip": cfg.link.rows_per_chip,
@@ -144,6 +155,9 @@ def measure(store: FrameStore, snr_db: float, method: str, models_dir=None, tabl
         # where and when: cells of one table may come from several runs, and their ms only compare within one
         "cpu": cpu_model(platform.machine()), "date": time.strftime("%Y-%m-%d", time.gmtime()),
     }
+    if preprocess_config is not None:
+        cell["binned"] = binned
+    return cell
 
 
 class Cache:

@@ -15,7 +15,8 @@ CAE runs and a few per cent of one where ``mlse`` does.  So the preprocessor rea
 - while the SNR on the source's own 16 columns is under ``below_db`` (16 dB): then ``auto`` reads the
   binned ROI's SNR and chooses for it;
 - or where, on the source's own columns, only ``mlse`` would hold (the pipeline's ``costly``: ``auto``'s
-  table, or ``--equalizer mlse``), whatever the SNR.  Then ``auto`` goes on choosing by the own
+  table at the links the frames are decoded with, the self-calibration's among them, or ``--equalizer
+  mlse``), whatever the SNR.  Then ``auto`` goes on choosing by the own
   columns' SNR, so ``mlse`` stays: on the other camera model a cheaper path that a binned ROI's SNR let
   through lost packets (the table was measured on occ-sim).  The other camera's hardest 20 dB scene,
   a texture under full flicker, went from 22 to 38 of 39 captures (finding 13).

@@ -10,7 +10,7 @@ occ-sim frames, made and decoded as the table's cells are (``receiver.tools.grid
 fresh frames until ``--min-bits`` data bits, in 1 dB steps from ``--snr-from`` until two SNRs in a row
 pass; the crossing is log-interpolated as the grid's (receiver.tools.grid_report.fec_crossing).
 
-    python benchmarks/binning_fec.py --json build/binning_fec.json      # about 20 minutes on one core
+    python benchmarks/binning_fec.py --json build/binning_fec.json      # about a minute on one core (this VM)
 """
 
 from __future__ import annotations

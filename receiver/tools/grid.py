@@ -143,7 +143,7 @@ def measure(store: FrameStore, snr_db: float, method: str, models_dir=None, tabl
             choices.add(res.equalizer)
     s = score_packets(truth, got)
     times.sort()
-    cell = {
+    cell: dict = {
         "camera": store.point.camera, "exposure_us": store.point.exposure_us,
         "row_period_us": store.point.row_period_us, "snr_db": snr_db, "method": method,
         "esr": cfg.link.esr, "rows_per_chip": cfg.link.rows_per_chip,

@@ -397,14 +397,19 @@ def test_the_exported_graph_lays_the_windows_side_by_side_and_relayout_keeps_the
         general.relayout(tmp_path / "bare.onnx")
 
 
+def _tiny_export(path, seed: int):
+    """A one-epoch tiny general model exported to ``path`` (the card beside it)."""
+    torch.manual_seed(seed)
+    cfg = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4)
+    res = general.train(_tiny_cfg(max_epochs=1, arch=cfg.to_dict()), None, log=lambda s: None)
+    general.export(res, path, "python -m trainer.general train ...")
+    return path
+
+
 def test_annotate_sets_a_card_key_in_the_file_and_the_embedded_copy_only(tmp_path):
     import onnx
 
-    torch.manual_seed(2)
-    cfg = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4)
-    res = general.train(_tiny_cfg(max_epochs=1, arch=cfg.to_dict()), None, log=lambda s: None)
-    out = tmp_path / "m.onnx"
-    general.export(res, out, "python -m trainer.general train ...")
+    out = _tiny_export(tmp_path / "m.onnx", 2)
     graph_before = onnx.load(str(out)).graph.SerializeToString()
     general.annotate(out, "chip_check_waiver_update", "2026-12-21: re-measured")
     assert json.loads(out.with_suffix(".json").read_text())["chip_check_waiver_update"] == "2026-12-21: re-measured"
@@ -422,11 +427,7 @@ def test_annotate_sets_a_card_key_in_the_file_and_the_embedded_copy_only(tmp_pat
 def test_retag_copies_a_model_into_another_family_with_the_same_function(tmp_path):
     import onnx
 
-    torch.manual_seed(3)
-    cfg = gnets.GeneralConfig(filters=(8, 8, 8), kernels=(5, 5, 3), out_kernel=3, film_hidden=4)
-    res = general.train(_tiny_cfg(max_epochs=1, arch=cfg.to_dict()), None, log=lambda s: None)
-    src = tmp_path / "cae-general-low.onnx"
-    general.export(res, src, "python -m trainer.general train ...")
+    src = _tiny_export(tmp_path / "cae-general-low.onnx", 3)
     dst = tmp_path / "cae-fast-low.onnx"
     general.retag(src, dst, "cae-fast-low", "cae-general-fast", "python -m trainer.general train --topology ...",
                   note="the weights of src")

@@ -134,14 +134,19 @@ class FrameDecoder:
 
     def _decoding_links(self, declared: LinkParams) -> tuple[LinkParams, ...]:
         """The links a frame declaring ``declared`` is decoded with: the self-calibration's link in use for it
-        and a proposal on trial, or, while :meth:`prime` looks at the held frames, the declared link and the
-        calibration's first reading of them; the declared link alone without the calibration."""
+        and a proposal on trial more than ``CalibrationGate.FAR`` from it (one the trial adopts unless its packets
+        say otherwise; a nearer one is kept only if they say so, and binning for it, then decoding the link in use
+        with a CAE on binned frames after all, cost the other camera two packets with a wrong bit under full
+        flicker), or, while :meth:`prime` looks at the held frames, the declared link and the calibration's
+        first reading of them, when as far; the declared link alone without the calibration."""
         if self._prime_links is not None and self._prime_links[0] == declared:
             return self._prime_links
         gate = self._gate
         if not self.calibrate_every or gate.declared != declared or gate.in_use is None:
             return (declared,)
-        return (gate.in_use,) if gate.proposal is None else (gate.in_use, gate.proposal)
+        if gate.proposal is None or not gate.far(gate.proposal, gate.in_use):
+            return (gate.in_use,)
+        return (gate.in_use, gate.proposal)
 
     def _follow_links(self, before: tuple[LinkParams, ...], declared: LinkParams) -> None:
         """The column binning decides again on the next frame when the links decoded with changed (a proposal on
@@ -305,7 +310,8 @@ class FrameDecoder:
 
     def _first_reading(self, frame: Frame, declared: LinkParams) -> tuple[LinkParams, LinkParams] | None:
         """(declared, measured) from one calibration of ``frame`` on a copy of the preprocessor, where the
-        measured link differs from the declared one; None otherwise, or without the calibration or ``auto``."""
+        measured exposure is more than ``CalibrationGate.FAR`` from the declared one; None otherwise, or without
+        the calibration or ``auto``."""
         if not self.calibrate_every or self._auto is None:
             return None
         import copy
@@ -315,7 +321,7 @@ class FrameDecoder:
             return None
         cal = ExposureCalibrator(declared, every=self.calibrate_every, warmup=self.CAL_WARMUP)
         measured = self._measured_link(cal.update(pre.roi), declared)
-        return None if measured == declared else (declared, measured)
+        return (declared, measured) if self._gate.far(measured, declared) else None
 
     def _log_plane(self, plane: str) -> None:
         look = self.preprocessor.planes.last
@@ -483,6 +489,11 @@ class CalibrationGate:
         self.score_in_use = self.score_proposal = 0.0
 
     @classmethod
+    def far(cls, a: LinkParams, b: LinkParams) -> bool:
+        """Whether ``a``'s exposure is more than ``FAR`` from ``b``'s: a proposal the trial adopts on a tie."""
+        return abs(a.exposure_us / b.exposure_us - 1.0) > cls.FAR
+
+    @classmethod
     def close(cls, a: LinkParams, b: LinkParams | None) -> bool:
         return (b is not None and a.row_period_us == b.row_period_us
                 and abs(a.exposure_us / b.exposure_us - 1.0) <= cls.CLOSE
@@ -519,7 +530,7 @@ class CalibrationGate:
         self.score_proposal += proposal
         a, b, n = self.score_in_use, self.score_proposal, self.frames
         seen = a + b > 0
-        far = abs(self.proposal.exposure_us / self.in_use.exposure_us - 1.0) > self.FAR
+        far = self.far(self.proposal, self.in_use)
         if b - a >= self.LEAD or (seen and n >= self.MIN_FRAMES and b - a > self.MARGIN):
             why = f"its packet scores {b:.1f} against {a:.1f} in {n} frames"
         elif a - b >= self.LEAD or (seen and n >= self.MIN_FRAMES and a - b > self.MARGIN):

@@ -197,6 +197,24 @@ def test_the_start_up_hold_bins_for_the_link_the_calibration_measures():
     assert blind.preprocessor.process(frames[0]).binned == 1
 
 
+def test_only_a_far_proposal_counts_for_the_binning():
+    """A calibrated exposure on trial counts for the binning only when it is more than the gate's FAR (5 %)
+    from the link in use: the trial adopts such a one unless its packets say otherwise, and keeps a nearer one
+    only if they say so.  Binning for a near one that was then not adopted left a CAE decoding binned frames,
+    and restarted the averages when the binning stopped: two packets with a wrong bit on the other camera
+    under full flicker (IMX477 660 us, docs/auto.md "Session 19")."""
+    from receiver.types import SceneInfo
+
+    declared = LinkParams(row_period_us=15.167, exposure_us=667.0)
+    dec = FrameDecoder(SceneInfo(link=declared), equalizer="auto", calibrate_every=30)
+    near, far = replace(declared, exposure_us=655.0), replace(declared, exposure_us=785.0)
+    assert dec._gate.links(declared, near) == (declared, near)  # on trial, 1.8 % off
+    assert dec._decoding_links(declared) == (declared,)
+    assert dec._gate.links(declared, far) == (declared, far)  # another trial, 18 % off
+    assert dec._decoding_links(declared) == (declared, far)
+    assert FrameDecoder(SceneInfo(link=declared), equalizer="auto")._decoding_links(declared) == (declared,)
+
+
 def test_max_bin_on_the_command_line(tmp_path):
     """``occ-rx --max-bin 1`` keeps the ROI's own columns on a noisy wide source; the default bins it (the log
     says so)."""

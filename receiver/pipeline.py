@@ -6,6 +6,7 @@ drive it frame by frame.
 
 from __future__ import annotations
 
+import copy
 import functools
 import logging
 import time
@@ -123,9 +124,9 @@ class FrameDecoder:
                 return table.choose(link, snr_half_db).name == "mlse"
 
             def costly(link: object, snr: float) -> bool:
-                # the links frames of this declared link are decoded with (the calibration's, and one on trial,
-                # decoded with the costlier choice of the two): a declared exposure 20 % short of the true one can
-                # read as a scene a CAE holds while mlse decodes it (other camera, IMX219 785 us declared 628 us)
+                # at the links the frames are decoded with (_decoding_links), not only the declared one: a declared
+                # exposure 20 % short of the true one can read as a scene a CAE holds while mlse decodes it (other
+                # camera, IMX219 785 us declared 628 us)
                 return any(only_mlse(lk, round(snr * 2) / 2) for lk in self._decoding_links(cast(LinkParams, link)))
 
             self.preprocessor.binning.costly = costly
@@ -133,12 +134,16 @@ class FrameDecoder:
             self.preprocessor.binning.costly = lambda link, snr: True
 
     def _decoding_links(self, declared: LinkParams) -> tuple[LinkParams, ...]:
-        """The links a frame declaring ``declared`` is decoded with: the self-calibration's link in use for it
-        and a proposal on trial more than ``CalibrationGate.FAR`` from it (one the trial adopts unless its packets
-        say otherwise; a nearer one is kept only if they say so, and binning for it, then decoding the link in use
-        with a CAE on binned frames after all, cost the other camera two packets with a wrong bit under full
-        flicker), or, while :meth:`prime` looks at the held frames, the declared link and the calibration's
-        first reading of them, when as far; the declared link alone without the calibration."""
+        """The links that frames declaring ``declared`` are decoded with, as the column binning should see them.
+
+        - Without the self-calibration: the declared link alone.
+        - While :meth:`prime` looks at the held frames: the declared link, and the calibration's first reading
+          of them where it is more than ``CalibrationGate.FAR`` away.
+        - Otherwise: the calibration's link in use, and a proposal on trial where it is more than ``FAR`` from
+          it.  A trial adopts such a proposal unless its packets say otherwise, and keeps a nearer one only if
+          they say so.  Binning for a near one that was then not adopted left a CAE decoding binned frames and
+          cost the other camera model two packets with a wrong bit under full flicker (docs/auto.md, Session 19).
+        """
         if self._prime_links is not None and self._prime_links[0] == declared:
             return self._prime_links
         gate = self._gate
@@ -314,8 +319,6 @@ class FrameDecoder:
         the calibration or ``auto``."""
         if not self.calibrate_every or self._auto is None:
             return None
-        import copy
-
         pre = copy.deepcopy(self.preprocessor).process(frame, declared)
         if pre.roi is None:
             return None

@@ -42,6 +42,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from receiver.equalizers import DEFAULT_CAE, FAST_CAE
+
 from . import general_data as gdata
 from .nets import general as gnets
 
@@ -66,7 +68,7 @@ class GeneralTrainConfig:
     anneal_minutes: float = 0.0  # the last minutes of max_minutes: the learning rate halves after every epoch
     threads: int = 1
     seed: int = 0
-    name: str = "cae-general"  # the card's name; every member of the family has topology cae-general
+    name: str = "cae-general"  # the card's name; its topology is cae-general unless --topology says another family
     init_from: str | None = None  # a checkpoint whose best weights start the training (a band's warm start)
     clip_grad: float = 0.0  # clip the gradient's norm to this (0: off); a recurrent block's training is steadier
 
@@ -362,7 +364,7 @@ def make_card(res: GeneralResult, reproduce: str, validated: dict | None = None,
     card = {
         "format": "occ-rx-model/1",
         "name": cfg.name,
-        "topology": "cae-general",
+        "topology": DEFAULT_CAE,  # or another family, by the card's extra (--topology)
         "architecture": model.cfg.to_dict() | {"layout": gnets.layout(model.cfg)},
         "params": gnets.count_params(model),
         "macs_per_window": gnets.macs_per_window(model.cfg),
@@ -469,32 +471,44 @@ def relayout(path: str | Path, windows: int = 5, seed: int = 0) -> float:
     return diff
 
 
-def annotate(path: str | Path, key: str, text: str) -> None:
-    """Set ``key`` of a shipped model's card to ``text``, in its JSON file and in the copy embedded in the
-    ONNX metadata alike; the graph and weights are not touched.  For what was learnt about a model after
-    its export (a re-measured validity, a waiver's figures), with the date in the text."""
+def _rewrite_card(src: Path, dst: Path, edit, metadata: dict[str, str] | None = None, general: bool = False) -> None:
+    """Write ``src``'s graph and weights unchanged to ``dst`` (atomically; ``dst`` may be ``src``) with its card
+    changed by ``edit(card)``, in the JSON file and in the copy embedded in the ONNX metadata alike, and the
+    other ``metadata`` keys given set; the card file goes beside ``dst``.  ``general``: refuse a model that is
+    not scene-general."""
     import onnx
 
     from . import export as _export
 
-    path = Path(path)
-    card_path = path.with_suffix(".json")
-    proto = onnx.load(str(path))
+    proto = onnx.load(str(src))
     entries = {m.key: m for m in proto.metadata_props}
     if "card" not in entries:
-        raise SystemExit(f"{path}: has no embedded card (not a model this trainer exported)")
+        raise SystemExit(f"{src}: has no embedded card (not a model this trainer exported)")
+    if general and "general" not in entries:
+        raise SystemExit(f"{src}: not a scene-general model (no 'general' in its metadata)")
     embedded = json.loads(entries["card"].value)
-    card = json.loads(card_path.read_text())
-    embedded[key] = card[key] = text
+    card = json.loads(src.with_suffix(".json").read_text())
+    edit(embedded)
+    edit(card)
     entries["card"].value = json.dumps(embedded, sort_keys=True)
-    tmp = path.with_name(path.stem + ".annotate.onnx")
+    for key, value in (metadata or {}).items():
+        entries[key].value = value
+    tmp = dst.with_name(dst.stem + ".rewrite.onnx")
     onnx.save(proto, str(tmp))
-    os.replace(tmp, path)
-    _export.write_card(card, card_path)
+    os.replace(tmp, dst)
+    _export.write_card(card, dst.with_suffix(".json"))
 
 
-#: the scene-general families a model can join (the receiver's ``cae`` and ``cae-fast``: FAST_CAE there)
-TOPOLOGIES = ("cae-general", "cae-general-fast")
+def annotate(path: str | Path, key: str, text: str) -> None:
+    """Set ``key`` of a shipped model's card to ``text``, in its JSON file and in the copy embedded in the
+    ONNX metadata alike; the graph and weights are not touched.  For what was learnt about a model after
+    its export (a re-measured validity, a waiver's figures), with the date in the text."""
+    path = Path(path)
+    _rewrite_card(path, path, lambda card: card.__setitem__(key, text))
+
+
+#: the scene-general families a model can join: the topologies of the receiver's ``cae`` and ``cae-fast``
+TOPOLOGIES = (DEFAULT_CAE, FAST_CAE)
 
 
 def retag(src: str | Path, dst: str | Path, name: str, topology: str, reproduce: str, note: str | None = None) -> None:
@@ -502,29 +516,16 @@ def retag(src: str | Path, dst: str | Path, name: str, topology: str, reproduce:
     topology (the family the receiver's equalizer name selects), with the command that makes it from scratch;
     the card (file and embedded copy) and the ``topology`` metadata change, nothing else.  ``note`` says where
     the weights came from (the card's ``retagged``)."""
-    import onnx
-
-    from . import export as _export
-
     src, dst = Path(src), Path(dst)
     if topology not in TOPOLOGIES:
         raise SystemExit(f"--topology {topology}: one of {', '.join(TOPOLOGIES)}")
-    proto = onnx.load(str(src))
-    entries = {m.key: m for m in proto.metadata_props}
-    if "card" not in entries or "general" not in entries:
-        raise SystemExit(f"{src}: not a scene-general model this trainer exported (no embedded card)")
-    card = json.loads(src.with_suffix(".json").read_text())
-    embedded = json.loads(entries["card"].value)
-    for c in (card, embedded):
-        c["name"], c["topology"], c["reproduce"] = name, topology, reproduce
+
+    def edit(card: dict) -> None:
+        card["name"], card["topology"], card["reproduce"] = name, topology, reproduce
         if note:
-            c["retagged"] = note
-    entries["topology"].value = topology
-    entries["card"].value = json.dumps(embedded, sort_keys=True)
-    tmp = dst.with_name(dst.stem + ".retag.onnx")
-    onnx.save(proto, str(tmp))
-    os.replace(tmp, dst)
-    _export.write_card(card, dst.with_suffix(".json"))
+            card["retagged"] = note
+
+    _rewrite_card(src, dst, edit, {"topology": topology}, general=True)
 
 
 # -- int8 ------------------------------------------------------------------------
@@ -671,7 +672,7 @@ def _card_extra(a) -> dict | None:
         extra["chip_check_waiver"] = a.chip_waiver
     if a.architecture_search:
         extra["architecture_search"] = json.loads(a.architecture_search)
-    if getattr(a, "topology", None) and a.topology != "cae-general":
+    if getattr(a, "topology", None) and a.topology != DEFAULT_CAE:
         extra["topology"] = a.topology  # the receiver's equalizer name picks its family by topology
     return extra or None
 
@@ -724,7 +725,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--column-blur", type=float, default=r0.column_blur, metavar="SHARE",
                    help="share of windows with column-correlated noise (a demosaic's; default %(default)s)")
     t.add_argument("--name", default="cae-general", help="the card's name (a band of the family: cae-general-high)")
-    t.add_argument("--topology", default="cae-general", choices=TOPOLOGIES,
+    t.add_argument("--topology", default=DEFAULT_CAE, choices=TOPOLOGIES,
                    help="the family the model joins: cae-general (the receiver's cae) or cae-general-fast "
                         "(cae-fast, the convolution-only members; default %(default)s)")
     t.add_argument("--init-from", default=None,
@@ -776,7 +777,7 @@ def main(argv: list[str] | None = None) -> int:
                         "trainer.reproduce then reports the shortfall instead of failing)")
     e.add_argument("--architecture-search", default=None, metavar="JSON",
                    help="where the layout came from (the Optuna study, storage and trial), recorded in the card")
-    e.add_argument("--topology", default="cae-general", choices=TOPOLOGIES,
+    e.add_argument("--topology", default=DEFAULT_CAE, choices=TOPOLOGIES,
                    help="the family the model joins (default %(default)s)")
     g = sub.add_parser("retag", help="copy a shipped general model into another family (new name, topology and "
                                      "reproduce command; same graph and weights)")

@@ -98,5 +98,5 @@ def make_equalizer(name: str, model=None, **options) -> Equalizer:
     raise AssertionError(name)
 
 
-__all__ = ["DEFAULT_CAE", "EQUALIZERS", "FAST_CAE", "GENERAL_TOPOLOGIES", "Equalized", "Equalizer", "RoiSignal", "make_equalizer", "model_topology",
-           "split_name"]
+__all__ = ["DEFAULT_CAE", "EQUALIZERS", "FAST_CAE", "GENERAL_TOPOLOGIES", "Equalized", "Equalizer", "RoiSignal",
+           "make_equalizer", "model_topology", "split_name"]

@@ -392,7 +392,8 @@ class FrameDecoder:
             return result
         proposal = None
         declared = link
-        before = self._decoding_links(declared)
+        # the binning follows the calibration's links (only auto's binning asks for them: _decoding_links)
+        before = self._decoding_links(declared) if self.calibrate_every and self._auto is not None else None
         if self.calibrate_every:
             measured, result.calibration = self._calibrated(pre.roi, link)
             link, proposal = self._gate.links(link, measured)
@@ -418,7 +419,7 @@ class FrameDecoder:
             if theirs > mine or (theirs == mine and self._gate.in_use is proposal):
                 out = alt
             pre.roi.link = out.link
-        if self.calibrate_every and self._auto is not None:
+        if before is not None:
             self._follow_links(before, declared)
         t3 = time.perf_counter()
         result.exposure_us = out.link.exposure_us

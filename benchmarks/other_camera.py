@@ -29,7 +29,10 @@ The camera, per capture:
   quantisation.  The light level is set so that the SNR in the decoding columns is ``--snr``
   (docs/spec.md's definition: mean(s^2) / sigma^2 in the linear domain, s and sigma^2 in electrons),
   and the gain so that the source's brightest pixel reads 80 % of full scale (``--peak``: above 1 the
-  brightest rows clip, as an over-exposed source does).
+  brightest rows clip, as an over-exposed source does).  Off by default: a lens out of focus (a Gaussian
+  point spread of ``--blur-px`` pixels before the sensor, which spreads each row's light over its neighbours)
+  and read noise common to a whole row (``--row-noise-e``, the banding of column-parallel ADCs), which no
+  averaging of columns takes out.
 - **ISP.** Black level subtracted, bilinear demosaic (green at red and blue sites = the mean of its
   four neighbours, which mixes adjacent rows), sRGB encoding, 8-bit RGB PNG.
 
@@ -76,8 +79,11 @@ class OtherCamera:
                  declared_off: float | None = None, texture: float = 0.06,
                  source_rows: tuple[float, float] = (0.05, 0.95), edge_px: float = 6.0, flicker: float = 0.0,
                  flicker_hz: float = 100.0, peak: float = 0.8,
-                 led_rgb: tuple[float, float, float] = (0.55, 1.0, 0.70)):
+                 led_rgb: tuple[float, float, float] = (0.55, 1.0, 0.70), blur_px: float = 0.0,
+                 row_noise_e: float = 0.0):
         self.ts = row_period_us
+        self.blur_px = blur_px  # the lens's point spread, a Gaussian's sigma in pixels (0: in focus)
+        self.row_noise_e = row_noise_e  # read noise common to a whole row (horizontal banding), e- rms
         # the LED's light on the red, green and blue sites, the brightest 1 (a white LED by default; a red one
         # is e.g. 1, 0.15, 0.05): the peak is set on the brightest site, as a user exposes for what clips first
         top = max(led_rgb)
@@ -168,6 +174,8 @@ class OtherCamera:
             mean = (np.cos(w * start) - np.cos(w * (start + self.exp))) / (w * self.exp)
             background = background * (1.0 + self.flicker * mean)[:, None]
         e = flux * (led + background)
+        if self.blur_px > 0:  # an out-of-focus lens: the image through a Gaussian point spread, before the sensor
+            e = cv2.GaussianBlur(e, (0, 0), self.blur_px, borderType=cv2.BORDER_REFLECT)
         ct = self.crosstalk
         pad = np.pad(e, 1, mode="edge")
         return (1 - 4 * ct) * e + ct * (pad[:-2, 1:-1] + pad[2:, 1:-1] + pad[1:-1, :-2] + pad[1:-1, 2:])
@@ -188,6 +196,8 @@ class OtherCamera:
     def frame(self, k: int) -> np.ndarray:
         e = self.electrons(k, self.flux)
         e = self.rng.poisson(np.maximum(e, 0.0)).astype(np.float64) + self.rng.normal(0.0, self.read_e, e.shape)
+        if self.row_noise_e > 0:  # the row's own offset, shared by all its pixels (a column-parallel ADC's banding)
+            e += self.rng.normal(0.0, self.row_noise_e, (e.shape[0], 1))
         raw = np.clip(np.rint(e * self.gain + BLACK_DN), 0, FULL_WELL_DN)
         lin = np.clip((raw - BLACK_DN) / (FULL_WELL_DN - BLACK_DN), 0.0, 1.0)
         rgb = self._demosaic(lin) if self.mosaic else np.repeat(lin[..., None], 3, axis=2)
@@ -296,6 +306,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--peak", type=float, default=0.8,
                     help="the LED's brightest pixel as a share of the sensor's full scale; above 1 the brightest "
                     "rows clip, as an over-exposed source does (the SNR is still set before clipping)")
+    ap.add_argument("--blur-px", type=float, default=0.0,
+                    help="an out-of-focus lens: a Gaussian point spread of this sigma, in pixels (0: in focus); "
+                    "it spreads each row's light over its neighbours, on top of the exposure's smearing")
+    ap.add_argument("--row-noise-e", type=float, default=0.0,
+                    help="read noise common to a whole row (horizontal banding), e- rms; averaging columns does "
+                    "not lower it (the SNR is set without it)")
     ap.add_argument("--equalizer", help="pass --equalizer to occ-rx (default: its own, auto)")
     ap.add_argument("--json", type=Path, help="write the results here")
     a = ap.parse_args(argv)
@@ -323,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
                          flicker=a.flicker, flicker_hz=a.flicker_hz,
                          led_tau_us=a.led_tau_us, ppm=a.ppm, extinction=a.extinction,
                          source_rows=source_rows, edge_px=a.edge_px, peak=a.peak,
-                         led_rgb=led_rgb)
+                         led_rgb=led_rgb, blur_px=a.blur_px, row_noise_e=a.row_noise_e)
         d = root / f"{cam}_{int(exp)}us_s{si}"
         oc.write(d, a.frames, cam)
         out, secs, log = decode(d, ["--equalizer", a.equalizer] if a.equalizer else [])

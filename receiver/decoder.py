@@ -333,6 +333,15 @@ class PacketDecoder:
         chips = manchester.encode(bits).reshape(len(bits), -1).astype(np.float64)
         return chips.reshape(soft.shape[:-1] + (chips.shape[-1],))
 
+    def chips_of(self, data_bits: list[str]) -> np.ndarray:
+        """(P, chips) of packets with these data bits (``Packet.data_bits``, '0'/'1' strings of
+        ``framing.data_bits``): header, stuffed payload and trailer, as :meth:`_packet_chips` makes them."""
+        data = np.frombuffer("".join(data_bits).encode(), np.uint8).reshape(len(data_bits), -1) - 48
+        soft = np.zeros((len(data_bits), self.framing.line_bits))
+        payload = soft[:, self._payload]
+        payload[:, self._data_mask] = 2.0 * data - 1.0
+        return self._packet_chips(soft).reshape(len(data_bits), -1)
+
     def _retime(self, v: np.ndarray, start: float, soft: np.ndarray) -> float:
         """Sub-row start of one decoded packet (:meth:`_retime_batch` of one)."""
         return float(self._retime_batch(v, np.array([float(start)]), soft[None])[0])

@@ -66,6 +66,9 @@ class FrameDecoder:
 
     MAX_CACHED = 8  # equalizers / decoders kept for different link timings
     CAL_WARMUP = 3  # the self-calibration measures the first frames, then every calibrate_every-th
+    # at a Manchester null the fitted chip period is biased by up to 0.4 %: a reading within this of the link's
+    # is taken for that bias and not used; one further off (a transmitter clocked by an RC oscillator) is tried
+    NULL_SYMBOL_BIAS = 0.006
 
     def __init__(
         self,
@@ -260,9 +263,12 @@ class FrameDecoder:
             # round so that a slowly moving estimate does not make a new decoder every frame
             e = round(est.exposure_us * 2) / 2
             sym = round(est.symbol_us, 3)
-            if manchester_null(e / link.symbol_us) is not None:
+            if (manchester_null(e / link.symbol_us) is not None
+                    and abs(sym / link.symbol_us - 1) <= FrameDecoder.NULL_SYMBOL_BIAS):
                 # whole bits: the fitted chip period comes out 0.1-0.4 % long there (docs/other_camera.md,
-                # on occ-sim too), 1-4 rows of drift over a frame, far more than a transmitter clock's error
+                # on occ-sim too), 1-4 rows of drift over a frame, more than a crystal's error; a reading
+                # further off is a transmitter clock's own error (an RC oscillator's 1 %), which the trial
+                # tests on the packets
                 sym = link.symbol_us
             if abs(e - link.exposure_us) > 0.01 * link.exposure_us or abs(sym / link.symbol_us - 1) > 2e-4:
                 return LinkParams(link.row_period_us, e, sym)

@@ -29,6 +29,7 @@ import numpy as np
 
 from receiver.decoder import DecodeResult, PacketDecoder
 from receiver.equalizers.base import Equalizer
+from receiver.phy import exposure as expo
 from receiver.types import RoiSignal
 
 
@@ -67,6 +68,118 @@ def missing_slots(starts: list[float], length: float, bit: float, lit: tuple[flo
     return Slots(missing, expected)
 
 
+class FlipCheck:
+    """How much better a packet's own rows are explained with one of its payload bits flipped.
+
+    The rows are the packet's chips through the exposure model (``receiver.phy.exposure``: row ``r``
+    averages the waveform over ``[r, r + E)``), with a gain and an offset fitted to the packet's rows (those
+    whose window lies wholly inside the packet, usable, lit and not clipped).  For the residual ``res`` of
+    that fit and the change ``d`` a flip of bit ``j`` makes to the model, the flip lowers the squared error
+    by ``2 res.d - |d|^2``; the evidence is that over ``|d|^2``, ``2 res.d / |d|^2 - 1``: about -1 where the
+    decided bit is what the rows show, about +1 where its flip is, positive where the flip fits them better.
+    So an equalizer's decisions are checked against the rows it was given, by a model that shares none of
+    its weights.
+
+    The model's matrices depend only on the link, the framing and where the packet starts within a row: they
+    are made once per link for starts rounded to ``STEP`` rows (the decoder re-times packets in steps of 0.1
+    row), and a packet costs a few products with them.
+    """
+
+    STEP = 0.1  # rows
+    LINKS = 4  # the links whose matrices are kept (a calibration trial decodes each frame with two)
+
+    def __init__(self) -> None:
+        self._plans: dict[tuple, dict[int, tuple[np.ndarray, ...]]] = {}
+
+    def _plan(self, key: tuple, q: int, p: float, e: float, n_chips: int, bits: slice, n: int):
+        """The model for starts ``q * STEP`` rows after a row, float32: (inner (n,), W (n, chips),
+        D (B, n), D**2, inner as floats, D**2 summed over the inner rows).  Its rows are ``W @ chips`` (``receiver.phy.exposure.overlap_matrix``, 0 outside the
+        rows wholly inside the packet); a flip of bit ``j`` changes them by ``D[j]`` times the gain."""
+        plans = self._plans.pop(key, None)
+        if plans is None:
+            plans = {}
+        self._plans[key] = plans  # the most recently used last
+        while len(self._plans) > self.LINKS:
+            self._plans.pop(next(iter(self._plans)))
+        plan = plans.get(q)
+        if plan is None:
+            rel = np.arange(n) - q * self.STEP  # the rows after the packet's start
+            inner = (rel >= 0) & (rel <= n_chips * p - e + 1e-9)
+            w = expo.overlap_matrix(rel, e, 0.0, p, n_chips) * inner[:, None]
+            d = (w[:, 2 * bits.start : 2 * bits.stop : 2] - w[:, 2 * bits.start + 1 : 2 * bits.stop : 2]).T
+            d2 = np.ascontiguousarray(d * d, dtype=np.float32)
+            plan = plans[q] = (inner, w.astype(np.float32), np.ascontiguousarray(d, dtype=np.float32), d2,
+                               inner.astype(np.float64), d2 @ inner.astype(np.float32))
+        return plan
+
+    def evidence(self, roi: RoiSignal, starts: np.ndarray, chips: np.ndarray, bits: slice) -> np.ndarray:
+        """(K,) the evidence of the packets starting at ROI rows ``starts`` with chips ``chips`` (K, C) for
+        a flip of any one line bit in ``bits``, the most of them; -inf where a packet has too few rows to
+        tell, +inf where its rows do not follow its chips at all (a fitted gain of 0 or less)."""
+        k = len(starts)
+        out = np.full(k, -np.inf)
+        link = roi.link
+        p, e = link.rows_per_chip, link.exposure_us / link.row_period_us
+        n_chips = chips.shape[1] if k else 0
+        span = n_chips * p - e  # the last start of a row wholly inside the packet, after the packet's start
+        if k == 0 or span < 8 * p:
+            return out
+        key = (p, e, n_chips, bits.start, bits.stop)
+        n = int(np.floor(span)) + 2
+        cols = roi.pixels.shape[1]
+        y = roi.pixels @ np.full(cols, 1.0 / cols, roi.pixels.dtype)  # the rows' means (a product: 5x a mean's speed)
+        usable = np.asarray(roi.valid, dtype=bool) & np.isfinite(y)
+        if roi.lit is not None:
+            usable[: max(0, int(roi.lit[0]))] = False
+            usable[max(0, int(roi.lit[1])) :] = False
+        if roi.clipped is not None:
+            usable &= ~roi.clipped
+        y = np.where(usable, y, 0.0).astype(np.float64)
+        steps = round(1.0 / self.STEP)
+        for i, (s, c) in enumerate(zip(np.asarray(starts, dtype=np.float64), chips.astype(np.float32))):
+            first = math.floor(s)
+            q = round((s - first) / self.STEP)
+            if q == steps:
+                first, q = first + 1, 0
+            lo, hi = max(first, 0), min(first + n, y.size)
+            if hi - lo < 8 * p:
+                continue
+            inner, w, d, d2, inner_f, den = self._plan(key, q, p, e, n_chips, bits, n)
+            if lo == first and hi == first + n and usable[lo:hi].all():  # every row usable: the plan's own sums
+                mask_f, cnt = inner_f, float(inner.sum())
+                yy = y[lo:hi] * mask_f
+            else:
+                mask = np.zeros(n, dtype=bool)
+                mask[lo - first : hi - first] = usable[lo:hi]
+                mask &= inner
+                cnt = float(np.count_nonzero(mask))
+                if cnt < 8 * p:
+                    continue
+                mask_f = mask.astype(np.float64)
+                yy = np.zeros(n)
+                yy[lo - first : hi - first] = y[lo:hi]
+                yy *= mask_f
+                den = d2 @ mask_f.astype(np.float32)
+            m = (w @ c).astype(np.float64)  # the model's rows, 0 outside the inner rows
+            m *= mask_f
+            sm, sy, smm, smy = m.sum(), yy.sum(), m @ m, m @ yy
+            var = cnt * smm - sm * sm
+            if not var > 1e-12 * max(cnt * smm, 1e-300):
+                continue
+            gain = (cnt * smy - sm * sy) / var
+            if not gain > 0:
+                out[i] = np.inf
+                continue
+            res = yy - gain * m - (sy - gain * sm) / cnt
+            res *= mask_f
+            num = d @ res.astype(np.float32)  # (B,)
+            sign = 1.0 - 2.0 * c[2 * bits.start : 2 * bits.stop : 2]
+            ok = den > 0
+            if ok.any():
+                out[i] = float(np.max(2.0 * sign[ok] * num[ok] / (gain * den[ok]))) - 1.0
+        return out
+
+
 def segments(slots: list[float], length: float, pad: float, n_rows: int) -> list[tuple[int, int]]:
     """ROI row ranges [a, b) covering each slot and ``pad`` rows either side, overlapping ones merged."""
     out: list[tuple[int, int]] = []
@@ -93,6 +206,10 @@ class SecondLook:
     #: the other camera model (docs/other_camera.md) the CAE's packets with wrong bits scored 0.39-0.99,
     #: most below 0.9, where 1.6 % of its right ones did
     DOUBT_SCORE = 0.9
+    #: a first equalizer's packet whose rows one flipped payload bit explains better (:class:`FlipCheck`
+    #: above this) is read again too: on the other camera model the two CAE packets with a wrong bit that
+    #: scored over DOUBT_SCORE (0.94, 0.97) had evidence 0.38 and 0.51, their right ones -0.14 and less
+    FLIP_DOUBT = 0.0
 
     def __init__(self, pad_bits: float = 3.0):
         self.pad_bits = float(pad_bits)
@@ -100,6 +217,8 @@ class SecondLook:
         self.rows = 0  # rows looked at again
         self.found = 0  # packets the second look added
         self.replaced = 0  # doubtful packets whose data the second look read otherwise
+        self.flipped = 0  # packets doubted for their flip evidence alone
+        self.flip_check = FlipCheck()
         self._since_packets = self.RECENT_FRAMES  # frames since the last one with packets
         self._train: tuple[int, float] | None = None  # (timestamp_ns, a packet's start in frame rows), last seen
 
@@ -120,6 +239,21 @@ class SecondLook:
         k0 = int(np.ceil((lit[0] - phase) / length))
         return [phase + k * length for k in range(k0, k0 + 64) if lit[0] <= phase + k * length <= lit[1] - length]
 
+    def doubtful(self, roi: RoiSignal, packets: list, decoder: PacketDecoder) -> list:
+        """The packets to read again: those scoring under ``DOUBT_SCORE``, and those whose rows a flipped
+        payload bit explains better (:class:`FlipCheck` over ``FLIP_DOUBT``)."""
+        low = [p.score < self.DOUBT_SCORE for p in packets]
+        rest = [p for p, lo in zip(packets, low) if not lo]
+        if rest:
+            fr = decoder.framing
+            starts = np.array([self._start(p) - roi.row0 for p in rest])
+            chips = decoder.chips_of([p.data_bits for p in rest])
+            h = len(fr.header)
+            flip = iter(self.flip_check.evidence(roi, starts, chips, slice(h, h + fr.payload_bits)) > self.FLIP_DOUBT)
+            low = [lo or bool(next(flip)) for lo in low]
+        self.flipped += sum(low) - sum(p.score < self.DOUBT_SCORE for p in packets)
+        return [p for p, lo in zip(packets, low) if lo]
+
     def fill(self, roi: RoiSignal, first: DecodeResult, equalizer: Equalizer, decoder: PacketDecoder,
              frame_index: int, timestamp_ns: int | None = None) -> DecodeResult:
         link = roi.link
@@ -127,7 +261,7 @@ class SecondLook:
         length, bit = decoder.framing.chips * n, 2 * n
         lit = roi.lit if roi.lit is not None else (0, roi.rows)
         pad = link.exposure_us / link.row_period_us + self.pad_bits * bit
-        doubtful = [p for p in first.packets if p.score < self.DOUBT_SCORE]
+        doubtful = self.doubtful(roi, first.packets, decoder)
         if not first.packets:
             recent = self._since_packets < self.RECENT_FRAMES
             self._since_packets += 1

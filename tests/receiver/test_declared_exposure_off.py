@@ -130,3 +130,27 @@ def test_at_a_manchester_null_the_declared_chip_time_is_kept():
     assert {lk.symbol_us for lk in links} == {94.5}
     res, links = links_used(470.0, tx_ppm=-2000.0)  # ESR 5: off the null, a slow transmitter is followed
     assert any(abs(lk.symbol_us / (94.5 * 1.002) - 1) < 5e-4 for lk in links), [lk.symbol_us for lk in links]
+
+
+@pytest.mark.parametrize("tx_ppm", [10_000.0, -10_000.0])
+def test_at_a_manchester_null_a_transmitter_clock_1_percent_off_is_followed(tx_ppm):
+    """A reading further from the declared chip time than the null's own bias (FrameDecoder.NULL_SYMBOL_BIAS)
+    is a transmitter clock's error, e.g. an RC oscillator's 1 %: the calibration's chip time goes to the trial
+    and decodes.  At 567.1 µs (30 rows, 3 whole bits, ESR 6.0) with the declared 94.5 µs kept, a chip 1 % short
+    drifts 2 chips over the frame's 1,000 rows, and the packets went missing from the frame's middle on (on the
+    other camera model: 15 of 44 packets lost at IMX219 718 µs).  occ-sim, auto, 8 frames of 32 columns, 20 dB,
+    18-bit packets: about 330 data bits."""
+    from receiver.pipeline import FrameDecoder
+
+    cfg = SimConfig(link=LinkParams(exposure_us=567.1), framing=Framing(data_bits=18), snr_db=20.0,
+                    source_rows=(0.05, 0.95), seed=3, tx_ppm=tx_ppm).keep_columns(32)
+    dec = FrameDecoder(cfg.scene(), equalizer="auto", calibrate_every=30)
+    truth, got = [], []
+    for frame, tr in simulate_frames(cfg, 8):
+        got += [p.to_dict() for p in dec.decode(frame).packets]
+        truth += tr
+    true_chip = 94.5 / (1 + tx_ppm * 1e-6)
+    used = {lk.symbol_us for lk in dec._decoders}
+    assert any(abs(sym / true_chip - 1) < 3e-3 for sym in used), used  # within the null's bias of the true chip
+    s = score_packets([t for t in truth if t["frame"] >= 4], [p for p in got if p["frame"] >= 4])  # the trial over
+    assert s.bits >= 150 and s.missed == 0 and s.errors == 0 and s.false_packets == 0, s.describe()

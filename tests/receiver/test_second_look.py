@@ -12,7 +12,8 @@ from receiver.equalizers import make_equalizer, model_topology, split_name
 from receiver.phy.framing import Framing
 from receiver.phy.link import LinkParams
 from receiver.pipeline import FrameDecoder
-from receiver.second_look import SecondLook, missing_slots, segments
+from receiver.phy import exposure as expo
+from receiver.second_look import FlipCheck, SecondLook, missing_slots, segments
 from receiver.tools.grid import FrameStore, Point, row_periods
 from receiver.tools.scoring import score_packets
 from receiver.types import Packet, RoiSignal
@@ -86,7 +87,7 @@ def test_the_packets_cae_loses_are_found_by_the_second_look(camera, exposure_us)
 def test_a_frame_without_packets_is_looked_at_whole_only_while_the_scene_sends():
     link = LinkParams(exposure_us=210.0)
     rows = 700  # a packet is 300 rows: a packet at row 20 leaves one whole slot, at 320
-    roi = RoiSignal(np.full((rows, 16), 0.5, np.float32), row0=0, link=link, lit=(0, rows))
+    roi = _rows(link, ["0" * 18], 20.0, rows, noise=0.0)[0]  # that packet's light, and none after it
     calls = []
 
     class Counting:
@@ -130,8 +131,8 @@ def test_a_frame_without_packets_carries_the_last_train_over_by_its_timestamp():
             calls.append((sub.row0, sub.rows))
             return make_equalizer("none").equalize(sub)
 
-    def roi(rows):
-        return RoiSignal(np.full((rows, 16), 0.5, np.float32), row0=0, link=link, lit=(0, rows))
+    def roi(rows):  # the packet at row 20's light (its flip check finds nothing to doubt), and none after it
+        return _rows(link, ["0" * 18], 20.0, rows, noise=0.0)[0]
 
     look = SecondLook()
     one = DecodeResult([Packet(frame=0, row=20, data_bits="0" * 18, data_hex="000000", score=1.0, row_exact=20.0)])
@@ -147,6 +148,48 @@ def test_a_frame_without_packets_carries_the_last_train_over_by_its_timestamp():
     calls.clear()
     look.fill(roi(500), DecodeResult(), Counting(), dec, 2, timestamp_ns=int(round(70 * ns_per_row)))
     assert calls == []  # phase (20 - 70) mod 300 = 250: 250 to 550 runs past the 500 lit rows, -50 starts before
+
+
+def _rows(link: LinkParams, datas: list[str], start: float, n_rows: int, noise: float, seed: int = 0,
+          framing: Framing = FRAMING) -> tuple[RoiSignal, list[float]]:
+    """An ROI showing packets with these data bits back to back from ROI row ``start`` through the exposure
+    model (receiver.phy.exposure), 16 columns with noise of ``noise`` rms each; and the packets' starts."""
+    chips = np.concatenate([framing.packet_chips(np.array([int(b) for b in d], np.uint8)) for d in datas])
+    light = expo.integrate_rows(chips.astype(float), start, link.rows_per_chip, np.arange(n_rows, dtype=float),
+                                link.exposure_us / link.row_period_us)
+    rng = np.random.default_rng(seed)
+    px = (0.1 + 0.8 * light)[:, None] + noise * rng.standard_normal((n_rows, 16))
+    roi = RoiSignal(px.astype(np.float32), row0=0, link=link, lit=(0, n_rows))
+    return roi, [start + k * framing.chips * link.rows_per_chip for k in range(len(datas))]
+
+
+@pytest.mark.parametrize("exposure_us", [130.0, 444.0, 668.0])  # ESR 1.4, 4.7, 7.1 at 5 rows a chip
+def test_the_flip_check_tells_a_wrong_bit_from_the_rows(exposure_us):
+    """The packets' own rows, through the exposure model, against their data and against each single wrong
+    payload bit: about -1 for the data they show, over 0 for every one-bit error (3 packets x 24 payload bits
+    each, 20 dB a pixel).  Unusable or unlit rows are left out, and a packet with too few rows gives no
+    evidence; rows that do not follow the packet at all (a flat ROI) are doubted."""
+    link = LinkParams(exposure_us=exposure_us)
+    rng = np.random.default_rng(1)
+    datas = ["".join(map(str, rng.integers(0, 2, 18))) for _ in range(4)]
+    roi, starts = _rows(link, datas, 7.3, 1000, noise=0.08)
+    dec = __import__("receiver.decoder", fromlist=["PacketDecoder"]).PacketDecoder(link, FRAMING)
+    h = len(FRAMING.header)
+    bits = slice(h, h + FRAMING.payload_bits)
+    check = FlipCheck()
+    shown = check.evidence(roi, np.array(starts[:3]), dec.chips_of(datas[:3]), bits)
+    assert (shown < -0.5).all(), shown
+    for k in range(3):
+        wrong = [d[:j] + "10"[int(d[j])] + d[j + 1 :] for d in datas[k : k + 1] for j in range(18)]
+        got = check.evidence(roi, np.full(len(wrong), starts[k]), dec.chips_of(wrong), bits)
+        assert (got > 0).all(), (k, got)
+    # rows not usable, or outside the lit rows, do not count: the same verdicts from the rest
+    roi.valid[starts[1].__ceil__() + 40 : starts[1].__ceil__() + 120] = False
+    roi.lit = (0, int(starts[2] + 0.6 * FRAMING.chips * link.rows_per_chip))
+    assert (check.evidence(roi, np.array(starts[:3]), dec.chips_of(datas[:3]), bits) < -0.5).all()
+    assert check.evidence(roi, np.array([starts[3]]), dec.chips_of(datas[3:]), bits)[0] == -np.inf  # unlit
+    flat = RoiSignal(np.full((1000, 16), 0.5, np.float32), row0=0, link=link)
+    assert check.evidence(flat, np.array(starts[:1]), dec.chips_of(datas[:1]), bits)[0] == np.inf
 
 
 def test_a_doubtful_packet_is_read_again_and_the_second_reading_wins():
@@ -169,11 +212,13 @@ def test_a_doubtful_packet_is_read_again_and_the_second_reading_wins():
             self.calls.append((sub.row0, sub.rows))
             return make_equalizer("none").equalize(sub)
 
-    roi = RoiSignal(np.full((rows, 16), 0.5, np.float32), row0=0, link=link, lit=(0, rows))
+    # the sure packet's own light in the rows: its flip check finds nothing to doubt either
+    shown, _ = _rows(link, ["0" * 18], 10.0, rows, noise=0.0)
     sure = Packet(frame=0, row=10, data_bits="0" * 18, data_hex="000000", score=0.99, row_exact=10.0)
     reader = Reader()
-    out = SecondLook().fill(roi, DecodeResult([sure]), reader, dec, 0)
+    out = SecondLook().fill(shown, DecodeResult([sure]), reader, dec, 0)
     assert reader.calls == [] and out.packets == [sure]
+    roi = RoiSignal(np.full((rows, 16), 0.5, np.float32), row0=0, link=link, lit=(0, rows))
     unsure = Packet(frame=0, row=10, data_bits="1" * 18, data_hex="03ffff", score=0.7, row_exact=10.0)
     reader = Reader()
     look = SecondLook()
@@ -200,3 +245,37 @@ def test_on_the_other_camera_the_cae_packets_it_doubts_are_read_again(tmp_path):
     assert alone.bits == both.bits == 2_412
     assert alone.packet_errors == 0 and alone.false_packets == 0, alone.describe()
     assert both.packet_errors == 0 and both.false_packets == 0 and both.missed <= alone.missed, both.describe()
+
+
+def test_on_the_other_camera_a_sure_packet_with_a_wrong_bit_is_read_again(tmp_path, monkeypatch):
+    """benchmarks/other_camera.py, IMX708 1080p at 668 µs (ESR 7.07) under 100 Hz full-depth room flicker,
+    20 dB, 40 frames, 1,242 data bits, decoded by ``occ-rx --replay`` at its defaults (auto: the recurrent
+    cae+mlse).  The CAE published one packet with a wrong data bit at a score of 0.97, over DOUBT_SCORE; its
+    rows fit that bit flipped better (flip evidence 0.51, the capture's right packets -0.14 and below), so it
+    is read again by mlse, whose reading is right.  Without the flip check the wrong packet is published."""
+    import contextlib
+    import io
+
+    from benchmarks.other_camera import OtherCamera
+    from receiver.phy.sensors import SENSORS
+    from receiver.service.cli import main as occ_rx
+    from receiver.tools.scoring import score_files
+
+    mode = SENSORS["imx708-1080p"]
+    cap = tmp_path / "cap"
+    OtherCamera(mode.row_period_us, 660.0, mode.exposure_step_us, 20.0, FRAMING, seed=250,
+                flicker=1.0).write(cap, 40, "imx708-1080p")
+
+    def decode(name):
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            assert occ_rx(["--replay", str(cap), "--log-level", "error"]) == 0
+        (tmp_path / name).write_text(out.getvalue())
+        return score_files(cap, tmp_path / name)
+
+    s = decode("out.jsonl")
+    assert s.bits == 1_242
+    assert s.errors == 0 and s.missed == 0 and s.false_packets == 0, s.describe()
+    monkeypatch.setattr(SecondLook, "FLIP_DOUBT", float("inf"))
+    without = decode("without.jsonl")
+    assert without.packet_errors == 1 and without.false_packets == 0, without.describe()

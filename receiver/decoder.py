@@ -170,6 +170,10 @@ class PacketDecoder:
         self._data_mask[self._stuffed] = False
         self._header_u8 = framing.header_bits.astype(np.uint8)
         self._trailer_u8 = framing.trailer_bits.astype(np.uint8)
+        self._line_template = np.zeros((1, framing.line_bits), np.uint8)  # a packet's line bits, payload 0
+        self._line_template[0, :h] = self._header_u8
+        self._line_template[0, h + framing.payload_bits :] = self._trailer_u8
+        self._data_line = h + np.flatnonzero(self._data_mask)  # the data bits' line positions
         self._bit_rows = 2 * n * np.arange(framing.line_bits)  # first row of each line bit, after the start
         # timing offsets tried when a candidate fails at its peak: 0.1 to 0.3 chip either way
         self._nudges = np.array([0.0] + [sgn * k * 0.1 * n for k in (1, 2, 3) for sgn in (1, -1)])
@@ -336,11 +340,11 @@ class PacketDecoder:
     def chips_of(self, data_bits: list[str]) -> np.ndarray:
         """(P, chips) of packets with these data bits (``Packet.data_bits``, '0'/'1' strings of
         ``framing.data_bits``): header, stuffed payload and trailer, as :meth:`_packet_chips` makes them."""
-        data = np.frombuffer("".join(data_bits).encode(), np.uint8).reshape(len(data_bits), -1) - 48
-        soft = np.zeros((len(data_bits), self.framing.line_bits))
-        payload = soft[:, self._payload]
-        payload[:, self._data_mask] = 2.0 * data - 1.0
-        return self._packet_chips(soft).reshape(len(data_bits), -1)
+        line = np.repeat(self._line_template, len(data_bits), axis=0)  # header and trailer known
+        line[:, self._data_line] = np.frombuffer("".join(data_bits).encode(), np.uint8).reshape(len(data_bits), -1)
+        line[:, self._data_line] -= 48  # '0'/'1' to 0/1
+        line[:, self._stuffed_line] = 1 - line[:, self._stuffed_line - 1]
+        return manchester.encode(line).reshape(len(data_bits), -1)
 
     def _retime(self, v: np.ndarray, start: float, soft: np.ndarray) -> float:
         """Sub-row start of one decoded packet (:meth:`_retime_batch` of one)."""

@@ -86,36 +86,38 @@ class FlipCheck:
     """
 
     STEP = 0.1  # rows
+    FOLLOW = 0.05  # the least correlation of a packet's rows with its model for them to count as showing it
     LINKS = 4  # the links whose matrices are kept (a calibration trial decodes each frame with two)
 
     def __init__(self) -> None:
-        self._plans: dict[tuple, dict[int, tuple[np.ndarray, ...]]] = {}
+        self._plans: dict[tuple, tuple[np.ndarray, ...]] = {}
 
-    def _plan(self, key: tuple, q: int, p: float, e: float, n_chips: int, bits: slice, n: int):
-        """The model for starts ``q * STEP`` rows after a row, float32: (inner (n,), W (n, chips),
-        D (B, n), D**2, inner as floats, D**2 summed over the inner rows).  Its rows are ``W @ chips`` (``receiver.phy.exposure.overlap_matrix``, 0 outside the
-        rows wholly inside the packet); a flip of bit ``j`` changes them by ``D[j]`` times the gain."""
-        plans = self._plans.pop(key, None)
-        if plans is None:
-            plans = {}
-        self._plans[key] = plans  # the most recently used last
+    def _plan(self, key: tuple, p: float, e: float, n_chips: int, bits: slice, n: int) -> tuple[np.ndarray, ...]:
+        """The model for each start ``q * STEP`` rows after a row (q = 0 .. 1 / STEP - 1), float32:
+        (inner (Q, n), W (Q, n, chips), D (Q, B, n), D**2 (Q, B, n)).  Row ``i`` of a packet is
+        ``W[q, i] @ chips`` (``receiver.phy.exposure.overlap_matrix``, 0 outside the rows wholly inside the
+        packet); a flip of bit ``j`` changes the rows by ``D[q, j]`` times the gain."""
+        plan = self._plans.pop(key, None)
+        if plan is None:
+            inner, ws, ds = [], [], []
+            for q in range(round(1.0 / self.STEP)):
+                rel = np.arange(n) - q * self.STEP  # the rows after the packet's start
+                ok = (rel >= 0) & (rel <= n_chips * p - e + 1e-9)
+                w = expo.overlap_matrix(rel, e, 0.0, p, n_chips) * ok[:, None]
+                inner.append(ok)
+                ws.append(w)
+                ds.append((w[:, 2 * bits.start : 2 * bits.stop : 2] - w[:, 2 * bits.start + 1 : 2 * bits.stop : 2]).T)
+            d = np.asarray(ds, dtype=np.float32)
+            plan = (np.asarray(inner), np.asarray(ws, dtype=np.float32), d, d * d)
+        self._plans[key] = plan  # the most recently used last
         while len(self._plans) > self.LINKS:
             self._plans.pop(next(iter(self._plans)))
-        plan = plans.get(q)
-        if plan is None:
-            rel = np.arange(n) - q * self.STEP  # the rows after the packet's start
-            inner = (rel >= 0) & (rel <= n_chips * p - e + 1e-9)
-            w = expo.overlap_matrix(rel, e, 0.0, p, n_chips) * inner[:, None]
-            d = (w[:, 2 * bits.start : 2 * bits.stop : 2] - w[:, 2 * bits.start + 1 : 2 * bits.stop : 2]).T
-            d2 = np.ascontiguousarray(d * d, dtype=np.float32)
-            plan = plans[q] = (inner, w.astype(np.float32), np.ascontiguousarray(d, dtype=np.float32), d2,
-                               inner.astype(np.float64), d2 @ inner.astype(np.float32))
         return plan
 
     def evidence(self, roi: RoiSignal, starts: np.ndarray, chips: np.ndarray, bits: slice) -> np.ndarray:
         """(K,) the evidence of the packets starting at ROI rows ``starts`` with chips ``chips`` (K, C) for
         a flip of any one line bit in ``bits``, the most of them; -inf where a packet has too few rows to
-        tell, +inf where its rows do not follow its chips at all (a fitted gain of 0 or less)."""
+        tell, +inf where its rows do not follow its chips at all (a correlation under ``FOLLOW``)."""
         k = len(starts)
         out = np.full(k, -np.inf)
         link = roi.link
@@ -124,59 +126,57 @@ class FlipCheck:
         span = n_chips * p - e  # the last start of a row wholly inside the packet, after the packet's start
         if k == 0 or span < 8 * p:
             return out
-        key = (p, e, n_chips, bits.start, bits.stop)
-        n = int(np.floor(span)) + 2
+        n = int(span) + 2
+        inner, w, d, d2 = self._plan((p, e, n_chips, bits.start, bits.stop), p, e, n_chips, bits, n)
         cols = roi.pixels.shape[1]
-        y = roi.pixels @ np.full(cols, 1.0 / cols, roi.pixels.dtype)  # the rows' means (a product: 5x a mean's speed)
+        y = roi.pixels @ np.full(cols, 1.0 / cols, roi.pixels.dtype)  # the rows' means (a product: 5x np.mean's speed)
         usable = np.asarray(roi.valid, dtype=bool) & np.isfinite(y)
         if roi.lit is not None:
             usable[: max(0, int(roi.lit[0]))] = False
             usable[max(0, int(roi.lit[1])) :] = False
         if roi.clipped is not None:
             usable &= ~roi.clipped
-        y = np.where(usable, y, 0.0).astype(np.float64)
-        steps = round(1.0 / self.STEP)
-        for i, (s, c) in enumerate(zip(np.asarray(starts, dtype=np.float64), chips.astype(np.float32))):
+        y = np.where(usable, y, np.float32(0.0))
+        steps = inner.shape[0]
+        c32 = chips.astype(np.float32)
+        for i, s in enumerate(np.asarray(starts, dtype=np.float64).tolist()):
             first = math.floor(s)
             q = round((s - first) / self.STEP)
-            if q == steps:
+            if q == steps:  # rounded up to the next row
                 first, q = first + 1, 0
             lo, hi = max(first, 0), min(first + n, y.size)
             if hi - lo < 8 * p:
                 continue
-            inner, w, d, d2, inner_f, den = self._plan(key, q, p, e, n_chips, bits, n)
-            if lo == first and hi == first + n and usable[lo:hi].all():  # every row usable: the plan's own sums
-                mask_f, cnt = inner_f, float(inner.sum())
-                yy = y[lo:hi] * mask_f
-            else:
-                mask = np.zeros(n, dtype=bool)
-                mask[lo - first : hi - first] = usable[lo:hi]
-                mask &= inner
-                cnt = float(np.count_nonzero(mask))
-                if cnt < 8 * p:
-                    continue
-                mask_f = mask.astype(np.float64)
-                yy = np.zeros(n)
-                yy[lo - first : hi - first] = y[lo:hi]
-                yy *= mask_f
-                den = d2 @ mask_f.astype(np.float32)
-            m = (w @ c).astype(np.float64)  # the model's rows, 0 outside the inner rows
-            m *= mask_f
-            sm, sy, smm, smy = m.sum(), yy.sum(), m @ m, m @ yy
-            var = cnt * smm - sm * sm
+            mask = np.zeros(n, np.float32)
+            mask[lo - first : hi - first] = usable[lo:hi]
+            mask *= inner[q]
+            cnt = float(mask.sum())
+            if cnt < 8 * p:
+                continue
+            yy = np.zeros(n, np.float32)
+            yy[lo - first : hi - first] = y[lo:hi]
+            yy *= mask
+            m = w[q] @ c32[i]  # the model's rows, 0 outside the inner rows
+            m *= mask
+            sm, sy, smm, smy, syy = float(m.sum()), float(yy.sum()), float(m @ m), float(m @ yy), float(yy @ yy)
+            var, vary, cov = cnt * smm - sm * sm, cnt * syy - sy * sy, cnt * smy - sm * sy
             if not var > 1e-12 * max(cnt * smm, 1e-300):
                 continue
-            gain = (cnt * smy - sm * sy) / var
-            if not gain > 0:
-                out[i] = np.inf
+            if not (vary > 1e-9 * max(cnt * syy, 1e-300) and cov > self.FOLLOW * math.sqrt(var * vary)):
+                out[i] = np.inf  # the rows do not follow the packet's chips (correlation under FOLLOW)
                 continue
-            res = yy - gain * m - (sy - gain * sm) / cnt
-            res *= mask_f
-            num = d @ res.astype(np.float32)  # (B,)
-            sign = 1.0 - 2.0 * c[2 * bits.start : 2 * bits.stop : 2]
-            ok = den > 0
-            if ok.any():
-                out[i] = float(np.max(2.0 * sign[ok] * num[ok] / (gain * den[ok]))) - 1.0
+            gain = cov / var
+            m *= np.float32(gain)
+            yy -= m
+            yy -= np.float32((sy - gain * sm) / cnt)
+            yy *= mask  # the residual
+            num = d[q] @ yy  # (B,)
+            den = d2[q] @ mask
+            den *= np.float32(gain)
+            sign = 1.0 - 2.0 * c32[i, 2 * bits.start : 2 * bits.stop : 2]
+            good = den > 0
+            if good.any():
+                out[i] = 2.0 * float(np.max(sign[good] * num[good] / den[good])) - 1.0
         return out
 
 
@@ -208,7 +208,7 @@ class SecondLook:
     DOUBT_SCORE = 0.9
     #: a first equalizer's packet whose rows one flipped payload bit explains better (:class:`FlipCheck`
     #: above this) is read again too: on the other camera model the two CAE packets with a wrong bit that
-    #: scored over DOUBT_SCORE (0.94, 0.97) had evidence 0.38 and 0.51, their right ones -0.14 and less
+    #: scored over DOUBT_SCORE (0.94, 0.97) had evidence 0.38 and 0.51; 1,661 right ones, -0.11 and less
     FLIP_DOUBT = 0.0
 
     def __init__(self, pad_bits: float = 3.0):

@@ -249,8 +249,9 @@ def test_on_the_other_camera_the_cae_packets_it_doubts_are_read_again(tmp_path):
 
 def test_on_the_other_camera_a_sure_packet_with_a_wrong_bit_is_read_again(tmp_path, monkeypatch):
     """benchmarks/other_camera.py, IMX708 1080p at 668 µs (ESR 7.07) under 100 Hz full-depth room flicker,
-    20 dB, 40 frames, 1,242 data bits, decoded by ``occ-rx --replay`` at its defaults (auto: the recurrent
-    cae+mlse).  The CAE published one packet with a wrong data bit at a score of 0.97, over DOUBT_SCORE; its
+    20 dB, 40 frames, 1,242 data bits, decoded by ``occ-rx --replay --equalizer cae+mlse`` (what auto ran there
+    with session 19's table: the recurrent family).  The CAE published one packet with a wrong data bit at a
+    score of 0.97, over DOUBT_SCORE; its
     rows fit that bit flipped better (flip evidence 0.51, the capture's right packets -0.14 and below), so it
     is read again by mlse, whose reading is right.  Without the flip check the wrong packet is published."""
     import contextlib
@@ -269,7 +270,7 @@ def test_on_the_other_camera_a_sure_packet_with_a_wrong_bit_is_read_again(tmp_pa
     def decode(name):
         out = io.StringIO()
         with contextlib.redirect_stdout(out):
-            assert occ_rx(["--replay", str(cap), "--log-level", "error"]) == 0
+            assert occ_rx(["--replay", str(cap), "--log-level", "error", "--equalizer", "cae+mlse"]) == 0
         (tmp_path / name).write_text(out.getvalue())
         return score_files(cap, tmp_path / name)
 

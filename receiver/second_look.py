@@ -260,6 +260,10 @@ class SecondLook:
         n = link.rows_per_chip
         length, bit = decoder.framing.chips * n, 2 * n
         lit = roi.lit if roi.lit is not None else (0, roi.rows)
+        # the slots looked at: packets the decoder would publish, whose rows may run up to its edge_rows past the
+        # lit rows (it forgives the header and trailer there); a packet 2 rows past them had been left lost
+        e = decoder.config.edge_rows
+        seen = (max(0.0, lit[0] - e), min(float(roi.rows), lit[1] + e))
         pad = link.exposure_us / link.row_period_us + self.pad_bits * bit
         doubtful = self.doubtful(roi, first.packets, decoder)
         if not first.packets:
@@ -267,7 +271,7 @@ class SecondLook:
             self._since_packets += 1
             if not recent:
                 return first
-            slots = self._predicted(roi, length, lit, timestamp_ns)
+            slots = self._predicted(roi, length, seen, timestamp_ns)
             if slots is None:  # no train to carry over: the whole lit rows, if they must hold a whole packet
                 if lit[1] - lit[0] < 2 * length:
                     return first
@@ -281,7 +285,7 @@ class SecondLook:
             if timestamp_ns is not None:
                 self._train = (timestamp_ns, self._start(best))
             starts = [self._start(p) - roi.row0 for p in first.packets]
-            slots = missing_slots(starts, length, bit, lit).missing
+            slots = missing_slots(starts, length, bit, seen).missing
             slots += [self._start(p) - roi.row0 for p in doubtful]
             if not slots:
                 return first

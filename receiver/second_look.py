@@ -93,22 +93,31 @@ class FlipCheck:
         self._plans: dict[tuple, tuple[np.ndarray, ...]] = {}
 
     def _plan(self, key: tuple, p: float, e: float, n_chips: int, bits: slice, n: int) -> tuple[np.ndarray, ...]:
-        """The model for each start ``q * STEP`` rows after a row (q = 0 .. 1 / STEP - 1), float32:
-        (inner (Q, n), W (Q, n, chips), D (Q, B, n), D**2 (Q, B, n)).  Row ``i`` of a packet is
-        ``W[q, i] @ chips`` (``receiver.phy.exposure.overlap_matrix``, 0 outside the rows wholly inside the
-        packet); a flip of bit ``j`` changes the rows by ``D[q, j]`` times the gain."""
+        """The model for each start ``q * STEP`` rows after a row (q = 0 .. 1 / STEP - 1), kept sparse, float32:
+        (inner (Q, n), kk (Q, n, band), wb (Q, n, band), idx (Q, B, width), dl (Q, B, width), dl**2).  Row
+        ``i`` of a packet is ``wb[q, i] @ chips[kk[q, i]]``: the non-zero part of its row of
+        ``receiver.phy.exposure.overlap_matrix`` (0 outside the rows wholly inside the packet); a flip of bit
+        ``j`` changes rows ``idx[q, j]`` by ``dl[q, j]`` times the gain."""
         plan = self._plans.pop(key, None)
         if plan is None:
-            inner, ws, ds = [], [], []
+            band = int(np.ceil(e / p)) + 2  # chips a row's window can cover
+            width = int(np.ceil(e + 2 * p)) + 3  # rows a flip can change
+            j = np.arange(bits.start, bits.stop)
+            parts: list[list[np.ndarray]] = [[], [], [], [], []]
             for q in range(round(1.0 / self.STEP)):
                 rel = np.arange(n) - q * self.STEP  # the rows after the packet's start
                 ok = (rel >= 0) & (rel <= n_chips * p - e + 1e-9)
                 w = expo.overlap_matrix(rel, e, 0.0, p, n_chips) * ok[:, None]
-                inner.append(ok)
-                ws.append(w)
-                ds.append((w[:, 2 * bits.start : 2 * bits.stop : 2] - w[:, 2 * bits.start + 1 : 2 * bits.stop : 2]).T)
-            d = np.asarray(ds, dtype=np.float32)
-            plan = (np.asarray(inner), np.asarray(ws, dtype=np.float32), d, d * d)
+                kk = np.clip(np.floor(rel / p).astype(np.int64), 0, n_chips - 1)[:, None] + np.arange(band)[None, :]
+                wb = np.where(kk < n_chips, np.take_along_axis(w, np.minimum(kk, n_chips - 1), axis=1), 0.0)
+                raw = np.floor(2 * j * p - e).astype(np.int64)[:, None] - 1 + np.arange(width)[None, :]
+                idx = np.clip(raw, 0, n - 1)
+                dl = np.where((raw >= 0) & (raw < n), w[idx, 2 * j[:, None]] - w[idx, 2 * j[:, None] + 1], 0.0)
+                for part, x in zip(parts, (ok, np.minimum(kk, n_chips - 1), wb, idx, dl)):
+                    part.append(x)
+            dl = np.asarray(parts[4], dtype=np.float32)
+            plan = (np.asarray(parts[0], dtype=np.float32), np.asarray(parts[1], dtype=np.intp),
+                    np.asarray(parts[2], dtype=np.float32), np.asarray(parts[3], dtype=np.intp), dl, dl * dl)
         self._plans[key] = plan  # the most recently used last
         while len(self._plans) > self.LINKS:
             self._plans.pop(next(iter(self._plans)))
@@ -127,19 +136,28 @@ class FlipCheck:
         if k == 0 or span < 8 * p:
             return out
         n = int(span) + 2
-        inner, w, d, d2 = self._plan((p, e, n_chips, bits.start, bits.stop), p, e, n_chips, bits, n)
+        inner, kk, wb, idx, dl, dl2 = self._plan((p, e, n_chips, bits.start, bits.stop), p, e, n_chips, bits, n)
+        starts = np.asarray(starts, dtype=np.float64)
+        # the rows' means, over the rows the packets span only (a product: 5x np.mean's speed)
+        r0 = max(0, int(np.floor(starts.min())))
+        r1 = min(roi.rows, int(np.floor(starts.max())) + n + 1)
+        if r1 - r0 < 8 * p:
+            return out
         cols = roi.pixels.shape[1]
-        y = roi.pixels @ np.full(cols, 1.0 / cols, roi.pixels.dtype)  # the rows' means (a product: 5x np.mean's speed)
-        usable = np.asarray(roi.valid, dtype=bool) & np.isfinite(y)
-        if roi.lit is not None:
-            usable[: max(0, int(roi.lit[0]))] = False
-            usable[max(0, int(roi.lit[1])) :] = False
+        y = np.zeros(roi.rows, np.float32)
+        y[r0:r1] = roi.pixels[r0:r1] @ np.full(cols, 1.0 / cols, roi.pixels.dtype)
+        finite = np.isfinite(y)
+        usable = np.zeros(roi.rows, np.float32)  # 1 where a row counts: usable, lit, not clipped, finite
+        lo_lit, hi_lit = (r0, r1) if roi.lit is None else (max(r0, int(roi.lit[0])), min(r1, int(roi.lit[1])))
+        if hi_lit > lo_lit:
+            usable[lo_lit:hi_lit] = np.asarray(roi.valid[lo_lit:hi_lit], dtype=bool) & finite[lo_lit:hi_lit]
         if roi.clipped is not None:
-            usable &= ~roi.clipped
-        y = np.where(usable, y, np.float32(0.0))
+            usable[roi.clipped] = 0.0
+        if not finite.all():
+            y[~finite] = 0.0
         steps = inner.shape[0]
         c32 = chips.astype(np.float32)
-        for i, s in enumerate(np.asarray(starts, dtype=np.float64).tolist()):
+        for i, s in enumerate(starts.tolist()):
             first = math.floor(s)
             q = round((s - first) / self.STEP)
             if q == steps:  # rounded up to the next row
@@ -156,7 +174,7 @@ class FlipCheck:
             yy = np.zeros(n, np.float32)
             yy[lo - first : hi - first] = y[lo:hi]
             yy *= mask
-            m = w[q] @ c32[i]  # the model's rows, 0 outside the inner rows
+            m = np.einsum("ib,ib->i", wb[q], c32[i][kk[q]])  # the model's rows, 0 outside the inner rows
             m *= mask
             sm, sy, smm, smy, syy = float(m.sum()), float(yy.sum()), float(m @ m), float(m @ yy), float(yy @ yy)
             var, vary, cov = cnt * smm - sm * sm, cnt * syy - sy * sy, cnt * smy - sm * sy
@@ -170,8 +188,8 @@ class FlipCheck:
             yy -= m
             yy -= np.float32((sy - gain * sm) / cnt)
             yy *= mask  # the residual
-            num = d[q] @ yy  # (B,)
-            den = d2[q] @ mask
+            num = np.einsum("bw,bw->b", dl[q], yy[idx[q]])  # (B,)
+            den = np.einsum("bw,bw->b", dl2[q], mask[idx[q]])
             den *= np.float32(gain)
             sign = 1.0 - 2.0 * c32[i, 2 * bits.start : 2 * bits.stop : 2]
             good = den > 0

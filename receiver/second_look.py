@@ -228,6 +228,11 @@ class SecondLook:
     #: above this) is read again too: on the other camera model the two CAE packets with a wrong bit that
     #: scored over DOUBT_SCORE (0.94, 0.97) had evidence 0.38 and 0.51; 1,661 right ones, -0.11 and less
     FLIP_DOUBT = 0.0
+    #: the flip check runs at this ESR and above: a CAE's sure packets with wrong bits came at ESR 5.0-7.5 on the
+    #: other camera model, and of the validation table's 298 cae+mlse and cae-fast+mlse cells at 10 dB or more
+    #: with wrong bits and no packet lost (session 19's), none lies below ESR 3.5; below, the check's 0.2 ms a
+    #: frame would buy nothing measured
+    FLIP_ESR = 3.0
 
     def __init__(self, pad_bits: float = 3.0):
         self.pad_bits = float(pad_bits)
@@ -258,11 +263,11 @@ class SecondLook:
         return [phase + k * length for k in range(k0, k0 + 64) if lit[0] <= phase + k * length <= lit[1] - length]
 
     def doubtful(self, roi: RoiSignal, packets: list, decoder: PacketDecoder) -> list:
-        """The packets to read again: those scoring under ``DOUBT_SCORE``, and those whose rows a flipped
-        payload bit explains better (:class:`FlipCheck` over ``FLIP_DOUBT``)."""
+        """The packets to read again: those scoring under ``DOUBT_SCORE``, and, at ``FLIP_ESR`` and above, those
+        whose rows a flipped payload bit explains better (:class:`FlipCheck` over ``FLIP_DOUBT``)."""
         low = [p.score < self.DOUBT_SCORE for p in packets]
         rest = [p for p, lo in zip(packets, low) if not lo]
-        if rest:
+        if rest and roi.link.esr >= self.FLIP_ESR:
             fr = decoder.framing
             starts = np.array([self._start(p) - roi.row0 for p in rest])
             chips = decoder.chips_of([p.data_bits for p in rest])

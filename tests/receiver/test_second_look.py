@@ -280,3 +280,25 @@ def test_on_the_other_camera_a_sure_packet_with_a_wrong_bit_is_read_again(tmp_pa
     monkeypatch.setattr(SecondLook, "FLIP_DOUBT", float("inf"))
     without = decode("without.jsonl")
     assert without.packet_errors == 1 and without.false_packets == 0, without.describe()
+
+
+def test_the_flip_check_runs_only_where_the_exposure_smears_bits_together(monkeypatch):
+    """Below FLIP_ESR (ESR 3) no CAE packet with wrong bits and a sure score has been seen: the check is not
+    paid there; at ESR 4.7 every sure packet is checked."""
+    from receiver.decoder import PacketDecoder
+
+    calls = []
+    original = FlipCheck.evidence
+
+    def counting(self, roi, starts, chips, bits):
+        calls.append(roi.link.esr)
+        return original(self, roi, starts, chips, bits)
+
+    monkeypatch.setattr(FlipCheck, "evidence", counting)
+    for exposure_us, checked in ((210.0, False), (444.0, True)):
+        link = LinkParams(exposure_us=exposure_us)
+        roi, starts = _rows(link, ["0" * 18], 20.0, 700, noise=0.0)
+        sure = Packet(frame=0, row=20, data_bits="0" * 18, data_hex="000000", score=0.99, row_exact=starts[0])
+        assert SecondLook().doubtful(roi, [sure], PacketDecoder(link, FRAMING)) == []
+        assert bool(calls) == checked and (link.esr >= SecondLook.FLIP_ESR) == checked
+        calls.clear()

@@ -168,11 +168,9 @@ class PacketDecoder:
         self._stuffed_line = h + self._stuffed
         self._data_mask = np.ones(framing.payload_bits, dtype=bool)
         self._data_mask[self._stuffed] = False
-        self._header_u8 = framing.header_bits.astype(np.uint8)
-        self._trailer_u8 = framing.trailer_bits.astype(np.uint8)
         self._line_template = np.zeros((1, framing.line_bits), np.uint8)  # a packet's line bits, payload 0
-        self._line_template[0, :h] = self._header_u8
-        self._line_template[0, h + framing.payload_bits :] = self._trailer_u8
+        self._line_template[0, :h] = framing.header_bits
+        self._line_template[0, h + framing.payload_bits :] = framing.trailer_bits
         self._data_line = h + np.flatnonzero(self._data_mask)  # the data bits' line positions
         self._bit_rows = 2 * n * np.arange(framing.line_bits)  # first row of each line bit, after the start
         # timing offsets tried when a candidate fails at its peak: 0.1 to 0.3 chip either way
@@ -322,29 +320,29 @@ class PacketDecoder:
         """The data bits of a packet's soft line bits (the stuffed bits dropped)."""
         return (soft[self._payload][self._data_mask] > 0).astype(np.uint8)
 
+    def _line_chips(self, line: np.ndarray) -> np.ndarray:
+        """(P, chips) of packets whose line bits ``line`` (P, line_bits, uint8; from :attr:`_line_template`) hold
+        their data bits: the stuffed bits set from the bits before them, then Manchester-coded."""
+        line[:, self._stuffed_line] = 1 - line[:, self._stuffed_line - 1]
+        return manchester.encode(line).reshape(len(line), -1)
+
     def _packet_chips(self, soft: np.ndarray) -> np.ndarray:
         """Chips of the packet whose data ``soft`` holds: known header and trailer, payload re-stuffed
         (``framing.packet_chips(self._data(soft))``, without the round trip through the data bits).
         ``soft``: one packet's soft line bits (bits,) or several (P, bits); chips (chips,) or (P, chips)."""
         soft2 = soft.reshape(-1, soft.shape[-1])
-        bits = np.empty(soft2.shape, np.uint8)
-        h = len(self._header_u8)
-        bits[:, :h] = self._header_u8
-        bits[:, self._payload.stop :] = self._trailer_u8
-        payload = bits[:, self._payload]
-        np.greater(soft2[:, self._payload], 0, out=payload, casting="unsafe")
-        payload[:, self._stuffed] = 1 - payload[:, self._stuffed - 1]
-        chips = manchester.encode(bits).reshape(len(bits), -1).astype(np.float64)
+        line = np.repeat(self._line_template, len(soft2), axis=0)  # header and trailer known
+        line[:, self._data_line] = soft2[:, self._data_line] > 0
+        chips = self._line_chips(line).astype(np.float64)
         return chips.reshape(soft.shape[:-1] + (chips.shape[-1],))
 
     def chips_of(self, data_bits: list[str]) -> np.ndarray:
         """(P, chips) of packets with these data bits (``Packet.data_bits``, '0'/'1' strings of
         ``framing.data_bits``): header, stuffed payload and trailer, as :meth:`_packet_chips` makes them."""
         line = np.repeat(self._line_template, len(data_bits), axis=0)  # header and trailer known
-        line[:, self._data_line] = np.frombuffer("".join(data_bits).encode(), np.uint8).reshape(len(data_bits), -1)
-        line[:, self._data_line] -= 48  # '0'/'1' to 0/1
-        line[:, self._stuffed_line] = 1 - line[:, self._stuffed_line - 1]
-        return manchester.encode(line).reshape(len(data_bits), -1)
+        data = np.frombuffer("".join(data_bits).encode(), np.uint8).reshape(len(data_bits), -1)
+        line[:, self._data_line] = data - 48  # '0'/'1' to 0/1
+        return self._line_chips(line)
 
     def _retime(self, v: np.ndarray, start: float, soft: np.ndarray) -> float:
         """Sub-row start of one decoded packet (:meth:`_retime_batch` of one)."""

@@ -109,11 +109,12 @@ class FlipCheck:
                 ok = (rel >= 0) & (rel <= n_chips * p - e + 1e-9)
                 w = expo.overlap_matrix(rel, e, 0.0, p, n_chips) * ok[:, None]
                 kk = np.clip(np.floor(rel / p).astype(np.int64), 0, n_chips - 1)[:, None] + np.arange(band)[None, :]
-                wb = np.where(kk < n_chips, np.take_along_axis(w, np.minimum(kk, n_chips - 1), axis=1), 0.0)
+                kk_in = np.minimum(kk, n_chips - 1)
+                wb = np.where(kk < n_chips, np.take_along_axis(w, kk_in, axis=1), 0.0)
                 raw = np.floor(2 * j * p - e).astype(np.int64)[:, None] - 1 + np.arange(width)[None, :]
                 idx = np.clip(raw, 0, n - 1)
                 dl = np.where((raw >= 0) & (raw < n), w[idx, 2 * j[:, None]] - w[idx, 2 * j[:, None] + 1], 0.0)
-                for part, x in zip(parts, (ok, np.minimum(kk, n_chips - 1), wb, idx, dl)):
+                for part, x in zip(parts, (ok, kk_in, wb, idx, dl)):
                     part.append(x)
             dl = np.asarray(parts[4], dtype=np.float32)
             plan = (np.asarray(parts[0], dtype=np.float32), np.asarray(parts[1], dtype=np.intp),
@@ -141,8 +142,6 @@ class FlipCheck:
         # the rows' means, over the rows the packets span only (a product: 5x np.mean's speed)
         r0 = max(0, int(np.floor(starts.min())))
         r1 = min(roi.rows, int(np.floor(starts.max())) + n + 1)
-        if r1 - r0 < 8 * p:
-            return out
         cols = roi.pixels.shape[1]
         y = np.zeros(roi.rows, np.float32)
         y[r0:r1] = roi.pixels[r0:r1] @ np.full(cols, 1.0 / cols, roi.pixels.dtype)
@@ -163,7 +162,7 @@ class FlipCheck:
             if q == steps:  # rounded up to the next row
                 first, q = first + 1, 0
             lo, hi = max(first, 0), min(first + n, y.size)
-            if hi - lo < 8 * p:
+            if hi - lo < 8 * p:  # (also a packet wholly outside the ROI)
                 continue
             mask = np.zeros(n, np.float32)
             mask[lo - first : hi - first] = usable[lo:hi]
@@ -265,17 +264,17 @@ class SecondLook:
     def doubtful(self, roi: RoiSignal, packets: list, decoder: PacketDecoder) -> list:
         """The packets to read again: those scoring under ``DOUBT_SCORE``, and, at ``FLIP_ESR`` and above, those
         whose rows a flipped payload bit explains better (:class:`FlipCheck` over ``FLIP_DOUBT``)."""
-        low = [p.score < self.DOUBT_SCORE for p in packets]
-        rest = [p for p, lo in zip(packets, low) if not lo]
-        if rest and roi.link.esr >= self.FLIP_ESR:
+        sure = [p for p in packets if p.score >= self.DOUBT_SCORE]
+        flipped: set[int] = set()
+        if sure and roi.link.esr >= self.FLIP_ESR:
             fr = decoder.framing
-            starts = np.array([self._start(p) - roi.row0 for p in rest])
-            chips = decoder.chips_of([p.data_bits for p in rest])
             h = len(fr.header)
-            flip = iter(self.flip_check.evidence(roi, starts, chips, slice(h, h + fr.payload_bits)) > self.FLIP_DOUBT)
-            low = [lo or bool(next(flip)) for lo in low]
-        self.flipped += sum(low) - sum(p.score < self.DOUBT_SCORE for p in packets)
-        return [p for p, lo in zip(packets, low) if lo]
+            evidence = self.flip_check.evidence(roi, np.array([self._start(p) - roi.row0 for p in sure]),
+                                                decoder.chips_of([p.data_bits for p in sure]),
+                                                slice(h, h + fr.payload_bits))
+            flipped = {id(p) for p, g in zip(sure, evidence) if g > self.FLIP_DOUBT}
+            self.flipped += len(flipped)
+        return [p for p in packets if p.score < self.DOUBT_SCORE or id(p) in flipped]
 
     def fill(self, roi: RoiSignal, first: DecodeResult, equalizer: Equalizer, decoder: PacketDecoder,
              frame_index: int, timestamp_ns: int | None = None) -> DecodeResult:

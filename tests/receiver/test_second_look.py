@@ -4,15 +4,17 @@ section 1), so the decoded packets say where the others start."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
-from receiver.decoder import DecodeResult
+from receiver.decoder import DecodeResult, PacketDecoder
 from receiver.equalizers import make_equalizer, model_topology, split_name
+from receiver.phy import exposure as expo
 from receiver.phy.framing import Framing
 from receiver.phy.link import LinkParams
 from receiver.pipeline import FrameDecoder
-from receiver.phy import exposure as expo
 from receiver.second_look import FlipCheck, SecondLook, missing_slots, segments
 from receiver.tools.grid import FrameStore, Point, row_periods
 from receiver.tools.scoring import score_packets
@@ -97,8 +99,6 @@ def test_a_frame_without_packets_is_looked_at_whole_only_while_the_scene_sends()
             calls.append(sub.rows)
             return make_equalizer("none").equalize(sub)
 
-    from receiver.decoder import PacketDecoder
-
     dec = PacketDecoder(link, FRAMING)
     look = SecondLook()
     empty = DecodeResult()
@@ -119,8 +119,6 @@ def test_a_frame_without_packets_carries_the_last_train_over_by_its_timestamp():
     last frame's train says where this frame's packets lie, and a frame that holds no whole packet (a
     packet 300 rows long, 500 lit rows) is not looked at."""
     link = LinkParams(exposure_us=210.0)  # 18.904 us rows, 300-row packets
-    from receiver.decoder import PacketDecoder
-
     dec = PacketDecoder(link, FRAMING)
     calls = []
 
@@ -173,7 +171,7 @@ def test_the_flip_check_tells_a_wrong_bit_from_the_rows(exposure_us):
     rng = np.random.default_rng(1)
     datas = ["".join(map(str, rng.integers(0, 2, 18))) for _ in range(4)]
     roi, starts = _rows(link, datas, 7.3, 1000, noise=0.08)
-    dec = __import__("receiver.decoder", fromlist=["PacketDecoder"]).PacketDecoder(link, FRAMING)
+    dec = PacketDecoder(link, FRAMING)
     h = len(FRAMING.header)
     bits = slice(h, h + FRAMING.payload_bits)
     check = FlipCheck()
@@ -184,7 +182,8 @@ def test_the_flip_check_tells_a_wrong_bit_from_the_rows(exposure_us):
         got = check.evidence(roi, np.full(len(wrong), starts[k]), dec.chips_of(wrong), bits)
         assert (got > 0).all(), (k, got)
     # rows not usable, or outside the lit rows, do not count: the same verdicts from the rest
-    roi.valid[starts[1].__ceil__() + 40 : starts[1].__ceil__() + 120] = False
+    gap = math.ceil(starts[1])
+    roi.valid[gap + 40 : gap + 120] = False
     roi.lit = (0, int(starts[2] + 0.6 * FRAMING.chips * link.rows_per_chip))
     assert (check.evidence(roi, np.array(starts[:3]), dec.chips_of(datas[:3]), bits) < -0.5).all()
     assert check.evidence(roi, np.array([starts[3]]), dec.chips_of(datas[3:]), bits)[0] == -np.inf  # unlit
@@ -197,8 +196,6 @@ def test_a_doubtful_packet_is_read_again_and_the_second_reading_wins():
     model scored mostly below 0.9) has its slot read by the second equalizer, whose packet there replaces
     it; a sure packet is never looked at again."""
     link = LinkParams(exposure_us=210.0)
-    from receiver.decoder import PacketDecoder
-
     dec = PacketDecoder(link, FRAMING)
     rows = 320
 
@@ -285,8 +282,6 @@ def test_on_the_other_camera_a_sure_packet_with_a_wrong_bit_is_read_again(tmp_pa
 def test_the_flip_check_runs_only_where_the_exposure_smears_bits_together(monkeypatch):
     """Below FLIP_ESR (ESR 3) no CAE packet with wrong bits and a sure score has been seen: the check is not
     paid there; at ESR 4.7 every sure packet is checked."""
-    from receiver.decoder import PacketDecoder
-
     calls = []
     original = FlipCheck.evidence
 

@@ -80,8 +80,9 @@ class OtherCamera:
                  source_rows: tuple[float, float] = (0.05, 0.95), edge_px: float = 6.0, flicker: float = 0.0,
                  flicker_hz: float = 100.0, peak: float = 0.8,
                  led_rgb: tuple[float, float, float] = (0.55, 1.0, 0.70), blur_px: float = 0.0,
-                 row_noise_e: float = 0.0):
+                 row_noise_e: float = 0.0, source_cols: float = 180.0):
         self.ts = row_period_us
+        self.source_cols = source_cols  # the diffuser's width in columns (a small source far away: a few)
         self.blur_px = blur_px  # the lens's point spread, a Gaussian's sigma in pixels (0: in focus)
         self.row_noise_e = row_noise_e  # read noise common to a whole row (horizontal banding), e- rms
         # the LED's light on the red, green and blue sites, the brightest 1 (a white LED by default; a red one
@@ -121,7 +122,7 @@ class OtherCamera:
         rows = np.arange(h)[:, None]
         cols = np.arange(w)[None, :]
         top, bottom = self.source_rows[0] * h, self.source_rows[1] * h
-        left, right = (w - 120) / 2 - 30, (w + 120) / 2 + 30  # 180 columns, centred in the crop
+        left, right = (w - self.source_cols) / 2, (w + self.source_cols) / 2  # centred in the crop
         soft = self.edge_px / 4.4  # logistic scale: 10 % to 90 % over edge_px pixels
 
         def edge(x, a, b):
@@ -131,7 +132,7 @@ class OtherCamera:
 
         cover = edge(rows, top, bottom) * edge(cols, left, right)
         u = (rows - (top + bottom) / 2) / max((bottom - top) / 2, 1.0)
-        v = (cols - w / 2) / 90.0
+        v = (cols - w / 2) / (self.source_cols / 2)
         self.source = cover * (1.0 - 0.15 * (u * u + v * v))  # 70 % at the corners
         noise = self.rng.standard_normal((h // 24 + 2, w // 24 + 2))
         tex = cv2.resize(noise, (w + 48, h + 48), interpolation=cv2.INTER_CUBIC)[:h, :w]
@@ -144,7 +145,9 @@ class OtherCamera:
         site[1::2, 1::2] = 2
         self.site = site
         self.led_gain = np.choose(site, list(self.led_rgb)) if self.mosaic else np.ones((h, w))
-        self.decoding = slice(int(w / 2) - 8, int(w / 2) + 8)
+        # the SNR's columns: 16 in the middle, or the source's own where it is narrower (a pixel's SNR on it)
+        half = max(1, min(8, int(self.source_cols // 2)))
+        self.decoding = slice(int(w / 2) - half, int(w / 2) + half)
 
     # -- light ---------------------------------------------------------------------------------
     def row_light(self, k: int) -> np.ndarray:
@@ -312,6 +315,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--row-noise-e", type=float, default=0.0,
                     help="read noise common to a whole row (horizontal banding), e- rms; averaging columns does "
                     "not lower it (the SNR is set without it)")
+    ap.add_argument("--source-cols", type=float, default=180.0,
+                    help="the diffuser's width in columns (default 180, wider than the stored 160; a small source "
+                         "far away: a few). Under 16 the ROI's 16 columns hold background too, and the SNR is set "
+                         "on the source's own middle columns")
     ap.add_argument("--equalizer", help="pass --equalizer to occ-rx (default: its own, auto)")
     ap.add_argument("--json", type=Path, help="write the results here")
     a = ap.parse_args(argv)
@@ -338,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
                          mosaic=not a.no_mosaic, declared_off=a.declared_off, texture=a.texture,
                          flicker=a.flicker, flicker_hz=a.flicker_hz,
                          led_tau_us=a.led_tau_us, ppm=a.ppm, extinction=a.extinction,
-                         source_rows=source_rows, edge_px=a.edge_px, peak=a.peak,
+                         source_rows=source_rows, edge_px=a.edge_px, peak=a.peak, source_cols=a.source_cols,
                          led_rgb=led_rgb, blur_px=a.blur_px, row_noise_e=a.row_noise_e)
         d = root / f"{cam}_{int(exp)}us_s{si}"
         oc.write(d, a.frames, cam)

@@ -99,6 +99,7 @@ class FrameDecoder:
         self._flicker_on = False  # ... and the room light's mains flicker (logged as it changes)
         self._idle = False  # the source shows no modulation: frames are not decoded (logged as it changes)
         self._binned = 1  # source columns in each ROI column (logged as it changes)
+        self._narrow: int | None = None  # the source lights too few of the ROI's columns for the activity check
         self._plane = self._plane_before = scene.channel  # the colour plane the ROI is read from (logged as it changes)
         self.prime_frames = max(0, int(prime_frames))  # a stream's first frames to hold for prime() (the daemon)
         self.equalizer_options = equalizer_options or {}
@@ -371,12 +372,23 @@ class FrameDecoder:
             else:
                 log.info("no room light flicker over the source any more")
         result = FrameResult(warnings=list(pre.warnings), col0=pre.col0, lit=pre.lit, exposure_us=link.exposure_us)
+        narrow = self.preprocessor.activity.narrow if pre.roi is not None else self._narrow
+        if (narrow is None) != (self._narrow is None):
+            if narrow is not None:
+                log.warning("the source lights only about %d of the ROI's %d columns (a small or far source): whether "
+                            "it is sending cannot be measured against its noise (docs/decoding.md), so frames are not "
+                            "decoded; bring it closer or enlarge its diffuser, or decode them anyway with "
+                            "--min-activity 0 (a steady source may then pass a false packet now and then)", narrow,
+                            pre.roi.pixels.shape[1] if pre.roi is not None else 16)
+            else:
+                log.info("the source lights enough of the ROI's columns again to tell whether it is sending")
+        self._narrow = narrow
         if pre.roi is not None and pre.sending == self._idle:
             self._idle = not pre.sending
-            if self._idle:
+            if self._idle and narrow is None:
                 log.info("the source shows no modulation over its noise (%.2f times the noise's power, frame to "
                          "frame; 1 for a steady source): frames are not decoded until it does", pre.activity or 0.0)
-            else:
+            elif not self._idle:
                 log.info("the source is modulated again (%.2f times the noise's power): decoding",
                          self.preprocessor.activity.last or pre.activity or 0.0)
         if pre.roi is not None and pre.binned != self._binned:

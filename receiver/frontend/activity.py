@@ -28,6 +28,16 @@ decoded while the pooled ratio stays under ``threshold`` (1.3), and once decoded
 (``burst``) is decoded at once, so a transmitter that starts is not waited for.  Once the ratio is
 clearly high (``sure``) it is measured every ``every`` frames only: the measurement costs about
 30 us a frame on the x86-64 VM of docs/speed.md.
+
+The difference is the noise alone only where both groups see the source.  A source narrower than the ROI
+(a small or far one) leaves a group, or both, on the background beside it, and then the difference carries
+what the sum does: a 4-column source in the ROI's middle, sending, read 0.96, and every frame went
+undecoded (docs/other_camera.md, finding 17).  So where either group's mean level over the lit rows is
+under ``EVEN`` of the brightest column's, the groups move to the two ends of the source's lit columns
+(``GAP`` apart still); where it lights fewer than ``GAP + 2`` columns the check cannot tell, says so
+(:attr:`ActivityCheck.narrow`), and frames are not decoded: decoded anyway, such a source, sending, lost
+packets and published a wrong one at ESR 7 (its 16-column ROI's SNR read 13 dB under its pixels'), and
+steady it passed 13 false packets in 320 frames (finding 17).  ``--min-activity 0`` turns the check off.
 """
 
 from __future__ import annotations
@@ -40,6 +50,7 @@ import cv2
 import numpy as np
 
 GAP = 4  # columns between the two groups: FAR_LAGS[0] of receiver/frontend/snr.py
+EVEN = 0.5  # each group's mean level, as a share of the brightest column's, for the check to measure
 
 
 @dataclass(frozen=True)
@@ -77,6 +88,43 @@ def _group_weights(m: int) -> np.ndarray:
     return w
 
 
+@functools.lru_cache(maxsize=16)
+def _lit_group_weights(m: int, first: int, g: int) -> np.ndarray:
+    """(2, m): :func:`_group_weights` for two groups of ``g`` columns, the first starting at column ``first``, the
+    second ending ``2 g + GAP`` columns after it (the ends of a source narrower than the ROI)."""
+    w = np.zeros((2, m), np.float32)
+    a, b = slice(first, first + g), slice(first + g + GAP, first + 2 * g + GAP)
+    w[:, a] = 1.0 / g
+    w[0, b] = 1.0 / g
+    w[1, b] = -1.0 / g
+    return w
+
+
+def _layout(x: np.ndarray) -> tuple[np.ndarray | None, int, tuple[int, int], int]:
+    """The groups for ``x`` (rows x columns): (weights (2, m), columns a group, (first column, columns a
+    group) to compare layouts by, lit columns).  Both groups of :func:`_group_weights` where each sees the
+    source; where one lies mostly off it (its mean level under ``EVEN`` of the brightest column's), two at
+    the ends of the lit columns (those at half the brightest level or more); where those are too few for
+    two groups ``GAP`` apart, weights None: the check cannot tell."""
+    m = x.shape[1]
+    w, g = _group_weights(m), (m - GAP) // 2
+    if x.shape[0] == 0:
+        return w, g, (0, g), m
+    level = np.add.reduce(x, axis=0) / x.shape[0]  # each column's mean over the lit rows
+    peak = float(np.maximum.reduce(level))
+    if not peak > 0.0:
+        return w, g, (0, g), m
+    group_a, group_b = ((w[0] + w[1]) / 2 @ level, (w[0] - w[1]) / 2 @ level)  # each group's mean level
+    if min(float(group_a), float(group_b)) >= EVEN * peak:
+        return w, g, (0, g), m
+    lit = (level >= 0.5 * peak).nonzero()[0]
+    span = int(lit[-1] - lit[0] + 1)
+    if span < 2 + GAP:
+        return None, 0, (0, 0), int(lit.size)
+    g = (span - GAP) // 2
+    return _lit_group_weights(m, int(lit[0]), g), g, (int(lit[0]), g), int(lit.size)
+
+
 class ActivityCheck:
     """Per frame (:meth:`update`): whether the source's rows carry a modulation that stands out of their noise."""
 
@@ -91,6 +139,9 @@ class ActivityCheck:
         # frame, so a static texture over the source is not counted in it); None: not measured yet
         self.noise_var: float | None = None
         self._on = False  # the verdict once measured: frames decoded (hysteresis between ``keep`` and ``threshold``)
+        # the last measured frame's source lit too few of the ROI's columns for both groups (decoded unmeasured):
+        # its lit columns' count, or None
+        self.narrow: int | None = None
 
     def _due(self) -> bool:
         cfg = self.config
@@ -116,14 +167,19 @@ class ActivityCheck:
         self._since = 0
         lo, hi = max(0, lit[0]), min(pixels.shape[0], lit[1])
         x = pixels[lo:hi]
+        weights, g, layout, lit_cols = _layout(x)
+        self.narrow = lit_cols if weights is None else None
+        if weights is None:  # too few lit columns for two groups: no difference is the noise alone, and on
+            self._prev = None  # a steady source noise passes a packet now and then: not decoded (the log says why)
+            return False
         # (2, rows): the groups' sum and difference (the ROI is finite: rows the preprocessor could not use hold 1.0)
-        sd = (_group_weights(m) @ x.T).astype(np.float64)
+        sd = (weights @ x.T).astype(np.float64)
         good = None if valid is None else np.asarray(valid[lo:hi], dtype=bool)
         first = row0 + lo
-        prev, self._prev = self._prev, ((key, first, sd.shape[1]), sd, good)
-        if prev is None:
+        prev, self._prev = self._prev, ((key, first, sd.shape[1], layout), sd, good)
+        if prev is None or prev[0][3] != layout:  # (other groups: not to be compared)
             return self.open
-        (_, pfirst, pn), psd, pgood = prev
+        (_, pfirst, pn, _), psd, pgood = prev
         start, stop = max(first, pfirst), min(first + sd.shape[1], pfirst + pn)  # frame rows both frames hold
         lag = max(1, int(round(rows_per_chip)))
         if stop - start < 8 * lag:
@@ -148,7 +204,7 @@ class ActivityCheck:
             den = num * 1e-9
         # the denominator's rows: the two groups' mean difference (2 sigma^2 / g per pixel variance sigma^2),
         # differenced over frames (x 2), over ``lag`` rows (x 2) and less its mean over k of those (x (1 + lag / k^2))
-        g, k = (m - GAP) // 2, 4 * lag + 1
+        k = 4 * lag + 1
         self.noise_var = den / h.shape[1] * g / (8.0 * (1.0 + lag / k**2))
         self.last = num / den
         self.admit(num, den)

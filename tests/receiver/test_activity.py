@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from receiver.frontend.activity import ActivityCheck, ActivityConfig
+from receiver.frontend.preprocess import PreprocessConfig
 from receiver.phy.framing import Framing
 from receiver.phy.link import LinkParams
 from receiver.pipeline import FrameDecoder
@@ -212,3 +213,62 @@ def test_a_table_cell_at_low_snr_next_to_a_null_keeps_every_frame():
     cell = grid.measure(grid.FrameStore(pt, 1600), 6.0, "mlse")
     assert cell["bits"] >= 1600
     assert cell["errors"] == 0 and cell["missed"] == 0 and cell["false_packets"] == 0, cell
+
+
+def test_a_source_narrower_than_the_groups_is_not_judged_and_not_decoded():
+    """Sending, on the 4 middle columns of 16 (the gap between the two groups): both groups saw the background,
+    their difference carried what their sum does, and the ratio read about 1 ("no modulation").  Too few lit
+    columns for two groups GAP apart: the check says it cannot tell (``narrow``: the lit columns), pools
+    nothing, and frames are not decoded (decoded anyway such a source passed false packets when steady);
+    a steady source on every column is measured as before."""
+    rng = np.random.default_rng(5)
+    chips = np.repeat(rng.integers(0, 2, 200), 5)[:900].astype(np.float32)
+    narrow, wide = ActivityCheck(), ActivityCheck()
+    for k in range(8):
+        x = 0.02 * rng.standard_normal((900, 16)).astype(np.float32)  # the background, levelled to 0
+        x[:, 6:10] += 0.5 + 0.2 * np.roll(chips, 37 * k)[:, None]
+        assert not narrow.update(x, 100, (0, 900), None, 5.0, key=(0, 16))
+        assert narrow.narrow == 4
+        full = 0.02 * rng.standard_normal((900, 16)).astype(np.float32) + 0.5
+        wide.update(full, 100, (0, 900), None, 5.0, key=(0, 16))  # steady, on every column
+        assert wide.narrow is None
+    assert narrow.pooled is None  # nothing measured: nothing pooled
+    assert not wide.open
+    assert ActivityCheck(ActivityConfig(enabled=False)).update(x, 100, (0, 900), None, 5.0, key=(0, 16))
+
+
+@pytest.mark.parametrize("sending", [True, False])
+def test_a_source_on_7_of_16_columns_is_measured_on_its_own_columns(sending):
+    """7 lit columns (3 to 9): the usual groups (columns 0-5 and 10-15) lie mostly off it, so the groups move to
+    its ends (columns 3 and 8, one column each, GAP apart): a steady one closes, a sending one opens."""
+    rng = np.random.default_rng(8)
+    chips = np.repeat(rng.integers(0, 2, 200), 5)[:900].astype(np.float32)
+    chk = ActivityCheck()
+    for k in range(8):
+        x = 0.02 * rng.standard_normal((900, 16)).astype(np.float32)
+        x[:, 3:10] += 0.5 + (0.05 * np.roll(chips, 37 * k)[:, None] if sending else 0.0)
+        chk.update(x, 100, (0, 900), None, 5.0, key=(0, 16))
+        assert chk.narrow is None
+    assert chk.open == sending
+    assert (chk.pooled > 1.5) if sending else (0.7 < chk.pooled < 1.3)
+
+
+def test_the_other_camera_4_columns_wide_source_says_why_it_is_not_decoded(tmp_path, caplog):
+    """The other camera model with its diffuser 4 columns wide (a small or far source), IMX219 at 310 us,
+    20 frames of 18-bit packets (792 data bits): the log says that whether it sends cannot be measured and
+    how to decode it anyway, not that it shows no modulation; with the check off (``--min-activity 0``)
+    every packet decodes, with no false one."""
+    caplog.set_level(logging.INFO, logger="occ-rx.pipeline")
+    s, _, last = decode_other_camera(tmp_path / "a", "imx219-1080p", 310.0, 81, 20, source_cols=4.0)
+    assert s.bits == 792 and s.decoded == 0 and s.false_packets == 0 and last.idle
+    text = [r.message for r in caplog.records]
+    assert any("cannot be measured against its noise" in t and "--min-activity 0" in t for t in text)
+    assert not any("shows no modulation" in t for t in text)
+
+    def unchecked(scene):
+        pre = PreprocessConfig(activity=ActivityConfig(enabled=False))
+        return FrameDecoder(scene, equalizer="auto", calibrate_every=30, preprocess_config=pre)
+
+    s, _, _ = decode_other_camera(tmp_path / "b", "imx219-1080p", 310.0, 81, 20, decoder=unchecked, source_cols=4.0)
+    assert s.packets == 44 and s.bits == 792
+    assert s.missed == 0 and s.errors == 0 and s.false_packets == 0

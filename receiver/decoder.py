@@ -89,7 +89,7 @@ def _pearson_at_all_lags(x: np.ndarray, tpl: np.ndarray, sums: tuple[np.ndarray,
     np.maximum(den, 0.0, out=den)
     np.sqrt(den, out=den)
     den *= tn
-    r = np.zeros_like(c)
+    r = np.zeros(c.shape, c.dtype)
     np.divide(c, den, out=r, where=den > 1e-9)
     return r
 
@@ -98,8 +98,9 @@ def _running_sums(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     cs = np.empty(x.size + 1)
     cs2 = np.empty(x.size + 1)
     cs[0] = cs2[0] = 0.0
-    np.cumsum(x, out=cs[1:])
-    np.cumsum(x * x, out=cs2[1:])
+    # np.cumsum's own ufunc, without its Python-level wrapper (the same sums; half the time on 1,000 rows)
+    np.add.accumulate(x, out=cs[1:])
+    np.add.accumulate(x * x, out=cs2[1:])
     return cs, cs2
 
 
@@ -123,7 +124,7 @@ def _local_maxima(r: np.ndarray, threshold: float, radius: int) -> np.ndarray:
         return np.zeros(0, np.intp)
     # the largest value within radius either side (rows past the ends do not count): OpenCV's running max
     peak = cv2.dilate(r.reshape(1, -1), _max_kernel(radius)).reshape(-1)
-    return np.flatnonzero(above & (r >= peak))
+    return (above & (r >= peak)).nonzero()[0]
 
 
 @functools.lru_cache(maxsize=8)

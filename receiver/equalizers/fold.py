@@ -54,9 +54,15 @@ def _classes() -> dict[str, type]:
                             ("name", 8, F.TYPE_STRING, opt, ""), ("raw_data", 9, F.TYPE_BYTES, opt, "")])
     message("NodeProto", [("input", 1, F.TYPE_STRING, rep, ""), ("output", 2, F.TYPE_STRING, rep, ""),
                           ("name", 3, F.TYPE_STRING, opt, ""), ("op_type", 4, F.TYPE_STRING, opt, "")])
-    message("ValueInfoProto", [("name", 1, F.TYPE_STRING, opt, "")])
+    # TypeProto.Tensor and TensorShapeProto.Dimension are nested messages there; the wire format is the same
+    message("Dimension", [("dim_value", 1, F.TYPE_INT64, opt, ""), ("dim_param", 2, F.TYPE_STRING, opt, "")])
+    message("TensorShapeProto", [("dim", 1, F.TYPE_MESSAGE, rep, "Dimension")])
+    message("TypeTensor", [("elem_type", 1, F.TYPE_INT32, opt, ""), ("shape", 2, F.TYPE_MESSAGE, opt, "TensorShapeProto")])
+    message("TypeProto", [("tensor_type", 1, F.TYPE_MESSAGE, opt, "TypeTensor")])
+    message("ValueInfoProto", [("name", 1, F.TYPE_STRING, opt, ""), ("type", 2, F.TYPE_MESSAGE, opt, "TypeProto")])
     message("GraphProto", [("node", 1, F.TYPE_MESSAGE, rep, "NodeProto"),
                            ("initializer", 5, F.TYPE_MESSAGE, rep, "TensorProto"),
+                           ("input", 11, F.TYPE_MESSAGE, rep, "ValueInfoProto"),
                            ("output", 12, F.TYPE_MESSAGE, rep, "ValueInfoProto")])
     message("ModelProto", [("graph", 7, F.TYPE_MESSAGE, opt, "GraphProto")])
     pool = descriptor_pool.DescriptorPool()
@@ -89,13 +95,43 @@ def _drop_dead_nodes(graph) -> None:
             del graph.node[k]
 
 
-def fold_constant_esr(model_bytes: bytes, log10_esr: float) -> bytes:
+def _window_plane_input(graph) -> None:
+    """Make the graph's input the window plane alone, (N, 1, 256, 16): the one ``Slice`` that cut it out of
+    the two-plane input goes, and what read the slice reads the input.  Run after the ESR plane's readers
+    are gone (then that slice is the input's only reader); :class:`FoldError` for any other graph."""
+    init = {t.name for t in graph.initializer}
+    inputs = [i for i in graph.input if i.name not in init]
+    if len(inputs) != 1:
+        raise FoldError(f"expected one graph input, found {len(inputs)}")
+    inp = inputs[0]
+    dims = inp.type.tensor_type.shape.dim
+    if len(dims) != 4 or dims[1].dim_value != 2:
+        raise FoldError("the input is not (N, 2, H, W)")
+    readers = [k for k, n in enumerate(graph.node) if inp.name in n.input]
+    if len(readers) != 1 or graph.node[readers[0]].op_type != "Slice":
+        raise FoldError(f"expected one Slice to read the input (the window plane), found "
+                        f"{[graph.node[k].op_type for k in readers]}")
+    out = graph.node[readers[0]].output[0]
+    if any(o.name == out for o in graph.output):
+        raise FoldError("the window plane's slice is a graph output")
+    del graph.node[readers[0]]
+    for n in graph.node:
+        for i, name in enumerate(n.input):
+            if name == out:
+                n.input[i] = inp.name
+    dims[1].dim_value = 1
+    _drop_dead_nodes(graph)  # the slice's constants
+
+
+def fold_constant_esr(model_bytes: bytes, log10_esr: float, window_plane_only: bool = False) -> bytes:
     """``model_bytes`` with its one ``ReduceMean`` (the conditioning plane's mean) replaced by the
     constant ``log10_esr`` (float32, shape (1, 1), which broadcasts as the per-window mean did).
 
-    The input keeps both planes; the second is then read by nothing.  Raises :class:`FoldError` when
-    the graph has no ``ReduceMean`` or more than one (not a scene-general CAE as this project exports
-    them), and ``ImportError`` when the ``protobuf`` runtime is missing.
+    The input keeps both planes, the second then read by nothing; with ``window_plane_only`` it is the
+    window plane alone, (N, 1, 256, 16), so that a caller need not build the constant plane (nor
+    onnxruntime slice it off again).  Raises :class:`FoldError` when the graph has no ``ReduceMean``
+    or more than one (not a scene-general CAE as this project exports them), or (``window_plane_only``)
+    when its input is not cut by one ``Slice``, and ``ImportError`` when the ``protobuf`` runtime is missing.
     """
     classes = _classes()
     model = classes["ModelProto"]()
@@ -112,4 +148,6 @@ def fold_constant_esr(model_bytes: bytes, log10_esr: float) -> bytes:
     t = classes["TensorProto"](name=out, data_type=_FLOAT, raw_data=struct.pack("<f", float(log10_esr)))
     t.dims.extend([1, 1])
     model.graph.initializer.append(t)
+    if window_plane_only:
+        _window_plane_input(model.graph)
     return model.SerializeToString()

@@ -116,7 +116,7 @@ class GeneralCaeEqualizer(CaeEqualizer):
         if plan is not None and roi.valid.all():
             z, ok = win.zscore_windows(plan.windows(np.asarray(roi.pixels, dtype=np.float32)))
             if ok.all():
-                y = self.model.run(self._inputs(z, roi))  # (k, 1, 256, 1 or 16)
+                y = self.model.run_at_esr(z[:, None], float(np.log10(roi.link.esr)))  # (k, 1, 256, 1 or 16)
                 warnings: list[str] = []
                 values, bad = finite_levels(plan.back(y[:, 0, :, 0] if y.shape[3] == 1 else y[:, 0].mean(axis=2)),
                                             warnings)

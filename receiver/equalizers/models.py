@@ -21,6 +21,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -282,10 +283,12 @@ class OnnxModel:
     A scene-general model runs a batch whose ESR plane is one value throughout (every batch a link
     makes) through a copy of its graph with that ESR made a constant, which onnxruntime folds
     (``receiver.equalizers.fold``): the same outputs, to float32 rounding, for less work.  The copy
-    is built the first time an ESR is seen (about 20 ms), checked against the shipped graph on that
-    batch, and kept for the last ``FOLDED_KEEP`` ESRs; a mixed-ESR batch runs the shipped graph.
-    ``fold_esr = False`` turns this off; a copy that cannot be made or does not agree turns it off
-    for the model, with a warning saying why.
+    takes the window plane alone, so :meth:`run_at_esr` (the general equalizer's call) hands it the
+    z-scored windows as they are, without building the constant plane.  The copy is built the first
+    time an ESR is seen (about 20 ms), checked against the shipped graph on that batch, and kept for
+    the last ``FOLDED_KEEP`` ESRs; a mixed-ESR batch runs the shipped graph.  ``fold_esr = False``
+    turns this off; a copy that cannot be made or does not agree turns it off for the model, with a
+    warning saying why.
     """
 
     FOLDED_KEEP = 4
@@ -298,39 +301,52 @@ class OnnxModel:
         self._out = session.get_outputs()[0].name
         self._threads = threads
         self.fold_esr = bool(info.general)
-        self._folded: dict[float, object] = {}  # log10 ESR (float32) -> its folded session, oldest first
+        # log10 ESR (float32) -> (its folded session, the planes that session takes), oldest first
+        self._folded: dict[float, tuple[Any, int]] = {}
 
-    def _session_for(self, x: np.ndarray):
-        """The folded session for this batch's ESR, or the shipped one."""
+    def _folded_for(self, key: float, x: np.ndarray) -> tuple[Any, int] | None:
+        """The folded session for ESR ``10 ** key`` and the planes it takes (made on first use from the
+        two-plane batch ``x``), or None where folding is off or failed."""
+        if not self.fold_esr:
+            return None
+        got = self._folded.pop(key, None)
+        if got is None:
+            got = self._make_folded(key, x)
+            if got is None:
+                return None
+        self._folded[key] = got  # most recently used last
+        while len(self._folded) > self.FOLDED_KEEP:
+            self._folded.pop(next(iter(self._folded)))
+        return got
+
+    def _session_for(self, x: np.ndarray) -> tuple[Any, int]:
+        """The session for this two-plane batch and the planes it takes: the folded one for its ESR, or
+        the shipped one (mixed ESRs, folding off)."""
         if not self.fold_esr or x.shape[1] != GENERAL_PLANES:
-            return self._sess
+            return self._sess, x.shape[1]
         plane = x[:, 1]
         c = plane.flat[0]
         if not (plane == c).all():
-            return self._sess
-        key = float(c)
-        sess = self._folded.pop(key, None)
-        if sess is None:
-            sess = self._make_folded(key, x)
-            if sess is None:
-                return self._sess
-        self._folded[key] = sess  # most recently used last
-        while len(self._folded) > self.FOLDED_KEEP:
-            self._folded.pop(next(iter(self._folded)))
-        return sess
+            return self._sess, x.shape[1]
+        return self._folded_for(float(c), x) or (self._sess, x.shape[1])
 
-    def _make_folded(self, log10_esr: float, x: np.ndarray):
+    def _make_folded(self, log10_esr: float, x: np.ndarray) -> tuple[Any, int] | None:
         import logging
 
         from receiver.equalizers.fold import FoldError, fold_constant_esr
 
         log = logging.getLogger(__name__)
+        probe = np.ascontiguousarray(x[:1])
         try:
-            data = fold_constant_esr(self.info.path.read_bytes(), log10_esr)
-            sess = _session_from_bytes(data, self._threads)
-            probe = np.ascontiguousarray(x[:1])
+            data = self.info.path.read_bytes()
+            try:  # the window plane alone in; else both planes, the constant one then read by nothing
+                planes, folded = 1, fold_constant_esr(data, log10_esr, window_plane_only=True)
+            except FoldError as e:
+                log.debug("%s: the folded copy keeps both input planes (%s)", self.info.path.name, e)
+                planes, folded = GENERAL_PLANES, fold_constant_esr(data, log10_esr)
+            sess = _session_from_bytes(folded, self._threads)
             ref = self._sess.run([self._out], {self._in: probe})[0]
-            got = sess.run([self._out], {self._in: probe})[0]
+            got = sess.run([self._out], {self._in: np.ascontiguousarray(probe[:, :planes])})[0]
         except (FoldError, ImportError, OSError, ModelError) as e:
             log.warning("%s: running the shipped graph, the constant-ESR copy could not be made (%s)",
                         self.info.path.name, e)
@@ -344,35 +360,64 @@ class OnnxModel:
             return None
         log.debug("%s: ESR %.3g folded into the graph (largest difference %.2g)", self.info.path.name,
                   10 ** log10_esr, err)
-        return sess
+        return sess, planes
+
+    def _check_input(self, x: np.ndarray, planes: int) -> None:
+        if self.info.topology == "mlp":
+            if x.ndim != 3 or x.shape[1] != 1:
+                raise ValueError(f"{self.info.path.name}: MLP input must be (N, 1, L), got {x.shape}")
+        elif x.ndim != 4 or x.shape[1:] != (planes, *WINDOW):
+            raise ValueError(f"{self.info.path.name}: input must be (N, {planes}, {WINDOW[0]}, "
+                             f"{WINDOW[1]}), got {x.shape}")
+
+    def _check_finite(self, x: np.ndarray) -> None:
+        if not proven_finite(x) and not np.isfinite(x).all():
+            raise ValueError(f"{self.info.path.name}: input holds NaN or inf")
+
+    def _checked_output(self, y: np.ndarray, n: int) -> np.ndarray:
+        if self.info.topology != "mlp" and (y.shape[:3] != (n, 1, WINDOW[0]) or y.shape[3] not in (1, WINDOW[1])):
+            raise ModelError(f"{self.info.path.name}: output shape {y.shape} is neither (N, 1, {WINDOW[0]}, "
+                             f"{WINDOW[1]}) nor (N, 1, {WINDOW[0]}, 1)")
+        return y
 
     def run(self, batch: np.ndarray, standardize: bool = False) -> np.ndarray:
         """(N, 1, 256, 16) float32 -> (N, 1, 256, 16) or (N, 1, 256, 1) (the MLP: (N, 1, L) -> (N, 1, L)).
 
         The input must be z-scored per window (``receiver.equalizers.windows.zscore``), or pass
-        ``standardize=True`` to have it done here.  Non-finite inputs are refused.
+        ``standardize=True`` to have it done here.  Non-finite inputs are refused.  A scene-general
+        model takes (N, 2, 256, 16): the windows and the constant log10(ESR) plane (or see :meth:`run_at_esr`).
         """
         x = np.asarray(batch, dtype=np.float32)
-        if self.info.topology == "mlp":
-            if x.ndim != 3 or x.shape[1] != 1:
-                raise ValueError(f"{self.info.path.name}: MLP input must be (N, 1, L), got {x.shape}")
-        elif x.ndim != 4 or x.shape[1:] != (self.info.input_shape[1], *WINDOW):
-            raise ValueError(f"{self.info.path.name}: input must be (N, {self.info.input_shape[1]}, {WINDOW[0]}, "
-                             f"{WINDOW[1]}), got {x.shape}")
+        self._check_input(x, self.info.input_shape[1])
         if x.shape[0] == 0:
             return np.zeros_like(x)
-        if not proven_finite(x) and not np.isfinite(x).all():
-            raise ValueError(f"{self.info.path.name}: input holds NaN or inf")
+        self._check_finite(x)
         if standardize:
             x = x.copy()
             x[:, :1] = zscore(x[:, :1])  # a general model's conditioning plane is not a signal
-        x = np.ascontiguousarray(x)
-        y = self._session_for(x).run([self._out], {self._in: x})[0]
-        if self.info.topology != "mlp" and (y.shape[:3] != (x.shape[0], 1, WINDOW[0])
-                                            or y.shape[3] not in (1, WINDOW[1])):
-            raise ModelError(f"{self.info.path.name}: output shape {y.shape} is neither (N, 1, {WINDOW[0]}, "
-                             f"{WINDOW[1]}) nor (N, 1, {WINDOW[0]}, 1)")
-        return y
+        sess, planes = self._session_for(x)
+        x = np.ascontiguousarray(x[:, :planes] if planes != x.shape[1] else x)
+        return self._checked_output(sess.run([self._out], {self._in: x})[0], x.shape[0])
+
+    def run_at_esr(self, windows: np.ndarray, log10_esr: float) -> np.ndarray:
+        """A scene-general model on z-scored windows (N, 1, 256, 16) of one link, whose ESR is ``10 ** log10_esr``:
+        what :meth:`run` gives for the two-plane batch with that constant plane, without building it where the
+        folded copy runs."""
+        z = np.asarray(windows, dtype=np.float32)
+        if not self.info.general:
+            raise ValueError(f"{self.info.path.name} is not a scene-general model: it takes no ESR")
+        if z.ndim != 4 or z.shape[1:] != (1, *WINDOW):
+            raise ValueError(f"{self.info.path.name}: windows must be (N, 1, {WINDOW[0]}, {WINDOW[1]}), got {z.shape}")
+        key = float(np.float32(log10_esr))
+        got = self._folded.get(key) if z.shape[0] and self.fold_esr else None
+        if got is not None and got[1] == 1:
+            self._check_finite(z)
+            self._folded[key] = self._folded.pop(key)  # most recently used last
+            return self._checked_output(got[0].run([self._out], {self._in: np.ascontiguousarray(z)})[0], z.shape[0])
+        x = np.empty((z.shape[0], GENERAL_PLANES) + z.shape[2:], np.float32)
+        x[:, :1] = z
+        x[:, 1] = key
+        return self.run(x)
 
     def __repr__(self) -> str:
         return f"OnnxModel({self.info.path.name}, {self.info.topology}, ESR {self.info.esr:.2f})"

@@ -290,9 +290,16 @@ def _mean(x: np.ndarray) -> float:
     return float(np.add.reduce(x) / x.size)
 
 
+@functools.lru_cache(maxsize=8)
+def _mean_weights(m: int, dtype: np.dtype) -> np.ndarray:
+    w = np.full(m, 1.0 / m, dtype=dtype)
+    w.flags.writeable = False
+    return w
+
+
 def row_means(pixels: np.ndarray) -> np.ndarray:
     """Mean of each row of a (rows, M) float plane (a matrix-vector product: one fast pass)."""
-    return pixels @ np.full(pixels.shape[1], 1.0 / pixels.shape[1], dtype=pixels.dtype)
+    return pixels @ _mean_weights(pixels.shape[1], pixels.dtype)
 
 
 def running_median3(x: np.ndarray) -> np.ndarray:
@@ -334,7 +341,7 @@ def repair_outlier_rows(pixels: np.ndarray, k: float = 8.0, level: np.ndarray | 
     scale = percentiles(size, [90])[0] / 1.645 + 1e-6 * max(float(np.maximum.reduce(big)), 1e-12)
     big *= 0.05
     big += k * scale
-    bad = np.flatnonzero(size > big)
+    bad = (size > big).nonzero()[0]
     if bad.size > max(3, n // 50):  # many "outliers": that is the signal, not defects
         return np.zeros(0, dtype=int)
     if rows_per_chip < 3 and bad.size > 1:

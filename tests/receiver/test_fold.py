@@ -126,3 +126,49 @@ def test_a_paper_model_never_tries_to_fold():
     assert not m.fold_esr
     x = np.random.default_rng(3).standard_normal((2, 1, 256, 16)).astype(np.float32)
     assert np.isfinite(m.run(x)).all() and not m._folded
+
+
+@pytest.mark.parametrize("path", _general_paths(), ids=lambda p: p.stem)
+def test_the_folded_copy_takes_the_window_plane_alone(path):
+    """``window_plane_only``: the folded graph's input is (N, 1, 256, 16), and on the window plane it gives
+    exactly what the two-plane folded graph gives on both planes."""
+    data = path.read_bytes()
+    c = float(np.float32(np.log10(5.0)))
+    both = models._session_from_bytes(fold_constant_esr(data, c), 1)
+    alone = models._session_from_bytes(fold_constant_esr(data, c, window_plane_only=True), 1)
+    assert alone.get_inputs()[0].shape[1:] == [1, 256, 16]
+    x = _windows(4, 5.0, seed=9)
+    name = both.get_inputs()[0].name
+    assert np.array_equal(both.run(None, {name: x})[0], alone.run(None, {name: np.ascontiguousarray(x[:, :1])})[0])
+
+
+def test_a_graph_whose_input_is_read_twice_keeps_both_planes():
+    """The window-plane edit needs the input cut by one Slice; another reader is refused by name."""
+    m = onnx.load(str(MODELS / "cae-general-mid.onnx"))
+    g = m.graph
+    g.node.append(onnx.helper.make_node("Identity", [g.input[0].name], ["echo"]))
+    g.output.append(onnx.helper.make_tensor_value_info("echo", onnx.TensorProto.FLOAT, None))
+    with pytest.raises(FoldError, match="expected one Slice to read the input"):
+        fold_constant_esr(m.SerializeToString(), 0.6, window_plane_only=True)
+    fold_constant_esr(m.SerializeToString(), 0.6)  # the two-plane fold still applies
+
+
+def test_run_at_esr_gives_what_the_two_plane_batch_gives():
+    """``OnnxModel.run_at_esr`` (the general equalizer's call): the windows alone and the ESR give the outputs
+    of the two-plane batch through the shipped graph (to the fold's tolerance), through a folded copy that
+    takes one plane once the ESR has been seen; a model that folds nothing builds the plane itself."""
+    m = models.load_onnx(MODELS / "cae-general-high.onnx")
+    ref = models._session_from_bytes(str(m.info.path), 1)
+    x = _windows(5, 7.0, seed=4)
+    key = float(np.float32(np.log10(7.0)))
+    first = m.run_at_esr(x[:, :1], key)  # makes the copy
+    assert m._folded[key][1] == 1
+    again = m.run_at_esr(np.ascontiguousarray(x[:, :1]), key)
+    assert np.array_equal(first, again)
+    assert float(np.abs(again - ref.run(None, {ref.get_inputs()[0].name: x})[0]).max()) < m.FOLD_TOLERANCE
+    m.fold_esr = False
+    assert np.array_equal(m.run_at_esr(x[:, :1], key), ref.run(None, {ref.get_inputs()[0].name: x})[0])
+    with pytest.raises(ValueError, match="windows must be"):
+        m.run_at_esr(x, key)
+    with pytest.raises(ValueError, match="not a scene-general model"):
+        models.load_onnx(MODELS / "cae2_444us.onnx").run_at_esr(x[:, :1], key)

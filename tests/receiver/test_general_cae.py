@@ -250,8 +250,8 @@ def test_non_finite_model_output_never_reaches_a_decision():
     class Poisoned:  # the shipped model, with NaN and inf written into one window's output
         info = m.info
 
-        def run(self, x):
-            y = m.run(x).copy()
+        def run_at_esr(self, z, log10_esr):
+            y = m.run_at_esr(z, log10_esr).copy()
             y[1, 0, 100:110, 0] = np.nan
             y[1, 0, 110, 0] = np.inf
             return y

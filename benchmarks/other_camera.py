@@ -70,6 +70,26 @@ FULL_WELL_DN = 1023
 BLACK_DN = 16
 
 
+# The Raspberry Pi's default tone curve (libcamera's IMX219 tuning, rpi.contrast gamma_curve), a few of its
+# points (linear in, encoded out), as the Pi's ISP applies it unless the tuning is changed
+PI_DEFAULT = np.array([(0.0, 0.0), (1 / 64, 0.0769), (1 / 32, 0.1425), (1 / 16, 0.2336), (1 / 8, 0.3928),
+                       (1 / 4, 0.6202), (1 / 2, 0.8374), (3 / 4, 0.9336), (1.0, 1.0)])
+TONES = ("srgb", "rec709", "gamma2.2", "pi-default")
+
+
+def _tone(x: np.ndarray, tone: str) -> np.ndarray:
+    """Linear light 0..1 to the encoded 0..1 of transfer curve ``tone`` (TONES)."""
+    if tone == "srgb":
+        return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    if tone == "rec709":  # ITU-R BT.709's camera curve, what many webcams apply
+        return np.where(x < 0.018, 4.5 * x, 1.099 * np.power(x, 0.45) - 0.099)
+    if tone == "gamma2.2":
+        return np.power(x, 1 / 2.2)
+    if tone == "pi-default":
+        return np.interp(x, PI_DEFAULT[:, 0], PI_DEFAULT[:, 1])
+    raise ValueError(f"unknown tone curve {tone!r} (one of {', '.join(TONES)})")
+
+
 class OtherCamera:
     """One capture's camera and transmitter (see the module docstring)."""
 
@@ -80,8 +100,11 @@ class OtherCamera:
                  source_rows: tuple[float, float] = (0.05, 0.95), edge_px: float = 6.0, flicker: float = 0.0,
                  flicker_hz: float = 100.0, peak: float = 0.8,
                  led_rgb: tuple[float, float, float] = (0.55, 1.0, 0.70), blur_px: float = 0.0,
-                 row_noise_e: float = 0.0, source_cols: float = 180.0):
+                 row_noise_e: float = 0.0, source_cols: float = 180.0, jpeg_quality: int = 0,
+                 tone: str = "srgb"):
         self.ts = row_period_us
+        self.tone = tone  # the ISP's transfer curve; the capture always declares sRGB (a camera's curve unknown)
+        self.jpeg_quality = jpeg_quality  # a webcam's MJPG: each frame through JPEG at this quality (0: off)
         self.source_cols = source_cols  # the diffuser's width in columns (a small source far away: a few)
         self.blur_px = blur_px  # the lens's point spread, a Gaussian's sigma in pixels (0: in focus)
         self.row_noise_e = row_noise_e  # read noise common to a whole row (horizontal banding), e- rms
@@ -204,8 +227,7 @@ class OtherCamera:
         raw = np.clip(np.rint(e * self.gain + BLACK_DN), 0, FULL_WELL_DN)
         lin = np.clip((raw - BLACK_DN) / (FULL_WELL_DN - BLACK_DN), 0.0, 1.0)
         rgb = self._demosaic(lin) if self.mosaic else np.repeat(lin[..., None], 3, axis=2)
-        srgb = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(rgb, 1 / 2.4) - 0.055)
-        return np.clip(np.rint(srgb * 255), 0, 255).astype(np.uint8)
+        return np.clip(np.rint(_tone(rgb, self.tone) * 255), 0, 255).astype(np.uint8)
 
     def _demosaic(self, m: np.ndarray) -> np.ndarray:
         """Bilinear demosaic of an RGGB mosaic to (H, W, 3) RGB."""
@@ -247,7 +269,11 @@ class OtherCamera:
         packets = []
         for k in range(n_frames):
             name = f"frame_{k:06d}.png"
-            cv2.imwrite(str(out / name), self.frame(k)[..., ::-1])  # OpenCV writes BGR
+            bgr = self.frame(k)[..., ::-1]  # OpenCV writes BGR
+            if self.jpeg_quality:  # through a webcam's MJPG (OpenCV's default 4:2:0 chroma), stored losslessly
+                ok, jpg = cv2.imencode(".jpg", np.ascontiguousarray(bgr), [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+                bgr = cv2.imdecode(jpg, cv2.IMREAD_COLOR)
+            cv2.imwrite(str(out / name), bgr)
             names.append(name)
             packets += self.truth(k)
         meta = {"format": "occ-capture/1", "width": WIDTH, "height": self.h, "row_period_us": self.ts,
@@ -319,6 +345,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="the diffuser's width in columns (default 180, wider than the stored 160; a small source "
                          "far away: a few). Under 16 the ROI's 16 columns hold background too, and the SNR is set "
                          "on the source's own middle columns")
+    ap.add_argument("--jpeg-quality", type=int, default=0,
+                    help="pass each frame through JPEG at this quality (a USB webcam's MJPG, 4:2:0 chroma; 0: off); "
+                         "the frames are still stored as PNG")
+    ap.add_argument("--tone", choices=TONES, default="srgb",
+                    help="the ISP's transfer curve (default srgb); the capture declares sRGB whatever it is, as a "
+                         "user who does not know the camera's curve would")
     ap.add_argument("--equalizer", help="pass --equalizer to occ-rx (default: its own, auto)")
     ap.add_argument("--json", type=Path, help="write the results here")
     a = ap.parse_args(argv)
@@ -345,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
                          mosaic=not a.no_mosaic, declared_off=a.declared_off, texture=a.texture,
                          flicker=a.flicker, flicker_hz=a.flicker_hz,
                          led_tau_us=a.led_tau_us, ppm=a.ppm, extinction=a.extinction,
-                         source_rows=source_rows, edge_px=a.edge_px, peak=a.peak, source_cols=a.source_cols,
+                         source_rows=source_rows, edge_px=a.edge_px, peak=a.peak, source_cols=a.source_cols, jpeg_quality=a.jpeg_quality, tone=a.tone,
                          led_rgb=led_rgb, blur_px=a.blur_px, row_noise_e=a.row_noise_e)
         d = root / f"{cam}_{int(exp)}us_s{si}"
         oc.write(d, a.frames, cam)

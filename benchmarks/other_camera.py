@@ -101,8 +101,12 @@ class OtherCamera:
                  flicker_hz: float = 100.0, peak: float = 0.8,
                  led_rgb: tuple[float, float, float] = (0.55, 1.0, 0.70), blur_px: float = 0.0,
                  row_noise_e: float = 0.0, source_cols: float = 180.0, jpeg_quality: int = 0,
-                 tone: str = "srgb"):
+                 tone: str = "srgb", lamp: float = 0.0):
         self.ts = row_period_us
+        # a steady lamp beside the source (another diffuser 160 columns wide, 40 to its right), this many times
+        # the LED's "on" light (0: none); the stored frames are then 400 columns wide
+        self.lamp = lamp
+        self.width = WIDTH + (240 if lamp else 0)
         self.tone = tone  # the ISP's transfer curve; the capture always declares sRGB (a camera's curve unknown)
         self.jpeg_quality = jpeg_quality  # a webcam's MJPG: each frame through JPEG at this quality (0: off)
         self.source_cols = source_cols  # the diffuser's width in columns (a small source far away: a few)
@@ -141,11 +145,12 @@ class OtherCamera:
 
     # -- the scene -----------------------------------------------------------------------------
     def _scene(self) -> None:
-        h, w = self.h, WIDTH
+        h, w = self.h, self.width
+        cx = WIDTH / 2  # the source's middle column (the crop's middle, without a lamp)
         rows = np.arange(h)[:, None]
         cols = np.arange(w)[None, :]
         top, bottom = self.source_rows[0] * h, self.source_rows[1] * h
-        left, right = (w - self.source_cols) / 2, (w + self.source_cols) / 2  # centred in the crop
+        left, right = cx - self.source_cols / 2, cx + self.source_cols / 2
         soft = self.edge_px / 4.4  # logistic scale: 10 % to 90 % over edge_px pixels
 
         def edge(x, a, b):
@@ -155,8 +160,9 @@ class OtherCamera:
 
         cover = edge(rows, top, bottom) * edge(cols, left, right)
         u = (rows - (top + bottom) / 2) / max((bottom - top) / 2, 1.0)
-        v = (cols - w / 2) / (self.source_cols / 2)
+        v = (cols - cx) / (self.source_cols / 2)
         self.source = cover * (1.0 - 0.15 * (u * u + v * v))  # 70 % at the corners
+        self.lamp_cover = edge(rows, top, bottom) * edge(cols, WIDTH + 40, WIDTH + 200) if self.lamp else None
         noise = self.rng.standard_normal((h // 24 + 2, w // 24 + 2))
         tex = cv2.resize(noise, (w + 48, h + 48), interpolation=cv2.INTER_CUBIC)[:h, :w]
         tex = (tex - tex.min()) / max(np.ptp(tex), 1e-9)
@@ -170,7 +176,7 @@ class OtherCamera:
         self.led_gain = np.choose(site, list(self.led_rgb)) if self.mosaic else np.ones((h, w))
         # the SNR's columns: 16 in the middle, or the source's own where it is narrower (a pixel's SNR on it)
         half = max(1, min(8, int(self.source_cols // 2)))
-        self.decoding = slice(int(w / 2) - half, int(w / 2) + half)
+        self.decoding = slice(int(cx) - half, int(cx) + half)
 
     # -- light ---------------------------------------------------------------------------------
     def row_light(self, k: int) -> np.ndarray:
@@ -193,6 +199,8 @@ class OtherCamera:
     def electrons(self, k: int, flux: float) -> np.ndarray:
         """Noiseless electrons of every site, crosstalk included, for ``flux`` electrons at the LED's peak."""
         led = self.row_light(k)[:, None] * self.source * self.led_gain
+        if self.lamp_cover is not None:
+            led = led + self.lamp * self.lamp_cover * self.led_gain
         background = self.background
         if self.flicker:  # 1 + m sin(w t), averaged over each row's exposure
             w = 2 * math.pi * self.flicker_hz * 1e-6
@@ -276,7 +284,7 @@ class OtherCamera:
             cv2.imwrite(str(out / name), bgr)
             names.append(name)
             packets += self.truth(k)
-        meta = {"format": "occ-capture/1", "width": WIDTH, "height": self.h, "row_period_us": self.ts,
+        meta = {"format": "occ-capture/1", "width": self.width, "height": self.h, "row_period_us": self.ts,
                 "exposure_us": round(self.declared, 3), "symbol_us": CHIP_US, "fps": FPS, "gamma": "srgb",
                 "black_level": 0, "bit_depth": 8, "channel": "green", "crop_x": self.crop_x, "crop_y": 0,
                 "framing": self.framing.to_dict(), "frames": names, "camera_model": camera,
@@ -351,6 +359,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tone", choices=TONES, default="srgb",
                     help="the ISP's transfer curve (default srgb); the capture declares sRGB whatever it is, as a "
                          "user who does not know the camera's curve would")
+    ap.add_argument("--lamp", type=float, default=0.0,
+                    help="a steady lamp beside the source: another diffuser, this many times the LED's 'on' light "
+                         "(0: none); the frames are then 400 columns wide")
     ap.add_argument("--equalizer", help="pass --equalizer to occ-rx (default: its own, auto)")
     ap.add_argument("--json", type=Path, help="write the results here")
     a = ap.parse_args(argv)
@@ -377,7 +388,7 @@ def main(argv: list[str] | None = None) -> int:
                          mosaic=not a.no_mosaic, declared_off=a.declared_off, texture=a.texture,
                          flicker=a.flicker, flicker_hz=a.flicker_hz,
                          led_tau_us=a.led_tau_us, ppm=a.ppm, extinction=a.extinction,
-                         source_rows=source_rows, edge_px=a.edge_px, peak=a.peak, source_cols=a.source_cols, jpeg_quality=a.jpeg_quality, tone=a.tone,
+                         source_rows=source_rows, edge_px=a.edge_px, peak=a.peak, source_cols=a.source_cols, jpeg_quality=a.jpeg_quality, tone=a.tone, lamp=a.lamp,
                          led_rgb=led_rgb, blur_px=a.blur_px, row_noise_e=a.row_noise_e)
         d = root / f"{cam}_{int(exp)}us_s{si}"
         oc.write(d, a.frames, cam)

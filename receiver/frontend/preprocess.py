@@ -182,6 +182,8 @@ def _box(x: np.ndarray, n: int, axis: int = 0) -> np.ndarray:
 # the averages over frames (the light profile's, so the lit rows and fall-off are fitted again on the next
 # frames, and the ambient pattern's, so the frames after it would go uncorrected)
 STAY_MODULATED = 0.8
+EDGE_TRIM = 0.015  # the share of each band's rows whose common row changes are clipped in the column search: 16 rows of
+# 1,080, an object's two soft edges (6 rows each) with room
 
 
 def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float,
@@ -218,6 +220,21 @@ def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float,
         return best * stride, True, float(z[best])
     bright = _box(lin.mean(axis=0), band, axis=0)
     top = int(np.argmax(bright))
+    if bandsum.shape[0] > 20:
+        # nothing significant: the brightest band, but of those whose common changes are significant once each
+        # band's largest EDGE_TRIM of them are clipped, where there are any.  A steady lamp's top and bottom
+        # edges are a few rows of large common changes that no data makes; they outscored a source's weak bands
+        # at a long exposure, and a lamp 1.5 times the LED's light beside it, the brightest band, took the ROI
+        # at ESR 5-7 (docs/other_camera.md, finding 19).  Clipped, they are not significant; the source is.
+        kth = int((1.0 - EDGE_TRIM) * (bandsum.shape[0] - 1))
+        cap = np.partition(np.abs(bandsum), kth, axis=0)[kth]
+        np.clip(bandsum, -cap, cap, out=bandsum)
+        zc = bandsum.mean(axis=0) / (bandsum.std(axis=0) + 1e-30) * np.sqrt(bandsum.shape[0])
+        starts = (zc >= modulation_z).nonzero()[0]
+        if starts.size:
+            sig = np.zeros(bright.size, dtype=bool)
+            sig[np.minimum(starts + band // 2, bright.size - 1)] = True  # each band's middle column
+            top = int(np.argmax(np.where(sig, bright, -np.inf)))
     if p is not None:
         centre = p + band // 2
         floor = float(np.median(bright))

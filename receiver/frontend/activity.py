@@ -139,8 +139,8 @@ class ActivityCheck:
         # frame, so a static texture over the source is not counted in it); None: not measured yet
         self.noise_var: float | None = None
         self._on = False  # the verdict once measured: frames decoded (hysteresis between ``keep`` and ``threshold``)
-        # the last measured frame's source lit too few of the ROI's columns for both groups (decoded unmeasured):
-        # its lit columns' count, or None
+        # the last measured frame's source lit too few of the ROI's columns for two groups (then its frames are
+        # not decoded): its lit columns' count, or None
         self.narrow: int | None = None
 
     def _due(self) -> bool:

@@ -101,8 +101,11 @@ class OtherCamera:
                  flicker_hz: float = 100.0, peak: float = 0.8,
                  led_rgb: tuple[float, float, float] = (0.55, 1.0, 0.70), blur_px: float = 0.0,
                  row_noise_e: float = 0.0, source_cols: float = 180.0, jpeg_quality: int = 0,
-                 tone: str = "srgb", lamp: float = 0.0):
+                 tone: str = "srgb", lamp: float = 0.0, shake_px: float = 0.0):
         self.ts = row_period_us
+        # a hand-held or vibrating camera: the scene moves on the sensor by up to this many pixels each way, a new
+        # whole-pixel offset each frame (the rows' timing is the sensor's: the LED's light per row does not move)
+        self.shake_px = shake_px
         # a steady lamp beside the source (another diffuser 160 columns wide, 40 to its right), this many times
         # the LED's "on" light (0: none); the stored frames are then 400 columns wide
         self.lamp = lamp
@@ -198,10 +201,12 @@ class OtherCamera:
 
     def electrons(self, k: int, flux: float) -> np.ndarray:
         """Noiseless electrons of every site, crosstalk included, for ``flux`` electrons at the LED's peak."""
-        led = self.row_light(k)[:, None] * self.source * self.led_gain
+        dy, dx = self.shake(k)
+        source = np.roll(self.source, (dy, dx), axis=(0, 1)) if dy or dx else self.source
+        led = self.row_light(k)[:, None] * source * self.led_gain
         if self.lamp_cover is not None:
-            led = led + self.lamp * self.lamp_cover * self.led_gain
-        background = self.background
+            led = led + self.lamp * np.roll(self.lamp_cover, (dy, dx), axis=(0, 1)) * self.led_gain
+        background = np.roll(self.background, (dy, dx), axis=(0, 1)) if dy or dx else self.background
         if self.flicker:  # 1 + m sin(w t), averaged over each row's exposure
             w = 2 * math.pi * self.flicker_hz * 1e-6
             start = k * 1e6 / FPS + np.arange(self.h) * self.ts
@@ -213,6 +218,14 @@ class OtherCamera:
         ct = self.crosstalk
         pad = np.pad(e, 1, mode="edge")
         return (1 - 4 * ct) * e + ct * (pad[:-2, 1:-1] + pad[2:, 1:-1] + pad[1:-1, :-2] + pad[1:-1, 2:])
+
+    def shake(self, k: int) -> tuple[int, int]:
+        """Frame ``k``'s offset of the scene on the sensor, rows and columns (0, 0 without ``shake_px``)."""
+        if not self.shake_px:
+            return 0, 0
+        r = int(self.shake_px)
+        g = np.random.default_rng([int(self.t0 * 1000) % 2**31, k])  # the capture's own, the same for every call
+        return int(g.integers(-r, r + 1)), int(g.integers(-r, r + 1))
 
     def _set_light(self, snr_db: float) -> None:
         """The flux that gives the decoding columns ``snr_db`` (mean(s^2) / mean(s + read^2) = target)."""
@@ -258,6 +271,7 @@ class OtherCamera:
         """Packets wholly inside frame ``k``'s lit rows (docs/spec.md section 2)."""
         tau0 = k * 1e6 / FPS
         a, b = self.lit_rows()
+        a, b = a + self.shake(k)[0], b + self.shake(k)[0]  # the source moved with the scene
         rows = self.packet_us / self.ts
         p = math.ceil((tau0 + a * self.ts - self.t0) / self.packet_us - 1e-9)
         out = []
@@ -362,6 +376,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lamp", type=float, default=0.0,
                     help="a steady lamp beside the source: another diffuser, this many times the LED's 'on' light "
                          "(0: none); the frames are then 400 columns wide")
+    ap.add_argument("--shake-px", type=float, default=0.0,
+                    help="a hand-held or vibrating camera: the scene moves by up to this many whole pixels each way, "
+                         "a new offset each frame (0: still)")
     ap.add_argument("--equalizer", help="pass --equalizer to occ-rx (default: its own, auto)")
     ap.add_argument("--json", type=Path, help="write the results here")
     a = ap.parse_args(argv)
@@ -388,7 +405,8 @@ def main(argv: list[str] | None = None) -> int:
                          mosaic=not a.no_mosaic, declared_off=a.declared_off, texture=a.texture,
                          flicker=a.flicker, flicker_hz=a.flicker_hz,
                          led_tau_us=a.led_tau_us, ppm=a.ppm, extinction=a.extinction,
-                         source_rows=source_rows, edge_px=a.edge_px, peak=a.peak, source_cols=a.source_cols, jpeg_quality=a.jpeg_quality, tone=a.tone, lamp=a.lamp,
+                         source_rows=source_rows, edge_px=a.edge_px, peak=a.peak, source_cols=a.source_cols,
+                         jpeg_quality=a.jpeg_quality, tone=a.tone, lamp=a.lamp, shake_px=a.shake_px,
                          led_rgb=led_rgb, blur_px=a.blur_px, row_noise_e=a.row_noise_e)
         d = root / f"{cam}_{int(exp)}us_s{si}"
         oc.write(d, a.frames, cam)

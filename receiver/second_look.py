@@ -29,6 +29,7 @@ import numpy as np
 
 from receiver.decoder import DecodeResult, PacketDecoder
 from receiver.equalizers.base import Equalizer
+from receiver.frontend.preprocess import row_means
 from receiver.phy import exposure as expo
 from receiver.types import RoiSignal
 
@@ -142,9 +143,8 @@ class FlipCheck:
         # the rows' means, over the rows the packets span only (a product: 5x np.mean's speed)
         r0 = max(0, int(np.floor(starts.min())))
         r1 = min(roi.rows, int(np.floor(starts.max())) + n + 1)
-        cols = roi.pixels.shape[1]
         y = np.zeros(roi.rows, np.float32)
-        y[r0:r1] = roi.pixels[r0:r1] @ np.full(cols, 1.0 / cols, roi.pixels.dtype)
+        y[r0:r1] = row_means(roi.pixels[r0:r1])
         finite = np.isfinite(y)
         usable = np.zeros(roi.rows, np.float32)  # 1 where a row counts: usable, lit, not clipped, finite
         lo_lit, hi_lit = (r0, r1) if roi.lit is None else (max(r0, int(roi.lit[0])), min(r1, int(roi.lit[1])))

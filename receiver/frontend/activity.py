@@ -77,27 +77,21 @@ def _chip_highpass(x: np.ndarray, lag: int) -> np.ndarray:
     return (d - local)[:, k // 2 : d.shape[1] - k // 2]
 
 
-@functools.lru_cache(maxsize=8)
-def _group_weights(m: int) -> np.ndarray:
-    """(2, m): the two groups' means summed and differenced, as one matrix product."""
-    g = (m - GAP) // 2
-    w = np.zeros((2, m), np.float32)
-    w[:, :g] = 1.0 / g
-    w[0, m - g :] = 1.0 / g
-    w[1, m - g :] = -1.0 / g
-    return w
-
-
 @functools.lru_cache(maxsize=16)
-def _lit_group_weights(m: int, first: int, g: int) -> np.ndarray:
-    """(2, m): :func:`_group_weights` for two groups of ``g`` columns, the first starting at column ``first``, the
-    second ending ``2 g + GAP`` columns after it (the ends of a source narrower than the ROI)."""
+def _two_groups(m: int, a: int, b: int, g: int) -> np.ndarray:
+    """(2, m): the means of two groups of ``g`` columns, from columns ``a`` and ``b``, summed and differenced, as
+    one matrix product."""
     w = np.zeros((2, m), np.float32)
-    a, b = slice(first, first + g), slice(first + g + GAP, first + 2 * g + GAP)
-    w[:, a] = 1.0 / g
-    w[0, b] = 1.0 / g
-    w[1, b] = -1.0 / g
+    w[:, a : a + g] = 1.0 / g
+    w[0, b : b + g] = 1.0 / g
+    w[1, b : b + g] = -1.0 / g
     return w
+
+
+def _group_weights(m: int) -> np.ndarray:
+    """:func:`_two_groups` of the ROI's first and last ``(m - GAP) // 2`` columns."""
+    g = (m - GAP) // 2
+    return _two_groups(m, 0, m - g, g)
 
 
 def _layout(x: np.ndarray) -> tuple[np.ndarray | None, int, tuple[int, int], int]:
@@ -122,7 +116,8 @@ def _layout(x: np.ndarray) -> tuple[np.ndarray | None, int, tuple[int, int], int
     if span < 2 + GAP:
         return None, 0, (0, 0), int(lit.size)
     g = (span - GAP) // 2
-    return _lit_group_weights(m, int(lit[0]), g), g, (int(lit[0]), g), int(lit.size)
+    # two groups at the ends of the lit columns, GAP apart
+    return _two_groups(m, int(lit[0]), int(lit[0]) + g + GAP, g), g, (int(lit[0]), g), int(lit.size)
 
 
 class ActivityCheck:

@@ -186,6 +186,13 @@ EDGE_TRIM = 0.015  # the share of each band's rows whose common row changes are 
 # 1,080, an object's two soft edges (6 rows each) with room
 
 
+def _band_significance(bandsum: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Of each band's common row changes (rows, bands): their mean, and its significance (the mean over its
+    standard error)."""
+    m = bandsum.mean(axis=0)
+    return m, m / (bandsum.std(axis=0) + 1e-30) * np.sqrt(bandsum.shape[0])
+
+
 def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float,
                  prefer: int | None = None, stay: float | None = None) -> tuple[int, bool, float]:
     """First column of the best ``width``-column band in a column-subsampled linear plane.
@@ -208,9 +215,7 @@ def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float,
     bandsum = prod[:, : prod.shape[1] - k + 1].copy()  # (rows-1, n_bands): sums of k neighbouring products
     for j in range(1, k):
         bandsum += prod[:, j : prod.shape[1] - k + 1 + j]
-    m = bandsum.mean(axis=0)
-    s = bandsum.std(axis=0) + 1e-30
-    z = m / s * np.sqrt(bandsum.shape[0])
+    m, z = _band_significance(bandsum)
     best = int(np.argmax(m))  # the strongest common modulation; z says whether it is real
     p = None if prefer is None else prefer // stride
     if z[best] >= modulation_z:
@@ -229,8 +234,7 @@ def find_columns(lin: np.ndarray, width: int, stride: int, modulation_z: float,
         kth = int((1.0 - EDGE_TRIM) * (bandsum.shape[0] - 1))
         cap = np.partition(np.abs(bandsum), kth, axis=0)[kth]
         np.clip(bandsum, -cap, cap, out=bandsum)
-        zc = bandsum.mean(axis=0) / (bandsum.std(axis=0) + 1e-30) * np.sqrt(bandsum.shape[0])
-        starts = (zc >= modulation_z).nonzero()[0]
+        starts = (_band_significance(bandsum)[1] >= modulation_z).nonzero()[0]
         if starts.size:
             sig = np.zeros(bright.size, dtype=bool)
             sig[np.minimum(starts + band // 2, bright.size - 1)] = True  # each band's middle column

@@ -82,6 +82,9 @@ class ColumnBinning:
         # reads both ROIs of that frame; 10 log10(factor) until then)
         self.own_snr_db: float | None = None
         self.gain_db: float | None = None
+        # the own columns' reading when the band in use started, until the binned ROI's own frame-to-frame
+        # reading settles ``gain_db`` against it (:meth:`settle_gain`)
+        self.start_own_db: float | None = None
         # where binning also pays whatever the SNR (set by the pipeline): ``costly(link, own_snr_db)`` is True
         # where, on the source's own columns, only the costliest equalizer (mlse) would hold there
         self.costly: Callable[[object, float], bool] | None = None
@@ -117,6 +120,23 @@ class ColumnBinning:
         """Decide again on the next frame (the preprocessor moved to another colour plane: another SNR)."""
         self._age = None
 
+    def settle_gain(self, binned_snr_db: float | None) -> None:
+        """The binning's gain, from the binned ROI's first frame-to-frame SNR reading against the own columns'
+        reading where the band started: the same reader on both sides.  The gain read on the start frame itself
+        compares two one-frame readings (receiver/frontend/snr.py), which count a static texture over the source
+        as noise; the binned mean of 8 columns keeps most of a texture's rows, so that gain came out at 2 dB where
+        the frame-to-frame noise fell by 8 (the other camera model, a 20 % texture through MJPG at 15 dB:
+        docs/other_camera.md, finding 21).  The own columns' SNR then read 6 dB high, the binning stopped at its next
+        decision, started again one later, and each change restarted the static pattern's average.
+
+        At most ``10 log10(factor)``: the mean of ``factor`` columns divides noise that is independent between them
+        by ``factor`` and correlated noise by less.  The first binned reading may come after the scene changed (the
+        activity check reads every 8th frame); a source that went from 6 to 35 dB there would read as a gain of
+        37 dB, and the binning would never stop."""
+        if self.factor > 1 and self.start_own_db is not None and binned_snr_db is not None:
+            self.gain_db = min(max(0.0, binned_snr_db - self.start_own_db), 10 * math.log10(self.factor))
+            self.start_own_db = None
+
     def own_snr(self, snr_db: float) -> float:
         """The SNR the ROI would have on the source's own columns, from this reading of the ROI as it is."""
         if self.factor == 1:
@@ -137,7 +157,7 @@ class ColumnBinning:
         costly = self.costly is not None and self.costly(link, own)
         self.for_cost = costly and own >= cfg.below_db  # binning for mlse's sake, not for the noise
         if self.factor > 1 and own > cfg.below_db + 3.0 and not costly:
-            self.factor, self.gain_db = 1, None
+            self.factor, self.gain_db, self.start_own_db = 1, None, None
         elif self.factor > 1 or own < cfg.below_db or costly:
             h, w = plane.shape
             a, b = max(0, lit[0]), min(h, lit[1])
@@ -153,11 +173,12 @@ class ColumnBinning:
             if self.factor > 1 and lo <= self.first and self.first + m * self.factor <= hi and self.factor >= k - 1:
                 return False  # the band in use still lies on the source: kept (a move restarts the averages)
             if k == 1:
-                self.factor, self.gain_db = 1, None
+                self.factor, self.gain_db, self.start_own_db = 1, None, None
             else:
                 if k != self.factor:
                     self.gain_db = None  # measured again at the next reading
                 self.factor = k
+                self.start_own_db = own  # (a band that starts or moves: its gain is read again)
                 self.first = int(min(max(lo, centre - m * k // 2), hi - m * k))
                 # the binned columns' share of the source's light differs more than 16 adjacent columns' (a
                 # fall-off across the source): scaled to one gain, so that the difference of two columns is

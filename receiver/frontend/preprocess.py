@@ -790,6 +790,9 @@ class Preprocessor:
                                        key=(ident, m, self.planes.current))
         roi = RoiSignal(pixels=comp, row0=a, link=link, valid=valid, lit=trimmed, clipped=clip_rows)
         binned = self.binning.factor  # what this frame's ROI was made with
+        if binned > 1 and self.binning.start_own_db is not None and self.activity.noise_var is not None:
+            # the activity check's noise is read on this ROI's columns (it starts again when they change)
+            self.binning.settle_gain(self._noise_snr_db(roi))
         if self.binning.due():  # more columns in each of the ROI's while its SNR is low (binning.py)
             if self.binning.decide(self._noise_snr_db(roi), plane, col0, m, (a + trimmed[0], a + trimmed[1]),
                                    self.linearize, bg, link) and self.binning.factor > 1:

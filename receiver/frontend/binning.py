@@ -21,8 +21,9 @@ CAE runs and a few per cent of one where ``mlse`` does.  So the preprocessor rea
   through lost packets (the table was measured on occ-sim).  The other camera's hardest 20 dB scene,
   a texture under full flicker, went from 22 to 38 of 39 captures (finding 13).
 
-It stops once the own columns' SNR (the binned reading less the gain the binning brought, read on the
-frame where it started) is 3 dB over ``below_db`` and ``mlse`` is no longer the only path.  The noise
+It stops once the own columns' SNR (the binned reading less the gain the binning brought: the binned ROI's
+first frame-to-frame reading against the own columns' where the band started, ``settle_gain``) is 3 dB over
+``below_db`` and ``mlse`` is no longer the only path.  The noise
 is read from frame to frame (receiver/frontend/activity.py: a static texture over the source, which
 differs between columns, does not count; on clean scenes it agrees with ``auto``'s reading within
 0.3 dB).  At 20 dB, where a CAE or the threshold holds, nothing changes: the bench's scenes, the fast
@@ -78,8 +79,8 @@ class ColumnBinning:
         self.first = 0  # the band's first frame column (when factor > 1)
         self._age: int | None = None  # frames since the last decision; None: none made yet
         # the ROI's SNR on the source's own 16 columns: read before binning, and while binning the binned
-        # reading less the gain the binning brought on the frame where it started (``gain_db``: the preprocessor
-        # reads both ROIs of that frame; 10 log10(factor) until then)
+        # reading less the gain the binning brought (``gain_db``: first the preprocessor's one-frame readings of
+        # both ROIs on the frame where it started, 10 log10(factor) until then; then :meth:`settle_gain`'s)
         self.own_snr_db: float | None = None
         self.gain_db: float | None = None
         # the own columns' reading when the band in use started, until the binned ROI's own frame-to-frame
